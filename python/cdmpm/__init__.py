@@ -1,0 +1,37 @@
+"""cdmpm: model-plant mismatch detection for cross-directional processes from routine closed-loop data."""
+
+from .errors import CdmpmError, DataError, DimensionError, NotIdentifiableError, ParameterError
+from .model import (
+    CDProcess,
+    NoiseModel,
+    SpatialParams,
+    basis_matrices,
+    knots_to_matrix,
+    pole_from_time_constant,
+    response_matrix,
+    spatial_knots,
+    spatial_response,
+    uniform_centres,
+    zone_centres,
+)
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "CDProcess",
+    "CdmpmError",
+    "DataError",
+    "DimensionError",
+    "NoiseModel",
+    "NotIdentifiableError",
+    "ParameterError",
+    "SpatialParams",
+    "basis_matrices",
+    "knots_to_matrix",
+    "pole_from_time_constant",
+    "response_matrix",
+    "spatial_knots",
+    "spatial_response",
+    "uniform_centres",
+    "zone_centres",
+]

@@ -1,0 +1,76 @@
+"""Argument checks at the Python edge: every public function turns its inputs into clean float64 arrays here,
+so the Rust core only ever sees contiguous, finite, correctly shaped data."""
+
+from __future__ import annotations
+
+import numbers
+
+import numpy as np
+
+from .errors import DimensionError, ParameterError
+
+
+def _as_float_array(value, name: str) -> np.ndarray:
+    if isinstance(value, (str, bytes)):
+        raise TypeError(f"{name} must be numeric array-like, got {type(value).__name__}")
+    try:
+        arr = np.asarray(value)
+    except (ValueError, TypeError) as exc:  # ragged lists
+        raise DimensionError(f"{name} could not be read as an array: {exc}") from None
+    if arr.dtype == object or not (np.issubdtype(arr.dtype, np.number) or arr.dtype == bool):
+        raise TypeError(f"{name} must hold real numbers, got dtype {arr.dtype}")
+    if np.iscomplexobj(arr):
+        raise TypeError(f"{name} must be real, got complex dtype {arr.dtype}")
+    # A fresh C-contiguous float64 copy: the caller's array is never modified or aliased.
+    return np.array(arr, dtype=np.float64, order="C", copy=True)
+
+
+def as_float_vector(value, name: str, *, allow_nan: bool = False) -> np.ndarray:
+    arr = _as_float_array(value, name)
+    if arr.ndim == 0:
+        arr = arr.reshape(1)
+    if arr.ndim != 1:
+        raise DimensionError(f"{name} must be one-dimensional, got shape {arr.shape}")
+    if arr.size == 0:
+        raise DimensionError(f"{name} must not be empty")
+    _check_finite(arr, name, allow_nan)
+    return arr
+
+
+def as_float_matrix(value, name: str, *, allow_nan: bool = False) -> np.ndarray:
+    arr = _as_float_array(value, name)
+    if arr.ndim != 2:
+        raise DimensionError(f"{name} must be two-dimensional (n_scans, n_channels), got shape {arr.shape}")
+    if arr.shape[0] == 0 or arr.shape[1] == 0:
+        raise DimensionError(f"{name} must not be empty, got shape {arr.shape}")
+    _check_finite(arr, name, allow_nan)
+    return arr
+
+
+def _check_finite(arr: np.ndarray, name: str, allow_nan: bool) -> None:
+    if np.isinf(arr).any():
+        raise ParameterError(f"{name} contains infinite values")
+    if not allow_nan and np.isnan(arr).any():
+        raise ParameterError(f"{name} contains NaN values")
+
+
+def check_positive(value, name: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise TypeError(f"{name} must be a real number, got {type(value).__name__}")
+    if not (np.isfinite(value) and value > 0):
+        raise ParameterError(f"{name} must be finite and > 0, got {value!r}")
+    return float(value)
+
+
+def check_int(value, name: str, *, minimum: int | None = None, maximum: int | None = None) -> int:
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+        if isinstance(value, numbers.Real) and float(value).is_integer():
+            value = int(value)
+        else:
+            raise TypeError(f"{name} must be an integer, got {value!r}")
+    value = int(value)
+    if minimum is not None and value < minimum:
+        raise ParameterError(f"{name} must be >= {minimum}, got {value}")
+    if maximum is not None and value > maximum:
+        raise ParameterError(f"{name} must be <= {maximum}, got {value}")
+    return value
