@@ -1,0 +1,512 @@
+"""Routine closed-loop identification of a CD process (paper Table 1, settled in SPEC section 2).
+
+The identified model is the ARX-Hammerstein structure ``A(q) y(t) = B(q) G(c) u(t-d) + e(t)``. Alternating least
+squares fits ``(a, b)`` with ``c`` fixed (step 1), normalises ``b`` (step 2) and fits ``c`` with ``(a, b)`` fixed
+(step 3); then a first-order temporal model is fitted to the ``A``-filtered data (steps 4-5), the gain is moved
+into ``c`` (step 6) and ``theta_S`` is fitted to the knots (step 7).
+
+Regularisation (paper Sec. 5.1 asks for it; SPEC section 2 makes it the default). The criterion is
+
+    J(a, b, c) = V(a, b, c) + s2 [ a'Ka^-1 a / la + |c|^2 b'Kb^-1 b / lb + |b|^2 c'Kc^-1 c / lc ]
+
+with stable-spline kernels (TC for ``a`` and ``b``, DC for ``c``) whose hyperparameters maximise the marginal
+likelihood in the first iteration and are then held fixed. The factors ``|c|^2`` and ``|b|^2`` make ``J``
+invariant under ``(b, c) -> (b / s, s c)``, so the normalisation of step 2 leaves ``J`` unchanged; steps 1 and 3
+minimise ``J`` exactly over their block, hence ``J`` never increases (paper Theorem 1(i) for the regularised
+criterion). ``loss_history`` records ``J`` per pooled row; ``fit_history`` the plain mean squared prediction error.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import signal
+
+from . import reference
+from ._validate import as_float_matrix, as_float_vector, check_int, check_positive
+from .errors import DimensionError, NotIdentifiableError, ParameterError
+from .model import SpatialParams, spatial_knots
+from .regularization import KernelPrior, tune_priors
+
+__all__ = ["identify", "IdentificationResult", "Diagnostics", "Regularization", "ClosedLoopIdentifier"]
+
+# Bounds of the temporal pole in step 5 (SPEC: 0 < f < 1).
+_F_MIN, _F_MAX = 1e-4, 0.9999
+# Below this signal-to-noise ratio of the input's contribution the window is flagged as poorly excited.
+_MIN_EXCITATION = 1e-3
+
+
+@dataclass(frozen=True)
+class Regularization:
+    """Fixed kernel priors for the three FIR blocks, in the scale-free form used by :func:`identify`.
+
+    ``a`` is the prior of the noise part; ``b``'s scale is for ``|c| = 1`` and ``c``'s for ``|b| = 1`` (the
+    normalisation of step 2), so priors tuned on one window apply to another. The noise variance is estimated
+    per window. Pass ``result.regularization`` to later calls (the monitor does) to identify every window under
+    the same prior, which keeps window-to-window differences due to the data, not to the tuning.
+    """
+
+    a: KernelPrior | None
+    b: KernelPrior
+    c: KernelPrior
+
+    def to_dict(self) -> dict:
+        return {"a": None if self.a is None else self.a.to_dict(), "b": self.b.to_dict(), "c": self.c.to_dict()}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Regularization":
+        return cls(None if d["a"] is None else KernelPrior.from_dict(d["a"]), KernelPrior.from_dict(d["b"]),
+                   KernelPrior.from_dict(d["c"]))
+
+
+@dataclass(frozen=True)
+class Diagnostics:
+    """How the identification went.
+
+    Attributes
+    ----------
+    n_iter : int
+        Iterations run (at most ``n_iter`` requested; fewer when the loss converged).
+    converged : bool
+        The relative change of the loss fell below ``tol``.
+    condition_step1, condition_step3 : float
+        Condition numbers of the regularised normal matrices in the last iteration.
+    n_rows : int
+        Pooled regression rows (usable times x bins used).
+    valid_bins : ndarray of bool, shape (n_bins,)
+        Bins used in the fit.
+    n_usable_times : int
+        Times whose lags all reach valid scans.
+    excitation : float
+        Variance of the identified input contribution ``B G(c) u`` relative to the residual variance.
+    identifiable : bool
+        False when the window holds too little excitation (``excitation`` below 1e-3): estimates are unreliable.
+    noise_variance : float
+        Residual variance per pooled row (the ``s2`` of the priors).
+    temporal_sse, spatial_fit_cost : float
+        Residual sums of squares of steps 5 and 7.
+    """
+
+    n_iter: int
+    converged: bool
+    condition_step1: float
+    condition_step3: float
+    n_rows: int
+    valid_bins: np.ndarray = field(repr=False)
+    n_usable_times: int
+    excitation: float
+    identifiable: bool
+    noise_variance: float
+    temporal_sse: float
+    spatial_fit_cost: float
+
+
+@dataclass(frozen=True)
+class IdentificationResult:
+    """Result of :func:`identify`.
+
+    Attributes
+    ----------
+    spatial : SpatialParams
+        Fitted ``theta_S`` (step 7).
+    f, h : float
+        Temporal pole and gain, ``h = 1 - f`` (step 6 moves the steady-state gain into ``c``).
+    delay : int
+        The delay assumed, in samples.
+    a : ndarray of shape (na,)
+        ``A(q) = 1 + a_1 q^-1 + ... + a_na q^-na``, the FIR approximation of ``1/H``.
+    b : ndarray of shape (nb+1,)
+        ``B(q) = b_0 + ... + b_nb q^-nb``, normalised ``sign(b_0) b / |b|`` (step 2).
+    c : ndarray of shape (p,)
+        Spatial knots after step 6: the steady-state response at 0, 1, ..., p-1 bins from the centre.
+    c_als : ndarray of shape (p,)
+        The knots of the ARX-Hammerstein model that goes with ``b`` (before step 6).
+    noise_cov : ndarray of shape (n_bins, n_bins)
+        Covariance of the residuals ``e(t)`` (NaN in rows and columns of unused bins).
+    loss_history : ndarray
+        Regularised criterion ``J`` per pooled row after each iteration; never increases.
+    fit_history : ndarray
+        Mean squared one-step prediction error per pooled row after each iteration.
+    regularization : Regularization or None
+        The priors used (None for ``regularization="none"``).
+    diagnostics : Diagnostics
+    """
+
+    spatial: SpatialParams
+    f: float
+    h: float
+    delay: int
+    a: np.ndarray
+    b: np.ndarray
+    c: np.ndarray
+    c_als: np.ndarray
+    noise_cov: np.ndarray
+    loss_history: np.ndarray
+    fit_history: np.ndarray
+    regularization: Regularization | None
+    diagnostics: Diagnostics
+    bin_width: float = field(default=1.0, repr=False)
+
+    @property
+    def time_constant(self) -> float:
+        """``Tp / Ts = -1 / ln f`` in samples (multiply by the scan time for seconds)."""
+        return float(-1.0 / np.log(self.f)) if 0 < self.f < 1 else float("nan")
+
+    def noise_impulse_response(self, n: int = 30) -> np.ndarray:
+        """Coefficients 1..n of ``1/A(q)`` (the identified noise model ``H``), shape (n,)."""
+        x = np.zeros(int(n) + 1)
+        x[0] = 1.0
+        return signal.lfilter([1.0], np.concatenate([[1.0], self.a]), x)[1:]
+
+    def temporal_impulse_response(self, n: int = 50, *, parametric: bool = True) -> np.ndarray:
+        """First ``n`` coefficients (lag 0 first) of the temporal model at unit steady-state gain.
+
+        ``parametric=True`` gives ``q^-d h / (1 - f q^-1)``; ``False`` the nonparametric ``q^-d B(q) / A(q)``
+        scaled to unit steady-state gain.
+        """
+        n = int(n)
+        out = np.zeros(n)
+        if parametric:
+            k = np.arange(n - self.delay) if n > self.delay else np.zeros(0)
+            out[self.delay :] = self.h * self.f**k
+            return out
+        x = np.zeros(n)
+        x[0] = 1.0
+        A = np.concatenate([[1.0], self.a])
+        ir = signal.lfilter(self.b, A, x)
+        dc = np.sum(self.b) / np.sum(A)
+        ir = ir / dc if dc != 0 else ir
+        out[self.delay :] = ir[: n - self.delay]
+        return out
+
+
+def _default_init(centres: np.ndarray, bin_width: float, p: int) -> SpatialParams:
+    # The paper's Table 3 start (0.3, 200 mm, 0.2, 4.0) is 3.2 zones wide on its machine; scale to the mapping.
+    spacing = float(np.median(np.abs(np.diff(centres)))) if centres.size > 1 else p / 4.0
+    return SpatialParams(0.3, 3.2 * max(spacing, 1e-3) * bin_width, 0.2, 4.0)
+
+
+def _prepare(y, u, centres, valid_bins, detrend):
+    y = as_float_matrix(y, "y", allow_nan=True)
+    u = as_float_matrix(u, "u", allow_nan=True)
+    if y.shape[0] != u.shape[0]:
+        raise DimensionError(f"y and u must have the same number of scans, got {y.shape[0]} and {u.shape[0]}")
+    if u.shape[1] != centres.size:
+        raise DimensionError(f"u has {u.shape[1]} actuator columns but centres has {centres.size} entries")
+    m = y.shape[1]
+    bins = ~np.all(np.isnan(y), axis=0)
+    if valid_bins is not None:
+        mask = np.asarray(valid_bins)
+        if mask.shape != (m,):
+            raise DimensionError(f"valid_bins must have shape ({m},), got {mask.shape}")
+        bins &= mask.astype(bool)
+    if not bins.any():
+        raise NotIdentifiableError("no valid bins: every bin is NaN or masked out by valid_bins")
+    scans = ~np.isnan(y[:, bins]).any(axis=1) & ~np.isnan(u).any(axis=1)
+    if detrend and scans.any():
+        y = y - np.where(bins, np.mean(y[scans], axis=0), 0.0)
+        u = u - np.mean(u[scans], axis=0)
+    return y, u, bins, scans
+
+
+def identify(
+    y,
+    u,
+    *,
+    centres,
+    bin_width: float,
+    delay: int = 2,
+    na: int = 20,
+    nb: int = 50,
+    p: int = 30,
+    n_iter: int = 5,
+    tol: float = 1e-6,
+    init_spatial: SpatialParams | None = None,
+    regularization: str | Regularization = "kernel",
+    valid_bins=None,
+    detrend: bool = True,
+    backend: str = "rust",
+) -> IdentificationResult:
+    """Identify the CD process from one window of (closed-loop) data.
+
+    Parameters
+    ----------
+    y : array_like of shape (n_scans, n_bins)
+        Measured profiles, one row per scan. All-NaN columns (dead or edge bins) and rows with NaN (missing
+        scans) are left out of the pooled fit.
+    u : array_like of shape (n_scans, n_actuators)
+        Actuator setpoints.
+    centres : array_like of shape (n_actuators,)
+        Response centres in bin coordinates (:func:`cdmpm.uniform_centres`, :func:`cdmpm.zone_centres`).
+    bin_width : float
+        CD bin width in mm.
+    delay : int
+        Assumed transport delay ``d >= 1`` in samples.
+    na, nb : int
+        Orders of ``A`` (noise) and ``B`` (temporal FIR).
+    p : int
+        Number of spatial knots (the response's half-width in bins).
+    n_iter : int
+        Maximum number of alternating iterations K.
+    tol : float
+        Stop when the relative change of the loss falls below this.
+    init_spatial : SpatialParams, optional
+        Start of the spatial model (default: the paper's start scaled to the zone width) and of step 7.
+    regularization : {"kernel", "none"} or Regularization
+        ``"kernel"`` (default): stable-spline priors tuned by marginal likelihood in the first iteration;
+        ``"none"``: plain least squares; a :class:`Regularization`: these priors, fixed.
+    valid_bins : array_like of bool, shape (n_bins,), optional
+        Bins to use (default: every bin that is not all NaN).
+    detrend : bool
+        Remove the per-bin mean of ``y`` and the per-actuator mean of ``u`` first.
+    backend : {"rust", "numpy"}
+        ``"numpy"`` runs the plain reference implementation (slow; the oracle for tests and benchmarks).
+
+    Returns
+    -------
+    IdentificationResult
+
+    Raises
+    ------
+    DimensionError, ParameterError
+        Bad shapes or arguments.
+    NotIdentifiableError
+        No usable rows, or an input without any variation.
+    """
+    centres = as_float_vector(centres, "centres")
+    bin_width = check_positive(bin_width, "bin_width")
+    delay = check_int(delay, "delay", minimum=1)
+    na = check_int(na, "na", minimum=0)
+    nb = check_int(nb, "nb", minimum=0)
+    p = check_int(p, "p", minimum=2)
+    n_iter = check_int(n_iter, "n_iter", minimum=1)
+    tol = float(tol)
+    if not (np.isfinite(tol) and tol >= 0):
+        raise ParameterError(f"tol must be >= 0, got {tol!r}")
+    if backend not in ("rust", "numpy"):
+        raise ParameterError(f"backend must be 'rust' or 'numpy', got {backend!r}")
+    if not (isinstance(regularization, Regularization) or regularization in ("kernel", "none")):
+        raise ParameterError(f"regularization must be 'kernel', 'none' or a Regularization, got {regularization!r}")
+    if isinstance(regularization, Regularization):
+        sizes = (None if regularization.a is None else regularization.a.size, regularization.b.size,
+                 regularization.c.size)
+        if sizes[1:] != (nb + 1, p) or (na > 0 and sizes[0] != na):
+            raise ParameterError(f"regularization priors have sizes {sizes}, expected ({na}, {nb + 1}, {p})")
+    init = _default_init(centres, bin_width, p) if init_spatial is None else init_spatial
+    y, u, bins, scans = _prepare(y, u, centres, valid_bins, detrend)
+    m = y.shape[1]
+
+    win = _make_window(backend, y, u, centres, p, delay, na, nb, bins, scans)
+    if win.n_rows <= na + nb + 1 + p:
+        raise NotIdentifiableError(
+            f"only {win.n_rows} usable regression rows for {na + nb + 1 + p} parameters: the window is too short "
+            f"for delay + nb = {delay + nb} lags, or too many scans are missing"
+        )
+    if not np.any(np.ptp(u[scans], axis=0) > 0):
+        raise NotIdentifiableError("u is constant over the window: no excitation to identify the process from")
+
+    solve = _solver(backend)
+    c0 = spatial_knots(init, bin_width, p)
+    als = _alternate(win, solve, c0, na, nb, p, n_iter, tol, regularization)
+    a, b, c_als = als["a"], als["b"], als["c"]
+
+    h, f, temporal_sse = win.temporal_fit(a, c_als, _F_MIN, _F_MAX)
+    c = c_als * h / (1.0 - f)
+    h = 1.0 - f
+    spatial, spatial_cost = _fit_spatial(backend, c, bin_width, init)
+
+    cov_valid = win.residual_covariance(a, b, c_als)
+    noise_cov = np.full((m, m), np.nan)
+    noise_cov[np.ix_(bins, bins)] = cov_valid
+
+    diagnostics = Diagnostics(
+        n_iter=als["n_iter"],
+        converged=als["converged"],
+        condition_step1=als["cond1"],
+        condition_step3=als["cond3"],
+        n_rows=int(win.n_rows),
+        valid_bins=bins,
+        n_usable_times=int(len(win.usable_times)),
+        excitation=als["excitation"],
+        identifiable=bool(als["excitation"] >= _MIN_EXCITATION),
+        noise_variance=als["s2"],
+        temporal_sse=float(temporal_sse),
+        spatial_fit_cost=float(spatial_cost),
+    )
+    return IdentificationResult(
+        spatial=spatial, f=float(f), h=float(h), delay=delay, a=a, b=b, c=c, c_als=c_als, noise_cov=noise_cov,
+        loss_history=np.asarray(als["loss"]), fit_history=np.asarray(als["fit"]),
+        regularization=als["regularization"], diagnostics=diagnostics, bin_width=bin_width,
+    )
+
+
+def _make_window(backend, y, u, centres, p, delay, na, nb, bins, scans):
+    if backend == "numpy":
+        from .model import basis_matrices
+
+        E = basis_matrices(y.shape[1], centres, p)
+        return reference.NumpyWindow(y, u, E, delay, na, nb, bins, scans)
+    from . import _core
+
+    basis = _core.Basis(y.shape[1], centres, p)
+    return _core.Window(y, u, basis, delay, na, nb, bins, scans)
+
+
+def _solver(backend):
+    if backend == "numpy":
+        return reference.solve_regularised
+    from . import _core
+
+    return _core.solve_regularised
+
+
+def _fit_spatial(backend, c, bin_width, init: SpatialParams):
+    """Step 7: bounded nonlinear least squares of theta_S to the knots, from several starts."""
+    p = c.size
+    peak = float(np.max(np.abs(c))) or 1.0
+    sign = 1.0 if c[0] >= 0 else -1.0
+    lower = np.array([-100.0 * peak, 0.5 * bin_width, 0.0, 0.0])
+    upper = np.array([100.0 * peak, 2.0 * p * bin_width, 1.0, 50.0])
+    # The fit is not convex (width and divergence trade off): start from the user's guess, its width at
+    # several scales, and the knots' own gain.
+    widths = init.width * np.array([1.0, 0.6, 1.5, 2.2])
+    starts = [[sign * abs(c[0]), w, d, at] for w in widths for d, at in ((init.divergence, init.attenuation),
+                                                                           (0.05, 1.0))]
+    starts = np.clip(np.asarray(starts, dtype=float), lower, upper)
+    if backend == "numpy":
+        theta, cost = reference.fit_spatial(c, bin_width, starts, lower, upper)
+    else:
+        from . import _core
+
+        theta, cost = _core.fit_spatial(c, bin_width, starts, lower, upper)
+    theta = np.asarray(theta, dtype=float)
+    return SpatialParams(float(theta[0]), float(theta[1]), float(theta[2]), float(theta[3])), float(cost)
+
+
+def _alternate(win, solve, c0, na, nb, p, n_iter, tol, regularization):
+    """Steps 1-3 of Table 1, K times, under the scale-invariant regularised criterion (module docstring)."""
+    L = na + nb + 1
+    c = np.array(c0, dtype=float)
+    tune = regularization == "kernel"
+    plain = regularization == "none"
+    reg = regularization if isinstance(regularization, Regularization) else None
+    prec_a = prec_b = prec_c = None
+    s2 = None
+    losses, fits = [], []
+    converged = False
+    cond1 = cond3 = float("nan")
+    a = np.zeros(na)
+    b = np.zeros(nb + 1)
+    k = 0
+    for k in range(1, n_iter + 1):
+        G1, r1, yy1 = win.step1(c)
+        if s2 is None:
+            ridge = 1e-8 * max(np.trace(G1) / L, 1e-300)
+            theta_ls = np.linalg.solve(G1 + ridge * np.eye(L), r1)
+            s2 = float(max((yy1 - r1 @ theta_ls) / max(win.n_rows - L, 1), 1e-300))
+        cc = float(c @ c)
+        if tune and prec_b is None:
+            blocks = ([("tc", na)] if na else []) + [("tc", nb + 1)]
+            tuned = tune_priors(G1, r1, yy1, win.n_rows, blocks, s2=s2)
+            prior_a = tuned.priors[0] if na else None
+            pb = tuned.priors[-1]
+            # Store b's prior for |c| = 1 (module docstring) so the penalty follows the scale of c.
+            prior_b = KernelPrior(pb.kind, pb.size, pb.scale * cc, pb.decay, pb.corr)
+            prec_a = None if prior_a is None else s2 * prior_a.precision()
+            prec_b = s2 * prior_b.precision()
+        elif reg is not None and prec_b is None:
+            prior_a, prior_b = reg.a, reg.b
+            prec_a = None if (prior_a is None or na == 0) else s2 * prior_a.precision()
+            prec_b = s2 * prior_b.precision()
+            prec_c = s2 * reg.c.precision()
+            prior_c = reg.c
+
+        P1 = np.zeros((L, L))
+        if not plain:
+            if prec_a is not None:
+                P1[:na, :na] = prec_a
+            P1[na:, na:] = cc * prec_b
+            if prec_c is not None:
+                P1[na:, na:] += float(c @ prec_c @ c) * np.eye(nb + 1)
+        theta, cond1 = solve(G1, r1, P1)
+        theta = np.asarray(theta, dtype=float)
+        a, b = theta[:na].copy(), theta[na:].copy()
+
+        norm = float(np.linalg.norm(b))
+        if not np.isfinite(norm) or norm == 0.0:
+            raise NotIdentifiableError("step 1 gave B = 0: the input holds no usable excitation in this window")
+        sign = np.sign(b[0]) if b[0] != 0 else (np.sign(np.sum(b)) or 1.0)
+        b *= sign / norm
+
+        G3, r3, yy3 = win.step3(a, b)
+        if tune and prec_c is None:
+            tuned_c = tune_priors(G3, r3, yy3, win.n_rows, [("dc", p)], s2=s2)
+            prior_c = tuned_c.priors[0]  # |b| = 1 here, so its scale is already the scale-free one
+            prec_c = s2 * prior_c.precision()
+        P3 = np.zeros((p, p))
+        if not plain:
+            P3 = float(b @ b) * prec_c + float(b @ prec_b @ b) * np.eye(p)
+        c, cond3 = solve(G3, r3, P3)
+        c = np.asarray(c, dtype=float)
+
+        fit = float(yy3 - 2.0 * c @ r3 + c @ G3 @ c)
+        penalty = 0.0
+        if not plain:
+            penalty = float(c @ c) * float(b @ prec_b @ b) + float(b @ b) * float(c @ prec_c @ c)
+            if prec_a is not None:
+                penalty += float(a @ prec_a @ a)
+        losses.append((fit + penalty) / win.n_rows)
+        fits.append(fit / win.n_rows)
+        if len(losses) > 1 and abs(losses[-2] - losses[-1]) <= tol * abs(losses[-2]):
+            converged = True
+            break
+
+    excitation = float(c @ G3 @ c) / (win.n_rows * s2)
+    regularization_used = None if plain else Regularization(prior_a if na else None, prior_b, prior_c)
+    return {
+        "a": a, "b": b, "c": c, "loss": losses, "fit": fits, "n_iter": k, "converged": converged,
+        "cond1": float(cond1), "cond3": float(cond3), "s2": s2, "excitation": excitation,
+        "regularization": regularization_used,
+    }
+
+
+class ClosedLoopIdentifier:
+    """scikit-learn-style wrapper of :func:`identify`: ``ClosedLoopIdentifier(...).fit(y, u).result_``.
+
+    ``__init__`` only stores its keyword arguments (the estimator contract); see :func:`identify` for them.
+    """
+
+    def __init__(self, *, centres=None, bin_width=None, delay=2, na=20, nb=50, p=30, n_iter=5, tol=1e-6,
+                 init_spatial=None, regularization="kernel", detrend=True, backend="rust"):
+        self.centres = centres
+        self.bin_width = bin_width
+        self.delay = delay
+        self.na = na
+        self.nb = nb
+        self.p = p
+        self.n_iter = n_iter
+        self.tol = tol
+        self.init_spatial = init_spatial
+        self.regularization = regularization
+        self.detrend = detrend
+        self.backend = backend
+
+    _PARAMS = ("centres", "bin_width", "delay", "na", "nb", "p", "n_iter", "tol", "init_spatial",
+               "regularization", "detrend", "backend")
+
+    def get_params(self, deep: bool = True) -> dict:
+        return {name: getattr(self, name) for name in self._PARAMS}
+
+    def set_params(self, **params) -> "ClosedLoopIdentifier":
+        for name, value in params.items():
+            if name not in self._PARAMS:
+                raise ParameterError(f"unknown parameter {name!r} for ClosedLoopIdentifier")
+            setattr(self, name, value)
+        return self
+
+    def fit(self, y, u, valid_bins=None) -> "ClosedLoopIdentifier":
+        if self.centres is None or self.bin_width is None:
+            raise ParameterError("ClosedLoopIdentifier needs centres and bin_width")
+        self.result_ = identify(y, u, valid_bins=valid_bins, **self.get_params())
+        return self

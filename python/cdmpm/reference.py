@@ -1,0 +1,193 @@
+"""Plain NumPy implementation of the identification window: the oracle and the baseline for the Rust core.
+
+It builds the stacked regressors explicitly and solves with ``numpy.linalg``; nothing here uses the structure
+of the problem. :class:`NumpyWindow` has the same interface as ``cdmpm._core.Window`` so
+:func:`cdmpm.identify` runs on either (``backend="numpy"`` or ``"rust"``), and tests compare the two.
+
+Definitions (shared with the Rust core): with ``maxlag = max(na, delay + nb)``, a time ``t`` is usable when
+scans ``t, t-1, ..., t-maxlag`` are all valid; the pooled rows are (usable t) x (valid bins).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy import optimize, signal
+
+__all__ = ["NumpyWindow", "usable_times", "solve_regularised", "fit_spatial"]
+
+
+def usable_times(valid_scans: np.ndarray, maxlag: int) -> np.ndarray:
+    """Times ``t`` whose scans ``t-maxlag .. t`` are all valid, ascending."""
+    valid = np.asarray(valid_scans, dtype=bool)
+    n = valid.size
+    if n <= maxlag:
+        return np.zeros(0, dtype=np.int64)
+    # run[t] = number of consecutive valid scans ending at t
+    ok = np.array([valid[t - maxlag : t + 1].all() for t in range(maxlag, n)], dtype=bool)
+    return np.nonzero(ok)[0].astype(np.int64) + maxlag
+
+
+def _lagged(x: np.ndarray, times: np.ndarray, lags) -> np.ndarray:
+    """Stack ``x[times - lag]`` for each lag: shape (len(times), n_channels, len(lags))."""
+    return np.stack([x[times - lag] for lag in lags], axis=-1)
+
+
+class NumpyWindow:
+    """One identification window in plain NumPy (explicit regressors).
+
+    Parameters
+    ----------
+    y : ndarray of shape (n_scans, n_bins)
+    u : ndarray of shape (n_scans, n_actuators)
+    E : ndarray of shape (p, n_bins, n_actuators)
+        Dense spatial basis (:func:`cdmpm.basis_matrices`).
+    delay, na, nb : int
+    valid_bins : bool ndarray of shape (n_bins,)
+    valid_scans : bool ndarray of shape (n_scans,)
+    """
+
+    def __init__(self, y, u, E, delay, na, nb, valid_bins, valid_scans):
+        self.E = np.asarray(E, dtype=float)
+        self.delay, self.na, self.nb = int(delay), int(na), int(nb)
+        self.valid_bins = np.asarray(valid_bins, dtype=bool)
+        valid_scans = np.asarray(valid_scans, dtype=bool)
+        # Zero what must never be read, so a stray NaN cannot leak into a sum.
+        self.y = np.where(self.valid_bins[None, :] & valid_scans[:, None], y, 0.0)
+        self.u = np.where(valid_scans[:, None], u, 0.0)
+        self.maxlag = max(self.na, self.delay + self.nb)
+        self.usable_times = usable_times(valid_scans, self.maxlag)
+        self.valid_scans = valid_scans
+        self.n_rows = int(self.usable_times.size * self.valid_bins.sum())
+
+    # -- helpers -------------------------------------------------------------------------------------------------
+    def _target(self, a) -> np.ndarray:
+        """``A(q) y_i(t)`` at the usable times, valid bins: shape (T, m_valid)."""
+        t = self.usable_times
+        yv = self.y[:, self.valid_bins]
+        out = yv[t].copy()
+        for k in range(1, self.na + 1):
+            out += a[k - 1] * yv[t - k]
+        return out
+
+    def _w(self, c) -> np.ndarray:
+        G = np.tensordot(c, self.E, axes=1)
+        return self.u @ G.T
+
+    def regressor_step1(self, c) -> tuple[np.ndarray, np.ndarray]:
+        """Stacked regressor (rows, na+nb+1) and target (rows,) of step 1, rows ordered (t, bin)."""
+        t = self.usable_times
+        yv = self.y[:, self.valid_bins]
+        wv = self._w(c)[:, self.valid_bins]
+        Py = -_lagged(yv, t, range(1, self.na + 1))
+        Pw = _lagged(wv, t, range(self.delay, self.delay + self.nb + 1))
+        Phi = np.concatenate([Py, Pw], axis=-1).reshape(-1, self.na + self.nb + 1)
+        return Phi, yv[t].reshape(-1)
+
+    def regressor_step3(self, a, b) -> tuple[np.ndarray, np.ndarray]:
+        """Stacked regressor (rows, p) and target (rows,) of step 3, rows ordered (t, bin)."""
+        t = self.usable_times
+        z = signal.lfilter(np.asarray(b, dtype=float), [1.0], self.u, axis=0) if len(b) else 0 * self.u
+        zd = z[t - self.delay]  # (T, n)
+        # (E_k z)_i for every k: (T, m, p)
+        spread = np.einsum("kmn,tn->tmk", self.E, zd)[:, self.valid_bins, :]
+        return spread.reshape(-1, self.E.shape[0]), self._target(a).reshape(-1)
+
+    # -- the Window interface ------------------------------------------------------------------------------------
+    def step1(self, c):
+        Phi, target = self.regressor_step1(np.asarray(c, dtype=float))
+        return Phi.T @ Phi, Phi.T @ target, float(target @ target)
+
+    def step3(self, a, b):
+        Phi, target = self.regressor_step3(np.asarray(a, dtype=float), np.asarray(b, dtype=float))
+        return Phi.T @ Phi, Phi.T @ target, float(target @ target)
+
+    def _residuals(self, a, b, c) -> np.ndarray:
+        Phi, target = self.regressor_step1(np.asarray(c, dtype=float))
+        theta = np.concatenate([np.asarray(a, dtype=float), np.asarray(b, dtype=float)])
+        return (target - Phi @ theta).reshape(self.usable_times.size, -1)
+
+    def loss(self, a, b, c) -> float:
+        e = self._residuals(a, b, c)
+        return float(np.sum(e * e))
+
+    def residual_covariance(self, a, b, c) -> np.ndarray:
+        e = self._residuals(a, b, c)
+        return e.T @ e / max(e.shape[0], 1)
+
+    def temporal_fit(self, a, c, f_min, f_max):
+        """Fit ``(h, f)`` of ``A y = h/(1 - f q^-1) A G(c) u(t-d)`` by pooled output error (concentrated in h)."""
+        a = np.asarray(a, dtype=float)
+        A = np.concatenate([[1.0], a])
+        yt = signal.lfilter(A, [1.0], self.y[:, self.valid_bins], axis=0)
+        ut = signal.lfilter(A, [1.0], self._w(c)[:, self.valid_bins], axis=0)
+        runs = _runs(self.valid_scans)
+        t = self.usable_times
+        d, na = self.delay, self.na
+
+        def xf(f):
+            x = np.zeros_like(ut)
+            for start, stop in runs:
+                # A(q) w is defined from start+na on; the filter runs from there with zero state.
+                lo = start + na + d
+                src = np.zeros_like(ut[lo:stop])
+                src[:] = ut[lo - d : stop - d]
+                x[lo:stop] = signal.lfilter([1.0], [1.0, -f], src, axis=0)
+            return x[t]
+
+        ytt = yt[t]
+
+        def concentrated(f):
+            x = xf(f)
+            xx = float(np.sum(x * x))
+            xy = float(np.sum(x * ytt))
+            return float(np.sum(ytt * ytt)) - (xy * xy / xx if xx > 0 else 0.0), xy, xx
+
+        grid = np.linspace(f_min, f_max, 50)
+        vals = [concentrated(f)[0] for f in grid]
+        i = int(np.argmin(vals))
+        lo, hi = grid[max(i - 1, 0)], grid[min(i + 1, grid.size - 1)]
+        res = optimize.minimize_scalar(lambda f: concentrated(f)[0], bounds=(lo, hi), method="bounded",
+                                       options={"xatol": 1e-10})
+        f = float(res.x) if res.fun <= vals[i] else float(grid[i])
+        sse, xy, xx = concentrated(f)
+        h = xy / xx if xx > 0 else 0.0
+        return h, f, sse
+
+
+def _runs(valid_scans: np.ndarray) -> list[tuple[int, int]]:
+    """Contiguous runs ``[start, stop)`` of valid scans."""
+    runs, start = [], None
+    for t, ok in enumerate(valid_scans):
+        if ok and start is None:
+            start = t
+        elif not ok and start is not None:
+            runs.append((start, t))
+            start = None
+    if start is not None:
+        runs.append((start, valid_scans.size))
+    return runs
+
+
+def solve_regularised(gram, rhs, penalty):
+    """``(gram + penalty)^-1 rhs`` and the condition number of ``gram + penalty`` (ratio of extreme eigenvalues)."""
+    M = np.asarray(gram) + np.asarray(penalty)
+    x = np.linalg.solve(M, rhs)
+    ev = np.linalg.eigvalsh(M)
+    return x, float(ev[-1] / ev[0]) if ev[0] > 0 else float("inf")
+
+
+def fit_spatial(knots, bin_width, starts, lower, upper):
+    """Bounded nonlinear least squares of ``theta_S`` to the knots (scipy), best over the start points."""
+    from .model import SpatialParams, spatial_knots
+
+    knots = np.asarray(knots, dtype=float)
+    best, best_cost = None, np.inf
+    for start in np.atleast_2d(starts):
+        def resid(th):
+            return spatial_knots(SpatialParams(*th), bin_width, knots.size) - knots
+
+        r = optimize.least_squares(resid, np.clip(start, lower, upper), bounds=(lower, upper), method="trf")
+        cost = float(np.sum(r.fun**2))
+        if cost < best_cost:
+            best, best_cost = r.x, cost
+    return np.asarray(best), best_cost
