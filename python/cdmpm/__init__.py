@@ -14,6 +14,9 @@ from .model import (
     uniform_centres,
     zone_centres,
 )
+from . import scenarios
+from .mpc import CDMPC, MPCConfig
+from .simulate import PlantChange, PlantHistory, Realism, SimulationResult, SolverStats, simulate
 
 __version__ = "0.1.0"
 
@@ -34,4 +37,13 @@ __all__ = [
     "spatial_response",
     "uniform_centres",
     "zone_centres",
+    "CDMPC",
+    "MPCConfig",
+    "PlantChange",
+    "PlantHistory",
+    "Realism",
+    "SimulationResult",
+    "SolverStats",
+    "scenarios",
+    "simulate",
 ]

@@ -1,0 +1,1 @@
+"""Reference scenarios (SPEC section 5): placeholder, filled in below."""
