@@ -1,0 +1,21 @@
+//! `cdmpm-core`: the numerical core of cdmpm, pure Rust and free of Python.
+//!
+//! The identification of a CD process (SPEC section 2) is dominated by the pooled Gram matrices of its two
+//! alternating least-squares steps. They are formed here from lagged products in actuator space, never from the
+//! stacked `(m N) x L` regressor; see [`window::Window`].
+
+pub mod basis;
+pub mod error;
+pub mod filter;
+pub mod lagged;
+pub mod solve;
+pub mod spatial;
+pub mod temporal;
+pub mod window;
+
+pub use basis::Basis;
+pub use error::{CoreError, Result};
+pub use filter::lfilter;
+pub use solve::{solve_regularised, Solution};
+pub use spatial::fit_spatial;
+pub use window::{Normal, Orders, TemporalFit, Window};

@@ -1,0 +1,351 @@
+//! The first-order output-error fit of the temporal model `g(q) = h / (1 - f q^-1)` (identification step 5).
+//!
+//! With `yt = A(q) y` and `ut = A(q) G(c) u`, `x_f(t) = f x_f(t-1) + ut(t-d)` is run from zero state at
+//! `t = r0 + na + d` in each contiguous run `[r0, r1)` of valid scans (the first time `ut(t-d)` is defined), and
+//! `sse(h, f) = sum_rows (yt_i(t) - h x_f,i(t))^2`. Everything is linear in space, so the recursion runs in
+//! actuator space: `x_f = G(c) xa_f` with `xa_f(t) = f xa_f(t-1) + (A(q) u)(t-d)`. Then
+//! `P(f) = sum_t (G_v^T yt(t)) . xa_f(t)` and `Q(f) = sum_t xa_f(t)^T M xa_f(t)`, `M = G_v^T G_v`, the latter from a
+//! second recursion on `M (A(q) u)(t-d)`. The optimal `h` for fixed `f` is `P/Q`; the concentrated loss
+//! `sum yt^2 - P^2/Q` is minimised over a 50-point grid on `[f_min, f_max]`, then by Brent's bounded method on
+//! the best grid bracket (`xatol = 1e-10`). The returned `sse` is recomputed from the residuals.
+
+use crate::error::{check_finite, CoreError, Result};
+use crate::filter::monic_fir;
+use crate::lagged::{axpy, dot};
+use crate::window::{TemporalFit, Window};
+
+/// Time-major data of the recursion, for one run of usable times.
+struct RunData {
+    /// First time of the recursion (`r0 + na + d`), possibly after `t1` (then the run contributes nothing).
+    rec_start: usize,
+    t0: usize,
+    t1: usize,
+    /// Offset of this run's first usable time in the compact usable-time index.
+    off: usize,
+}
+
+struct Prepared {
+    n: usize,
+    runs: Vec<RunData>,
+    /// `s(t) = (A u)(t-d)` and `M s(t)`, time-major over the union of recursion ranges, run by run.
+    s: Vec<f64>,
+    ms: Vec<f64>,
+    /// Start of each run's block in `s`/`ms` (in times).
+    s_off: Vec<usize>,
+    /// `G_v^T yt(t)` at the usable times, time-major `(T, n)`.
+    gy: Vec<f64>,
+    syt: f64,
+}
+
+impl Prepared {
+    /// `(P(f), Q(f))`.
+    fn pq(&self, f: f64) -> (f64, f64) {
+        let n = self.n;
+        let mut xv = vec![0.0; n];
+        let mut vv = vec![0.0; n];
+        let mut pacc = vec![0.0; n];
+        let mut qacc = vec![0.0; n];
+        for (ri, run) in self.runs.iter().enumerate() {
+            if run.rec_start >= run.t1 {
+                continue;
+            }
+            xv.iter_mut().for_each(|v| *v = 0.0);
+            vv.iter_mut().for_each(|v| *v = 0.0);
+            for t in run.rec_start..run.t1 {
+                let row = (self.s_off[ri] + t - run.rec_start) * n;
+                let (st, mst) = (&self.s[row..row + n], &self.ms[row..row + n]);
+                for a in 0..n {
+                    xv[a] = f * xv[a] + st[a];
+                    vv[a] = f * vv[a] + mst[a];
+                }
+                if t >= run.t0 {
+                    let gr = (run.off + t - run.t0) * n;
+                    let gyt = &self.gy[gr..gr + n];
+                    for a in 0..n {
+                        pacc[a] += gyt[a] * xv[a];
+                        qacc[a] += xv[a] * vv[a];
+                    }
+                }
+            }
+        }
+        (pacc.iter().sum(), qacc.iter().sum())
+    }
+
+    fn concentrated(&self, f: f64) -> f64 {
+        let (p, q) = self.pq(f);
+        if q > 0.0 {
+            self.syt - p * p / q
+        } else {
+            self.syt
+        }
+    }
+
+    /// `xa_f` at the usable times, actuator-major `(n, T)`.
+    fn states(&self, f: f64, tu: usize) -> Vec<f64> {
+        let n = self.n;
+        let mut out = vec![0.0; n * tu];
+        let mut xv = vec![0.0; n];
+        for (ri, run) in self.runs.iter().enumerate() {
+            if run.rec_start >= run.t1 {
+                continue;
+            }
+            xv.iter_mut().for_each(|v| *v = 0.0);
+            for t in run.rec_start..run.t1 {
+                let row = (self.s_off[ri] + t - run.rec_start) * n;
+                let st = &self.s[row..row + n];
+                for a in 0..n {
+                    xv[a] = f * xv[a] + st[a];
+                }
+                if t >= run.t0 {
+                    let col = run.off + t - run.t0;
+                    for a in 0..n {
+                        out[a * tu + col] = xv[a];
+                    }
+                }
+            }
+        }
+        out
+    }
+}
+
+pub(crate) fn fit(w: &Window, a: &[f64], c: &[f64], f_min: f64, f_max: f64) -> Result<TemporalFit> {
+    w.check_a_pub(a)?;
+    let g = w.basis().pair_values(c)?;
+    check_finite("f_min", &[f_min], 1)?;
+    check_finite("f_max", &[f_max], 1)?;
+    if f_min > f_max {
+        return Err(CoreError::InvalidArgument {
+            name: "f_min",
+            value: format!("{f_min} (f_max = {f_max})"),
+            reason: "must be <= f_max".into(),
+        });
+    }
+    let prep = prepare(w, a, &g);
+    let tu = w.usable_times().len();
+
+    let n_grid = 50;
+    let grid: Vec<f64> = (0..n_grid)
+        .map(|k| {
+            if k + 1 == n_grid {
+                f_max
+            } else {
+                f_min + (f_max - f_min) * (k as f64) / ((n_grid - 1) as f64)
+            }
+        })
+        .collect();
+    let vals: Vec<f64> = grid.iter().map(|&f| prep.concentrated(f)).collect();
+    let mut best = 0;
+    for (k, v) in vals.iter().enumerate() {
+        // NaN-safe: a NaN never becomes the best.
+        if *v < vals[best] || vals[best].is_nan() {
+            best = k;
+        }
+    }
+    let lo = grid[best.saturating_sub(1)];
+    let hi = grid[(best + 1).min(n_grid - 1)];
+    let mut f = grid[best];
+    if hi > lo {
+        let (xb, fb) = brent_bounded(|x| prep.concentrated(x), lo, hi, 1e-10, 500);
+        if fb <= vals[best] {
+            f = xb;
+        }
+    }
+    let (p, q) = prep.pq(f);
+    let h = if q > 0.0 { p / q } else { 0.0 };
+
+    // sse from the residuals yt - h G_v xa_f.
+    let xa = prep.states(f, tu);
+    let mut e = w.filtered_target_pub(a);
+    let pairs = w.basis().pairs();
+    for (vi, &i) in w.valid_bins().iter().enumerate() {
+        let ei = &mut e[vi * tu..(vi + 1) * tu];
+        for qq in w.basis().row_range(i) {
+            let j = pairs[qq].actuator;
+            axpy(-h * g[qq], &xa[j * tu..(j + 1) * tu], ei);
+        }
+    }
+    let sse: f64 = e.chunks(4096).map(|ch| dot(ch, ch)).sum();
+    Ok(TemporalFit { h, f, sse })
+}
+
+fn prepare(w: &Window, a: &[f64], g: &[f64]) -> Prepared {
+    let o = w.orders();
+    let parts = w.parts();
+    let nt = parts.n_scans;
+    let n = w.basis().n_actuators();
+    let tu = w.usable_times().len();
+    let maxlag = w.maxlag();
+
+    let mut runs = Vec::new();
+    let mut off = 0;
+    let mut total = 0;
+    let mut s_off = Vec::new();
+    for &(t0, t1) in parts.runs {
+        let rec_start = t0 - maxlag + o.na + o.delay;
+        runs.push(RunData {
+            rec_start,
+            t0,
+            t1,
+            off,
+        });
+        s_off.push(total);
+        total += t1.saturating_sub(rec_start);
+        off += t1 - t0;
+    }
+    // s(t) = (A u)(t - d), built actuator-major then transposed to time-major.
+    let mut s_am = vec![0.0; n * total];
+    for j in 0..n {
+        let uj = &parts.u_am[j * nt..(j + 1) * nt];
+        for (ri, run) in runs.iter().enumerate() {
+            if run.rec_start >= run.t1 {
+                continue;
+            }
+            let len = run.t1 - run.rec_start;
+            let dst = &mut s_am[j * total + s_off[ri]..j * total + s_off[ri] + len];
+            monic_fir(a, uj, run.rec_start - o.delay, dst);
+        }
+    }
+    let mm = w.gtg_pub(g);
+    let ms_am = w.band_apply_pub(&mm, &s_am, total);
+    let s = transpose(&s_am, n, total);
+    let ms = transpose(&ms_am, n, total);
+
+    let yt = w.filtered_target_pub(a);
+    let syt: f64 = yt.chunks(4096).map(|ch| dot(ch, ch)).sum();
+    let mut gy = vec![0.0; tu * n];
+    let pairs = w.basis().pairs();
+    for (vi, &i) in w.valid_bins().iter().enumerate() {
+        let yi = &yt[vi * tu..(vi + 1) * tu];
+        for q in w.basis().row_range(i) {
+            let j = pairs[q].actuator;
+            let gq = g[q];
+            for (t, &v) in yi.iter().enumerate() {
+                gy[t * n + j] += gq * v;
+            }
+        }
+    }
+    Prepared {
+        n,
+        runs,
+        s,
+        ms,
+        s_off,
+        gy,
+        syt,
+    }
+}
+
+/// `(rows, cols)` row-major to `(cols, rows)` row-major.
+fn transpose(x: &[f64], rows: usize, cols: usize) -> Vec<f64> {
+    let mut out = vec![0.0; x.len()];
+    for r in 0..rows {
+        for c in 0..cols {
+            out[c * rows + r] = x[r * cols + c];
+        }
+    }
+    out
+}
+
+/// Brent's bounded scalar minimisation on `[a, b]` (golden section with parabolic steps), absolute tolerance
+/// `xatol` plus `sqrt(eps) |x|`. Returns the best point and its value; NaN values count as worse than any number.
+pub fn brent_bounded(
+    mut f: impl FnMut(f64) -> f64,
+    a: f64,
+    b: f64,
+    xatol: f64,
+    maxiter: usize,
+) -> (f64, f64) {
+    let val = |v: f64| if v.is_nan() { f64::INFINITY } else { v };
+    let golden = 0.5 * (3.0 - 5f64.sqrt());
+    let sqrt_eps = f64::EPSILON.sqrt();
+    let (mut a, mut b) = (a, b);
+    let mut x = a + golden * (b - a);
+    let (mut w, mut v) = (x, x);
+    let mut fx = val(f(x));
+    let (mut fw, mut fv) = (fx, fx);
+    let (mut d, mut e) = (0.0f64, 0.0f64);
+    for _ in 0..maxiter {
+        let xm = 0.5 * (a + b);
+        let tol1 = sqrt_eps * x.abs() + xatol / 3.0;
+        let tol2 = 2.0 * tol1;
+        if (x - xm).abs() <= tol2 - 0.5 * (b - a) {
+            break;
+        }
+        let mut golden_step = true;
+        if e.abs() > tol1 {
+            let r = (x - w) * (fx - fv);
+            let mut q = (x - v) * (fx - fw);
+            let mut p = (x - v) * q - (x - w) * r;
+            q = 2.0 * (q - r);
+            if q > 0.0 {
+                p = -p;
+            }
+            q = q.abs();
+            let etemp = e;
+            if p.abs() < (0.5 * q * etemp).abs() && p > q * (a - x) && p < q * (b - x) {
+                e = d;
+                d = p / q;
+                let u = x + d;
+                if u - a < tol2 || b - u < tol2 {
+                    d = if xm >= x { tol1 } else { -tol1 };
+                }
+                golden_step = false;
+            }
+        }
+        if golden_step {
+            e = if x >= xm { a - x } else { b - x };
+            d = golden * e;
+        }
+        let u = if d.abs() >= tol1 {
+            x + d
+        } else if d >= 0.0 {
+            x + tol1
+        } else {
+            x - tol1
+        };
+        let fu = val(f(u));
+        if fu <= fx {
+            if u >= x {
+                a = x;
+            } else {
+                b = x;
+            }
+            v = w;
+            fv = fw;
+            w = x;
+            fw = fx;
+            x = u;
+            fx = fu;
+        } else {
+            if u < x {
+                a = u;
+            } else {
+                b = u;
+            }
+            if fu <= fw || w == x {
+                v = w;
+                fv = fw;
+                w = u;
+                fw = fu;
+            } else if fu <= fv || v == x || v == w {
+                v = u;
+                fv = fu;
+            }
+        }
+    }
+    (x, fx)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn brent_finds_quadratic_minimum() {
+        let (x, fx) = brent_bounded(|x| (x - 0.3).powi(2) + 1.0, 0.0, 1.0, 1e-12, 200);
+        assert!((x - 0.3).abs() < 1e-7, "{x}");
+        assert!((fx - 1.0).abs() < 1e-13);
+        let (x, _) = brent_bounded(|x| x, 0.2, 0.9, 1e-10, 200);
+        assert!((x - 0.2).abs() < 1e-8);
+    }
+}

@@ -1,0 +1,513 @@
+//! One identification window: the data prepared once (bin-major copies with unusable values zeroed, the runs of
+//! usable times, the `y`-lag Gram block that does not depend on the model) and queried many times by the
+//! alternating least squares (step 1 for `(a, b)`, step 3 for `c`), the loss and the temporal fit.
+//!
+//! Rows of the pooled regression are `(t, i)` for usable times `t` (scans `t-maxlag ..= t` valid,
+//! `maxlag = max(na, delay + nb)`) and valid bins `i`.
+
+use crate::basis::Basis;
+use crate::error::{check_finite, check_len, check_shape, CoreError, Result};
+use crate::filter::{fir, monic_fir};
+use crate::lagged::{axpy, dot, lagged_products, Channels};
+
+/// Model orders and delay of the identified model `A(q) y(t) = B(q) G(c) u(t - delay) + e(t)`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Orders {
+    pub delay: usize,
+    pub na: usize,
+    pub nb: usize,
+}
+
+/// Normal equations of one least-squares step: `gram` row-major `(L, L)`, `rhs` `(L,)`, `yty` the target's
+/// sum of squares.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Normal {
+    pub gram: Vec<f64>,
+    pub rhs: Vec<f64>,
+    pub yty: f64,
+}
+
+/// Result of the first-order output-error fit.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TemporalFit {
+    pub h: f64,
+    pub f: f64,
+    pub sse: f64,
+}
+
+#[derive(Debug, Clone)]
+pub struct Window {
+    basis: Basis,
+    orders: Orders,
+    maxlag: usize,
+    n_scans: usize,
+    valid_bins: Vec<usize>,
+    /// Pairs of the basis in valid bins, per valid bin (ranges into `basis.pairs()`).
+    /// y, bin-major (m, N), zero in invalid bins and scans.
+    y_bm: Vec<f64>,
+    /// u, actuator-major (n, N), zero in invalid scans.
+    u_am: Vec<f64>,
+    /// Runs `[t0, t1)` of usable times.
+    runs: Vec<(usize, usize)>,
+    usable: Vec<usize>,
+    /// For actuator `a`, the actuators `band[a].0 ..= band[a].1` can share a valid bin with it.
+    band: Vec<(usize, usize)>,
+    /// `S_yy(k, l) = sum_rows y_i(t-k) y_i(t-l)`, `k, l <= na`, row-major.
+    syy: Vec<f64>,
+    all_actuators: Vec<usize>,
+}
+
+fn invalid(name: &'static str, value: impl ToString, reason: &str) -> CoreError {
+    CoreError::InvalidArgument {
+        name,
+        value: value.to_string(),
+        reason: reason.into(),
+    }
+}
+
+impl Window {
+    /// Prepare a window. `y` is row-major `(n_scans, n_bins)`, `u` row-major `(n_scans, n_actuators)`.
+    /// Values in invalid bins or scans are never read (they may be NaN).
+    pub fn new(
+        y: &[f64],
+        u: &[f64],
+        n_scans: usize,
+        basis: &Basis,
+        orders: Orders,
+        valid_bins: &[bool],
+        valid_scans: &[bool],
+    ) -> Result<Self> {
+        let (m, n) = (basis.n_bins(), basis.n_actuators());
+        check_shape("y", y.len(), n_scans, m)?;
+        check_shape("u", u.len(), n_scans, n)?;
+        check_len("valid_bins", valid_bins.len(), m)?;
+        check_len("valid_scans", valid_scans.len(), n_scans)?;
+        if orders.delay < 1 {
+            return Err(invalid("delay", orders.delay, "must be >= 1"));
+        }
+        let Orders { delay, na, nb } = orders;
+        let maxlag = na.max(delay + nb);
+
+        let mut y_bm = vec![0.0; m * n_scans];
+        let mut u_am = vec![0.0; n * n_scans];
+        for t in (0..n_scans).filter(|&t| valid_scans[t]) {
+            for i in (0..m).filter(|&i| valid_bins[i]) {
+                let v = y[t * m + i];
+                if !v.is_finite() {
+                    return Err(CoreError::NotFinite {
+                        name: "y",
+                        index: format!("[{t}, {i}] (a valid scan and bin)"),
+                        value: v,
+                    });
+                }
+                y_bm[i * n_scans + t] = v;
+            }
+            for j in 0..n {
+                let v = u[t * n + j];
+                if !v.is_finite() {
+                    return Err(CoreError::NotFinite {
+                        name: "u",
+                        index: format!("[{t}, {j}] (a valid scan)"),
+                        value: v,
+                    });
+                }
+                u_am[j * n_scans + t] = v;
+            }
+        }
+
+        // Runs of usable times: a valid-scan run [r0, r1) gives usable times [r0 + maxlag, r1).
+        let mut runs = Vec::new();
+        let mut t = 0;
+        while t < n_scans {
+            if !valid_scans[t] {
+                t += 1;
+                continue;
+            }
+            let r0 = t;
+            while t < n_scans && valid_scans[t] {
+                t += 1;
+            }
+            if t - r0 > maxlag {
+                runs.push((r0 + maxlag, t));
+            }
+        }
+        let usable: Vec<usize> = runs.iter().flat_map(|&(a, b)| a..b).collect();
+        let valid_bins_idx: Vec<usize> = (0..m).filter(|&i| valid_bins[i]).collect();
+
+        let mut band: Vec<(usize, usize)> = (0..n).map(|a| (a, a)).collect();
+        for &i in &valid_bins_idx {
+            let pr = &basis.pairs()[basis.row_range(i)];
+            if let (Some(lo), Some(hi)) = (
+                pr.iter().map(|p| p.actuator).min(),
+                pr.iter().map(|p| p.actuator).max(),
+            ) {
+                for p in pr {
+                    let b = &mut band[p.actuator];
+                    b.0 = b.0.min(lo);
+                    b.1 = b.1.max(hi);
+                }
+            }
+        }
+
+        let mut syy = vec![0.0; (na + 1) * (na + 1)];
+        let yc = Channels {
+            data: &y_bm,
+            n_time: n_scans,
+        };
+        lagged_products(
+            yc,
+            yc,
+            &valid_bins_idx,
+            &runs,
+            0,
+            na + 1,
+            0,
+            na + 1,
+            true,
+            &mut syy,
+        );
+        symmetrise(&mut syy, na + 1);
+
+        Ok(Window {
+            basis: basis.clone(),
+            orders,
+            maxlag,
+            n_scans,
+            valid_bins: valid_bins_idx,
+            y_bm,
+            u_am,
+            runs,
+            usable,
+            band,
+            syy,
+            all_actuators: (0..n).collect(),
+        })
+    }
+
+    pub fn orders(&self) -> Orders {
+        self.orders
+    }
+    pub fn maxlag(&self) -> usize {
+        self.maxlag
+    }
+    /// The usable times, ascending.
+    pub fn usable_times(&self) -> &[usize] {
+        &self.usable
+    }
+    /// Indices of the valid bins, ascending.
+    pub fn valid_bins(&self) -> &[usize] {
+        &self.valid_bins
+    }
+    /// Pooled regression rows: valid bins times usable times.
+    pub fn n_rows(&self) -> usize {
+        self.valid_bins.len() * self.usable.len()
+    }
+    pub fn basis(&self) -> &Basis {
+        &self.basis
+    }
+
+    fn check_a(&self, a: &[f64]) -> Result<()> {
+        check_len("a", a.len(), self.orders.na)?;
+        check_finite("a", a, 1)
+    }
+    fn check_b(&self, b: &[f64]) -> Result<()> {
+        check_len("b", b.len(), self.orders.nb + 1)?;
+        check_finite("b", b, 1)
+    }
+
+    /// `M = G_v^T G_v` (G restricted to valid bins), dense row-major `(n, n)`, filled within the band.
+    fn gtg(&self, g: &[f64]) -> Vec<f64> {
+        let n = self.basis.n_actuators();
+        let pairs = self.basis.pairs();
+        let mut mm = vec![0.0; n * n];
+        for &i in &self.valid_bins {
+            let rr = self.basis.row_range(i);
+            for q in rr.clone() {
+                let (ja, ga) = (pairs[q].actuator, g[q]);
+                let row = &mut mm[ja * n..(ja + 1) * n];
+                for q2 in rr.clone() {
+                    row[pairs[q2].actuator] += ga * g[q2];
+                }
+            }
+        }
+        mm
+    }
+
+    /// `r(s) = G_v^T y(s)` for all scans, actuator-major `(n, N)`.
+    fn gt_y(&self, g: &[f64]) -> Vec<f64> {
+        let nt = self.n_scans;
+        let n = self.basis.n_actuators();
+        let pairs = self.basis.pairs();
+        let mut r = vec![0.0; n * nt];
+        for &i in &self.valid_bins {
+            let yi = &self.y_bm[i * nt..(i + 1) * nt];
+            for q in self.basis.row_range(i) {
+                let j = pairs[q].actuator;
+                axpy(g[q], yi, &mut r[j * nt..(j + 1) * nt]);
+            }
+        }
+        r
+    }
+
+    /// `v = M x` for an actuator-major signal of `len` times per channel, using the band of `M`.
+    fn band_apply(&self, mm: &[f64], x: &[f64], len: usize) -> Vec<f64> {
+        let n = self.basis.n_actuators();
+        let mut v = vec![0.0; n * len];
+        for a in 0..n {
+            let (lo, hi) = self.band[a];
+            let va = &mut v[a * len..(a + 1) * len];
+            for b in lo..=hi {
+                let mab = mm[a * n + b];
+                if mab != 0.0 {
+                    axpy(mab, &x[b * len..(b + 1) * len], va);
+                }
+            }
+        }
+        v
+    }
+
+    /// Step 1 of the alternating least squares: the normal equations for `theta = (a, b)` given the knots `c`.
+    /// Regressor of row `(t, i)`: `[-y_i(t-1..=t-na), w_i(t-d-0..=t-d-nb)]`, `w = G(c) u`; target `y_i(t)`.
+    pub fn step1(&self, c: &[f64]) -> Result<Normal> {
+        let g = self.basis.pair_values(c)?;
+        let Orders { delay: d, na, nb } = self.orders;
+        let (nl, nw) = (na + nb + 1, nb + 1);
+        let nt = self.n_scans;
+        let r = self.gt_y(&g);
+        let mm = self.gtg(&g);
+        let v = self.band_apply(&mm, &self.u_am, nt);
+        let uc = Channels {
+            data: &self.u_am,
+            n_time: nt,
+        };
+        let rc = Channels {
+            data: &r,
+            n_time: nt,
+        };
+        let vc = Channels {
+            data: &v,
+            n_time: nt,
+        };
+        let acts = &self.all_actuators;
+        let mut syw = vec![0.0; (na + 1) * nw];
+        lagged_products(rc, uc, acts, &self.runs, 0, na + 1, d, nw, false, &mut syw);
+        let mut sww = vec![0.0; nw * nw];
+        lagged_products(uc, vc, acts, &self.runs, d, nw, d, nw, true, &mut sww);
+        symmetrise(&mut sww, nw);
+
+        let np1 = na + 1;
+        let mut gram = vec![0.0; nl * nl];
+        let mut rhs = vec![0.0; nl];
+        for k in 0..na {
+            for l in 0..na {
+                gram[k * nl + l] = self.syy[(k + 1) * np1 + l + 1];
+            }
+            for j in 0..nw {
+                let val = -syw[(k + 1) * nw + j];
+                gram[k * nl + na + j] = val;
+                gram[(na + j) * nl + k] = val;
+            }
+            rhs[k] = -self.syy[k + 1];
+        }
+        for j in 0..nw {
+            for l in 0..nw {
+                gram[(na + j) * nl + na + l] = sww[j * nw + l];
+            }
+            rhs[na + j] = syw[j];
+        }
+        Ok(Normal {
+            gram,
+            rhs,
+            yty: self.syy[0],
+        })
+    }
+
+    /// `A(q) y_i(t)` at the usable times for the valid bins: valid-bin-major `(m_valid, T)`.
+    fn filtered_target(&self, a: &[f64]) -> Vec<f64> {
+        let nt = self.n_scans;
+        let tu = self.usable.len();
+        let mut ya = vec![0.0; self.valid_bins.len() * tu];
+        for (vi, &i) in self.valid_bins.iter().enumerate() {
+            let yi = &self.y_bm[i * nt..(i + 1) * nt];
+            let out = &mut ya[vi * tu..(vi + 1) * tu];
+            let mut off = 0;
+            for &(t0, t1) in &self.runs {
+                monic_fir(a, yi, t0, &mut out[off..off + t1 - t0]);
+                off += t1 - t0;
+            }
+        }
+        ya
+    }
+
+    /// `z(t - d) = B(q) u(t - d)` at the usable times: actuator-major `(n, T)`.
+    fn filtered_input(&self, b: &[f64]) -> Vec<f64> {
+        let nt = self.n_scans;
+        let tu = self.usable.len();
+        let d = self.orders.delay;
+        let n = self.basis.n_actuators();
+        let mut z = vec![0.0; n * tu];
+        for j in 0..n {
+            let uj = &self.u_am[j * nt..(j + 1) * nt];
+            let out = &mut z[j * tu..(j + 1) * tu];
+            let mut off = 0;
+            for &(t0, t1) in &self.runs {
+                fir(b, uj, t0 - d, &mut out[off..off + t1 - t0]);
+                off += t1 - t0;
+            }
+        }
+        z
+    }
+
+    /// Step 3: the normal equations for the knots `c` given `(a, b)`. Regressor `k` of row `(t, i)` is
+    /// `(E_k z(t-d))_i` with `z = B(q) u`; target `A(q) y_i(t)`.
+    pub fn step3(&self, a: &[f64], b: &[f64]) -> Result<Normal> {
+        self.check_a(a)?;
+        self.check_b(b)?;
+        let p = self.basis.p();
+        let n = self.basis.n_actuators();
+        let tu = self.usable.len();
+        let ya = self.filtered_target(a);
+        let z = self.filtered_input(b);
+        let yty: f64 = ya.chunks(4096).map(|ch| dot(ch, ch)).sum();
+
+        // R = sum_t z z^T within the band (both halves filled).
+        let mut rr = vec![0.0; n * n];
+        for a_ in 0..n {
+            let za = &z[a_ * tu..(a_ + 1) * tu];
+            let (_, hi) = self.band[a_];
+            for b_ in a_..=hi {
+                let v = dot(za, &z[b_ * tu..(b_ + 1) * tu]);
+                rr[a_ * n + b_] = v;
+                rr[b_ * n + a_] = v;
+            }
+        }
+        let pairs = self.basis.pairs();
+        let mut gram = vec![0.0; p * p];
+        let mut rhs = vec![0.0; p];
+        for (vi, &i) in self.valid_bins.iter().enumerate() {
+            let yai = &ya[vi * tu..(vi + 1) * tu];
+            let rg = self.basis.row_range(i);
+            for q in rg.clone() {
+                let pq = pairs[q];
+                let cij = dot(yai, &z[pq.actuator * tu..(pq.actuator + 1) * tu]);
+                rhs[pq.k_lo] += pq.w_lo * cij;
+                if pq.w_hi != 0.0 {
+                    rhs[pq.k_lo + 1] += pq.w_hi * cij;
+                }
+                let rrow = &rr[pq.actuator * n..(pq.actuator + 1) * n];
+                for q2 in rg.clone() {
+                    let p2 = pairs[q2];
+                    let rv = rrow[p2.actuator];
+                    let (lo_lo, lo_hi) = (pq.w_lo * rv, pq.w_hi * rv);
+                    gram[pq.k_lo * p + p2.k_lo] += lo_lo * p2.w_lo;
+                    if p2.w_hi != 0.0 {
+                        gram[pq.k_lo * p + p2.k_lo + 1] += lo_lo * p2.w_hi;
+                    }
+                    if pq.w_hi != 0.0 {
+                        gram[(pq.k_lo + 1) * p + p2.k_lo] += lo_hi * p2.w_lo;
+                        if p2.w_hi != 0.0 {
+                            gram[(pq.k_lo + 1) * p + p2.k_lo + 1] += lo_hi * p2.w_hi;
+                        }
+                    }
+                }
+            }
+        }
+        symmetrise(&mut gram, p);
+        Ok(Normal { gram, rhs, yty })
+    }
+
+    /// Residuals `e_i(t) = A(q) y_i(t) - (G(c) B(q) u(t-d))_i`, valid-bin-major `(m_valid, T)`.
+    fn residuals(&self, a: &[f64], b: &[f64], c: &[f64]) -> Result<Vec<f64>> {
+        self.check_a(a)?;
+        self.check_b(b)?;
+        let g = self.basis.pair_values(c)?;
+        let tu = self.usable.len();
+        let mut e = self.filtered_target(a);
+        let z = self.filtered_input(b);
+        let pairs = self.basis.pairs();
+        for (vi, &i) in self.valid_bins.iter().enumerate() {
+            let ei = &mut e[vi * tu..(vi + 1) * tu];
+            for q in self.basis.row_range(i) {
+                let j = pairs[q].actuator;
+                axpy(-g[q], &z[j * tu..(j + 1) * tu], ei);
+            }
+        }
+        Ok(e)
+    }
+
+    /// Sum of squared residuals over the pooled rows (computed from the residuals, not the normal equations).
+    pub fn loss(&self, a: &[f64], b: &[f64], c: &[f64]) -> Result<f64> {
+        let e = self.residuals(a, b, c)?;
+        Ok(e.chunks(4096).map(|ch| dot(ch, ch)).sum())
+    }
+
+    /// `(1/T) sum_t e(t) e(t)^T` over the usable times, valid bins only: row-major `(m_valid, m_valid)`.
+    pub fn residual_covariance(&self, a: &[f64], b: &[f64], c: &[f64]) -> Result<Vec<f64>> {
+        let e = self.residuals(a, b, c)?;
+        let mv = self.valid_bins.len();
+        let tu = self.usable.len();
+        let mut out = vec![0.0; mv * mv];
+        if mv == 0 || tu == 0 {
+            return Ok(out);
+        }
+        // e is column-major (T, m_valid): cov = e^T e / T.
+        let em = faer::MatRef::from_column_major_slice(&e, tu, mv);
+        let cov = em.transpose() * em;
+        let scale = 1.0 / tu as f64;
+        for r in 0..mv {
+            for s in 0..mv {
+                out[r * mv + s] = cov[(r, s)] * scale;
+            }
+        }
+        symmetrise(&mut out, mv);
+        Ok(out)
+    }
+
+    /// Fit `(h, f)` of `A(q) y = h / (1 - f q^-1) A(q) G(c) u(t - d)` pooled over the rows, `f` in
+    /// `[f_min, f_max]`. See [`crate::temporal`].
+    pub fn temporal_fit(
+        &self,
+        a: &[f64],
+        c: &[f64],
+        f_min: f64,
+        f_max: f64,
+    ) -> Result<TemporalFit> {
+        crate::temporal::fit(self, a, c, f_min, f_max)
+    }
+
+    // Accessors used by the temporal fit.
+    pub(crate) fn parts(&self) -> WindowParts<'_> {
+        WindowParts {
+            n_scans: self.n_scans,
+            u_am: &self.u_am,
+            runs: &self.runs,
+        }
+    }
+    pub(crate) fn filtered_target_pub(&self, a: &[f64]) -> Vec<f64> {
+        self.filtered_target(a)
+    }
+    pub(crate) fn gtg_pub(&self, g: &[f64]) -> Vec<f64> {
+        self.gtg(g)
+    }
+    pub(crate) fn band_apply_pub(&self, mm: &[f64], x: &[f64], len: usize) -> Vec<f64> {
+        self.band_apply(mm, x, len)
+    }
+    pub(crate) fn check_a_pub(&self, a: &[f64]) -> Result<()> {
+        self.check_a(a)
+    }
+}
+
+pub(crate) struct WindowParts<'a> {
+    pub n_scans: usize,
+    pub u_am: &'a [f64],
+    pub runs: &'a [(usize, usize)],
+}
+
+/// Copy the upper triangle onto the lower one (the recursions leave rounding-level asymmetry).
+fn symmetrise(a: &mut [f64], n: usize) {
+    for r in 0..n {
+        for s in 0..r {
+            a[r * n + s] = a[s * n + r];
+        }
+    }
+}
