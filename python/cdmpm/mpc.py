@@ -307,6 +307,10 @@ class CDMPC:
         bend = sp.kron(sp.identity(Hu), sp.csc_matrix(self.D), format="csc")
         blocks = [I, -I, dD, -dD, avg, -avg, bend, -bend]
         self._A = sp.vstack(blocks, format="csc")
+        self._A_csr = self._A.tocsr()  # row slices for the active-set solves
+        # H^-1 A^T once: every active-set solve then needs only a column selection and a small (k, k) system.
+        self._HiAT = scipy.linalg.cho_solve(self._chol, self._A.toarray().T, check_finite=False)
+        self._warm_active = None
         nb = (Hu * (n - 2))
         self._b0 = np.concatenate(
             [
@@ -352,6 +356,7 @@ class CDMPC:
         # Steady state of the model under u0: z = u0 (unit temporal gain).
         self._z_prev = u0.copy()
         self._dhat = np.zeros(int(self.valid_bins.sum()))
+        self._warm_active = None
         self.n_clarabel = 0
         self.n_steps = 0
 
@@ -437,7 +442,11 @@ class CDMPC:
         return x.reshape(self.control_horizon, self.n_actuators)
 
     def solve_clarabel(self, g, u_prev):
-        """Solve the QP with clarabel; returns ``(moves (Hu, n), iterations, status)``."""
+        """Solve the QP with clarabel; returns ``(moves (Hu, n), iterations, status)``.
+
+        The interior-point solution is polished on its active set (see :meth:`_polish`); the polished active set
+        is remembered to warm-start the next step's active-set shortcut.
+        """
         q = 2.0 * np.asarray(g, dtype=float)
         b = self.constraint_bounds(u_prev)
         if self._can_update:
@@ -451,6 +460,30 @@ class CDMPC:
             x = self._polish(x, np.asarray(sol.z, dtype=float), np.asarray(sol.s, dtype=float), g, b)
         return x.reshape(self.control_horizon, self.n_actuators), int(sol.iterations), status
 
+    def _equality_qp(self, g, b, act):
+        """Minimise the cost with the rows ``act`` of ``A U <= b`` held as equalities.
+
+        Returns ``(x, lam)``: ``x = x_u - H^-1 A_a^T lam`` with ``(A_a H^-1 A_a^T) lam = A_a x_u - b_a``; at the QP
+        optimum ``lam >= 0`` (it is half the multiplier of the cost ``U^T H U + 2 g^T U``).
+        """
+        Aa = self._A_csr[act]
+        HiA = self._HiAT[:, act]
+        K = (Aa @ HiA).T  # dense (k, k); the transpose keeps the sparse-times-dense product's layout
+        x_u = scipy.linalg.cho_solve(self._chol, -g, check_finite=False)
+        rhs = Aa @ x_u - b[act]
+        try:
+            cf = scipy.linalg.cho_factor(K, check_finite=False)
+            lam = scipy.linalg.cho_solve(cf, rhs, check_finite=False)
+        except np.linalg.LinAlgError:
+            lam = None
+        if lam is None or not np.all(np.isfinite(lam)) or np.linalg.norm(K @ lam - rhs) > 1e-9 * (
+            1.0 + np.linalg.norm(rhs)
+        ):
+            # Degenerate active sets are common (a bound and a rate limit on the same value, bend rows that imply
+            # each other), making K singular; least squares still gives the unique x.
+            lam = scipy.linalg.lstsq(K, rhs, cond=1e-13, check_finite=False)[0]
+        return x_u - HiA @ lam, lam
+
     def _polish(self, x, z, s, g, b) -> np.ndarray:
         """Refine an interior-point solution on its active set (exact up to rounding).
 
@@ -459,30 +492,40 @@ class CDMPC:
         from the cached factor. It is the QP optimum when it is feasible and no worse than clarabel's point (it
         minimises over a set that holds the optimum); otherwise clarabel's point is kept.
         """
-        act = z > s
-        if not act.any():
+        act = np.flatnonzero(z > s)
+        self._warm_active = None
+        if act.size == 0:
             return x
-        Aa = self._A[act].toarray()
-        ba = b[act]
-        x_u = scipy.linalg.cho_solve(self._chol, -g, check_finite=False)
-        HiA = scipy.linalg.cho_solve(self._chol, Aa.T, check_finite=False)
-        K = Aa @ HiA
-        rhs = Aa @ x_u - ba
-        try:
-            lam = scipy.linalg.solve(K, rhs, assume_a="sym", check_finite=False)
-        except (np.linalg.LinAlgError, ValueError):
-            lam = None
-        if lam is None or not np.all(np.isfinite(lam)):
-            # Degenerate active set (dependent rows, e.g. a bound and a rate limit on the same value).
-            lam = scipy.linalg.lstsq(K, rhs, check_finite=False)[0]
-        xp = x_u - HiA @ lam
-        feasible = float(np.max(self._A @ xp - b)) <= _SHORTCUT_TOL
+        xp, _ = self._equality_qp(g, b, act)
+        feasible = float(np.max(self._A_csr @ xp - b)) <= _SHORTCUT_TOL
         H = self.hessian
         no_worse = xp @ H @ xp + 2.0 * g @ xp <= x @ H @ x + 2.0 * g @ x + 1e-12 * (1.0 + abs(g @ x))
-        return xp if feasible and no_worse else x
+        if feasible and no_worse:
+            self._warm_active = act
+            return xp
+        return x
+
+    def _active_set_shortcut(self, g, b):
+        """Exact shortcut for constrained steps: last step's active set, accepted only on a KKT certificate.
+
+        Held as equalities, the previous active set gives a candidate; if it satisfies every constraint and its
+        multipliers are nonnegative, it meets the KKT conditions of this convex QP and is its optimum. Under a
+        slowly varying disturbance the active set rarely changes, so most constrained steps end here.
+        """
+        act = self._warm_active
+        if act is None:
+            return None
+        x, lam = self._equality_qp(g, b, act)
+        if float(np.max(self._A_csr @ x - b)) > _SHORTCUT_TOL or float(lam.min()) < -1e-10 * (1.0 + np.abs(lam).max()):
+            return None
+        return x.reshape(self.control_horizon, self.n_actuators)
 
     def solve(self, g, u_prev, *, force_clarabel: bool = False) -> QPSolution:
-        """Solve one QP: the shortcut when feasible (and allowed), else clarabel.
+        """Solve one QP: an exact shortcut when one applies (and is allowed), else clarabel.
+
+        Shortcuts, in order: the unconstrained minimiser when it is feasible (status ``"unconstrained"``); the
+        previous clarabel step's active set when it passes the KKT check (``"active set"``). Otherwise clarabel
+        (its status, ``"Solved"`` when it succeeded).
 
         Parameters
         ----------
@@ -491,21 +534,26 @@ class CDMPC:
         u_prev : ndarray of shape (n_actuators,)
             ``u(t-1)``, for the rate constraint of the first move.
         force_clarabel : bool
-            Solve with clarabel even when the shortcut is feasible (to compare both paths).
+            Solve with clarabel even when a shortcut applies (to compare the paths).
         """
         t0 = time.perf_counter()
         u_prev = np.asarray(u_prev, dtype=float)
+        g = np.asarray(g, dtype=float)
         moves = self.unconstrained(g)
         used, iters, status = False, 0, "unconstrained"
         shortcut = self.config.use_shortcut and not force_clarabel
         if not shortcut or self.violation(moves, u_prev) > _SHORTCUT_TOL:
-            x, iters, status = self.solve_clarabel(g, u_prev)
-            used = True
-            if status in ("Solved", "AlmostSolved"):
-                moves = x
+            warm = self._active_set_shortcut(g, self.constraint_bounds(u_prev)) if shortcut else None
+            if warm is not None:
+                moves, status = warm, "active set"
             else:
-                # Infeasible or failed: hold the previous profile (feasible whenever u(t-1) was).
-                moves = np.tile(u_prev, (self.control_horizon, 1))
+                x, iters, status = self.solve_clarabel(g, u_prev)
+                used = True
+                if status in ("Solved", "AlmostSolved"):
+                    moves = x
+                else:
+                    # Infeasible or failed: hold the previous profile (feasible whenever u(t-1) was).
+                    moves = np.tile(u_prev, (self.control_horizon, 1))
         return QPSolution(
             moves=moves,
             used_clarabel=used,
