@@ -479,10 +479,10 @@ def _noise_timeline(base: NoiseModel, changes, T: int, offset: int):
         nm = ch.value
         for arr, new in ((num, pad(nm.num)), (den, pad(nm.den))):
             old = arr[s].copy()
-            arr[s:] = old + (new - old) * frac[:, None]
+            arr[s:] = (1.0 - frac[:, None]) * old + frac[:, None] * new
         for arr, new in ((var, nm.variance), (rho, nm.rho)):
             old = arr[s]
-            arr[s:] = old + (new - old) * frac
+            arr[s:] = (1.0 - frac) * old + frac * new
         index[s:] = n_done + frac
         if ch.ramp:
             # A convex combination of stable polynomials need not be stable: check the filters along the ramp.
@@ -837,7 +837,8 @@ def _apply_change(vals: np.ndarray, ch: PlantChange, offset: int, *, to_lin=None
     v1 = float(ch.value) if ch.value is not None else (v0 * ch.factor if ch.factor is not None else v0 + ch.offset)
     k = np.arange(T - s, dtype=float)
     frac = np.ones_like(k) if ch.ramp == 0 else np.clip(k / ch.ramp, 0.0, 1.0)
-    vals[s:] = inv(v0 + (v1 - v0) * frac)
+    # (1 - frac) v0 + frac v1 lands exactly on v1 once the ramp is over.
+    vals[s:] = inv((1.0 - frac) * v0 + frac * v1)
     return vals
 
 
