@@ -486,7 +486,7 @@ def _noise_timeline(base: NoiseModel, changes, T: int, offset: int):
         index[s:] = n_done + frac
         if ch.ramp:
             # A convex combination of stable polynomials need not be stable: check the filters along the ramp.
-            for j in np.unique(np.linspace(0, min(ch.ramp, T - s - 1), 21).astype(int)):
+            for j in np.unique(np.linspace(0, min(ch.ramp, T - s - 1), min(ch.ramp, 2000) + 1).astype(int)):
                 for poly, what in ((den[s + j], "stable"), (num[s + j], "inversely stable")):
                     p = np.trim_zeros(poly, "b")
                     if p.size > 1 and np.max(np.abs(np.roots(p))) >= 1.0:
