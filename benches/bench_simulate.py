@@ -10,9 +10,8 @@ from __future__ import annotations
 import argparse
 import time
 
-import numpy as np
-
 import cdmpm
+import numpy as np
 from cdmpm.mpc import CDMPC, MPCConfig
 
 

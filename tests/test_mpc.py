@@ -4,13 +4,12 @@ from __future__ import annotations
 
 import pathlib
 
+import cdmpm
 import numpy as np
 import pytest
-from scipy.optimize import nnls
-
-import cdmpm
 from cdmpm.errors import DimensionError, ParameterError
 from cdmpm.mpc import CDMPC, CONSTRAINT_TYPES, MPCConfig, second_difference
+from scipy.optimize import nnls
 
 REEL = pathlib.Path(__file__).resolve().parents[2] / "shared" / "data" / "reel_moisture_profile.csv"
 if not REEL.exists():  # the shared folder sits beside the repository
@@ -53,7 +52,7 @@ def _kkt_residual(ctrl: CDMPC, g: np.ndarray, u_prev: np.ndarray, U: np.ndarray)
     act = b - A @ x < 1e-7
     if not act.any():
         return float(np.linalg.norm(grad) / max(1.0, np.linalg.norm(g)))
-    lam, res = nnls(A[act].T, -grad, maxiter=20 * act.sum())
+    _lam, res = nnls(A[act].T, -grad, maxiter=20 * act.sum())
     return float(res / max(1.0, np.linalg.norm(grad)))
 
 
@@ -73,17 +72,17 @@ def test_config_defaults_are_table_2():
 @pytest.mark.parametrize(
     "kwargs, name",
     [
-        (dict(q1=-1.0), "q1"),
-        (dict(q2=0.0, q3=0.0), "q2"),
-        (dict(horizon=0), "horizon"),
-        (dict(control_horizon=30), "control_horizon"),
-        (dict(u_min=5.0, u_max=5.0), "u_min"),
-        (dict(du_max=0.0), "du_max"),
-        (dict(avg_min=2.0, avg_max=1.0), "avg_min"),
-        (dict(avg_min=30.0, avg_max=40.0), "average"),
-        (dict(bend_max=-1.0), "bend_max"),
-        (dict(q4=float("nan")), "q4"),
-        (dict(y_target=[np.inf]), "y_target"),
+        ({"q1": -1.0}, "q1"),
+        ({"q2": 0.0, "q3": 0.0}, "q2"),
+        ({"horizon": 0}, "horizon"),
+        ({"control_horizon": 30}, "control_horizon"),
+        ({"u_min": 5.0, "u_max": 5.0}, "u_min"),
+        ({"du_max": 0.0}, "du_max"),
+        ({"avg_min": 2.0, "avg_max": 1.0}, "avg_min"),
+        ({"avg_min": 30.0, "avg_max": 40.0}, "average"),
+        ({"bend_max": -1.0}, "bend_max"),
+        ({"q4": float("nan")}, "q4"),
+        ({"y_target": [np.inf]}, "y_target"),
     ],
 )
 def test_config_validation_names_the_argument(kwargs, name):

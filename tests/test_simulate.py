@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
+import cdmpm
 import numpy as np
 import pytest
-from scipy import signal
-
-import cdmpm
 from cdmpm import NoiseModel, PlantChange, Realism, simulate
 from cdmpm.errors import DimensionError, ParameterError
+from scipy import signal
 
 
 @pytest.fixture(scope="module")
@@ -207,17 +206,17 @@ def test_realism_actuators(small):
 @pytest.mark.parametrize(
     "kwargs, exc, name",
     [
-        (dict(n_samples=0), ParameterError, "n_samples"),
-        (dict(warmup=-1), ParameterError, "warmup"),
-        (dict(inputs=np.zeros((10, 10))), ParameterError, "inputs"),
-        (dict(controller=None, inputs=np.zeros((10, 9))), DimensionError, "inputs"),
-        (dict(controller="mpc"), TypeError, "controller"),
-        (dict(noise=(1.0,)), TypeError, "noise"),
-        (dict(changes=["width"]), TypeError, "changes"),
-        (dict(realism=Realism(dead_bins=(99,))), ParameterError, "dead_bins"),
-        (dict(realism=Realism(stuck_actuators=((12, 0),))), ParameterError, "stuck_actuators"),
-        (dict(changes=[PlantChange("width", 0, value=-5.0)]), ParameterError, "width"),
-        (dict(changes=[PlantChange("delay", 0, offset=-2)]), ParameterError, "delay"),
+        ({"n_samples": 0}, ParameterError, "n_samples"),
+        ({"warmup": -1}, ParameterError, "warmup"),
+        ({"inputs": np.zeros((10, 10))}, ParameterError, "inputs"),
+        ({"controller": None, "inputs": np.zeros((10, 9))}, DimensionError, "inputs"),
+        ({"controller": "mpc"}, TypeError, "controller"),
+        ({"noise": (1.0,)}, TypeError, "noise"),
+        ({"changes": ["width"]}, TypeError, "changes"),
+        ({"realism": Realism(dead_bins=(99,))}, ParameterError, "dead_bins"),
+        ({"realism": Realism(stuck_actuators=((12, 0),))}, ParameterError, "stuck_actuators"),
+        ({"changes": [PlantChange("width", 0, value=-5.0)]}, ParameterError, "width"),
+        ({"changes": [PlantChange("delay", 0, offset=-2)]}, ParameterError, "delay"),
     ],
 )
 def test_simulate_validates_arguments(small, kwargs, exc, name):
@@ -230,14 +229,14 @@ def test_simulate_validates_arguments(small, kwargs, exc, name):
 @pytest.mark.parametrize(
     "kwargs, name",
     [
-        (dict(parameter="speed", start=0, value=1.0), "parameter"),
-        (dict(parameter="width", start=-1, value=1.0), "start"),
-        (dict(parameter="width", start=0), "exactly one"),
-        (dict(parameter="width", start=0, value=1.0, factor=2.0), "exactly one"),
-        (dict(parameter="delay", start=0, value=3, ramp=10), "step"),
-        (dict(parameter="delay", start=0, value=2.5), "whole number"),
-        (dict(parameter="noise", start=0, factor=2.0), "NoiseModel"),
-        (dict(parameter="width", start=0, value=float("nan")), "value"),
+        ({"parameter": "speed", "start": 0, "value": 1.0}, "parameter"),
+        ({"parameter": "width", "start": -1, "value": 1.0}, "start"),
+        ({"parameter": "width", "start": 0}, "exactly one"),
+        ({"parameter": "width", "start": 0, "value": 1.0, "factor": 2.0}, "exactly one"),
+        ({"parameter": "delay", "start": 0, "value": 3, "ramp": 10}, "step"),
+        ({"parameter": "delay", "start": 0, "value": 2.5}, "whole number"),
+        ({"parameter": "noise", "start": 0, "factor": 2.0}, "NoiseModel"),
+        ({"parameter": "width", "start": 0, "value": float("nan")}, "value"),
     ],
 )
 def test_plant_change_validation(kwargs, name):

@@ -30,7 +30,7 @@ from ._validate import as_float_vector, check_int
 from .errors import DimensionError, ParameterError
 from .model import CDProcess
 
-__all__ = ["MPCConfig", "CDMPC", "QPSolution", "CONSTRAINT_TYPES", "second_difference"]
+__all__ = ["CDMPC", "CONSTRAINT_TYPES", "MPCConfig", "QPSolution", "second_difference"]
 
 #: Constraint types, in the order used by :attr:`QPSolution.active` and ``SimulationResult.active``.
 CONSTRAINT_TYPES = ("u_min", "u_max", "du_max", "avg_min", "avg_max", "bend_max")
@@ -140,7 +140,7 @@ class MPCConfig:
         object.__setattr__(self, "u_target", _target(self.u_target, "u_target"))
         object.__setattr__(self, "use_shortcut", bool(self.use_shortcut))
 
-    def replace(self, **changes) -> "MPCConfig":
+    def replace(self, **changes) -> MPCConfig:
         return dataclasses.replace(self, **changes)
 
     def to_dict(self) -> dict:

@@ -24,17 +24,17 @@ from .mpc import MPCConfig
 from .simulate import PlantChange, Realism, SimulationResult, simulate
 
 __all__ = [
-    "Scenario",
-    "TruthEvent",
-    "PARTS",
+    "EXAMPLE_1_LOWPASS_NOISE",
     "EXAMPLE_2_NOISE",
     "EXAMPLE_2_NOISE_AFTER",
-    "EXAMPLE_1_LOWPASS_NOISE",
+    "PARTS",
+    "Scenario",
+    "TruthEvent",
+    "get",
+    "names",
     "paper_example_1",
     "paper_example_2",
     "scenario_matrix",
-    "get",
-    "names",
 ]
 
 #: Model parts, in the order verdicts name them.
@@ -168,21 +168,21 @@ class Scenario:
 
     def run(self, seed: int = 0, *, progress: bool = False, **overrides) -> SimulationResult:
         """Simulate the scenario; ``overrides`` go to :func:`cdmpm.simulate` (e.g. ``n_samples=...``)."""
-        kwargs = dict(
-            controller=self.controller,
-            changes=self.changes,
-            realism=self.realism,
-            warmup=self.warmup,
-            seed=seed,
-            progress=progress,
-        )
+        kwargs = {
+            "controller": self.controller,
+            "changes": self.changes,
+            "realism": self.realism,
+            "warmup": self.warmup,
+            "seed": seed,
+            "progress": progress,
+        }
         if self.controller is None:
             kwargs["input_std"] = self.input_std
         kwargs.update(overrides)
         n = kwargs.pop("n_samples", self.n_samples)
         return simulate(self.process, n, **kwargs)
 
-    def replace(self, **changes) -> "Scenario":
+    def replace(self, **changes) -> Scenario:
         return dataclasses.replace(self, **changes)
 
     # -- files ----------------------------------------------------------------------------------------------------
@@ -223,7 +223,7 @@ class Scenario:
         return doc
 
     @classmethod
-    def from_dict(cls, doc: dict) -> "Scenario":
+    def from_dict(cls, doc: dict) -> Scenario:
         doc = dict(doc)
         try:
             proc = dict(doc.pop("process"))
@@ -263,7 +263,7 @@ class Scenario:
         return path
 
     @classmethod
-    def from_toml(cls, path) -> "Scenario":
+    def from_toml(cls, path) -> Scenario:
         """Read a scenario written by :meth:`to_toml` (or by hand, with the same tables)."""
         import tomllib  # stdlib from Python 3.11; imported here so the package itself imports on 3.10
 

@@ -16,7 +16,7 @@ from __future__ import annotations
 import dataclasses
 import numbers
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 from scipy import signal
@@ -27,15 +27,15 @@ from .model import CDProcess, NoiseModel, SpatialParams, response_matrix
 from .mpc import CDMPC, CONSTRAINT_TYPES, MPCConfig
 
 __all__ = [
-    "PlantChange",
-    "Realism",
-    "PlantHistory",
-    "SolverStats",
-    "SimulationResult",
-    "simulate",
     "CHANGE_PARAMETERS",
     "SPATIAL_PARAMETERS",
     "TEMPORAL_PARAMETERS",
+    "PlantChange",
+    "PlantHistory",
+    "Realism",
+    "SimulationResult",
+    "SolverStats",
+    "simulate",
 ]
 
 SPATIAL_PARAMETERS = ("gain", "width", "divergence", "attenuation")
@@ -136,7 +136,7 @@ class PlantChange:
         return out
 
     @classmethod
-    def from_dict(cls, d: dict) -> "PlantChange":
+    def from_dict(cls, d: dict) -> PlantChange:
         d = dict(d)
         if d.get("parameter") == "noise":
             nm = NoiseModel(
@@ -237,7 +237,7 @@ class Realism:
         return d
 
     @classmethod
-    def from_dict(cls, d: dict) -> "Realism":
+    def from_dict(cls, d: dict) -> Realism:
         d = dict(d)
         unknown = set(d) - {f.name for f in dataclasses.fields(cls)}
         if unknown:
@@ -559,14 +559,15 @@ def _series(arr, name: str, T: int, N: int, width: int, *, allow_nan: bool = Fal
     return out
 
 
-# ---------------------------------------------------------------------------------------------------------------
+#: The default controller of :func:`simulate`: the paper's Table 2 tuning (frozen, so safe to share).
+DEFAULT_MPC = MPCConfig()
 
 
 def simulate(
     process: CDProcess,
     n_samples: int,
     *,
-    controller: MPCConfig | CDMPC | None = MPCConfig(),
+    controller: MPCConfig | CDMPC | None = DEFAULT_MPC,
     noise: NoiseModel | None = None,
     changes=(),
     disturbance=None,
