@@ -1,1 +1,134 @@
-fn main() {}
+//! Criterion benches of the cdmpm-core kernels at the paper's size (m=222, n=74, N=400, na=20, nb=50, p=30) and
+//! at 2000 bins x 300 actuators. `full_window` is the SPEC section 7 unit of work: prepare a window, 5 iterations
+//! of (step1, step3), one temporal fit.
+
+use cdmpm_core::{fit_spatial, solve_regularised, Basis, Orders, Window};
+use criterion::{criterion_group, criterion_main, Criterion};
+use std::hint::black_box;
+
+struct Case {
+    name: &'static str,
+    basis: Basis,
+    y: Vec<f64>,
+    u: Vec<f64>,
+    nt: usize,
+    orders: Orders,
+    valid_bins: Vec<bool>,
+    valid_scans: Vec<bool>,
+    a: Vec<f64>,
+    b: Vec<f64>,
+    c: Vec<f64>,
+}
+
+/// Deterministic pseudo-random values in (-1, 1) (no rand dependency).
+fn noise(n: usize, seed: u64) -> Vec<f64> {
+    let mut x = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+    (0..n)
+        .map(|_| {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            (x >> 11) as f64 / (1u64 << 52) as f64 - 1.0
+        })
+        .collect()
+}
+
+fn case(name: &'static str, m: usize, n: usize, nt: usize) -> Case {
+    let (na, nb, p) = (20, 50, 30);
+    let k = m as f64 / n as f64;
+    let centres: Vec<f64> = (0..n).map(|j| k * j as f64 + (k - 1.0) / 2.0).collect();
+    let basis = Basis::new(m, &centres, p).expect("basis");
+    Case {
+        name,
+        basis,
+        y: noise(nt * m, 1),
+        u: noise(nt * n, 2),
+        nt,
+        orders: Orders { delay: 1, na, nb },
+        valid_bins: vec![true; m],
+        valid_scans: vec![true; nt],
+        a: noise(na, 3).iter().map(|v| 0.05 * v).collect(),
+        b: noise(nb + 1, 4),
+        c: (0..p).map(|q| (-(q as f64) / 5.0).exp()).collect(),
+    }
+}
+
+fn window(cs: &Case) -> Window {
+    Window::new(
+        &cs.y,
+        &cs.u,
+        cs.nt,
+        &cs.basis,
+        cs.orders,
+        &cs.valid_bins,
+        &cs.valid_scans,
+    )
+    .expect("window")
+}
+
+fn bench_window(cr: &mut Criterion) {
+    for cs in [
+        case("paper", 222, 74, 400),
+        case("2000x300", 2000, 300, 400),
+    ] {
+        let mut g = cr.benchmark_group(cs.name);
+        g.sample_size(20);
+        let w = window(&cs);
+        g.bench_function("window_new", |bch| bch.iter(|| black_box(window(&cs))));
+        g.bench_function("step1", |bch| {
+            bch.iter(|| black_box(w.step1(&cs.c).expect("step1")))
+        });
+        g.bench_function("step3", |bch| {
+            bch.iter(|| black_box(w.step3(&cs.a, &cs.b).expect("step3")))
+        });
+        g.bench_function("temporal_fit", |bch| {
+            bch.iter(|| black_box(w.temporal_fit(&cs.a, &cs.c, 0.01, 0.99).expect("temporal")))
+        });
+        g.bench_function("loss", |bch| {
+            bch.iter(|| black_box(w.loss(&cs.a, &cs.b, &cs.c).expect("loss")))
+        });
+        g.bench_function("full_window", |bch| {
+            bch.iter(|| {
+                let w = window(&cs);
+                for _ in 0..5 {
+                    black_box(w.step1(&cs.c).expect("step1"));
+                    black_box(w.step3(&cs.a, &cs.b).expect("step3"));
+                }
+                black_box(w.temporal_fit(&cs.a, &cs.c, 0.01, 0.99).expect("temporal"))
+            })
+        });
+        if cs.name == "paper" {
+            let nm = w.step1(&cs.c).expect("step1");
+            let l = nm.rhs.len();
+            let pen: Vec<f64> = (0..l * l)
+                .map(|q| if q % (l + 1) == 0 { 1e-3 } else { 0.0 })
+                .collect();
+            g.bench_function("solve_regularised_71", |bch| {
+                bch.iter(|| black_box(solve_regularised(&nm.gram, &nm.rhs, &pen).expect("solve")))
+            });
+            let knots: Vec<f64> = (0..30)
+                .map(|q| {
+                    cdmpm_core::spatial::response(q as f64 * 20.8398, &[0.38, 269.0, 0.10, 1.5])
+                })
+                .collect();
+            g.bench_function("fit_spatial", |bch| {
+                bch.iter(|| {
+                    black_box(
+                        fit_spatial(
+                            &knots,
+                            20.8398,
+                            &[0.3, 200.0, 0.2, 4.0],
+                            &[1e-6, 1.0, 0.0, 0.0],
+                            &[10.0, 5000.0, 1.0, 50.0],
+                        )
+                        .expect("fit"),
+                    )
+                })
+            });
+        }
+        g.finish();
+    }
+}
+
+criterion_group!(benches, bench_window);
+criterion_main!(benches);

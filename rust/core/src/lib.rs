@@ -11,6 +11,8 @@ pub mod lagged;
 pub mod solve;
 pub mod spatial;
 pub mod temporal;
+#[cfg(test)]
+pub(crate) mod testutil;
 pub mod window;
 
 pub use basis::Basis;

@@ -34,17 +34,20 @@ struct Prepared {
     s_off: Vec<usize>,
     /// `G_v^T yt(t)` at the usable times, time-major `(T, n)`.
     gy: Vec<f64>,
+    /// `yt = A(q) y` at the usable times, valid-bin-major `(m_valid, T)`.
+    yt: Vec<f64>,
     syt: f64,
 }
 
 impl Prepared {
-    /// `(P(f), Q(f))`.
-    fn pq(&self, f: f64) -> (f64, f64) {
+    /// `(P(f), Q(f))` for `K` values of `f` in one pass over the data. The loops run over contiguous actuators
+    /// (they vectorise); each time's inputs are reused `K` times from L1.
+    fn pq_batch<const K: usize>(&self, fs: [f64; K]) -> [(f64, f64); K] {
         let n = self.n;
-        let mut xv = vec![0.0; n];
-        let mut vv = vec![0.0; n];
-        let mut pacc = vec![0.0; n];
-        let mut qacc = vec![0.0; n];
+        let mut xv = vec![0.0f64; K * n];
+        let mut vv = vec![0.0f64; K * n];
+        let mut pacc = vec![0.0f64; K * n];
+        let mut qacc = vec![0.0f64; K * n];
         for (ri, run) in self.runs.iter().enumerate() {
             if run.rec_start >= run.t1 {
                 continue;
@@ -54,30 +57,56 @@ impl Prepared {
             for t in run.rec_start..run.t1 {
                 let row = (self.s_off[ri] + t - run.rec_start) * n;
                 let (st, mst) = (&self.s[row..row + n], &self.ms[row..row + n]);
-                for a in 0..n {
-                    xv[a] = f * xv[a] + st[a];
-                    vv[a] = f * vv[a] + mst[a];
-                }
-                if t >= run.t0 {
+                let gyt = (t >= run.t0).then(|| {
                     let gr = (run.off + t - run.t0) * n;
-                    let gyt = &self.gy[gr..gr + n];
-                    for a in 0..n {
-                        pacc[a] += gyt[a] * xv[a];
-                        qacc[a] += xv[a] * vv[a];
+                    &self.gy[gr..gr + n]
+                });
+                for q in 0..K {
+                    let r = q * n..(q + 1) * n;
+                    let (x, v) = (&mut xv[r.clone()], &mut vv[r.clone()]);
+                    match gyt {
+                        Some(g) => {
+                            step_acc(fs[q], x, v, st, mst, g, &mut pacc[r.clone()], &mut qacc[r])
+                        }
+                        None => step(fs[q], x, v, st, mst),
                     }
                 }
             }
         }
-        (pacc.iter().sum(), qacc.iter().sum())
+        let mut out = [(0.0, 0.0); K];
+        for (q, o) in out.iter_mut().enumerate() {
+            o.0 = pacc[q * n..(q + 1) * n].iter().sum();
+            o.1 = qacc[q * n..(q + 1) * n].iter().sum();
+        }
+        out
     }
 
-    fn concentrated(&self, f: f64) -> f64 {
-        let (p, q) = self.pq(f);
+    fn pq(&self, f: f64) -> (f64, f64) {
+        self.pq_batch([f])[0]
+    }
+
+    fn concentrate(&self, (p, q): (f64, f64)) -> f64 {
         if q > 0.0 {
             self.syt - p * p / q
         } else {
             self.syt
         }
+    }
+
+    /// Concentrated loss on many `f` at once, eight per pass.
+    fn concentrated_many(&self, fs: &[f64]) -> Vec<f64> {
+        let mut out = Vec::with_capacity(fs.len());
+        for chunk in fs.chunks(8) {
+            let mut lanes = [chunk[chunk.len() - 1]; 8];
+            lanes[..chunk.len()].copy_from_slice(chunk);
+            let r = self.pq_batch(lanes);
+            out.extend(r[..chunk.len()].iter().map(|&pq| self.concentrate(pq)));
+        }
+        out
+    }
+
+    fn concentrated(&self, f: f64) -> f64 {
+        self.concentrate(self.pq(f))
     }
 
     /// `xa_f` at the usable times, actuator-major `(n, T)`.
@@ -133,7 +162,7 @@ pub(crate) fn fit(w: &Window, a: &[f64], c: &[f64], f_min: f64, f_max: f64) -> R
             }
         })
         .collect();
-    let vals: Vec<f64> = grid.iter().map(|&f| prep.concentrated(f)).collect();
+    let vals = prep.concentrated_many(&grid);
     let mut best = 0;
     for (k, v) in vals.iter().enumerate() {
         // NaN-safe: a NaN never becomes the best.
@@ -155,7 +184,7 @@ pub(crate) fn fit(w: &Window, a: &[f64], c: &[f64], f_min: f64, f_max: f64) -> R
 
     // sse from the residuals yt - h G_v xa_f.
     let xa = prep.states(f, tu);
-    let mut e = w.filtered_target_pub(a);
+    let mut e = prep.yt;
     let pairs = w.basis().pairs();
     for (vi, &i) in w.valid_bins().iter().enumerate() {
         let ei = &mut e[vi * tu..(vi + 1) * tu];
@@ -212,18 +241,17 @@ fn prepare(w: &Window, a: &[f64], g: &[f64]) -> Prepared {
 
     let yt = w.filtered_target_pub(a);
     let syt: f64 = yt.chunks(4096).map(|ch| dot(ch, ch)).sum();
-    let mut gy = vec![0.0; tu * n];
+    // G_v^T yt, actuator-major by contiguous axpys, then time-major.
+    let mut gy_am = vec![0.0; n * tu];
     let pairs = w.basis().pairs();
     for (vi, &i) in w.valid_bins().iter().enumerate() {
         let yi = &yt[vi * tu..(vi + 1) * tu];
         for q in w.basis().row_range(i) {
             let j = pairs[q].actuator;
-            let gq = g[q];
-            for (t, &v) in yi.iter().enumerate() {
-                gy[t * n + j] += gq * v;
-            }
+            axpy(g[q], yi, &mut gy_am[j * tu..(j + 1) * tu]);
         }
     }
+    let gy = transpose(&gy_am, n, tu);
     Prepared {
         n,
         runs,
@@ -231,7 +259,51 @@ fn prepare(w: &Window, a: &[f64], g: &[f64]) -> Prepared {
         ms,
         s_off,
         gy,
+        yt,
         syt,
+    }
+}
+
+/// One recursion step `x = f x + s`, `v = f v + ms` over the actuators.
+#[inline(always)]
+fn step(f: f64, x: &mut [f64], v: &mut [f64], s: &[f64], ms: &[f64]) {
+    let n = x.len();
+    let (v, s, ms) = (&mut v[..n], &s[..n], &ms[..n]);
+    for a in 0..n {
+        x[a] = f * x[a] + s[a];
+        v[a] = f * v[a] + ms[a];
+    }
+}
+
+/// A recursion step followed by the accumulation `P += g . x`, `Q += x . v` (per actuator).
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn step_acc(
+    f: f64,
+    x: &mut [f64],
+    v: &mut [f64],
+    s: &[f64],
+    ms: &[f64],
+    g: &[f64],
+    pa: &mut [f64],
+    qa: &mut [f64],
+) {
+    let n = x.len();
+    let (v, s, ms, g, pa, qa) = (
+        &mut v[..n],
+        &s[..n],
+        &ms[..n],
+        &g[..n],
+        &mut pa[..n],
+        &mut qa[..n],
+    );
+    for a in 0..n {
+        let xn = f * x[a] + s[a];
+        let vn = f * v[a] + ms[a];
+        x[a] = xn;
+        v[a] = vn;
+        pa[a] += g[a] * xn;
+        qa[a] += xn * vn;
     }
 }
 
@@ -347,5 +419,166 @@ mod tests {
         assert!((fx - 1.0).abs() < 1e-13);
         let (x, _) = brent_bounded(|x| x, 0.2, 0.9, 1e-10, 200);
         assert!((x - 0.2).abs() < 1e-8);
+    }
+
+    use crate::basis::Basis;
+    use crate::testutil::{close, problem, zeroed, Rng};
+    use crate::window::Orders;
+
+    /// sse(h, f) by the definition, in bin space, from the raw (zeroed) data.
+    fn brute_sse(
+        pb: &crate::testutil::Problem,
+        o: Orders,
+        a: &[f64],
+        c: &[f64],
+        h: f64,
+        f: f64,
+    ) -> f64 {
+        let basis = Basis::new(pb.m, &pb.centres, pb.p).unwrap();
+        let (m, n, nt) = (pb.m, pb.n, pb.nt);
+        let y = zeroed(&pb.y);
+        let w = basis.apply(c, &zeroed(&pb.u), nt).unwrap();
+        let maxlag = o.na.max(o.delay + o.nb);
+        let filt = |x: &[f64], t: usize, i: usize| {
+            x[t * m + i]
+                + (1..=o.na)
+                    .map(|k| a[k - 1] * x[(t - k) * m + i])
+                    .sum::<f64>()
+        };
+        let mut sse = 0.0;
+        let mut t = 0;
+        while t < nt {
+            if !pb.valid_scans[t] {
+                t += 1;
+                continue;
+            }
+            let r0 = t;
+            while t < nt && pb.valid_scans[t] {
+                t += 1;
+            }
+            let lo = r0 + o.na + o.delay;
+            let mut x = vec![0.0; m];
+            for s in lo.min(t)..t {
+                for i in 0..m {
+                    x[i] = f * x[i] + filt(&w, s - o.delay, i);
+                }
+                if s >= r0 + maxlag {
+                    for i in (0..m).filter(|&i| pb.valid_bins[i]) {
+                        let e = filt(&y, s, i) - h * x[i];
+                        sse += e * e;
+                    }
+                }
+            }
+            let _ = n;
+        }
+        sse
+    }
+
+    #[test]
+    fn concentrated_loss_matches_definition_with_gaps() {
+        let pb = problem(11, 16, 5, 80, 4, &[20, 21, 50], &[3, 15]);
+        let o = Orders {
+            delay: 2,
+            na: 3,
+            nb: 6,
+        };
+        let basis = Basis::new(pb.m, &pb.centres, pb.p).unwrap();
+        let w = Window::new(
+            &pb.y,
+            &pb.u,
+            pb.nt,
+            &basis,
+            o,
+            &pb.valid_bins,
+            &pb.valid_scans,
+        )
+        .unwrap();
+        let a = [0.4, -0.2, 0.1];
+        let c = [1.0, 0.6, 0.2, -0.05];
+        let g = basis.pair_values(&c).unwrap();
+        let prep = prepare(&w, &a, &g);
+        for &(h, f) in &[(0.3, 0.5), (1.2, 0.9), (-0.4, 0.1)] {
+            let (p, q) = prep.pq(f);
+            let sse = prep.syt - 2.0 * h * p + h * h * q;
+            let want = brute_sse(&pb, o, &a, &c, h, f);
+            assert!(
+                close(sse, want, want, 1e-11),
+                "h={h} f={f}: {sse} vs {want}"
+            );
+        }
+        let fit = w.temporal_fit(&a, &c, 0.01, 0.99).unwrap();
+        let want = brute_sse(&pb, o, &a, &c, fit.h, fit.f);
+        assert!(close(fit.sse, want, want, 1e-11));
+        // The fitted point is no worse than the grid.
+        for k in 1..99 {
+            let f = k as f64 / 100.0;
+            assert!(fit.sse <= prep.concentrated(f) * (1.0 + 1e-12));
+        }
+    }
+
+    #[test]
+    fn recovers_pole_from_noise_free_data() {
+        // y = h / (1 - f q^-1) G u(t - d) from zero state, u = 0 before na: then A y = h x_f exactly.
+        let (m, n, nt, p) = (18, 6, 120, 5);
+        let (h0, f0, d, na) = (0.35, 0.72, 2, 2);
+        let mut rng = Rng::new(5);
+        let centres: Vec<f64> = (0..n).map(|j| 3.0 * j as f64 + 1.3).collect();
+        let basis = Basis::new(m, &centres, p).unwrap();
+        let c = [1.0, 0.7, 0.3, 0.1, 0.02];
+        let mut u = rng.vec(nt * n);
+        u[..na * n].iter_mut().for_each(|v| *v = 0.0);
+        let gu = basis.apply(&c, &u, nt).unwrap();
+        let mut y = vec![0.0; nt * m];
+        for t in d..nt {
+            for i in 0..m {
+                let prev = if t > 0 { y[(t - 1) * m + i] } else { 0.0 };
+                y[t * m + i] = f0 * prev + h0 * gu[(t - d) * m + i];
+            }
+        }
+        let o = Orders {
+            delay: d,
+            na,
+            nb: 4,
+        };
+        let w = Window::new(&y, &u, nt, &basis, o, &vec![true; m], &vec![true; nt]).unwrap();
+        let fit = w.temporal_fit(&[0.5, -0.1], &c, 0.0, 0.99).unwrap();
+        assert!((fit.f - f0).abs() < 1e-6, "f {}", fit.f);
+        assert!((fit.h - h0).abs() < 1e-6, "h {}", fit.h);
+        assert!(fit.sse < 1e-10, "sse {}", fit.sse);
+    }
+
+    #[test]
+    fn temporal_errors() {
+        let pb = problem(3, 8, 3, 30, 3, &[], &[]);
+        let basis = Basis::new(pb.m, &pb.centres, pb.p).unwrap();
+        let o = Orders {
+            delay: 1,
+            na: 1,
+            nb: 1,
+        };
+        let w = Window::new(
+            &pb.y,
+            &pb.u,
+            pb.nt,
+            &basis,
+            o,
+            &pb.valid_bins,
+            &pb.valid_scans,
+        )
+        .unwrap();
+        assert!(matches!(
+            w.temporal_fit(&[0.1], &[1.0; 3], 0.9, 0.1),
+            Err(CoreError::InvalidArgument { .. })
+        ));
+        assert!(matches!(
+            w.temporal_fit(&[0.1], &[1.0; 3], f64::NAN, 0.1),
+            Err(CoreError::NotFinite { .. })
+        ));
+        assert!(matches!(
+            w.temporal_fit(&[], &[1.0; 3], 0.1, 0.9),
+            Err(CoreError::Dimension { name: "a", .. })
+        ));
+        let fit = w.temporal_fit(&[0.1], &[1.0; 3], 0.5, 0.5).unwrap();
+        assert_eq!(fit.f, 0.5);
     }
 }

@@ -511,3 +511,347 @@ fn symmetrise(a: &mut [f64], n: usize) {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::testutil::{close, problem, zeroed, Problem};
+
+    /// Dense E_k (p, m, n) straight from the interpolation rule.
+    fn dense_e(m: usize, centres: &[f64], p: usize) -> Vec<Vec<f64>> {
+        let n = centres.len();
+        let mut e = vec![vec![0.0; m * n]; p];
+        for (j, &cj) in centres.iter().enumerate() {
+            for i in 0..m {
+                let d = (i as f64 - cj).abs();
+                if d < p as f64 {
+                    let k = d.floor() as usize;
+                    let fr = d - d.floor();
+                    e[k][i * n + j] += 1.0 - fr;
+                    if fr > 0.0 && k + 1 < p {
+                        e[k + 1][i * n + j] += fr;
+                    }
+                }
+            }
+        }
+        e
+    }
+
+    struct Brute {
+        rows: Vec<(usize, usize)>,
+        y: Vec<f64>,
+        u: Vec<f64>,
+    }
+
+    fn brute(pb: &Problem, o: Orders) -> Brute {
+        let maxlag = o.na.max(o.delay + o.nb);
+        let mut rows = Vec::new();
+        for t in maxlag..pb.nt {
+            if (t - maxlag..=t).all(|s| pb.valid_scans[s]) {
+                for i in 0..pb.m {
+                    if pb.valid_bins[i] {
+                        rows.push((t, i));
+                    }
+                }
+            }
+        }
+        Brute {
+            rows,
+            y: zeroed(&pb.y),
+            u: zeroed(&pb.u),
+        }
+    }
+
+    /// Explicit regressor rows of step 1 and step 3 and their normal equations.
+    fn normal(phi: &[Vec<f64>], target: &[f64]) -> Normal {
+        let l = phi.first().map_or(0, |r| r.len());
+        let mut gram = vec![0.0; l * l];
+        let mut rhs = vec![0.0; l];
+        for (r, &y) in phi.iter().zip(target) {
+            for a in 0..l {
+                rhs[a] += r[a] * y;
+                for b in 0..l {
+                    gram[a * l + b] += r[a] * r[b];
+                }
+            }
+        }
+        Normal {
+            gram,
+            rhs,
+            yty: target.iter().map(|v| v * v).sum(),
+        }
+    }
+
+    fn brute_step1(pb: &Problem, o: Orders, c: &[f64]) -> Normal {
+        let bf = brute(pb, o);
+        let e = dense_e(pb.m, &pb.centres, pb.p);
+        let (m, n) = (pb.m, pb.n);
+        let w = |t: usize, i: usize| -> f64 {
+            (0..n)
+                .map(|j| (0..pb.p).map(|k| c[k] * e[k][i * n + j]).sum::<f64>() * bf.u[t * n + j])
+                .sum()
+        };
+        let mut phi = Vec::new();
+        let mut tg = Vec::new();
+        for &(t, i) in &bf.rows {
+            let mut r: Vec<f64> = (1..=o.na).map(|k| -bf.y[(t - k) * m + i]).collect();
+            r.extend((0..=o.nb).map(|j| w(t - o.delay - j, i)));
+            phi.push(r);
+            tg.push(bf.y[t * m + i]);
+        }
+        normal(&phi, &tg)
+    }
+
+    fn brute_step3(pb: &Problem, o: Orders, a: &[f64], b: &[f64]) -> Normal {
+        let bf = brute(pb, o);
+        let e = dense_e(pb.m, &pb.centres, pb.p);
+        let (m, n) = (pb.m, pb.n);
+        let mut phi = Vec::new();
+        let mut tg = Vec::new();
+        for &(t, i) in &bf.rows {
+            let z: Vec<f64> = (0..n)
+                .map(|j| {
+                    (0..=o.nb)
+                        .map(|l| b[l] * bf.u[(t - o.delay - l) * n + j])
+                        .sum()
+                })
+                .collect();
+            phi.push(
+                (0..pb.p)
+                    .map(|k| (0..n).map(|j| e[k][i * n + j] * z[j]).sum())
+                    .collect(),
+            );
+            tg.push(
+                bf.y[t * m + i]
+                    + (1..=o.na)
+                        .map(|k| a[k - 1] * bf.y[(t - k) * m + i])
+                        .sum::<f64>(),
+            );
+        }
+        normal(&phi, &tg)
+    }
+
+    fn assert_normal_close(got: &Normal, want: &Normal, what: &str) {
+        let scale = want.gram.iter().fold(want.yty.abs(), |s, v| s.max(v.abs()));
+        assert_eq!(got.gram.len(), want.gram.len(), "{what}: gram size");
+        for (k, (g, w)) in got.gram.iter().zip(&want.gram).enumerate() {
+            assert!(close(*g, *w, scale, 1e-12), "{what}: gram[{k}] {g} vs {w}");
+        }
+        for (k, (g, w)) in got.rhs.iter().zip(&want.rhs).enumerate() {
+            assert!(close(*g, *w, scale, 1e-12), "{what}: rhs[{k}] {g} vs {w}");
+        }
+        assert!(
+            close(got.yty, want.yty, scale, 1e-12),
+            "{what}: yty {} vs {}",
+            got.yty,
+            want.yty
+        );
+    }
+
+    fn window(pb: &Problem, o: Orders) -> Window {
+        let basis = Basis::new(pb.m, &pb.centres, pb.p).unwrap();
+        Window::new(
+            &pb.y,
+            &pb.u,
+            pb.nt,
+            &basis,
+            o,
+            &pb.valid_bins,
+            &pb.valid_scans,
+        )
+        .unwrap()
+    }
+
+    fn cases() -> Vec<(Problem, Orders)> {
+        vec![
+            (
+                problem(1, 14, 5, 40, 4, &[], &[]),
+                Orders {
+                    delay: 1,
+                    na: 3,
+                    nb: 2,
+                },
+            ),
+            (
+                problem(2, 17, 6, 60, 5, &[13, 14, 30], &[0, 7]),
+                Orders {
+                    delay: 2,
+                    na: 4,
+                    nb: 3,
+                },
+            ),
+            (
+                problem(3, 12, 4, 45, 3, &[20], &[11]),
+                Orders {
+                    delay: 1,
+                    na: 0,
+                    nb: 4,
+                },
+            ),
+            (
+                problem(4, 12, 4, 45, 6, &[5, 25], &[2]),
+                Orders {
+                    delay: 3,
+                    na: 5,
+                    nb: 0,
+                },
+            ),
+            (
+                problem(5, 9, 3, 30, 2, &[8], &[]),
+                Orders {
+                    delay: 1,
+                    na: 0,
+                    nb: 0,
+                },
+            ),
+            (
+                problem(6, 20, 7, 70, 7, &[40, 41, 42, 55], &[19, 3, 4]),
+                Orders {
+                    delay: 2,
+                    na: 9,
+                    nb: 1,
+                },
+            ),
+        ]
+    }
+
+    #[test]
+    fn step1_matches_explicit_regressor() {
+        for (ci, (pb, o)) in cases().iter().enumerate() {
+            let w = window(pb, *o);
+            let c: Vec<f64> = (0..pb.p).map(|k| 1.0 / (1.0 + k as f64) - 0.1).collect();
+            let got = w.step1(&c).unwrap();
+            assert_normal_close(&got, &brute_step1(pb, *o, &c), &format!("case {ci} step1"));
+            assert_eq!(w.n_rows(), brute(pb, *o).rows.len());
+        }
+    }
+
+    #[test]
+    fn step3_matches_explicit_regressor() {
+        for (ci, (pb, o)) in cases().iter().enumerate() {
+            let w = window(pb, *o);
+            let a: Vec<f64> = (0..o.na).map(|k| 0.3 / (1.0 + k as f64)).collect();
+            let b: Vec<f64> = (0..=o.nb).map(|k| 1.0 - 0.2 * k as f64).collect();
+            let got = w.step3(&a, &b).unwrap();
+            assert_normal_close(
+                &got,
+                &brute_step3(pb, *o, &a, &b),
+                &format!("case {ci} step3"),
+            );
+        }
+    }
+
+    #[test]
+    fn loss_agrees_with_both_quadratic_forms() {
+        for (ci, (pb, o)) in cases().iter().enumerate() {
+            let w = window(pb, *o);
+            let a: Vec<f64> = (0..o.na).map(|k| -0.2 / (1.0 + k as f64)).collect();
+            let b: Vec<f64> = (0..=o.nb).map(|k| 0.8 - 0.1 * k as f64).collect();
+            let c: Vec<f64> = (0..pb.p).map(|k| 0.9 - 0.15 * k as f64).collect();
+            let loss = w.loss(&a, &b, &c).unwrap();
+            let quad = |nm: &Normal, x: &[f64]| {
+                let l = x.len();
+                let mut q = nm.yty;
+                for r in 0..l {
+                    q -= 2.0 * x[r] * nm.rhs[r];
+                    for s in 0..l {
+                        q += x[r] * nm.gram[r * l + s] * x[s];
+                    }
+                }
+                q
+            };
+            let th: Vec<f64> = a.iter().chain(&b).copied().collect();
+            let l1 = quad(&w.step1(&c).unwrap(), &th);
+            let l3 = quad(&w.step3(&a, &b).unwrap(), &c);
+            let scale = w.step1(&c).unwrap().yty;
+            assert!(
+                close(loss, l1, scale, 1e-11),
+                "case {ci}: {loss} vs step1 {l1}"
+            );
+            assert!(
+                close(loss, l3, scale, 1e-11),
+                "case {ci}: {loss} vs step3 {l3}"
+            );
+            let cov = w.residual_covariance(&a, &b, &c).unwrap();
+            let mv = w.valid_bins().len();
+            let tr: f64 = (0..mv).map(|i| cov[i * mv + i]).sum();
+            let tu = w.usable_times().len() as f64;
+            assert!(close(tr * tu, loss, loss, 1e-12), "case {ci}: trace");
+        }
+    }
+
+    #[test]
+    fn errors_name_the_argument() {
+        let (pb, o) = &cases()[1];
+        let basis = Basis::new(pb.m, &pb.centres, pb.p).unwrap();
+        let bad = |r: Result<Window>| r.err().unwrap();
+        let e = bad(Window::new(
+            &pb.y[1..],
+            &pb.u,
+            pb.nt,
+            &basis,
+            *o,
+            &pb.valid_bins,
+            &pb.valid_scans,
+        ));
+        assert!(matches!(e, CoreError::Dimension { name: "y", .. }));
+        let e = bad(Window::new(
+            &pb.y,
+            &pb.u,
+            pb.nt,
+            &basis,
+            Orders { delay: 0, ..*o },
+            &pb.valid_bins,
+            &pb.valid_scans,
+        ));
+        assert!(matches!(
+            e,
+            CoreError::InvalidArgument { name: "delay", .. }
+        ));
+        let mut vb = pb.valid_bins.clone();
+        vb[0] = true; // bin 0 holds NaN
+        let e = bad(Window::new(
+            &pb.y,
+            &pb.u,
+            pb.nt,
+            &basis,
+            *o,
+            &vb,
+            &pb.valid_scans,
+        ));
+        assert!(matches!(e, CoreError::NotFinite { name: "y", .. }));
+        let w = window(pb, *o);
+        assert!(matches!(
+            w.step1(&[1.0]),
+            Err(CoreError::Dimension { name: "c", .. })
+        ));
+        assert!(matches!(
+            w.step3(&[0.0; 4], &[1.0]),
+            Err(CoreError::Dimension { name: "b", .. })
+        ));
+        assert!(matches!(
+            w.step3(&[f64::NAN; 4], &[1.0; 4]),
+            Err(CoreError::NotFinite { name: "a", .. })
+        ));
+    }
+
+    #[test]
+    fn too_short_window_has_no_rows() {
+        let pb = problem(9, 8, 3, 10, 3, &[], &[]);
+        let w = window(
+            &pb,
+            Orders {
+                delay: 1,
+                na: 5,
+                nb: 9,
+            },
+        );
+        assert_eq!(w.n_rows(), 0);
+        let nm = w.step1(&[1.0, 0.5, 0.2]).unwrap();
+        assert!(nm.gram.iter().all(|v| *v == 0.0) && nm.yty == 0.0);
+        assert_eq!(
+            w.loss(&[0.0; 5], &[0.0; 10], &[1.0, 0.5, 0.2]).unwrap(),
+            0.0
+        );
+    }
+}

@@ -1,1 +1,431 @@
+//! `cdmpm._core`: thin pyo3 bindings of `cdmpm-core`. Arrays are borrowed (copied only when not C-contiguous),
+//! the GIL is released while the core works, results are returned as new NumPy arrays, and every `CoreError`
+//! becomes a `cdmpm.errors` exception. Nothing here computes.
 
+use std::borrow::Cow;
+
+use cdmpm_core as core;
+use cdmpm_core::CoreError;
+use numpy::ndarray::Array2;
+use numpy::{
+    IntoPyArray, PyArray1, PyArray2, PyReadonlyArray1, PyReadonlyArray2, PyUntypedArrayMethods,
+};
+use pyo3::exceptions::PyValueError;
+use pyo3::prelude::*;
+use pyo3::types::PyType;
+
+/// A `CoreError` on its way to Python (the orphan rule forbids `From<CoreError> for PyErr` directly).
+struct CoreErr(CoreError);
+
+impl From<CoreError> for CoreErr {
+    fn from(e: CoreError) -> Self {
+        CoreErr(e)
+    }
+}
+
+impl From<CoreErr> for PyErr {
+    fn from(e: CoreErr) -> PyErr {
+        let class = match e.0 {
+            CoreError::Dimension { .. } => "DimensionError",
+            CoreError::InvalidArgument { .. } => "ParameterError",
+            CoreError::NotFinite { .. } | CoreError::Singular { .. } => "DataError",
+        };
+        let msg = e.0.to_string();
+        Python::attach(|py| {
+            let ty = py
+                .import("cdmpm.errors")
+                .and_then(|m| m.getattr(class))
+                .and_then(|c| c.cast_into::<PyType>().map_err(PyErr::from));
+            match ty {
+                Ok(ty) => PyErr::from_type(ty, msg),
+                Err(_) => PyValueError::new_err(msg),
+            }
+        })
+    }
+}
+
+type CoreResult<T> = Result<T, CoreErr>;
+
+fn slice1<'a>(a: &'a PyReadonlyArray1<'_, f64>) -> Cow<'a, [f64]> {
+    match a.as_slice() {
+        Ok(s) => Cow::Borrowed(s),
+        Err(_) => Cow::Owned(a.as_array().iter().copied().collect()),
+    }
+}
+
+/// Row-major values and `(rows, cols)` of a 2-D array.
+fn slice2<'a>(a: &'a PyReadonlyArray2<'_, f64>) -> (Cow<'a, [f64]>, usize, usize) {
+    let shape = a.shape();
+    let (r, c) = (shape[0], shape[1]);
+    // `as_slice` also accepts Fortran order (memory order != logical row-major order): require C order.
+    let data = match a.as_slice() {
+        Ok(s) if a.is_c_contiguous() => Cow::Borrowed(s),
+        _ => Cow::Owned(a.as_array().iter().copied().collect()),
+    };
+    (data, r, c)
+}
+
+fn bools<'a>(a: &'a PyReadonlyArray1<'_, bool>) -> Cow<'a, [bool]> {
+    match a.as_slice() {
+        Ok(s) => Cow::Borrowed(s),
+        Err(_) => Cow::Owned(a.as_array().iter().copied().collect()),
+    }
+}
+
+fn dim_err(name: &'static str, expected: String, got: String) -> CoreErr {
+    CoreErr(CoreError::Dimension {
+        name,
+        expected,
+        got,
+    })
+}
+
+fn matrix<'py>(
+    py: Python<'py>,
+    v: Vec<f64>,
+    rows: usize,
+    cols: usize,
+) -> CoreResult<Bound<'py, PyArray2<f64>>> {
+    let a = Array2::from_shape_vec((rows, cols), v)
+        .map_err(|e| dim_err("result", format!("({rows}, {cols})"), e.to_string()))?;
+    Ok(a.into_pyarray(py))
+}
+
+/// Sparse spatial basis `G(c) = sum_k c_k E_k` of one mapping.
+#[pyclass(name = "Basis", module = "cdmpm._core", frozen)]
+struct PyBasis {
+    inner: core::Basis,
+}
+
+#[pymethods]
+impl PyBasis {
+    #[new]
+    fn new(n_bins: i64, centres: PyReadonlyArray1<'_, f64>, p: i64) -> CoreResult<Self> {
+        let nb = usize::try_from(n_bins).unwrap_or(0);
+        let pp = usize::try_from(p).unwrap_or(0);
+        if n_bins < 1 {
+            return Err(CoreErr(CoreError::InvalidArgument {
+                name: "n_bins",
+                value: n_bins.to_string(),
+                reason: "must be >= 1".into(),
+            }));
+        }
+        if p < 1 {
+            return Err(CoreErr(CoreError::InvalidArgument {
+                name: "p",
+                value: p.to_string(),
+                reason: "must be >= 1".into(),
+            }));
+        }
+        let c = slice1(&centres);
+        Ok(PyBasis {
+            inner: core::Basis::new(nb, &c, pp)?,
+        })
+    }
+
+    #[getter]
+    fn n_bins(&self) -> usize {
+        self.inner.n_bins()
+    }
+    #[getter]
+    fn n_actuators(&self) -> usize {
+        self.inner.n_actuators()
+    }
+    #[getter]
+    fn p(&self) -> usize {
+        self.inner.p()
+    }
+
+    fn dense<'py>(
+        &self,
+        py: Python<'py>,
+        c: PyReadonlyArray1<'py, f64>,
+    ) -> CoreResult<Bound<'py, PyArray2<f64>>> {
+        let c = slice1(&c);
+        let g = py.detach(|| self.inner.dense(&c))?;
+        matrix(py, g, self.inner.n_bins(), self.inner.n_actuators())
+    }
+
+    fn apply<'py>(
+        &self,
+        py: Python<'py>,
+        c: PyReadonlyArray1<'py, f64>,
+        x: PyReadonlyArray2<'py, f64>,
+    ) -> CoreResult<Bound<'py, PyArray2<f64>>> {
+        let c = slice1(&c);
+        let (xd, t, cols) = slice2(&x);
+        if cols != self.inner.n_actuators() {
+            return Err(dim_err(
+                "x",
+                format!("(T, {})", self.inner.n_actuators()),
+                format!("({t}, {cols})"),
+            ));
+        }
+        let out = py.detach(|| self.inner.apply(&c, &xd, t))?;
+        matrix(py, out, t, self.inner.n_bins())
+    }
+
+    fn apply_transpose<'py>(
+        &self,
+        py: Python<'py>,
+        c: PyReadonlyArray1<'py, f64>,
+        y: PyReadonlyArray2<'py, f64>,
+    ) -> CoreResult<Bound<'py, PyArray2<f64>>> {
+        let c = slice1(&c);
+        let (yd, t, cols) = slice2(&y);
+        if cols != self.inner.n_bins() {
+            return Err(dim_err(
+                "y",
+                format!("(T, {})", self.inner.n_bins()),
+                format!("({t}, {cols})"),
+            ));
+        }
+        let out = py.detach(|| self.inner.apply_transpose(&c, &yd, t))?;
+        matrix(py, out, t, self.inner.n_actuators())
+    }
+
+    fn __repr__(&self) -> String {
+        format!(
+            "Basis(n_bins={}, n_actuators={}, p={})",
+            self.inner.n_bins(),
+            self.inner.n_actuators(),
+            self.inner.p()
+        )
+    }
+}
+
+type NormalTuple<'py> = (Bound<'py, PyArray2<f64>>, Bound<'py, PyArray1<f64>>, f64);
+
+fn normal_tuple(py: Python<'_>, nm: core::Normal) -> CoreResult<NormalTuple<'_>> {
+    let l = nm.rhs.len();
+    Ok((matrix(py, nm.gram, l, l)?, nm.rhs.into_pyarray(py), nm.yty))
+}
+
+/// One identification window: data prepared once, queried by the alternating least squares.
+#[pyclass(name = "Window", module = "cdmpm._core", frozen)]
+struct PyWindow {
+    inner: core::Window,
+}
+
+fn order(name: &'static str, v: i64, min: i64) -> CoreResult<usize> {
+    if v < min {
+        return Err(CoreErr(CoreError::InvalidArgument {
+            name,
+            value: v.to_string(),
+            reason: format!("must be >= {min}"),
+        }));
+    }
+    usize::try_from(v).map_err(|_| {
+        CoreErr(CoreError::InvalidArgument {
+            name,
+            value: v.to_string(),
+            reason: "out of range".into(),
+        })
+    })
+}
+
+#[pymethods]
+impl PyWindow {
+    #[new]
+    #[allow(clippy::too_many_arguments)]
+    #[pyo3(signature = (y, u, basis, delay, na, nb, valid_bins, valid_scans))]
+    fn new(
+        py: Python<'_>,
+        y: PyReadonlyArray2<'_, f64>,
+        u: PyReadonlyArray2<'_, f64>,
+        basis: PyRef<'_, PyBasis>,
+        delay: i64,
+        na: i64,
+        nb: i64,
+        valid_bins: PyReadonlyArray1<'_, bool>,
+        valid_scans: PyReadonlyArray1<'_, bool>,
+    ) -> CoreResult<Self> {
+        let orders = core::Orders {
+            delay: order("delay", delay, 1)?,
+            na: order("na", na, 0)?,
+            nb: order("nb", nb, 0)?,
+        };
+        let (yd, ny, my) = slice2(&y);
+        let (ud, nu, mu) = slice2(&u);
+        let b = &basis.inner;
+        if my != b.n_bins() {
+            return Err(dim_err(
+                "y",
+                format!("(N, {}) (n_bins)", b.n_bins()),
+                format!("({ny}, {my})"),
+            ));
+        }
+        if mu != b.n_actuators() || nu != ny {
+            return Err(dim_err(
+                "u",
+                format!("({ny}, {}) (n_scans of y, n_actuators)", b.n_actuators()),
+                format!("({nu}, {mu})"),
+            ));
+        }
+        let vb = bools(&valid_bins);
+        let vs = bools(&valid_scans);
+        let inner = py.detach(|| core::Window::new(&yd, &ud, ny, b, orders, &vb, &vs))?;
+        Ok(PyWindow { inner })
+    }
+
+    #[getter]
+    fn n_rows(&self) -> usize {
+        self.inner.n_rows()
+    }
+
+    #[getter]
+    fn usable_times<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<i64>> {
+        let v: Vec<i64> = self
+            .inner
+            .usable_times()
+            .iter()
+            .map(|&t| t as i64)
+            .collect();
+        v.into_pyarray(py)
+    }
+
+    fn step1<'py>(
+        &self,
+        py: Python<'py>,
+        c: PyReadonlyArray1<'py, f64>,
+    ) -> CoreResult<NormalTuple<'py>> {
+        let c = slice1(&c);
+        let nm = py.detach(|| self.inner.step1(&c))?;
+        normal_tuple(py, nm)
+    }
+
+    fn step3<'py>(
+        &self,
+        py: Python<'py>,
+        a: PyReadonlyArray1<'py, f64>,
+        b: PyReadonlyArray1<'py, f64>,
+    ) -> CoreResult<NormalTuple<'py>> {
+        let (a, b) = (slice1(&a), slice1(&b));
+        let nm = py.detach(|| self.inner.step3(&a, &b))?;
+        normal_tuple(py, nm)
+    }
+
+    fn loss(
+        &self,
+        py: Python<'_>,
+        a: PyReadonlyArray1<'_, f64>,
+        b: PyReadonlyArray1<'_, f64>,
+        c: PyReadonlyArray1<'_, f64>,
+    ) -> CoreResult<f64> {
+        let (a, b, c) = (slice1(&a), slice1(&b), slice1(&c));
+        Ok(py.detach(|| self.inner.loss(&a, &b, &c))?)
+    }
+
+    fn residual_covariance<'py>(
+        &self,
+        py: Python<'py>,
+        a: PyReadonlyArray1<'py, f64>,
+        b: PyReadonlyArray1<'py, f64>,
+        c: PyReadonlyArray1<'py, f64>,
+    ) -> CoreResult<Bound<'py, PyArray2<f64>>> {
+        let (a, b, c) = (slice1(&a), slice1(&b), slice1(&c));
+        let cov = py.detach(|| self.inner.residual_covariance(&a, &b, &c))?;
+        let mv = self.inner.valid_bins().len();
+        matrix(py, cov, mv, mv)
+    }
+
+    fn temporal_fit(
+        &self,
+        py: Python<'_>,
+        a: PyReadonlyArray1<'_, f64>,
+        c: PyReadonlyArray1<'_, f64>,
+        f_min: f64,
+        f_max: f64,
+    ) -> CoreResult<(f64, f64, f64)> {
+        let (a, c) = (slice1(&a), slice1(&c));
+        let fit = py.detach(|| self.inner.temporal_fit(&a, &c, f_min, f_max))?;
+        Ok((fit.h, fit.f, fit.sse))
+    }
+
+    fn __repr__(&self) -> String {
+        let o = self.inner.orders();
+        format!(
+            "Window(n_rows={}, usable_times={}, delay={}, na={}, nb={})",
+            self.inner.n_rows(),
+            self.inner.usable_times().len(),
+            o.delay,
+            o.na,
+            o.nb
+        )
+    }
+}
+
+#[pyfunction]
+fn solve_regularised<'py>(
+    py: Python<'py>,
+    gram: PyReadonlyArray2<'py, f64>,
+    rhs: PyReadonlyArray1<'py, f64>,
+    penalty: PyReadonlyArray2<'py, f64>,
+) -> CoreResult<(Bound<'py, PyArray1<f64>>, f64)> {
+    let (g, gr, gc) = slice2(&gram);
+    let (p, pr, pc) = slice2(&penalty);
+    let r = slice1(&rhs);
+    let l = r.len();
+    if gr != l || gc != l {
+        return Err(dim_err(
+            "gram",
+            format!("({l}, {l})"),
+            format!("({gr}, {gc})"),
+        ));
+    }
+    if pr != l || pc != l {
+        return Err(dim_err(
+            "penalty",
+            format!("({l}, {l})"),
+            format!("({pr}, {pc})"),
+        ));
+    }
+    let sol = py.detach(|| core::solve_regularised(&g, &r, &p))?;
+    Ok((sol.x.into_pyarray(py), sol.condition))
+}
+
+#[pyfunction]
+fn fit_spatial<'py>(
+    py: Python<'py>,
+    knots: PyReadonlyArray1<'py, f64>,
+    bin_width: f64,
+    starts: PyReadonlyArray2<'py, f64>,
+    lower: PyReadonlyArray1<'py, f64>,
+    upper: PyReadonlyArray1<'py, f64>,
+) -> CoreResult<(Bound<'py, PyArray1<f64>>, f64)> {
+    let k = slice1(&knots);
+    let (s, sr, sc) = slice2(&starts);
+    if sc != 4 || sr == 0 {
+        return Err(dim_err(
+            "starts",
+            "(k, 4) with k >= 1".into(),
+            format!("({sr}, {sc})"),
+        ));
+    }
+    let (lo, hi) = (slice1(&lower), slice1(&upper));
+    let (th, cost) = py.detach(|| core::fit_spatial(&k, bin_width, &s, &lo, &hi))?;
+    Ok((th.to_vec().into_pyarray(py), cost))
+}
+
+#[pyfunction]
+fn lfilter<'py>(
+    py: Python<'py>,
+    num: PyReadonlyArray1<'py, f64>,
+    den: PyReadonlyArray1<'py, f64>,
+    x: PyReadonlyArray2<'py, f64>,
+) -> CoreResult<Bound<'py, PyArray2<f64>>> {
+    let (b, a) = (slice1(&num), slice1(&den));
+    let (xd, t, k) = slice2(&x);
+    let y = py.detach(|| core::lfilter(&b, &a, &xd, t, k))?;
+    matrix(py, y, t, k)
+}
+
+#[pymodule]
+fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_class::<PyBasis>()?;
+    m.add_class::<PyWindow>()?;
+    m.add_function(wrap_pyfunction!(solve_regularised, m)?)?;
+    m.add_function(wrap_pyfunction!(fit_spatial, m)?)?;
+    m.add_function(wrap_pyfunction!(lfilter, m)?)?;
+    Ok(())
+}

@@ -1,0 +1,135 @@
+"""Typed stub of ``cdmpm._core``, the Rust core (crate ``cdmpm-py`` over ``cdmpm-core``).
+
+Conventions: arrays are float64 and time-major (``y`` of shape ``(N, m)``: N scans, m bins; ``u`` of shape
+``(N, n)``: n actuators). Inputs may be non-contiguous (they are copied then). Errors raise
+``cdmpm.errors.DimensionError`` (shapes), ``ParameterError`` (out-of-range arguments) or ``DataError`` (non-finite
+data, unsolvable systems); all subclass ``ValueError``. The GIL is released while the core works.
+"""
+
+import numpy as np
+from numpy.typing import NDArray
+
+_F = NDArray[np.float64]
+
+class Basis:
+    """Sparse spatial basis ``G(c) = sum_k c_k E_k`` of one mapping.
+
+    For bin ``i`` and actuator ``j`` with ``dd = |i - centres[j]| < p``: ``k0 = floor(dd)``, ``fr = dd - k0``;
+    weight ``1 - fr`` on knot ``k0`` and ``fr`` on knot ``k0 + 1`` (when ``fr > 0`` and ``k0 + 1 < p``; knot ``p``
+    is an implicit zero), exactly as ``cdmpm.model._interp_weights``.
+
+    Parameters
+    ----------
+    n_bins : int
+        Number of CD bins m, >= 1.
+    centres : ndarray of shape (n,)
+        Response centre of each actuator in bin coordinates (0-based floats, finite).
+    p : int
+        Number of knots, >= 1.
+    """
+
+    def __init__(self, n_bins: int, centres: _F, p: int) -> None: ...
+    @property
+    def n_bins(self) -> int:
+        """Number of bins m."""
+    @property
+    def n_actuators(self) -> int:
+        """Number of actuators n."""
+    @property
+    def p(self) -> int:
+        """Number of knots p."""
+    def dense(self, c: _F) -> _F:
+        """Dense ``G(c)`` of shape (m, n) from the knots ``c`` of shape (p,)."""
+    def apply(self, c: _F, x: _F) -> _F:
+        """``G(c) x(t)`` for each row: ``x`` of shape (T, n) gives shape (T, m)."""
+    def apply_transpose(self, c: _F, y: _F) -> _F:
+        """``G(c)^T y(t)`` for each row: ``y`` of shape (T, m) gives shape (T, n)."""
+
+class Window:
+    """One identification window: the data prepared once and queried by the alternating least squares.
+
+    With ``maxlag = max(na, delay + nb)``, a time ``t`` is usable when scans ``t - maxlag .. t`` are all valid;
+    the pooled regression rows are (usable t) x (valid bins). Values of ``y`` in invalid bins or scans, and of
+    ``u`` in invalid scans, are never read (they may be NaN); other values must be finite.
+
+    Parameters
+    ----------
+    y : ndarray of shape (N, m)
+        Scanner profiles (means already removed if wanted).
+    u : ndarray of shape (N, n)
+        Actuator profiles.
+    basis : Basis
+        Basis with ``n_bins == m`` and ``n_actuators == n``.
+    delay : int
+        Delay d >= 1 in scans.
+    na, nb : int
+        Orders of ``A`` (monic, ``a`` has ``na`` coefficients) and ``B`` (``b`` has ``nb + 1``), >= 0.
+    valid_bins : bool ndarray of shape (m,)
+    valid_scans : bool ndarray of shape (N,)
+    """
+
+    def __init__(
+        self,
+        y: _F,
+        u: _F,
+        basis: Basis,
+        delay: int,
+        na: int,
+        nb: int,
+        valid_bins: NDArray[np.bool_],
+        valid_scans: NDArray[np.bool_],
+    ) -> None: ...
+    @property
+    def n_rows(self) -> int:
+        """Pooled regression rows: (number of valid bins) * (number of usable times)."""
+    @property
+    def usable_times(self) -> NDArray[np.int64]:
+        """The usable times t, ascending, shape (T,)."""
+    def step1(self, c: _F) -> tuple[_F, _F, float]:
+        """Normal equations for ``theta = (a, b)`` given the knots ``c`` of shape (p,).
+
+        Row ``(t, i)`` regressor ``[-y_i(t-1), ..., -y_i(t-na), w_i(t-d), ..., w_i(t-d-nb)]`` with
+        ``w = G(c) u``, target ``y_i(t)``. Returns ``(gram, rhs, yty)``: shapes (L, L), (L,), float with
+        ``L = na + nb + 1``.
+        """
+    def step3(self, a: _F, b: _F) -> tuple[_F, _F, float]:
+        """Normal equations for the knots ``c`` given ``a`` (na,) and ``b`` (nb + 1,).
+
+        Regressor ``k`` of row ``(t, i)`` is ``(E_k z(t-d))_i`` with ``z = B(q) u``; target
+        ``A(q) y_i(t) = y_i(t) + sum_k a_k y_i(t-k)``. Returns ``(gram, rhs, yty)``: shapes (p, p), (p,), float.
+        """
+    def loss(self, a: _F, b: _F, c: _F) -> float:
+        """Sum over the rows of ``(A(q) y_i(t) - (G(c) B(q) u(t-d))_i)^2``, computed from the residuals."""
+    def residual_covariance(self, a: _F, b: _F, c: _F) -> _F:
+        """``(1/T) sum_t e(t) e(t)^T`` over the usable times, valid bins only: shape (m_valid, m_valid)."""
+    def temporal_fit(self, a: _F, c: _F, f_min: float, f_max: float) -> tuple[float, float, float]:
+        """Pooled first-order output-error fit of ``A y = h / (1 - f q^-1) A G(c) u(t - d)``; returns ``(h, f, sse)``.
+
+        ``x_f(t) = f x_f(t-1) + (A G(c) u)(t-d)`` starts from zero state at ``t = r0 + na + d`` in each run
+        ``[r0, r1)`` of valid scans; ``sse = sum_rows (A y_i(t) - h x_f,i(t))^2``. ``h`` is optimal for each ``f``
+        (closed form); ``f`` minimises the concentrated loss over a 50-point grid on ``[f_min, f_max]``, refined
+        by Brent's bounded method (xatol 1e-10) on the best grid bracket. ``sse`` is recomputed from the residuals.
+        """
+
+def solve_regularised(gram: _F, rhs: _F, penalty: _F) -> tuple[_F, float]:
+    """``x = (gram + penalty)^-1 rhs`` (shapes (L, L), (L,), (L, L)) and the condition number.
+
+    Cholesky of ``gram + penalty`` (lower triangle read, matrix taken symmetric); if it fails or gives a
+    non-finite result, the pseudo-inverse from a symmetric eigendecomposition (eigenvalues below
+    ``L * eps * max|lambda|`` dropped). The condition number is exact: ``lambda_max / lambda_min`` of
+    ``gram + penalty`` from its eigenvalues, ``inf`` when ``lambda_min <= 0``.
+    """
+
+def fit_spatial(knots: _F, bin_width: float, starts: _F, lower: _F, upper: _F) -> tuple[_F, float]:
+    """Bounded least-squares fit of ``theta_S = (gamma, xi, beta, alpha)`` to the knots.
+
+    Minimises ``sum_k (b(k * bin_width; theta) - knots[k])^2``, ``k = 0..p-1``, with
+    ``b(x) = (phi(x/xi + beta) + phi(x/xi - beta)) / 2``, ``phi(r) = gamma exp(-alpha r^2) cos(pi r)``, by
+    bound-respecting Levenberg-Marquardt with the analytic Jacobian from each row of ``starts`` (shape (k, 4));
+    ``lower``, ``upper`` of shape (4,). Returns the best ``theta`` (4,) and its cost; never NaN (cost ``inf``
+    only if no start reached a finite cost).
+    """
+
+def lfilter(num: _F, den: _F, x: _F) -> _F:
+    """``scipy.signal.lfilter(num, den, x, axis=0)``: filter each column of ``x`` (T, k) along time, zero initial
+    state, ``den`` normalised by ``den[0]`` (which must be non-zero). Returns shape (T, k)."""

@@ -1,0 +1,81 @@
+"""Smoke test of the Rust extension ``cdmpm._core``: it imports, runs, and maps its errors (the comparisons
+against the NumPy reference live in the tests of the identification)."""
+
+import numpy as np
+import pytest
+
+_core = pytest.importorskip("cdmpm._core")
+from cdmpm import errors  # noqa: E402
+from cdmpm.model import knots_to_matrix  # noqa: E402
+
+
+def test_basis_matches_python_model():
+    centres = np.array([0.4, 3.1, 5.75, 9.0])
+    c = np.array([1.0, 0.6, 0.25, -0.1, 0.02])
+    basis = _core.Basis(11, centres, 5)
+    assert (basis.n_bins, basis.n_actuators, basis.p) == (11, 4, 5)
+    np.testing.assert_allclose(basis.dense(c), knots_to_matrix(c, 11, centres, 5), rtol=0, atol=1e-15)
+    x = np.random.default_rng(0).standard_normal((6, 4))
+    np.testing.assert_allclose(basis.apply(c, x[:, ::1]), x @ basis.dense(c).T, atol=1e-14)
+    yt = np.random.default_rng(1).standard_normal((11, 6)).T  # non-contiguous
+    np.testing.assert_allclose(basis.apply_transpose(c, yt), yt @ basis.dense(c), atol=1e-14)
+
+
+def test_window_runs_and_losses_agree():
+    rng = np.random.default_rng(2)
+    m, n, N, p = 12, 4, 60, 5
+    basis = _core.Basis(m, 3.0 * np.arange(n) + 1.0, p)
+    y, u = rng.standard_normal((N, m)), rng.standard_normal((N, n))
+    vs = np.ones(N, bool)
+    vs[30] = False
+    y[30] = np.nan
+    w = _core.Window(y, u, basis, 1, 2, 3, np.ones(m, bool), vs)
+    a, b, c = np.array([0.3, -0.1]), np.array([1.0, 0.5, 0.2, 0.1]), np.exp(-np.arange(p))
+    g1, r1, yy1 = w.step1(c)
+    g3, r3, yy3 = w.step3(a, b)
+    th = np.concatenate([a, b])
+    loss = w.loss(a, b, c)
+    assert loss == pytest.approx(yy1 - 2 * th @ r1 + th @ g1 @ th, rel=1e-10)
+    assert loss == pytest.approx(yy3 - 2 * c @ r3 + c @ g3 @ c, rel=1e-10)
+    assert w.n_rows == m * w.usable_times.size
+    assert w.residual_covariance(a, b, c).shape == (m, m)
+    h, f, sse = w.temporal_fit(a, c, 0.01, 0.99)
+    assert 0.01 <= f <= 0.99 and np.isfinite(h) and sse >= 0
+
+
+def test_errors_are_cdmpm_exceptions():
+    with pytest.raises(errors.ParameterError):
+        _core.Basis(0, np.array([1.0]), 3)
+    with pytest.raises(errors.DataError):
+        _core.Basis(5, np.array([np.nan]), 3)
+    basis = _core.Basis(5, np.array([1.0, 3.0]), 3)
+    with pytest.raises(errors.DimensionError):
+        basis.dense(np.ones(2))
+    with pytest.raises(errors.DimensionError):
+        _core.Window(np.zeros((10, 4)), np.zeros((10, 2)), basis, 1, 1, 1, np.ones(4, bool), np.ones(10, bool))
+    with pytest.raises(errors.ParameterError):
+        _core.lfilter(np.ones(1), np.array([0.0, 1.0]), np.ones((3, 1)))
+
+
+def test_solve_fit_spatial_lfilter():
+    g = np.array([[4.0, 1.0], [1.0, 3.0]])
+    x, cond = _core.solve_regularised(g, np.array([1.0, 2.0]), np.zeros((2, 2)))
+    np.testing.assert_allclose(x, np.linalg.solve(g, [1.0, 2.0]))
+    ev = np.linalg.eigvalsh(g)
+    assert cond == pytest.approx(ev[-1] / ev[0])
+    from scipy import signal
+
+    xs = np.random.default_rng(3).standard_normal((50, 3))
+    np.testing.assert_allclose(
+        _core.lfilter(np.array([0.5, 0.2]), np.array([2.0, -0.6]), xs),
+        signal.lfilter([0.5, 0.2], [2.0, -0.6], xs, axis=0),
+        atol=1e-13,
+    )
+    from cdmpm.model import SpatialParams, spatial_knots
+
+    truth = (0.38, 269.0, 0.10, 1.5)
+    knots = spatial_knots(SpatialParams(*truth), 20.8398, 30)
+    th, cost = _core.fit_spatial(knots, 20.8398, np.array([[0.3, 200.0, 0.2, 4.0]]),
+                                 np.array([1e-6, 1.0, 0.0, 0.0]), np.array([10.0, 5000.0, 1.0, 50.0]))
+    np.testing.assert_allclose(th, truth, rtol=1e-6)
+    assert cost < 1e-20
