@@ -15,6 +15,7 @@ from .model import (
     zone_centres,
 )
 from . import scenarios
+from .identify import ClosedLoopIdentifier, Diagnostics, IdentificationResult, Regularization, identify
 from .mpc import CDMPC, MPCConfig
 from .simulate import PlantChange, PlantHistory, Realism, SimulationResult, SolverStats, simulate
 
@@ -22,6 +23,11 @@ __version__ = "0.1.0"
 
 __all__ = [
     "CDProcess",
+    "ClosedLoopIdentifier",
+    "Diagnostics",
+    "IdentificationResult",
+    "Regularization",
+    "identify",
     "CdmpmError",
     "DataError",
     "DimensionError",

@@ -250,7 +250,7 @@ def identify(
     n_iter : int
         Maximum number of alternating iterations K.
     tol : float
-        Stop when the relative change of the loss falls below this.
+        Stop when the relative change of the loss falls below this (0 runs all ``n_iter`` iterations).
     init_spatial : SpatialParams, optional
         Start of the spatial model (default: the paper's start scaled to the zone width) and of step 7.
     regularization : {"kernel", "none"} or Regularization
@@ -298,13 +298,17 @@ def identify(
     m = y.shape[1]
 
     win = _make_window(backend, y, u, centres, p, delay, na, nb, bins, scans)
-    if win.n_rows <= na + nb + 1 + p:
+    n_times = len(win.usable_times)
+    if n_times <= na + nb + 1:
         raise NotIdentifiableError(
-            f"only {win.n_rows} usable regression rows for {na + nb + 1 + p} parameters: the window is too short "
-            f"for delay + nb = {delay + nb} lags, or too many scans are missing"
+            f"only {n_times} usable scans (with all {max(na, delay + nb)} lags valid) for the {na + nb + 1} "
+            f"temporal parameters: the window is too short for delay + nb = {delay + nb} lags, or too many scans "
+            f"are missing; usable regression rows: {win.n_rows}"
         )
     if not np.any(np.ptp(u[scans], axis=0) > 0):
         raise NotIdentifiableError("u is constant over the window: no excitation to identify the process from")
+    if not np.any(np.ptp(y[scans][:, bins], axis=0) > 0):
+        raise NotIdentifiableError("y is constant over the window: nothing to identify the process from")
 
     solve = _solver(backend)
     c0 = spatial_knots(init, bin_width, p)
@@ -404,7 +408,8 @@ def _alternate(win, solve, c0, na, nb, p, n_iter, tol, regularization):
         if s2 is None:
             ridge = 1e-8 * max(np.trace(G1) / L, 1e-300)
             theta_ls = np.linalg.solve(G1 + ridge * np.eye(L), r1)
-            s2 = float(max((yy1 - r1 @ theta_ls) / max(win.n_rows - L, 1), 1e-300))
+            # Floor relative to the data so noise-free data (a perfect fit) still give a usable prior.
+            s2 = float(max((yy1 - r1 @ theta_ls) / max(win.n_rows - L, 1), 1e-12 * yy1 / win.n_rows, 1e-300))
         cc = float(c @ c)
         if tune and prec_b is None:
             blocks = ([("tc", na)] if na else []) + [("tc", nb + 1)]
@@ -458,7 +463,7 @@ def _alternate(win, solve, c0, na, nb, p, n_iter, tol, regularization):
                 penalty += float(a @ prec_a @ a)
         losses.append((fit + penalty) / win.n_rows)
         fits.append(fit / win.n_rows)
-        if len(losses) > 1 and abs(losses[-2] - losses[-1]) <= tol * abs(losses[-2]):
+        if len(losses) > 1 and abs(losses[-2] - losses[-1]) < tol * abs(losses[-2]):
             converged = True
             break
 

@@ -55,11 +55,12 @@ class KernelPrior:
         return self.scale * kernel_matrix(self.kind, self.size, self.decay, self.corr)
 
     def precision(self) -> np.ndarray:
-        """``(scale * K)^-1`` (TC has a closed-form tridiagonal inverse; DC is inverted numerically)."""
-        if self.kind == "tc":
-            return _tc_inverse(self.size, self.decay) / self.scale
-        K = self.covariance()
-        return np.linalg.inv(0.5 * (K + K.T))
+        """``(scale * K)^-1`` in closed form: both kernels have tridiagonal (scaled) inverses."""
+        return _precision(self.kind, self.size, self.decay, self.corr) / self.scale
+
+    def sqrt(self) -> np.ndarray:
+        """A square root ``L`` with ``L L^T = scale * K``, in closed form."""
+        return np.sqrt(self.scale) * _sqrt(self.kind, self.size, self.decay, self.corr)
 
     def to_dict(self) -> dict:
         return {"kind": self.kind, "size": self.size, "scale": self.scale, "decay": self.decay, "corr": self.corr}
@@ -79,48 +80,113 @@ def kernel_matrix(kind: str, size: int, decay: float, corr: float = 0.0) -> np.n
     raise ValueError(f"unknown kernel kind {kind!r}; use 'tc' or 'dc'")
 
 
-def _tc_inverse(n: int, decay: float) -> np.ndarray:
-    """Inverse of the TC kernel: it is the covariance of a Brownian motion run backwards, so tridiagonal."""
-    s = decay ** np.arange(1, n + 1, dtype=float)  # s_1 > s_2 > ... > s_n
-    if n == 1:
-        return np.array([[1.0 / s[0]]])
-    gaps = s[:-1] - s[1:]  # s_k - s_{k+1} > 0
+def _precision(kind: str, n: int, decay: float, corr: float) -> np.ndarray:
+    """Inverse of the unit-scale kernel.
+
+    TC is the covariance of a Brownian motion run backwards through the times ``decay^i``, DC is an AR(1)
+    correlation between ``decay^(i/2)`` scalings: both have tridiagonal inverses.
+    """
     P = np.zeros((n, n))
-    diag = np.empty(n)
-    diag[0] = 1.0 / gaps[0]
-    diag[1:-1] = 1.0 / gaps[1:] + 1.0 / gaps[:-1]
-    diag[-1] = 1.0 / s[-1] + 1.0 / gaps[-1]
-    P[np.arange(n), np.arange(n)] = diag
-    off = -1.0 / gaps
-    P[np.arange(n - 1), np.arange(1, n)] = off
-    P[np.arange(1, n), np.arange(n - 1)] = off
-    return P
+    idx = np.arange(n)
+    if kind == "tc":
+        s = decay ** np.arange(1, n + 1, dtype=float)  # s_1 > s_2 > ... > s_n
+        if n == 1:
+            return np.array([[1.0 / s[0]]])
+        gaps = s[:-1] - s[1:]
+        diag = np.empty(n)
+        diag[0] = 1.0 / gaps[0]
+        diag[1:-1] = 1.0 / gaps[1:] + 1.0 / gaps[:-1]
+        diag[-1] = 1.0 / s[-1] + 1.0 / gaps[-1]
+        P[idx, idx] = diag
+        P[idx[:-1], idx[1:]] = P[idx[1:], idx[:-1]] = -1.0 / gaps
+        return P
+    if kind == "dc":
+        scale = decay ** (-np.arange(1, n + 1, dtype=float) / 2.0)  # D^-1
+        if n == 1:
+            return np.array([[1.0 / decay]])
+        diag = np.full(n, 1.0 + corr * corr)
+        diag[0] = diag[-1] = 1.0
+        P[idx, idx] = diag
+        P[idx[:-1], idx[1:]] = P[idx[1:], idx[:-1]] = -corr
+        return scale[:, None] * (P / (1.0 - corr * corr)) * scale[None, :]
+    raise ValueError(f"unknown kernel kind {kind!r}; use 'tc' or 'dc'")
+
+
+def _sqrt(kind: str, n: int, decay: float, corr: float) -> np.ndarray:
+    """Closed-form square root of the unit-scale kernel (see :func:`_precision`)."""
+    i = np.arange(n)
+    if kind == "tc":
+        s = np.append(decay ** np.arange(1, n + 1, dtype=float), 0.0)
+        steps = np.sqrt(s[:-1] - s[1:])  # x_i = sum_{k >= i} sqrt(s_k - s_{k+1}) z_k
+        return np.where(i[None, :] >= i[:, None], steps[None, :], 0.0)
+    if kind == "dc":
+        # AR(1): x_0 = z_0, x_i = corr x_{i-1} + sqrt(1 - corr^2) z_i, then scaled by decay^((i+1)/2).
+        lag = i[:, None] - i[None, :]
+        L = np.where(lag >= 0, corr ** np.maximum(lag, 0), 0.0) * np.sqrt(1.0 - corr * corr)
+        L[:, 0] = corr ** i
+        return decay ** ((i[:, None] + 1.0) / 2.0) * L
+    raise ValueError(f"unknown kernel kind {kind!r}; use 'tc' or 'dc'")
+
+
+def _dkernel(kind: str, n: int, decay: float, corr: float) -> list[np.ndarray]:
+    """Derivatives of the unit-scale kernel with respect to logit(decay) [and atanh(corr)]."""
+    i = np.arange(1, n + 1, dtype=float)
+    K = kernel_matrix(kind, n, decay, corr)
+    if kind == "tc":
+        return [K * np.maximum(i[:, None], i[None, :]) * (1.0 - decay)]
+    lag = np.abs(i[:, None] - i[None, :])
+    d_decay = K * (i[:, None] + i[None, :]) / 2.0 * (1.0 - decay)
+    base = decay ** ((i[:, None] + i[None, :]) / 2.0)
+    d_corr = np.where(lag > 0, base * lag * corr ** np.maximum(lag - 1, 0), 0.0) * (1.0 - corr * corr)
+    return [d_decay, d_corr]
 
 
 def _block_sqrt(priors: list[KernelPrior]) -> np.ndarray:
-    """Block-diagonal lower square root ``L`` of the joint prior covariance (``P = L L^T``)."""
+    """Block-diagonal square root ``L`` of the joint prior covariance (``P = L L^T``)."""
     total = sum(p.size for p in priors)
     L = np.zeros((total, total))
     start = 0
     for p in priors:
-        K = p.covariance()
-        w, V = np.linalg.eigh(0.5 * (K + K.T))
-        L[start : start + p.size, start : start + p.size] = V * np.sqrt(np.clip(w, 0.0, None))
+        L[start : start + p.size, start : start + p.size] = p.sqrt()
         start += p.size
     return L
 
 
-def neg_log_marginal_likelihood(gram, rhs, yty, n_rows, s2, priors: list[KernelPrior]) -> float:
-    """``-2 log p(Y)`` of the linear-Gaussian regression (see module docstring), from the normal equations."""
+def _nlml(gram, rhs, yty, n_rows, s2, priors, *, gradient: bool):
+    """``-2 log p(Y)`` and, optionally, its gradient in the packed hyperparameters (see :func:`_pack`).
+
+    With ``W = Phi' Sigma^-1 Phi`` and ``g = Phi' Sigma^-1 y``, both from the Gram matrix, the derivative along a
+    change ``dP`` of the prior covariance is ``tr(W dP) - g' dP g``.
+    """
     L = _block_sqrt(priors)
-    S = np.eye(L.shape[0]) + L.T @ gram @ L / s2
+    GL = gram @ L
+    S = np.eye(L.shape[0]) + L.T @ GL / s2
     try:
         ch = np.linalg.cholesky(S)
     except np.linalg.LinAlgError:
-        return np.inf
+        return (np.inf, None) if gradient else np.inf
     v = np.linalg.solve(ch, L.T @ rhs)
-    fit = (yty - float(v @ v) / s2) / s2
-    return float(fit + 2.0 * np.sum(np.log(np.diag(ch))) + n_rows * np.log(s2))
+    value = float((yty - float(v @ v) / s2) / s2 + 2.0 * np.sum(np.log(np.diag(ch))) + n_rows * np.log(s2))
+    if not gradient:
+        return value
+    theta = L @ np.linalg.solve(ch.T, v) / s2
+    g = (rhs - gram @ theta) / s2
+    X = np.linalg.solve(ch, GL.T)  # ch^-1 L' G
+    W = gram / s2 - X.T @ X / (s2 * s2)
+    grad, start = [], 0
+    for p in priors:
+        blk = slice(start, start + p.size)
+        Wb, gb = W[blk, blk], g[blk]
+        K = p.covariance()
+        dPs = [K] + [p.scale * d for d in _dkernel(p.kind, p.size, p.decay, p.corr)]
+        grad.extend(float(np.sum(Wb * dP) - gb @ dP @ gb) for dP in dPs)
+        start += p.size
+    return value, np.asarray(grad)
+
+
+def neg_log_marginal_likelihood(gram, rhs, yty, n_rows, s2, priors: list[KernelPrior]) -> float:
+    """``-2 log p(Y)`` of the linear-Gaussian regression (see module docstring), from the normal equations."""
+    return _nlml(np.asarray(gram, float), np.asarray(rhs, float), float(yty), n_rows, s2, priors, gradient=False)
 
 
 def _pack(p: KernelPrior) -> list[float]:
@@ -130,12 +196,20 @@ def _pack(p: KernelPrior) -> list[float]:
     return x
 
 
-def _unpack(kind: str, size: int, x) -> tuple[KernelPrior, int]:
+def _bounds(kind: str, size: int) -> list[tuple[float, float]]:
     min_decay = _MIN_DECAY_POWER ** (1.0 / max(size, 1))
-    decay = float(np.clip(1.0 / (1.0 + np.exp(-x[1])), min_decay, _MAX_DECAY))
-    scale = float(np.exp(np.clip(x[0], -60.0, 60.0)))
+    logit = lambda d: float(np.log(d / (1.0 - d)))  # noqa: E731
+    b = [(-60.0, 60.0), (logit(min_decay), logit(_MAX_DECAY))]
     if kind == "dc":
-        return KernelPrior(kind, size, scale, decay, float(np.tanh(np.clip(x[2], -4.0, 4.0)))), 3
+        b.append((-3.0, 3.0))  # |corr| <= 0.995
+    return b
+
+
+def _unpack(kind: str, size: int, x) -> tuple[KernelPrior, int]:
+    decay = float(1.0 / (1.0 + np.exp(-x[1])))
+    scale = float(np.exp(x[0]))
+    if kind == "dc":
+        return KernelPrior(kind, size, scale, decay, float(np.tanh(x[2]))), 3
     return KernelPrior(kind, size, scale, decay), 2
 
 
@@ -147,7 +221,6 @@ class TuningResult:
     evaluations: int = 0
     success: bool = True
     message: str = ""
-    history: list = field(default_factory=list)
 
 
 def tune_priors(gram, rhs, yty, n_rows, blocks: list[tuple[str, int]], *, s2: float | None = None,
@@ -163,14 +236,17 @@ def tune_priors(gram, rhs, yty, n_rows, blocks: list[tuple[str, int]], *, s2: fl
         Noise variance; by default the residual variance of a barely regularised least-squares fit.
     initial : list of KernelPrior, optional
         Start point (default: scale from the least-squares coefficients, decay 0.8, corr 0.9).
+
+    Quasi-Newton (L-BFGS-B) with the analytic gradient, within bounds that keep the penalty usable.
     """
     gram = np.asarray(gram, dtype=float)
     rhs = np.asarray(rhs, dtype=float)
     n = gram.shape[0]
     if sum(size for _, size in blocks) != n:
         raise ValueError("block sizes do not add up to the number of regression columns")
-    ridge = 1e-8 * max(np.trace(gram) / max(n, 1), 1e-300)
-    theta_ls = np.linalg.solve(gram + ridge * np.eye(n), rhs)
+    if s2 is None or initial is None:
+        ridge = 1e-8 * max(np.trace(gram) / max(n, 1), 1e-300)
+        theta_ls = np.linalg.solve(gram + ridge * np.eye(n), rhs)
     if s2 is None:
         s2 = max((yty - rhs @ theta_ls) / max(n_rows - n, 1), 1e-12 * yty / max(n_rows, 1), 1e-300)
     if initial is None:
@@ -180,7 +256,8 @@ def tune_priors(gram, rhs, yty, n_rows, blocks: list[tuple[str, int]], *, s2: fl
             scale = max(float(np.mean(seg[: max(1, min(3, size))] ** 2)), 1e-12)
             initial.append(KernelPrior(kind, size, scale, 0.8, 0.9 if kind == "dc" else 0.0))
             start += size
-    x0 = np.concatenate([_pack(p) for p in initial])
+    bounds = [b for kind, size in blocks for b in _bounds(kind, size)]
+    x0 = np.clip(np.concatenate([_pack(p) for p in initial]), [b[0] for b in bounds], [b[1] for b in bounds])
 
     def priors_of(x):
         out, i = [], 0
@@ -194,9 +271,11 @@ def tune_priors(gram, rhs, yty, n_rows, blocks: list[tuple[str, int]], *, s2: fl
 
     def objective(x):
         count[0] += 1
-        val = neg_log_marginal_likelihood(gram, rhs, yty, n_rows, s2, priors_of(x))
-        return val if np.isfinite(val) else 1e300
+        val, grad = _nlml(gram, rhs, yty, n_rows, s2, priors_of(x), gradient=True)
+        if not np.isfinite(val):
+            return 1e300, np.zeros_like(x)
+        return val, grad
 
-    res = optimize.minimize(objective, x0, method="Nelder-Mead",
-                            options={"xatol": 1e-3, "fatol": 1e-3, "maxfev": 400 * x0.size})
+    res = optimize.minimize(objective, x0, jac=True, method="L-BFGS-B", bounds=bounds,
+                            options={"maxiter": 200, "ftol": 1e-12, "gtol": 1e-6})
     return TuningResult(priors_of(res.x), float(s2), float(res.fun), count[0], bool(res.success), str(res.message))
