@@ -2,6 +2,8 @@
 //! at 2000 bins x 300 actuators. `full_window` is the SPEC section 7 unit of work: prepare a window, 5 iterations
 //! of (step1, step3), one temporal fit.
 
+#![allow(clippy::expect_used)]
+
 use cdmpm_core::{fit_spatial, solve_regularised, Basis, Orders, Window};
 use criterion::{criterion_group, criterion_main, Criterion};
 use std::hint::black_box;

@@ -4,6 +4,9 @@
 
 use crate::error::{check_finite, check_len, check_shape, CoreError, Result};
 
+/// Largest number of knots accepted (the step-3 Gram matrix is `p x p`).
+pub const MAX_KNOTS: usize = 1 << 16;
+
 /// One (bin, actuator) pair within reach: weight `w_lo` on knot `k_lo`, weight `w_hi` on knot `k_lo + 1`
 /// (`w_hi == 0` when that entry does not exist).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -47,11 +50,11 @@ impl Basis {
                 reason: "must be >= 1".into(),
             });
         }
-        if p < 1 {
+        if !(1..=MAX_KNOTS).contains(&p) {
             return Err(CoreError::InvalidArgument {
                 name: "p",
                 value: p.to_string(),
-                reason: "must be >= 1".into(),
+                reason: format!("must be in 1..={MAX_KNOTS}"),
             });
         }
         check_finite("centres", centres, 1)?;

@@ -37,7 +37,8 @@ pub fn dot(a: &[f64], b: &[f64]) -> f64 {
     for (x, y) in ra.iter().zip(rb) {
         tail += x * y;
     }
-    ((acc[0] + acc[4]) + (acc[1] + acc[5])) + ((acc[2] + acc[6]) + (acc[3] + acc[7])) + tail
+    // Pairs the lanes as SSE2 registers hold them ([0,1], [2,3], ...): no shuffles in the loop.
+    (((acc[0] + acc[2]) + (acc[4] + acc[6])) + ((acc[1] + acc[3]) + (acc[5] + acc[7]))) + tail
 }
 
 /// Four dot products `a . b[s..s+len]` for `s = s0, s0-1, s0-2, s0-3` at once, reading `a` once.
@@ -179,9 +180,7 @@ pub fn lagged_products(
                 correlate_row(z, x, chans, (t0, t1), lz, kx + 1, &mut col[1..]);
             }
         }
-        for l in 0..n_l {
-            s[l] = row[l];
-        }
+        s[..n_l].copy_from_slice(&row);
         for k in 1..n_k {
             s[k * n_l] = col[k];
         }

@@ -4,6 +4,11 @@
 //! alternating least-squares steps. They are formed here from lagged products in actuator space, never from the
 //! stacked `(m N) x L` regressor; see [`window::Window`].
 
+#![cfg_attr(
+    test,
+    allow(clippy::unwrap_used, clippy::expect_used, clippy::needless_range_loop, clippy::too_many_arguments)
+)]
+
 pub mod basis;
 pub mod error;
 pub mod filter;

@@ -204,7 +204,8 @@ pub fn fit_spatial(
         let s = Vector4::from_column_slice(row);
         first.get_or_insert(project(&s, &lo, &hi));
         let (th, c) = lm(knots, bin_width, s, &lo, &hi);
-        if c.is_finite() && th.iter().all(|v| v.is_finite()) && best.is_none_or(|(_, bc)| c < bc) {
+        if c.is_finite() && th.iter().all(|v| v.is_finite()) && best.map_or(true, |(_, bc)| c < bc)
+        {
             best = Some((th, c));
         }
     }

@@ -7,11 +7,10 @@
 //! `P(f) = sum_t (G_v^T yt(t)) . xa_f(t)` and `Q(f) = sum_t xa_f(t)^T M xa_f(t)`, `M = G_v^T G_v`, the latter from a
 //! second recursion on `M (A(q) u)(t-d)`. The optimal `h` for fixed `f` is `P/Q`; the concentrated loss
 //! `sum yt^2 - P^2/Q` is minimised over a 50-point grid on `[f_min, f_max]`, then by Brent's bounded method on
-//! the best grid bracket (`xatol = 1e-10`). The returned `sse` is recomputed from the residuals.
+//! the best grid bracket (`xatol = 1e-10`). `sum yt^2` is the quadratic form of the window's `y`-lag Gram block.
 
 use crate::error::{check_finite, CoreError, Result};
 use crate::filter::monic_fir;
-use crate::lagged::{axpy, dot};
 use crate::window::{TemporalFit, Window};
 
 /// Time-major data of the recursion, for one run of usable times.
@@ -34,8 +33,6 @@ struct Prepared {
     s_off: Vec<usize>,
     /// `G_v^T yt(t)` at the usable times, time-major `(T, n)`.
     gy: Vec<f64>,
-    /// `yt = A(q) y` at the usable times, valid-bin-major `(m_valid, T)`.
-    yt: Vec<f64>,
     syt: f64,
 }
 
@@ -61,14 +58,14 @@ impl Prepared {
                     let gr = (run.off + t - run.t0) * n;
                     &self.gy[gr..gr + n]
                 });
-                for q in 0..K {
+                for (q, &fq) in fs.iter().enumerate() {
                     let r = q * n..(q + 1) * n;
                     let (x, v) = (&mut xv[r.clone()], &mut vv[r.clone()]);
                     match gyt {
                         Some(g) => {
-                            step_acc(fs[q], x, v, st, mst, g, &mut pacc[r.clone()], &mut qacc[r])
+                            step_acc(fq, x, v, st, mst, g, &mut pacc[r.clone()], &mut qacc[r])
                         }
-                        None => step(fs[q], x, v, st, mst),
+                        None => step(fq, x, v, st, mst),
                     }
                 }
             }
@@ -108,33 +105,6 @@ impl Prepared {
     fn concentrated(&self, f: f64) -> f64 {
         self.concentrate(self.pq(f))
     }
-
-    /// `xa_f` at the usable times, actuator-major `(n, T)`.
-    fn states(&self, f: f64, tu: usize) -> Vec<f64> {
-        let n = self.n;
-        let mut out = vec![0.0; n * tu];
-        let mut xv = vec![0.0; n];
-        for (ri, run) in self.runs.iter().enumerate() {
-            if run.rec_start >= run.t1 {
-                continue;
-            }
-            xv.iter_mut().for_each(|v| *v = 0.0);
-            for t in run.rec_start..run.t1 {
-                let row = (self.s_off[ri] + t - run.rec_start) * n;
-                let st = &self.s[row..row + n];
-                for a in 0..n {
-                    xv[a] = f * xv[a] + st[a];
-                }
-                if t >= run.t0 {
-                    let col = run.off + t - run.t0;
-                    for a in 0..n {
-                        out[a * tu + col] = xv[a];
-                    }
-                }
-            }
-        }
-        out
-    }
 }
 
 pub(crate) fn fit(w: &Window, a: &[f64], c: &[f64], f_min: f64, f_max: f64) -> Result<TemporalFit> {
@@ -150,7 +120,6 @@ pub(crate) fn fit(w: &Window, a: &[f64], c: &[f64], f_min: f64, f_max: f64) -> R
         });
     }
     let prep = prepare(w, a, &g);
-    let tu = w.usable_times().len();
 
     let n_grid = 50;
     let grid: Vec<f64> = (0..n_grid)
@@ -182,18 +151,8 @@ pub(crate) fn fit(w: &Window, a: &[f64], c: &[f64], f_min: f64, f_max: f64) -> R
     let (p, q) = prep.pq(f);
     let h = if q > 0.0 { p / q } else { 0.0 };
 
-    // sse from the residuals yt - h G_v xa_f.
-    let xa = prep.states(f, tu);
-    let mut e = prep.yt;
-    let pairs = w.basis().pairs();
-    for (vi, &i) in w.valid_bins().iter().enumerate() {
-        let ei = &mut e[vi * tu..(vi + 1) * tu];
-        for qq in w.basis().row_range(i) {
-            let j = pairs[qq].actuator;
-            axpy(-h * g[qq], &xa[j * tu..(j + 1) * tu], ei);
-        }
-    }
-    let sse: f64 = e.chunks(4096).map(|ch| dot(ch, ch)).sum();
+    // sse(h, f) = syt - 2 h P + h^2 Q (= syt - P^2/Q at the optimal h), as the NumPy reference computes it.
+    let sse = (prep.syt - 2.0 * h * p + h * h * q).max(0.0);
     Ok(TemporalFit { h, f, sse })
 }
 
@@ -239,19 +198,19 @@ fn prepare(w: &Window, a: &[f64], g: &[f64]) -> Prepared {
     let s = transpose(&s_am, n, total);
     let ms = transpose(&ms_am, n, total);
 
-    let yt = w.filtered_target_pub(a);
-    let syt: f64 = yt.chunks(4096).map(|ch| dot(ch, ch)).sum();
-    // G_v^T yt, actuator-major by contiguous axpys, then time-major.
+    // G_v^T (A(q) y) = A(q) (G_v^T y): filter in actuator space at the usable times, then time-major.
+    let r = w.gt_y_pub(g);
     let mut gy_am = vec![0.0; n * tu];
-    let pairs = w.basis().pairs();
-    for (vi, &i) in w.valid_bins().iter().enumerate() {
-        let yi = &yt[vi * tu..(vi + 1) * tu];
-        for q in w.basis().row_range(i) {
-            let j = pairs[q].actuator;
-            axpy(g[q], yi, &mut gy_am[j * tu..(j + 1) * tu]);
+    for j in 0..n {
+        let rj = &r[j * nt..(j + 1) * nt];
+        let mut off = 0;
+        for &(t0, t1) in parts.runs {
+            monic_fir(a, rj, t0, &mut gy_am[j * tu + off..j * tu + off + t1 - t0]);
+            off += t1 - t0;
         }
     }
     let gy = transpose(&gy_am, n, tu);
+    let syt = w.filtered_energy(a);
     Prepared {
         n,
         runs,
@@ -259,7 +218,6 @@ fn prepare(w: &Window, a: &[f64], g: &[f64]) -> Prepared {
         ms,
         s_off,
         gy,
-        yt,
         syt,
     }
 }

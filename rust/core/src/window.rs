@@ -86,6 +86,13 @@ impl Window {
             return Err(invalid("delay", orders.delay, "must be >= 1"));
         }
         let Orders { delay, na, nb } = orders;
+        if na > n_scans || delay.saturating_add(nb) > n_scans {
+            return Err(invalid(
+                "na / delay + nb",
+                format!("{na} / {}", delay.saturating_add(nb)),
+                &format!("the lags must not exceed the number of scans ({n_scans})"),
+            ));
+        }
         let maxlag = na.max(delay + nb);
 
         let mut y_bm = vec![0.0; m * n_scans];
@@ -366,10 +373,30 @@ impl Window {
         let p = self.basis.p();
         let n = self.basis.n_actuators();
         let tu = self.usable.len();
-        let ya = self.filtered_target(a);
         let z = self.filtered_input(b);
-        let yty: f64 = ya.chunks(4096).map(|ch| dot(ch, ch)).sum();
-
+        let yty = self.filtered_energy(a);
+        // rhs needs C_ij = sum_t (A(q) y_i)(t) z_j(t) = sum_s y_i(s) zz_j(s) with the adjoint filter
+        // zz_j(s) = sum_k a_k z_j(s + k) (z zero outside the run): filtering n actuators instead of m bins.
+        let nt = self.n_scans;
+        let na = self.orders.na;
+        let ext = tu + na * self.runs.len();
+        let mut zz = vec![0.0; n * ext];
+        for j in 0..n {
+            let zj = &z[j * tu..(j + 1) * tu];
+            let out = &mut zz[j * ext..(j + 1) * ext];
+            let (mut off, mut eoff) = (0, 0);
+            for &(t0, t1) in &self.runs {
+                let len = t1 - t0;
+                let seg = &mut out[eoff..eoff + len + na];
+                for k in 0..=na {
+                    let ak = if k == 0 { 1.0 } else { a[k - 1] };
+                    // zz(s) += a_k z(s + k): segment index s' = s - (t0 - na), z index s' - na + k.
+                    axpy(ak, &zj[off..off + len], &mut seg[na - k..na - k + len]);
+                }
+                off += len;
+                eoff += len + na;
+            }
+        }
         // R = sum_t z z^T within the band (both halves filled).
         let mut rr = vec![0.0; n * n];
         for a_ in 0..n {
@@ -384,12 +411,19 @@ impl Window {
         let pairs = self.basis.pairs();
         let mut gram = vec![0.0; p * p];
         let mut rhs = vec![0.0; p];
-        for (vi, &i) in self.valid_bins.iter().enumerate() {
-            let yai = &ya[vi * tu..(vi + 1) * tu];
+        for &i in &self.valid_bins {
+            let yi = &self.y_bm[i * nt..(i + 1) * nt];
             let rg = self.basis.row_range(i);
             for q in rg.clone() {
                 let pq = pairs[q];
-                let cij = dot(yai, &z[pq.actuator * tu..(pq.actuator + 1) * tu]);
+                let zzj = &zz[pq.actuator * ext..(pq.actuator + 1) * ext];
+                let mut cij = 0.0;
+                let mut eoff = 0;
+                for &(t0, t1) in &self.runs {
+                    let len = t1 - t0 + na;
+                    cij += dot(&yi[t0 - na..t1], &zzj[eoff..eoff + len]);
+                    eoff += len;
+                }
                 rhs[pq.k_lo] += pq.w_lo * cij;
                 if pq.w_hi != 0.0 {
                     rhs[pq.k_lo + 1] += pq.w_hi * cij;
@@ -483,8 +517,23 @@ impl Window {
             runs: &self.runs,
         }
     }
-    pub(crate) fn filtered_target_pub(&self, a: &[f64]) -> Vec<f64> {
-        self.filtered_target(a)
+    pub(crate) fn gt_y_pub(&self, g: &[f64]) -> Vec<f64> {
+        self.gt_y(g)
+    }
+
+    /// `sum_rows (A(q) y_i(t))^2 = [1, a]^T S_yy [1, a]`.
+    pub(crate) fn filtered_energy(&self, a: &[f64]) -> f64 {
+        let np1 = self.orders.na + 1;
+        let coef = |k: usize| if k == 0 { 1.0 } else { a[k - 1] };
+        let mut e = 0.0;
+        for k in 0..np1 {
+            let mut row = 0.0;
+            for l in 0..np1 {
+                row += self.syy[k * np1 + l] * coef(l);
+            }
+            e += coef(k) * row;
+        }
+        e
     }
     pub(crate) fn gtg_pub(&self, g: &[f64]) -> Vec<f64> {
         self.gtg(g)
