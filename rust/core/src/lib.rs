@@ -6,7 +6,12 @@
 
 #![cfg_attr(
     test,
-    allow(clippy::unwrap_used, clippy::expect_used, clippy::needless_range_loop, clippy::too_many_arguments)
+    allow(
+        clippy::unwrap_used,
+        clippy::expect_used,
+        clippy::needless_range_loop,
+        clippy::too_many_arguments
+    )
 )]
 
 pub mod basis;
