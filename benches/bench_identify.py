@@ -1,0 +1,70 @@
+"""Identification speed: the Rust core against the plain NumPy reference, in one run (SPEC section 7).
+
+    python benches/bench_identify.py [--quick]
+
+Prints, per problem size, the median wall time of ``cdmpm.identify`` on each backend and their ratio, for the
+default path (priors tuned by marginal likelihood in the window) and for fixed priors (how the monitor calls it,
+with the priors of its training data), plus the cost per m*N to show how it scales. Data are closed-loop
+simulations (the CD-MPC on); the large case is open loop (the MPC at that size is the simulator's business).
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import numpy as np
+
+import cdmpm
+
+
+def median_time(fn, repeat: int) -> float:
+    fn()  # warm-up: imports, caches, first-touch allocations
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def case(name, proc, data, *, repeat_rust, repeat_numpy, numpy=True):
+    kw = dict(centres=proc.centres, bin_width=proc.bin_width, delay=proc.delay, n_iter=5, tol=0.0)
+    tuned = cdmpm.identify(data.y, data.u, **kw)
+    fixed = dict(kw, regularization=tuned.regularization)
+    m, n = data.y.shape[1], data.u.shape[1]
+    N = data.y.shape[0]
+    print(f"\n{name}: m={m} bins, n={n} actuators, N={N} scans, na=20, nb=50, p={proc.p}, K=5")
+    for label, args in (("tuned priors (default)", kw), ("fixed priors (monitor)", fixed)):
+        rust = median_time(lambda: cdmpm.identify(data.y, data.u, backend="rust", **args), repeat_rust)
+        line = f"  {label:24s} rust {rust * 1e3:9.2f} ms   ({rust / (m * N) * 1e9:6.2f} ns per bin-scan)"
+        if numpy:
+            ref = median_time(lambda: cdmpm.identify(data.y, data.u, backend="numpy", **args), repeat_numpy)
+            line += f"   numpy {ref * 1e3:9.1f} ms   ratio {ref / rust:7.1f}x"
+        print(line)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="fewer repeats")
+    args = parser.parse_args()
+    rr, rn = (5, 1) if args.quick else (21, 3)
+
+    proc = cdmpm.CDProcess.paper_example()
+    data = cdmpm.simulate(proc, 400, warmup=200, seed=1)
+    case("paper size (Example 1, closed loop)", proc, data, repeat_rust=rr, repeat_numpy=rn)
+
+    long = cdmpm.simulate(proc, 1600, warmup=200, seed=2)
+    case("paper width, 4x the scans (linear in m*N?)", proc, long, repeat_rust=max(rr // 2, 3), repeat_numpy=1,
+         numpy=not args.quick)
+
+    centres = cdmpm.uniform_centres(300, 7)[:300] * (2000 / 2100)
+    big = cdmpm.CDProcess(n_bins=2000, centres=centres, bin_width=5.0, spatial=cdmpm.SpatialParams(0.4, 60.0, 0.1, 1.5),
+                          pole=0.9, delay=2, p=30, noise=proc.noise)
+    big_data = cdmpm.simulate(big, 400, controller=None, input_std=0.3, seed=3)
+    case("large array (open loop)", big, big_data, repeat_rust=max(rr // 3, 3), repeat_numpy=1)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,117 @@
+"""Data files: NPZ with keys ``y, u, ts, centres, bin_width`` (optional ``valid_bins``), and CSV exports with one
+row per scan (SPEC section 6). Nothing here unpickles: NPZ files are read with ``allow_pickle=False``."""
+
+from __future__ import annotations
+
+import pathlib
+from dataclasses import dataclass
+
+import numpy as np
+
+from ._validate import as_float_matrix, as_float_vector, check_positive
+from .errors import DataError, DimensionError
+
+__all__ = ["CDData", "load_data", "save_data", "load_csv"]
+
+
+@dataclass(frozen=True)
+class CDData:
+    """Scanner and actuator profiles of one record.
+
+    Attributes
+    ----------
+    y : ndarray of shape (n_scans, n_bins)
+    u : ndarray of shape (n_scans, n_actuators)
+    ts : float
+        Scan interval in seconds.
+    centres : ndarray of shape (n_actuators,)
+        Actuator response centres in bin coordinates.
+    bin_width : float
+        Bin width in mm.
+    valid_bins : ndarray of bool of shape (n_bins,)
+    """
+
+    y: np.ndarray
+    u: np.ndarray
+    ts: float
+    centres: np.ndarray
+    bin_width: float
+    valid_bins: np.ndarray
+
+    def __post_init__(self) -> None:
+        if self.y.shape[0] != self.u.shape[0]:
+            raise DimensionError(f"y and u must have the same number of scans, got {self.y.shape[0]} and {self.u.shape[0]}")
+        if self.u.shape[1] != self.centres.size:
+            raise DimensionError(f"u has {self.u.shape[1]} columns but centres has {self.centres.size} entries")
+        if self.valid_bins.shape != (self.y.shape[1],):
+            raise DimensionError(f"valid_bins must have shape ({self.y.shape[1]},), got {self.valid_bins.shape}")
+
+    def window(self, start: int, stop: int) -> "CDData":
+        return CDData(self.y[start:stop], self.u[start:stop], self.ts, self.centres, self.bin_width, self.valid_bins)
+
+
+def _build(y, u, ts, centres, bin_width, valid_bins) -> CDData:
+    y = as_float_matrix(y, "y", allow_nan=True)
+    u = as_float_matrix(u, "u", allow_nan=True)
+    centres = as_float_vector(centres, "centres")
+    valid = np.ones(y.shape[1], bool) if valid_bins is None else np.asarray(valid_bins).astype(bool).ravel()
+    return CDData(y, u, check_positive(float(ts), "ts"), centres, check_positive(float(bin_width), "bin_width"), valid)
+
+
+def load_data(path) -> CDData:
+    """Read an NPZ data file (keys ``y, u, ts, centres, bin_width``, optional ``valid_bins``)."""
+    path = pathlib.Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"no data file at {path}")
+    try:
+        with np.load(path, allow_pickle=False) as npz:
+            missing = [k for k in ("y", "u", "ts", "centres", "bin_width") if k not in npz.files]
+            if missing:
+                raise DataError(f"{path} lacks the keys {missing} (an NPZ data file holds y, u, ts, centres, bin_width)")
+            fields = {k: npz[k] for k in ("y", "u", "ts", "centres", "bin_width")}
+            valid = npz["valid_bins"] if "valid_bins" in npz.files else None
+    except ValueError as exc:  # e.g. object arrays, which would need pickle
+        raise DataError(f"{path} is not a plain NPZ data file: {exc}") from None
+    return _build(fields["y"], fields["u"], float(fields["ts"]), fields["centres"], float(fields["bin_width"]), valid)
+
+
+def save_data(path, data: CDData, *, overwrite: bool = False) -> pathlib.Path:
+    """Write ``data`` as an NPZ data file; an existing file is kept unless ``overwrite=True``."""
+    path = pathlib.Path(path)
+    if path.exists() and not overwrite:
+        raise FileExistsError(f"{path} exists; pass overwrite=True to replace it")
+    with open(path, "wb") as fh:
+        np.savez(fh, y=data.y, u=data.u, ts=np.float64(data.ts), centres=data.centres,
+                 bin_width=np.float64(data.bin_width), valid_bins=data.valid_bins)
+    return path
+
+
+def load_csv(y_path, u_path, *, ts: float, centres, bin_width: float, valid_bins=None) -> CDData:
+    """Read QCS/historian CSV exports: one row per scan, one column per bin (``y``) or actuator (``u``).
+
+    Lines starting with ``#`` are comments; a first line that is not numeric is taken as a header. Empty fields
+    and ``nan`` are missing values (dead bins, missing scans).
+    """
+    y = _read_csv(pathlib.Path(y_path), "y")
+    u = _read_csv(pathlib.Path(u_path), "u")
+    return _build(y, u, ts, centres, bin_width, valid_bins)
+
+
+def _read_csv(path: pathlib.Path, name: str) -> np.ndarray:
+    if not path.exists():
+        raise FileNotFoundError(f"no {name} file at {path}")
+    lines = [ln for ln in path.read_text().splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
+    if not lines:
+        raise DataError(f"{path} holds no data rows")
+    try:
+        [float(v) if v.strip() else np.nan for v in lines[0].split(",")]
+    except ValueError:
+        lines = lines[1:]  # a header row
+    try:
+        rows = [[float(v) if v.strip() else np.nan for v in ln.split(",")] for ln in lines]
+    except ValueError as exc:
+        raise DataError(f"{path}: non-numeric value ({exc})") from None
+    widths = {len(r) for r in rows}
+    if len(widths) != 1:
+        raise DataError(f"{path}: rows have different numbers of columns {sorted(widths)}")
+    return np.asarray(rows, dtype=float)
