@@ -78,7 +78,7 @@ class NumpyWindow:
         t = self.usable_times
         yv = self.y[:, self.valid_bins]
         wv = self._w(c)[:, self.valid_bins]
-        Py = -_lagged(yv, t, range(1, self.na + 1))
+        Py = -_lagged(yv, t, range(1, self.na + 1)) if self.na else np.zeros((t.size, yv.shape[1], 0))
         Pw = _lagged(wv, t, range(self.delay, self.delay + self.nb + 1))
         Phi = np.concatenate([Py, Pw], axis=-1).reshape(-1, self.na + self.nb + 1)
         return Phi, yv[t].reshape(-1)
