@@ -158,3 +158,24 @@ def test_bad_input_raises_clear_errors(proc, open_loop, change, error, match):
     kw.update(change)
     with pytest.raises(error, match=match):
         identify(kw.pop("y"), kw.pop("u"), **kw)
+
+
+def test_window_without_excitation_is_flagged(proc, closed_loop):
+    quiet = cdmpm.simulate(proc, 400, controller=None, input_std=1e-3, seed=5)
+    res = run(proc, quiet)
+    assert not res.diagnostics.identifiable and res.diagnostics.excitation < 1.0
+    assert run(proc, closed_loop[0]).diagnostics.identifiable  # routine closed-loop data are informative
+
+
+def test_dead_bins_and_missing_scans_are_left_out(proc, open_loop):
+    data = open_loop[1]
+    y = data.y.copy()
+    y[:, :6] = np.nan  # sheet edges
+    y[:, -6:] = np.nan
+    y[[100, 101, 250], :] = np.nan  # missing scans
+    res = identify(y, data.u, centres=proc.centres, bin_width=proc.bin_width, delay=2)
+    used = res.diagnostics.valid_bins
+    assert used.sum() == proc.n_bins - 12 and not used[:6].any() and not used[-6:].any()
+    assert res.diagnostics.n_usable_times < 348  # rows whose lags reach a missing scan are dropped
+    assert knot_error(res, proc) <= 0.08
+    assert np.isnan(res.noise_cov[0]).all() and np.isfinite(res.noise_cov[np.ix_(used, used)]).all()

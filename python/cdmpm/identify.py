@@ -24,6 +24,7 @@ import numpy as np
 from scipy import signal
 
 from . import reference
+from ._threads import single_threaded_blas
 from ._validate import as_float_matrix, as_float_vector, check_int, check_positive
 from .errors import DimensionError, NotIdentifiableError, ParameterError
 from .model import SpatialParams, spatial_knots
@@ -33,8 +34,9 @@ __all__ = ["identify", "IdentificationResult", "Diagnostics", "Regularization", 
 
 # Bounds of the temporal pole in step 5 (SPEC: 0 < f < 1).
 _F_MIN, _F_MAX = 1e-4, 0.9999
-# Below this signal-to-noise ratio of the input's contribution the window is flagged as poorly excited.
-_MIN_EXCITATION = 1e-3
+# A window is flagged as poorly excited when the input explains no more of the output than fitting the
+# temporal and spatial parameters to pure noise would (excitation < 1, see Diagnostics).
+_MIN_EXCITATION = 1.0
 
 
 @dataclass(frozen=True)
@@ -79,9 +81,11 @@ class Diagnostics:
     n_usable_times : int
         Times whose lags all reach valid scans.
     excitation : float
-        Variance of the identified input contribution ``B G(c) u`` relative to the residual variance.
+        Output variation explained by the input, ``|B G(c) u|^2 / s2``, in units of ``nb + 1 + p``: what a
+        least-squares fit of that many parameters explains of pure noise. Routine closed-loop windows of the
+        paper's Example 1 score about 5, open-loop bump tests hundreds.
     identifiable : bool
-        False when the window holds too little excitation (``excitation`` below 1e-3): estimates are unreliable.
+        False when ``excitation < 1``: the input explains no more than noise would, estimates are meaningless.
     noise_variance : float
         Residual variance per pooled row (the ``s2`` of the priors).
     temporal_sse, spatial_fit_cost : float
@@ -210,6 +214,7 @@ def _prepare(y, u, centres, valid_bins, detrend):
     return y, u, bins, scans
 
 
+@single_threaded_blas
 def identify(
     y,
     u,
@@ -467,7 +472,7 @@ def _alternate(win, solve, c0, na, nb, p, n_iter, tol, regularization):
             converged = True
             break
 
-    excitation = float(c @ G3 @ c) / (win.n_rows * s2)
+    excitation = float(c @ G3 @ c) / (s2 * (nb + 1 + p))
     regularization_used = None if plain else Regularization(prior_a if na else None, prior_b, prior_c)
     return {
         "a": a, "b": b, "c": c, "loss": losses, "fit": fits, "n_iter": k, "converged": converged,

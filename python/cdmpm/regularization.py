@@ -20,7 +20,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy import optimize
+from scipy import linalg, optimize
 
 __all__ = ["KernelPrior", "kernel_matrix", "tune_priors", "neg_log_marginal_likelihood"]
 
@@ -160,18 +160,19 @@ def _nlml(gram, rhs, yty, n_rows, s2, priors, *, gradient: bool):
     """
     L = _block_sqrt(priors)
     GL = gram @ L
-    S = np.eye(L.shape[0]) + L.T @ GL / s2
+    S = L.T @ GL / s2
+    S[np.diag_indices_from(S)] += 1.0
     try:
-        ch = np.linalg.cholesky(S)
-    except np.linalg.LinAlgError:
+        ch = linalg.cholesky(S, lower=True, check_finite=False)
+    except linalg.LinAlgError:
         return (np.inf, None) if gradient else np.inf
-    v = np.linalg.solve(ch, L.T @ rhs)
+    v = linalg.solve_triangular(ch, L.T @ rhs, lower=True, check_finite=False)
     value = float((yty - float(v @ v) / s2) / s2 + 2.0 * np.sum(np.log(np.diag(ch))) + n_rows * np.log(s2))
     if not gradient:
         return value
-    theta = L @ np.linalg.solve(ch.T, v) / s2
+    theta = L @ linalg.solve_triangular(ch, v, lower=True, trans="T", check_finite=False) / s2
     g = (rhs - gram @ theta) / s2
-    X = np.linalg.solve(ch, GL.T)  # ch^-1 L' G
+    X = linalg.solve_triangular(ch, GL.T, lower=True, check_finite=False)  # ch^-1 L' G
     W = gram / s2 - X.T @ X / (s2 * s2)
     grad, start = [], 0
     for p in priors:

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import signal
 
+from ._threads import single_threaded_blas
 from ._validate import as_float_matrix, as_float_vector, check_int
 from .errors import DimensionError, ParameterError
 from .model import CDProcess, NoiseModel, SpatialParams, response_matrix
@@ -563,6 +564,7 @@ def _series(arr, name: str, T: int, N: int, width: int, *, allow_nan: bool = Fal
 DEFAULT_MPC = MPCConfig()
 
 
+@single_threaded_blas
 def simulate(
     process: CDProcess,
     n_samples: int,
