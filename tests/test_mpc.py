@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import pathlib
 
 import cdmpm
 import numpy as np
@@ -11,9 +10,6 @@ from cdmpm.errors import DimensionError, ParameterError
 from cdmpm.mpc import CDMPC, CONSTRAINT_TYPES, MPCConfig, second_difference
 from scipy.optimize import nnls
 
-REEL = pathlib.Path(__file__).resolve().parents[2] / "shared" / "data" / "reel_moisture_profile.csv"
-if not REEL.exists():  # the shared folder sits beside the repository
-    REEL = pathlib.Path("/work/shared/data/reel_moisture_profile.csv")
 
 TOL = 1e-6
 
@@ -265,12 +261,10 @@ def test_closed_loop_constraints_hold_at_every_step():
 
 def _reel_profile(n_bins: int) -> np.ndarray:
     """The on-sheet reel profile resampled by cell averages onto ``n_bins`` bins spanning the sheet, mean removed."""
-    data = np.loadtxt(REEL, comments="#")
-    assert data.size == 466
-    sheet = data[9:459]
-    src = np.linspace(0.0, 1.0, sheet.size + 1)
-    cum = np.concatenate([[0.0], np.cumsum(sheet)]) / sheet.size
-    prof = np.diff(np.interp(np.linspace(0.0, 1.0, n_bins + 1), src, cum)) * n_bins
+    reel = cdmpm.datasets.reel_moisture_profile()
+    assert reel.values.size == 450
+    prof = reel.resample(n_bins)
+    assert prof.mean() == pytest.approx(reel.values.mean(), rel=1e-3)
     return prof - prof.mean()
 
 
@@ -281,7 +275,6 @@ def _long_wave_energy(x: np.ndarray, min_wavelength_bins: float) -> float:
     return float(np.sum(np.abs(X[keep]) ** 2))
 
 
-@pytest.mark.skipif(not REEL.exists(), reason="reel profile not available")
 def test_mpc_removes_long_wavelengths_of_a_measured_reel_profile():
     """Acceptance: >= 80 % of the energy at wavelengths beyond ~7 zones is gone after 300 scans, 2-sigma lower."""
     proc = cdmpm.CDProcess.paper_example(noise=cdmpm.NoiseModel.white(0.0))

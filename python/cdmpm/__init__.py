@@ -14,7 +14,7 @@ from .model import (
     uniform_centres,
     zone_centres,
 )
-from . import scenarios
+from . import datasets, scenarios
 from .identify import ClosedLoopIdentifier, Diagnostics, IdentificationResult, Regularization, identify
 from .mpc import CDMPC, MPCConfig
 from .simulate import PlantChange, PlantHistory, Realism, SimulationResult, SolverStats, simulate
@@ -50,6 +50,7 @@ __all__ = [
     "Realism",
     "SimulationResult",
     "SolverStats",
+    "datasets",
     "scenarios",
     "simulate",
 ]
