@@ -19,6 +19,9 @@ from .identify import ClosedLoopIdentifier, Diagnostics, IdentificationResult, R
 from .mpc import CDMPC, MPCConfig
 from .simulate import PlantChange, PlantHistory, Realism, SimulationResult, SolverStats, simulate
 
+from .monitor import MismatchMonitor, OneClassModel
+from .report import MonitorReport
+
 __version__ = "0.1.0"
 
 __all__ = [
@@ -53,4 +56,7 @@ __all__ = [
     "datasets",
     "scenarios",
     "simulate",
+    "MismatchMonitor",
+    "MonitorReport",
+    "OneClassModel",
 ]
