@@ -1,4 +1,4 @@
-"""The ``cdmpm`` command line: ``demo``, ``simulate``, ``identify``, ``scenarios``.
+"""The ``cdmpm`` command line: ``demo``, ``monitor``, ``study``, ``simulate``, ``identify``, ``scenarios``.
 
 Every command that writes files refuses to overwrite existing ones unless given ``--overwrite``.
 """
@@ -43,39 +43,107 @@ def _estimates(res) -> dict:
     }
 
 
+_DEMO_FILES = ("fig3_identification.png", "fig4_colormaps.png", "fig5_detection.png", "report.csv", "summary.json")
+
+
 def cmd_demo(args) -> int:
-    """Example 1 of the paper in closed loop: simulate, identify the last 400 scans, compare with the truth."""
+    """Example 2 of the paper end to end: simulate, train on 0..3999, score the rest, write figures and tables."""
+    from . import plots
+    from .monitor import MismatchMonitor
+
     out = pathlib.Path(args.out)
-    target = out / "identification.json"
-    if target.exists() and not args.overwrite:
-        raise FileExistsError(f"{target} exists; pass --overwrite to replace it")
+    targets = [out / name for name in _DEMO_FILES]
+    existing = [str(t) for t in targets if t.exists()]
+    if existing and not args.overwrite:
+        raise FileExistsError(f"{', '.join(existing)} exist(s); pass --overwrite to replace them")
     out.mkdir(parents=True, exist_ok=True)
-    scen = scenarios.paper_example_1()
-    proc = scen.process
+    say = (lambda *a: None) if args.quiet else print
     t0 = time.perf_counter()
-    print(f"Simulating {scen.name}: {scen.n_samples} scans under the CD-MPC (seed {args.seed}) ...")
+    scen = scenarios.paper_example_2()
+    proc = scen.process
+    say(f"Simulating {scen.name}: {scen.n_samples} scans under the CD-MPC (seed {args.seed}) ...")
     sim = scen.run(args.seed, progress=not args.quiet)
-    start, stop = scen.training
-    print(f"Identifying the process from routine closed-loop scans {start}..{stop - 1} ...")
-    res = identify(sim.y[start:stop], sim.u[start:stop], centres=proc.centres, bin_width=proc.bin_width,
-                   delay=proc.delay)
-    truth = proc.spatial
-    rows = [
-        ("gain", truth.gain, res.spatial.gain),
-        ("width [mm]", truth.width, res.spatial.width),
-        ("divergence", truth.divergence, res.spatial.divergence),
-        ("attenuation", truth.attenuation, res.spatial.attenuation),
-        ("pole f", proc.pole, res.f),
-    ]
-    print(f"\n{'parameter':14s} {'true':>10s} {'estimate':>10s}")
-    for name, true, est in rows:
-        print(f"{name:14s} {true:10.4f} {est:10.4f}")
-    knot_err = float(np.linalg.norm(res.c - proc.knots) / np.linalg.norm(proc.knots))
-    print(f"\nspatial knots: relative error {knot_err:.1%}; loss per iteration {np.round(res.loss_history, 6)}")
-    doc = {"scenario": scen.name, "seed": args.seed, "true": {n: t for n, t, _ in rows},
-           "estimate": _estimates(res), "knot_error": knot_err, "seconds": time.perf_counter() - t0}
-    _write_json(target, doc, args.overwrite)
-    print(f"wrote {target} ({doc['seconds']:.1f} s)")
+    a, b = scen.training
+    say(f"Training the monitor on scans {a}..{b - 1} ...")
+    mon = MismatchMonitor(centres=proc.centres, bin_width=proc.bin_width, delay=proc.delay)
+    mon.fit(sim.y[a:b], sim.u[a:b], progress=not args.quiet)
+    say(f"Scoring scans {b}..{sim.n_samples - 1} ...")
+    rep = mon.score(sim.y[b:], sim.u[b:], t0=b, progress=not args.quiet)
+    w = mon.window
+    res = identify(sim.y[b - w:b], sim.u[b - w:b], centres=proc.centres, bin_width=proc.bin_width, delay=proc.delay)
+    events = [(ev.start, f"{ev.part} ({ev.parameter})") for ev in scen.truth]
+    plots.plot_identification(res, proc, targets[0], overwrite=args.overwrite)
+    plots.plot_colormaps(sim.y, sim.u, targets[1], events=events, overwrite=args.overwrite)
+    hist = sim.plant
+    truth = {"gain": hist.gain, "width": hist.width, "divergence": hist.divergence, "attenuation": hist.attenuation,
+             "pole": hist.pole}
+    plots.plot_detection(rep, targets[2], truth=truth, training=mon.training_report_, events=events,
+                         overwrite=args.overwrite)
+    rep.to_csv(targets[3], overwrite=args.overwrite)
+    summary = rep.summary()
+    summary.update(scenario=scen.name, seed=args.seed, training=[a, b],
+                   events=[{"part": ev.part, "parameter": ev.parameter, "start": ev.start, "end": ev.end}
+                           for ev in scen.truth],
+                   baseline_first_below_0_9=next((int(e) for e, v in zip(rep.end, rep.baseline_index) if v < 0.9),
+                                                 None),
+                   seconds=time.perf_counter() - t0)
+    _write_json(targets[4], summary, args.overwrite)
+    print(f"{scen.name}, seed {args.seed}: {len(rep)} windows scored after training on {a}..{b - 1}")
+    for ev in scen.truth:
+        print(f"  event: {ev.part} ({ev.parameter}) from {ev.start}, settled at {ev.end}")
+    for part, first in summary["first_alarm"].items():
+        print(f"  first {part:8s} alarm: {'none' if first is None else f'window ending {first}'}")
+    print(f"  baseline index first below 0.9 at window ending {summary['baseline_first_below_0_9']}")
+    for run in summary["verdict_timeline"]:
+        print(f"  windows ending {run['from_end']:>5d}-{run['to_end']:>5d}: {run['verdict']}")
+    print(f"wrote {len(targets)} files to {out} ({summary['seconds']:.1f} s)")
+    return 0
+
+
+def cmd_monitor(args) -> int:
+    """Train a monitor on one data file and score another; write the report (and the monitor)."""
+    from .monitor import MismatchMonitor
+
+    if args.out and args.output:
+        raise CdmpmError("give either --out DIR or -o REPORT.csv, not both")
+    csv_path = pathlib.Path(args.output) if args.output else pathlib.Path(args.out or ".") / "report.csv"
+    json_path = csv_path.with_name(csv_path.stem + "_summary.json")
+    for f in (csv_path, json_path):
+        if f.exists() and not args.overwrite:
+            raise FileExistsError(f"{f} exists; pass --overwrite to replace it")
+    train = load_data(args.train)
+    data = load_data(args.data)
+    if train.u.shape[1] != data.u.shape[1] or train.y.shape[1] != data.y.shape[1]:
+        raise CdmpmError(f"--train has {train.y.shape[1]} bins x {train.u.shape[1]} actuators but --data has "
+                         f"{data.y.shape[1]} x {data.u.shape[1]}")
+    mon = MismatchMonitor(centres=train.centres, bin_width=train.bin_width, delay=args.delay, window=args.window,
+                          step=args.step, valid_bins=train.valid_bins)
+    mon.fit(train.y, train.u, progress=not args.quiet)
+    rep = mon.score(data.y, data.u, progress=not args.quiet)
+    csv_path.parent.mkdir(parents=True, exist_ok=True)
+    rep.to_csv(csv_path, overwrite=args.overwrite)
+    _write_json(json_path, rep.summary(), args.overwrite)
+    if args.save_monitor:
+        mon.save(args.save_monitor, overwrite=args.overwrite)
+        print(f"saved the monitor to {args.save_monitor}(.json/.npz)")
+    s = rep.summary()
+    print(f"{len(rep)} windows; first alarms: " + ", ".join(f"{k} {v}" for k, v in s["first_alarm"].items()))
+    print(f"verdicts: " + ", ".join(f"{k} {v}" for k, v in s["verdict_counts"].items() if v))
+    print(f"wrote {csv_path} and {json_path}")
+    return 0
+
+
+def cmd_study(args) -> int:
+    """Scenario matrix over seeds: alarm rates before/after each change and delays to the first alarm."""
+    from .study import format_study, run_study
+
+    if args.json and pathlib.Path(args.json).exists() and not args.overwrite:
+        raise FileExistsError(f"{args.json} exists; pass --overwrite to replace it")
+    results = run_study(args.scenarios or None, args.seeds, progress=not args.quiet)
+    print(format_study(results))
+    if args.json:
+        _write_json(pathlib.Path(args.json), {"results": results}, args.overwrite)
+        print(f"wrote {args.json}")
     return 0
 
 
@@ -130,12 +198,34 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="cdmpm", description="Model-plant mismatch detection for CD processes")
     sub = parser.add_subparsers(dest="command", required=True)
 
-    p = sub.add_parser("demo", help="run the paper's example end to end on built-in data")
+    p = sub.add_parser("demo", help="the paper's Example 2 end to end: figures and tables in a folder")
     p.add_argument("--out", default="cdmpm-demo", help="folder for figures and tables (default cdmpm-demo)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--overwrite", action="store_true", help="replace files from an earlier run")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=cmd_demo)
+
+    p = sub.add_parser("monitor", help="train a mismatch monitor on one NPZ data file and score another")
+    p.add_argument("--train", required=True, help="NPZ data file of normal operation (keys y, u, ts, centres, "
+                   "bin_width)")
+    p.add_argument("--data", required=True, help="NPZ data file to score")
+    p.add_argument("--out", help="folder for report.csv and report_summary.json (default: current folder)")
+    p.add_argument("-o", "--output", help="report CSV file (the summary goes next to it)")
+    p.add_argument("--save-monitor", help="also save the fitted monitor as PATH.json + PATH.npz")
+    p.add_argument("--delay", type=int, default=2)
+    p.add_argument("--window", type=int, default=400)
+    p.add_argument("--step", type=int, default=100)
+    p.add_argument("--overwrite", action="store_true")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_monitor)
+
+    p = sub.add_parser("study", help="the scenario matrix over several seeds (alarm rates, delays)")
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    p.add_argument("--scenarios", nargs="+", help="scenario names (default: the whole matrix)")
+    p.add_argument("--json", help="also write the results to this JSON file")
+    p.add_argument("--overwrite", action="store_true")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_study)
 
     p = sub.add_parser("simulate", help="simulate a scenario to an NPZ data file")
     p.add_argument("config", help="scenario TOML file, or a built-in scenario name (see `cdmpm scenarios`)")

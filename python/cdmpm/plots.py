@@ -1,0 +1,137 @@
+"""Figures like the paper's (Figs. 3-5), drawn with matplotlib's Agg backend into PNG files.
+
+- :func:`plot_identification`: impulse responses of the true and estimated noise, temporal and spatial models.
+- :func:`plot_colormaps`: colormaps of ``y`` and ``u`` over time with the scheduled events marked.
+- :func:`plot_detection`: parameter estimates per window against the truth, and the three SVM scores next to
+  the variance-based baseline index.
+"""
+
+from __future__ import annotations
+
+import pathlib
+
+import numpy as np
+from scipy import signal
+
+__all__ = ["plot_identification", "plot_colormaps", "plot_detection"]
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save(fig, path, overwrite: bool) -> pathlib.Path:
+    path = pathlib.Path(path)
+    if path.exists() and not overwrite:
+        raise FileExistsError(f"{path} exists; pass overwrite=True to replace it")
+    fig.savefig(path, dpi=110)
+    import matplotlib.pyplot as plt
+
+    plt.close(fig)
+    return path
+
+
+def plot_identification(res, process, path, *, n_noise: int = 30, n_temporal: int = 50,
+                        overwrite: bool = False) -> pathlib.Path:
+    """Fig. 3: true against estimated noise IR (``H`` against ``1/A``), temporal IR and spatial knots."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(1, 3, figsize=(13, 3.6))
+    imp = np.zeros(n_noise + 1)
+    imp[0] = 1.0
+    h_true = signal.lfilter(process.noise.num, process.noise.den, imp)[1:]
+    k = np.arange(1, n_noise + 1)
+    ax[0].plot(k, h_true, "r-.", label="true H")
+    ax[0].plot(k, res.noise_impulse_response(n_noise), "b-", label="estimated 1/A")
+    ax[0].set(title="noise model", xlabel="lag [samples]")
+    lags = np.arange(n_temporal)
+    g_true = np.zeros(n_temporal)
+    d = process.delay
+    g_true[d:] = (1 - process.pole) * process.pole ** np.arange(n_temporal - d)
+    ax[1].plot(lags, g_true, "r-.", label="true")
+    ax[1].plot(lags, res.temporal_impulse_response(n_temporal, parametric=True), "b-", label="estimated h/(1-fq^-1)")
+    ax[1].plot(lags, res.temporal_impulse_response(n_temporal, parametric=False), "g:", label="estimated B/A")
+    ax[1].set(title="temporal model (unit gain)", xlabel="lag [samples]")
+    p = res.c.size
+    ax[2].plot(np.arange(p), process.knots[:p], "r-.", label="true")
+    ax[2].plot(np.arange(p), res.c, "b-", label="estimated c")
+    ax[2].set(title="spatial model", xlabel="distance from centre [bins]")
+    for a in ax:
+        a.legend(fontsize=8)
+        a.grid(alpha=0.3)
+    fig.tight_layout()
+    return _save(fig, path, overwrite)
+
+
+def plot_colormaps(y, u, path, *, events=(), overwrite: bool = False) -> pathlib.Path:
+    """Fig. 4: colormaps of ``y`` (n_scans, n_bins) and ``u`` (n_scans, n_actuators); ``events`` is a sequence of
+    ``(sample, label)`` marked with vertical lines."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(2, 1, figsize=(12, 6), sharex=True)
+    for a, data, name, unit in ((ax[0], y, "output y", "bin"), (ax[1], u, "input u", "actuator")):
+        lim = float(np.nanpercentile(np.abs(data), 99.5)) or 1.0
+        im = a.imshow(np.asarray(data).T, aspect="auto", origin="lower", cmap="RdBu_r", vmin=-lim, vmax=lim,
+                      interpolation="nearest", extent=(0, data.shape[0], 0, data.shape[1]))
+        fig.colorbar(im, ax=a, pad=0.01)
+        a.set(title=name, ylabel=unit)
+        for t, label in events:
+            a.axvline(t, color="k", lw=1.2, ls="--")
+            a.text(t, data.shape[1] * 1.01, label, fontsize=8, ha="left", va="bottom")
+    ax[1].set_xlabel("sample")
+    fig.tight_layout()
+    return _save(fig, path, overwrite)
+
+
+def plot_detection(report, path, *, truth=None, training=None, events=(), overwrite: bool = False) -> pathlib.Path:
+    """Fig. 5: per-window estimates (left; ``truth`` maps a name to an array over samples) and the scores
+    ``p``, ``s`` of each part next to the baseline index (right)."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(5, 2, figsize=(13, 11), sharex=True)
+    reports = [r for r in (training, report) if r is not None]
+    end = np.concatenate([r.end for r in reports])
+    params = (("gain", "gain"), ("width", "width [mm]"), ("divergence", "divergence"),
+              ("attenuation", "attenuation"), ("pole", "pole f"))
+    for i, (name, label) in enumerate(params):
+        a = ax[i, 0]
+        a.plot(end, np.concatenate([getattr(r, name) for r in reports]), "b-", lw=1, label="estimate per window")
+        if truth is not None and name in truth:
+            t = np.asarray(truth[name])
+            a.plot(np.arange(t.size), t, "r-.", label="true")
+        a.set_ylabel(label)
+        a.grid(alpha=0.3)
+    ax[0, 0].legend(fontsize=8)
+    ax[4, 0].set_xlabel("window end [sample]")
+    for i, part in enumerate(("noise", "temporal", "spatial")):
+        a = ax[i, 1]
+        a.plot(end, np.concatenate([getattr(r, f"p_{part}") for r in reports]), "b.-", lw=0.8, label="p (SVM)")
+        a.axhline(0, color="k", lw=0.6)
+        a2 = a.twinx()
+        a2.step(end, np.concatenate([getattr(r, f"s_{part}") for r in reports]), "m-", where="post", lw=1,
+                label="s (fraction outside)")
+        a2.set_ylim(-0.05, 1.05)
+        a.set_ylabel(f"{part}")
+        a.grid(alpha=0.3)
+        if i == 0:
+            a.legend(loc="upper left", fontsize=8)
+            a2.legend(loc="lower left", fontsize=8)
+    a = ax[3, 1]
+    a.plot(end, np.concatenate([r.baseline_index for r in reports]), "k.-", lw=0.8)
+    a.set(ylabel="baseline index", ylim=(0, 1.05))
+    a.grid(alpha=0.3)
+    a = ax[4, 1]
+    codes = ("normal", "noise", "spatial", "temporal", "spatial+temporal", "not identifiable")
+    verdicts = np.concatenate([r.verdict for r in reports])
+    a.plot(end, [codes.index(v) if v in codes else -1 for v in verdicts], "k.", ms=4)
+    a.set_yticks(range(len(codes)), codes, fontsize=7)
+    a.set_xlabel("window end [sample]")
+    for a in ax.ravel():
+        if training is not None and len(training):
+            a.axvspan(0, training.end[-1], color="g", alpha=0.06)
+        for t, _ in events:
+            a.axvline(t, color="r", lw=0.8, ls="--")
+    fig.tight_layout()
+    return _save(fig, path, overwrite)

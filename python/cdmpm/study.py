@@ -1,0 +1,83 @@
+"""Scenario study: the monitor on the SPEC section 5 scenario matrix over several seeds.
+
+For each scenario and seed: simulate, train on the scenario's training interval, score the rest, and per model
+part report the alarm rate before the change (windows ending at or before its start), after it has settled
+(windows starting at or after its end), and the delay from the start of the change to the first alarm; plus the
+fraction of windows with exactly the expected verdict before and after.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from . import scenarios as _scenarios
+from .monitor import MismatchMonitor
+from .report import PARTS
+
+__all__ = ["evaluate", "run_study", "format_study"]
+
+
+def evaluate(scenario, report) -> dict:
+    """Alarm rates, delays and verdict accuracy of ``report`` against the scenario's ground truth."""
+    truth = scenario.truth
+    start = min((ev.start for ev in truth), default=None)
+    settled = max((ev.end for ev in truth), default=None)
+    end = report.end
+    pre = end <= start if start is not None else np.ones(end.size, bool)
+    post = (end - report.window >= settled) if settled is not None else np.zeros(end.size, bool)
+    out = {"scenario": scenario.name, "windows_pre": int(pre.sum()), "windows_post": int(post.sum()), "parts": {}}
+    expected_post = scenario.expected_verdict(settled, settled=True) if settled is not None else "normal"
+    for part in PARTS:
+        alarm = getattr(report, f"alarm_{part}")
+        first = report.first_alarm(part, after=start) if start is not None else None
+        out["parts"][part] = {
+            "changed": bool(scenario.changed(settled if settled is not None else 0, settled=True)[part]),
+            "alarm_pre": float(alarm[pre].mean()) if pre.any() else float("nan"),
+            "alarm_post": float(alarm[post].mean()) if post.any() else float("nan"),
+            "delay": None if first is None else int(first - start),
+        }
+    out["verdict_pre_ok"] = float(np.mean(report.verdict[pre] == "normal")) if pre.any() else float("nan")
+    out["expected_post"] = expected_post
+    out["verdict_post_ok"] = float(np.mean(report.verdict[post] == expected_post)) if post.any() else float("nan")
+    return out
+
+
+def run_study(names=None, seeds=(0, 1, 2), *, progress: bool = False, **monitor_options) -> list:
+    """Run the study; returns one :func:`evaluate` dict per (scenario, seed), with ``seed`` added."""
+    matrix = _scenarios.scenario_matrix()
+    names = list(matrix) if names is None else list(names)
+    results = []
+    items = [(n, s) for n in names for s in seeds]
+    if progress:
+        from tqdm import tqdm
+
+        items = tqdm(items, desc="scenarios", unit="run")
+    for name, seed in items:
+        scen = matrix[name] if name in matrix else _scenarios.get(name)
+        sim = scen.run(seed)
+        proc = scen.process
+        a, b = scen.training
+        mon = MismatchMonitor(centres=proc.centres, bin_width=proc.bin_width, delay=proc.delay, **monitor_options)
+        mon.fit(sim.y[a:b], sim.u[a:b])
+        rep = mon.score(sim.y[b:], sim.u[b:], t0=b)
+        res = evaluate(scen, rep)
+        res["seed"] = int(seed)
+        results.append(res)
+    return results
+
+
+def format_study(results) -> str:
+    """A plain-text table: per scenario, seed and part the alarm rates pre/post and the delay to first alarm."""
+    lines = [f"{'scenario':18s} {'seed':>4s}  " + "  ".join(f"{p + ' pre/post/delay':>26s}" for p in PARTS)
+             + f"  {'verdict ok pre/post':>20s}"]
+    for r in results:
+        cells = []
+        for part in PARTS:
+            d = r["parts"][part]
+            delay = "-" if d["delay"] is None else str(d["delay"])
+            mark = "*" if d["changed"] else " "
+            cells.append(f"{mark}{d['alarm_pre']:8.2f} {d['alarm_post']:6.2f} {delay:>9s}")
+        lines.append(f"{r['scenario']:18s} {r['seed']:4d}  " + "  ".join(f"{c:>26s}" for c in cells)
+                     + f"  {r['verdict_pre_ok']:9.2f} {r['verdict_post_ok']:9.2f}")
+    lines.append("(* = the part that changes; delay in samples from the start of the change to the first alarm)")
+    return "\n".join(lines)
