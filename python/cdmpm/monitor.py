@@ -130,7 +130,9 @@ class OneClassModel:
         """Decision values of the rows of ``X`` (raw features), shape (n,); NaN rows give NaN."""
         Z = self.standardise(X)
         d2 = np.sum((Z[:, None, :] - self.support_vectors[None, :, :]) ** 2, axis=2)
-        return np.exp(-self.gamma * d2) @ self.dual_coef + self.intercept
+        # A row-wise sum, not a matrix product: BLAS blocking would make a row's value depend on how many rows are
+        # evaluated together, and streaming (one window) must equal batch scoring bit for bit.
+        return np.sum(np.exp(-self.gamma * d2) * self.dual_coef, axis=1) + self.intercept
 
     def arrays(self, prefix: str) -> dict:
         return {f"{prefix}_mean": self.mean, f"{prefix}_scale": self.scale,

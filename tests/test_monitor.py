@@ -1,0 +1,210 @@
+"""Mismatch monitor (SPEC section 4): Example 2 acceptance, scenario-matrix verdicts, save/load, streaming,
+files that are not overwritten, errors that name the argument, windows that are not identifiable."""
+
+import json
+
+import numpy as np
+import pytest
+
+import cdmpm
+from cdmpm import MismatchMonitor, scenarios
+from cdmpm.monitor import OneClassModel
+from cdmpm.study import evaluate
+
+
+def make_monitor(proc, **kw):
+    return MismatchMonitor(centres=proc.centres, bin_width=proc.bin_width, delay=proc.delay, **kw)
+
+
+@pytest.fixture(scope="module")
+def example2():
+    scen = scenarios.paper_example_2()
+    sim = scen.run(0)
+    a, b = scen.training
+    mon = make_monitor(scen.process).fit(sim.y[a:b], sim.u[a:b])
+    rep = mon.score(sim.y[b:], sim.u[b:], t0=b)
+    return scen, sim, mon, rep
+
+
+def test_example_2_acceptance(example2):
+    scen, sim, mon, rep = example2
+    end, w = rep.end, rep.window
+    before_width = end <= 8000  # windows between training and the width change (the noise change inside)
+    noise_settled = end - w >= 6300
+    width_settled = end - w >= 8300
+    assert before_width.sum() >= 30 and width_settled.sum() >= 30
+    assert rep.alarm_spatial[before_width].mean() <= 0.05
+    assert rep.alarm_temporal[before_width].mean() <= 0.05
+    assert rep.alarm_noise[noise_settled].mean() >= 0.8
+    assert rep.alarm_spatial[width_settled].mean() >= 0.8
+    assert rep.alarm_temporal[width_settled].mean() <= 0.05
+    # The baseline index drops with the noise change already, before any process mismatch.
+    assert np.all(rep.baseline_index[end <= 6000] > 0.9)
+    assert np.median(rep.baseline_index[noise_settled & before_width]) < 0.9
+    # Verdicts: normal before 6000, a noise change in between, spatial once the width change settled.
+    assert np.mean(rep.verdict[end <= 6000] == "normal") >= 0.9
+    assert np.mean(rep.verdict[noise_settled & before_width] == "noise") >= 0.9
+    assert np.mean(rep.verdict[width_settled] == "spatial") >= 0.8
+
+
+def test_report_fields(example2):
+    _, _, mon, rep = example2
+    for name in ("end", "p_temporal", "p_spatial", "p_noise", "s_temporal", "s_spatial", "s_noise",
+                 "alarm_temporal", "alarm_spatial", "alarm_noise", "baseline_index", "verdict"):
+        assert getattr(rep, name).shape == (len(rep),)
+    assert np.all(np.diff(rep.end) == mon.step) and rep.end[0] == 4000 + mon.window
+    assert set(rep.verdict) <= set(cdmpm.report.VERDICTS)
+    assert np.all((rep.baseline_index > 0) & (rep.baseline_index <= 1))
+    s = rep.summary()
+    json.dumps(s)
+    assert s["first_alarm"]["noise"] is not None and 6000 < s["first_alarm"]["noise"] <= 7000
+
+
+def _verdicts_right(scen, rep):
+    ev = evaluate(scen, rep)
+    for part, d in ev["parts"].items():
+        assert d["alarm_pre"] <= 0.1, (scen.name, part, d)
+        if d["changed"]:
+            assert d["alarm_post"] >= 0.8, (scen.name, part, d)
+        else:
+            assert d["alarm_post"] <= 0.2, (scen.name, part, d)
+    assert ev["verdict_pre_ok"] >= 0.9, ev
+    assert ev["verdict_post_ok"] >= 0.8, ev
+
+
+def _run_matrix_case(name, seed):
+    scen = scenarios.scenario_matrix()[name]
+    sim = scen.run(seed)
+    a, b = scen.training
+    mon = make_monitor(scen.process).fit(sim.y[a:b], sim.u[a:b])
+    return scen, mon.score(sim.y[b:], sim.u[b:], t0=b)
+
+
+@pytest.mark.parametrize("name", list(scenarios.scenario_matrix()))
+def test_scenario_matrix_verdicts(name):
+    _verdicts_right(*_run_matrix_case(name, 0))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", [1, 2, 3])
+@pytest.mark.parametrize("name", list(scenarios.scenario_matrix()))
+def test_scenario_matrix_verdicts_more_seeds(name, seed):
+    _verdicts_right(*_run_matrix_case(name, seed))
+
+
+def test_save_load_scores_identically(example2, tmp_path):
+    _, sim, mon, _ = example2
+    y, u = sim.y[7600:8800], sim.u[7600:8800]
+    before = mon.score(y, u)
+    js, nz = mon.save(tmp_path / "mon")
+    assert js.suffix == ".json" and nz.suffix == ".npz"
+    with np.load(nz, allow_pickle=False) as npz:  # plain arrays only
+        assert all(npz[k].dtype != object for k in npz.files)
+    back = MismatchMonitor.load(tmp_path / "mon.json")
+    after = back.score(y, u)
+    for name in after.columns:
+        a, b = getattr(before, name), getattr(after, name)
+        if a.dtype.kind == "f":
+            np.testing.assert_array_equal(a, b)
+        else:
+            assert list(a) == list(b), name
+    assert back.get_params()["alpha"] == tuple(mon.alpha)
+    with pytest.raises(FileExistsError):
+        mon.save(tmp_path / "mon")
+
+
+def test_decision_matches_sklearn():
+    from sklearn.svm import OneClassSVM
+
+    X = np.random.default_rng(5).normal(size=(40, 6)) * [1, 2, 3, 4, 5, 6] + 10
+    model = OneClassModel.fit(X, 2.0, n_resample=200, nu=0.05, gamma="scale", rng=np.random.default_rng(1))
+    Z = np.random.default_rng(1).standard_normal((200, 6)) * np.sqrt(2.0)
+    ref = OneClassSVM(kernel="rbf", nu=0.05, gamma=model.gamma).fit(Z)
+    test = np.random.default_rng(2).normal(size=(50, 6)) * 5 + 10
+    np.testing.assert_allclose(model.decision(test), ref.decision_function(model.standardise(test)),
+                               rtol=1e-10, atol=1e-12)
+
+
+def test_streaming_equals_batch(example2):
+    _, sim, mon, _ = example2
+    y, u = sim.y[5800:7000], sim.u[5800:7000]
+    batch = mon.score(y, u, t0=5800)
+    mon.reset(t0=5800)
+    rows = [r for r in (mon.update(y[t], u[t]) for t in range(y.shape[0])) if r is not None]
+    stream = cdmpm.MonitorReport.concat(rows)
+    assert len(stream) == len(batch)
+    for name in batch.columns:
+        a, b = getattr(batch, name), getattr(stream, name)
+        if a.dtype.kind == "f":
+            np.testing.assert_array_equal(a, b)
+        else:
+            assert list(a) == list(b), name
+    # memory stays flat: the buffer is one window
+    assert mon._stream.y.shape == (mon.window, y.shape[1])
+
+
+def test_files_are_not_overwritten(example2, tmp_path):
+    *_, rep = example2
+    path = rep.to_csv(tmp_path / "r.csv")
+    text = path.read_text().splitlines()
+    assert text[0].startswith("end,p_temporal,p_spatial,p_noise") and len(text) == len(rep) + 1
+    with pytest.raises(FileExistsError):
+        rep.to_csv(path)
+    rep.to_csv(path, overwrite=True)
+
+
+def test_not_identifiable_windows_are_never_mismatch(example2):
+    _, sim, mon, _ = example2
+    y = sim.y[:900].copy()
+    u = np.zeros_like(sim.u[:900])  # no excitation at all
+    rep = mon.score(y, u)
+    assert len(rep) == 6
+    assert set(rep.verdict) == {"not identifiable"}
+    assert np.isnan(rep.p_spatial).all()
+    assert not (rep.alarm_spatial | rep.alarm_temporal | rep.alarm_noise).any()
+
+
+@pytest.mark.parametrize("kw, match", [
+    ({"window": 0}, "window"),
+    ({"step": -1}, "step"),
+    ({"threshold": 1.5}, "threshold"),
+    ({"alpha": (1.0, 2.0)}, "alpha"),
+    ({"alpha_spatial": -1.0}, "alpha_spatial"),
+    ({"nu": 0.0}, "nu"),
+    ({"gamma": "auto"}, "gamma"),
+    ({"temporal_features": "fir"}, "temporal_features"),
+    ({"priors": "never"}, "priors"),
+    ({"n_temporal": 1}, "n_temporal"),
+])
+def test_bad_parameters_name_the_argument(kw, match):
+    proc = cdmpm.CDProcess.paper_example()
+    y = np.zeros((500, proc.n_bins))
+    u = np.zeros((500, proc.centres.size))
+    with pytest.raises(cdmpm.CdmpmError, match=match):
+        make_monitor(proc, **kw).fit(y, u)
+
+
+def test_bad_data_name_the_argument(example2):
+    _, sim, mon, _ = example2
+    proc = cdmpm.CDProcess.paper_example()
+    with pytest.raises(cdmpm.DimensionError, match="u_train"):
+        make_monitor(proc).fit(sim.y[:800], sim.u[:800, :10])
+    with pytest.raises(cdmpm.DimensionError, match="y_train and u_train"):
+        make_monitor(proc).fit(sim.y[:800], sim.u[:700])
+    with pytest.raises(cdmpm.DataError, match="y_train"):
+        make_monitor(proc).fit(sim.y[:300], sim.u[:300])
+    with pytest.raises(cdmpm.ParameterError, match="y"):
+        mon.score(np.full((500, proc.n_bins), np.inf), sim.u[:500])
+    with pytest.raises(cdmpm.DimensionError, match="u_t"):
+        mon.update(sim.y[0], sim.u[0, :3])
+    with pytest.raises(cdmpm.ParameterError, match="not fitted"):
+        make_monitor(proc).score(sim.y[:500], sim.u[:500])
+
+
+def test_load_rejects_other_files(tmp_path):
+    (tmp_path / "x.json").write_text(json.dumps({"format": "something else"}))
+    np.savez(tmp_path / "x.npz", a=np.zeros(2))
+    with pytest.raises(cdmpm.DataError, match="not a saved MismatchMonitor"):
+        MismatchMonitor.load(tmp_path / "x")
+    with pytest.raises(FileNotFoundError):
+        MismatchMonitor.load(tmp_path / "missing")
