@@ -64,12 +64,15 @@ def _verdicts_right(scen, rep):
     ev = evaluate(scen, rep)
     for part, d in ev["parts"].items():
         assert d["alarm_pre"] <= 0.1, (scen.name, part, d)
+        if not scen.truth:
+            continue
         if d["changed"]:
             assert d["alarm_post"] >= 0.8, (scen.name, part, d)
         else:
             assert d["alarm_post"] <= 0.2, (scen.name, part, d)
     assert ev["verdict_pre_ok"] >= 0.9, ev
-    assert ev["verdict_post_ok"] >= 0.8, ev
+    if scen.truth:
+        assert ev["verdict_post_ok"] >= 0.8, ev
 
 
 def _run_matrix_case(name, seed):

@@ -47,9 +47,10 @@ Noise-onset hold-off
 A window that straddles a change of the noise model holds two noise models, which one ``A(q)`` cannot fit; in
 closed loop the coloured residual then biases ``B`` and ``c`` for as long as the window overlaps the change (in
 Example 2 the spatial part voted "outside" in the 6 windows ending 6100-6600, then returned inside). So when the
-noise part turns negative after ``n_recent`` windows without a negative vote, the spatial and temporal votes of
+noise part turns negative after a window inside (the start of a run outside), the spatial and temporal votes of
 that window and of the next ``noise_holdoff - 1`` are counted as not negative (the report's ``noise_hold``
-column). A process mismatch that starts with the noise change is found once the hold ends.
+column). If the noise part returns inside during the hold, the onset was a blip: the hold ends and the held
+votes count again. A process mismatch that starts with the noise change is found once the hold ends.
 
 Kernel priors per window
 ------------------------
@@ -152,21 +153,28 @@ class _Votes:
         self.n = n_recent
         self.holdoff = holdoff
         self.hold = 0
-        self.neg = {part: collections.deque(maxlen=n_recent) for part in PARTS}
+        self.noise_was_negative = False
+        # per part: [negative, held] of the last n_recent windows
+        self.votes = {part: collections.deque(maxlen=n_recent) for part in PARTS}
 
     def push(self, p: dict) -> tuple:
         noise_neg = bool(p["noise"] < 0)
-        if noise_neg and not any(self.neg["noise"]):
+        if self.hold and not noise_neg:
+            # The noise part is back inside: the onset was a blip, not a change. Count the held votes again.
+            self.hold = 0
+            for part in ("spatial", "temporal"):
+                for v in self.votes[part]:
+                    v[1] = False
+        elif noise_neg and not self.noise_was_negative:
             self.hold = self.holdoff  # a noise-model change starts: hold the process votes (module docstring)
+        self.noise_was_negative = noise_neg
         held = self.hold > 0
         self.hold = max(self.hold - 1, 0)
         s = {}
         for part in PARTS:
             negative = bool(p[part] < 0)  # NaN (not identifiable) is not negative
-            if held and part != "noise":
-                negative = False
-            self.neg[part].append(negative)
-            s[part] = sum(self.neg[part]) / self.n
+            self.votes[part].append([negative, held and part != "noise"])
+            s[part] = sum(neg and not h for neg, h in self.votes[part]) / self.n
         return s, held
 
 
