@@ -37,10 +37,19 @@ Measured on the scenario matrix, seeds 0-2, alarm fraction of windows once the c
 - parametric: time constant x2 -> 1.00, delay + 1 -> ~1.00, noise change -> <= 0.12, no change -> 0.00;
 - nonparametric: time constant x2 -> 1.00, delay + 1 -> 0.00-0.37 (missed), noise change -> 0.00.
 
-The parametric IR wins: a one-sample delay increase makes the first-order fit with the assumed delay slower
-(``f`` rises), which moves the whole response, while the high-order ``B/A`` under kernel regularisation absorbs
-the extra delay in its first coefficients, a change that the unit-gain normalisation and the window-to-window
-spread hide. ``"combined"`` (both concatenated) is available.
+The parametric IR catches the delay change: the first-order fit with the assumed delay gets slower (``f`` rises),
+which moves the whole response, while the high-order ``B/A`` under kernel regularisation absorbs the extra delay
+in its first coefficients, a change the window-to-window spread hides. The default ``"combined"`` concatenates
+both (100 values): it detects as the parametric one does and, on Example 2 (seeds 0-2), gave fewer false
+temporal alarms between training and the width change (at most 15 % of windows against 20 %, before the
+hold-off below).
+
+The spatial feature (measured the same way)
+-------------------------------------------
+``spatial_features="rescaled"`` is SPEC's ``c`` after step 6; it carries the gain of the first-order fit, so a
+temporal mismatch leaks into it: spatial alarm fraction after the change 0.38-0.62 (time constant x2) and
+0.19-0.67 (delay + 1). The default ``"nonparametric"``, ``c_als * B(1) / A(1)``, gave 0.12-0.50 and 0.00-0.07,
+and the same detection of gain and width changes.
 
 Noise-onset hold-off
 --------------------
