@@ -17,10 +17,12 @@ The regression then uses the penalty ``s2 P^-1`` (a ridge shaped like the prior)
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import functools
+from dataclasses import dataclass
 
 import numpy as np
-from scipy import linalg, optimize
+from scipy import optimize
+from scipy.linalg import lapack
 
 __all__ = ["KernelPrior", "kernel_matrix", "tune_priors", "neg_log_marginal_likelihood"]
 
@@ -70,13 +72,30 @@ class KernelPrior:
         return cls(str(d["kind"]), int(d["size"]), float(d["scale"]), float(d["decay"]), float(d.get("corr", 0.0)))
 
 
+@functools.lru_cache(maxsize=64)
+def _indices(size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Index grids of a kernel of this size (1-based): ``max(i, j)``, ``i + j`` and ``|i - j|``."""
+    i = np.arange(1, size + 1)
+    grid_max = np.maximum(i[:, None], i[None, :])
+    grid_sum = i[:, None] + i[None, :]
+    grid_lag = np.abs(i[:, None] - i[None, :])
+    for g in (grid_max, grid_sum, grid_lag):
+        g.setflags(write=False)
+    return grid_max, grid_sum, grid_lag
+
+
+def _powers(base: float, top: int) -> np.ndarray:
+    """``base**k`` for k = 0..top, by table lookup rather than elementwise ``**`` on a grid (much faster)."""
+    return base ** np.arange(top + 1, dtype=float)
+
+
 def kernel_matrix(kind: str, size: int, decay: float, corr: float = 0.0) -> np.ndarray:
     """The stable-spline kernel ``K`` of shape (size, size), indices 1..size."""
-    i = np.arange(1, size + 1, dtype=float)
+    grid_max, grid_sum, grid_lag = _indices(size)
     if kind == "tc":
-        return decay ** np.maximum(i[:, None], i[None, :])
+        return _powers(decay, size)[grid_max]
     if kind == "dc":
-        return decay ** ((i[:, None] + i[None, :]) / 2.0) * corr ** np.abs(i[:, None] - i[None, :])
+        return _powers(np.sqrt(decay), 2 * size)[grid_sum] * _powers(corr, size)[grid_lag]
     raise ValueError(f"unknown kernel kind {kind!r}; use 'tc' or 'dc'")
 
 
@@ -130,14 +149,14 @@ def _sqrt(kind: str, n: int, decay: float, corr: float) -> np.ndarray:
 
 def _dkernel(kind: str, n: int, decay: float, corr: float) -> list[np.ndarray]:
     """Derivatives of the unit-scale kernel with respect to logit(decay) [and atanh(corr)]."""
-    i = np.arange(1, n + 1, dtype=float)
+    grid_max, grid_sum, grid_lag = _indices(n)
     K = kernel_matrix(kind, n, decay, corr)
     if kind == "tc":
-        return [K * np.maximum(i[:, None], i[None, :]) * (1.0 - decay)]
-    lag = np.abs(i[:, None] - i[None, :])
-    d_decay = K * (i[:, None] + i[None, :]) / 2.0 * (1.0 - decay)
-    base = decay ** ((i[:, None] + i[None, :]) / 2.0)
-    d_corr = np.where(lag > 0, base * lag * corr ** np.maximum(lag - 1, 0), 0.0) * (1.0 - corr * corr)
+        return [K * grid_max * (1.0 - decay)]
+    d_decay = K * grid_sum * (0.5 * (1.0 - decay))
+    # d corr^l / d atanh(corr) = l corr^(l-1) (1 - corr^2), written without dividing by corr
+    lagged = _powers(np.sqrt(decay), 2 * n)[grid_sum] * np.concatenate([[0.0], _powers(corr, n - 1)])[grid_lag]
+    d_corr = lagged * grid_lag * (1.0 - corr * corr)
     return [d_decay, d_corr]
 
 
@@ -162,17 +181,18 @@ def _nlml(gram, rhs, yty, n_rows, s2, priors, *, gradient: bool):
     GL = gram @ L
     S = L.T @ GL / s2
     S[np.diag_indices_from(S)] += 1.0
-    try:
-        ch = linalg.cholesky(S, lower=True, check_finite=False)
-    except linalg.LinAlgError:
+    # Raw LAPACK: these matrices are small, and scipy.linalg's wrappers cost more than the factorisation.
+    ch, info = lapack.dpotrf(S, lower=1, clean=1)
+    if info != 0:
         return (np.inf, None) if gradient else np.inf
-    v = linalg.solve_triangular(ch, L.T @ rhs, lower=True, check_finite=False)
+    v, _ = lapack.dtrtrs(ch, L.T @ rhs, lower=1)
     value = float((yty - float(v @ v) / s2) / s2 + 2.0 * np.sum(np.log(np.diag(ch))) + n_rows * np.log(s2))
     if not gradient:
         return value
-    theta = L @ linalg.solve_triangular(ch, v, lower=True, trans="T", check_finite=False) / s2
+    w, _ = lapack.dtrtrs(ch, v, lower=1, trans=1)
+    theta = L @ w / s2
     g = (rhs - gram @ theta) / s2
-    X = linalg.solve_triangular(ch, GL.T, lower=True, check_finite=False)  # ch^-1 L' G
+    X, _ = lapack.dtrtrs(ch, np.ascontiguousarray(GL.T), lower=1)  # ch^-1 L' G
     W = gram / s2 - X.T @ X / (s2 * s2)
     grad, start = [], 0
     for p in priors:
