@@ -38,9 +38,36 @@ def test_window_runs_and_losses_agree():
     assert loss == pytest.approx(yy1 - 2 * th @ r1 + th @ g1 @ th, rel=1e-10)
     assert loss == pytest.approx(yy3 - 2 * c @ r3 + c @ g3 @ c, rel=1e-10)
     assert w.n_rows == m * w.usable_times.size
-    assert w.residual_covariance(a, b, c).shape == (m, m)
+    cov = w.residual_covariance(a, b, c)
+    assert cov.shape == (m, m)
+    e = w.residuals(a, b, c)
+    assert e.shape == (w.usable_times.size, m)
+    assert float(np.sum(e * e)) == pytest.approx(loss, rel=1e-12)
+    np.testing.assert_allclose(e.T @ e / e.shape[0], cov, rtol=1e-12, atol=1e-14)
     h, f, sse = w.temporal_fit(a, c, 0.01, 0.99)
     assert 0.01 <= f <= 0.99 and np.isfinite(h) and sse >= 0
+
+
+def test_residuals_match_numpy_reference():
+    from cdmpm import reference
+    from cdmpm.model import basis_matrices
+
+    rng = np.random.default_rng(5)
+    m, n, N, p = 15, 5, 70, 4
+    centres = 3.0 * np.arange(n) + 1.2
+    y, u = rng.standard_normal((N, m)), rng.standard_normal((N, n))
+    vb, vs = np.ones(m, bool), np.ones(N, bool)
+    vb[[0, 9]] = False
+    vs[[25, 40]] = False
+    y[:, 0] = np.nan
+    y[25] = np.nan
+    w = _core.Window(y, u, _core.Basis(m, centres, p), 2, 3, 4, vb, vs)
+    ref = reference.NumpyWindow(y, u, basis_matrices(m, centres, p), 2, 3, 4, vb, vs)
+    a, b, c = np.array([0.2, -0.1, 0.05]), np.linspace(1.0, 0.2, 5), np.exp(-np.arange(p))
+    e, e_ref = w.residuals(a, b, c), ref._residuals(a, b, c)
+    assert e.shape == e_ref.shape
+    np.testing.assert_allclose(e, e_ref, rtol=1e-12, atol=1e-12 * np.abs(e_ref).max())
+    np.testing.assert_array_equal(w.usable_times, ref.usable_times)
 
 
 def test_errors_are_cdmpm_exceptions():
@@ -63,6 +90,13 @@ def test_solve_fit_spatial_lfilter():
     np.testing.assert_allclose(x, np.linalg.solve(g, [1.0, 2.0]))
     ev = np.linalg.eigvalsh(g)
     assert cond == pytest.approx(ev[-1] / ev[0])
+    x2, cond2 = _core.solve_regularised(g, np.array([1.0, 2.0]), np.zeros((2, 2)), condition=False)
+    np.testing.assert_array_equal(x2, x)
+    assert np.isnan(cond2)
+    # A singular system still falls back to the pseudo-inverse (and reports its condition number).
+    x3, cond3 = _core.solve_regularised(np.ones((2, 2)), np.array([2.0, 2.0]), np.zeros((2, 2)), condition=False)
+    np.testing.assert_allclose(x3, [1.0, 1.0])
+    assert not np.isnan(cond3)
     from scipy import signal
 
     xs = np.random.default_rng(3).standard_normal((50, 3))

@@ -100,6 +100,10 @@ class Window:
         """
     def loss(self, a: _F, b: _F, c: _F) -> float:
         """Sum over the rows of ``(A(q) y_i(t) - (G(c) B(q) u(t-d))_i)^2``, computed from the residuals."""
+    def residuals(self, a: _F, b: _F, c: _F) -> _F:
+        """The residuals ``e_i(t) = A(q) y_i(t) - (G(c) B(q) u(t-d))_i`` of ``loss``: shape (T, m_valid), rows the
+        usable times in order, columns the valid bins in order (Fortran-ordered, no copy). ``loss`` is
+        ``sum(e**2)`` and ``residual_covariance`` is ``e.T @ e / T``."""
     def residual_covariance(self, a: _F, b: _F, c: _F) -> _F:
         """``(1/T) sum_t e(t) e(t)^T`` over the usable times, valid bins only: shape (m_valid, m_valid)."""
     def temporal_fit(self, a: _F, c: _F, f_min: float, f_max: float) -> tuple[float, float, float]:
@@ -111,8 +115,11 @@ class Window:
         by Brent's bounded method (xatol 1e-10) on the best grid bracket. ``sse`` is recomputed from the residuals.
         """
 
-def solve_regularised(gram: _F, rhs: _F, penalty: _F) -> tuple[_F, float]:
+def solve_regularised(gram: _F, rhs: _F, penalty: _F, condition: bool = True) -> tuple[_F, float]:
     """``x = (gram + penalty)^-1 rhs`` (shapes (L, L), (L,), (L, L)) and the condition number.
+
+    With ``condition=False`` the eigendecomposition is skipped when Cholesky succeeds and the condition number
+    returned is NaN (the fall-back below still computes it).
 
     Cholesky of ``gram + penalty`` (lower triangle read, matrix taken symmetric); if it fails or gives a
     non-finite result, the pseudo-inverse from a symmetric eigendecomposition (eigenvalues below

@@ -62,27 +62,53 @@ pub fn lfilter(num: &[f64], den: &[f64], x: &[f64], t_len: usize, k: usize) -> R
     Ok(y)
 }
 
-/// `out[s] = x[s + off] + sum_{k=1..} coef[k-1] x[s + off - k]` for `s < out.len()`: the monic polynomial
-/// `1 + coef_1 q^-1 + ...` applied to a contiguous series (`off >= coef.len()`).
-#[inline]
-pub(crate) fn monic_fir(coef: &[f64], x: &[f64], off: usize, out: &mut [f64]) {
-    let len = out.len();
-    out.copy_from_slice(&x[off..off + len]);
-    for (k, &ck) in coef.iter().enumerate() {
-        let s = off - k - 1;
-        crate::lagged::axpy(ck, &x[s..s + len], out);
+/// A FIR filter `out[s] = sum_j coef[j] x[s + off - j]`, prepared once for many channels and runs.
+pub(crate) struct Fir {
+    coefs: Vec<f64>,
+    /// Window start of tap `j` relative to `off - back`: `back - j`.
+    rel: Vec<usize>,
+    back: usize,
+}
+
+impl Fir {
+    /// `sum_j coef[j] q^-j`.
+    pub(crate) fn new(coef: &[f64]) -> Fir {
+        let back = coef.len().saturating_sub(1);
+        Fir {
+            coefs: coef.to_vec(),
+            rel: (0..coef.len()).map(|j| back - j).collect(),
+            back,
+        }
+    }
+    /// The monic `1 + coef_1 q^-1 + ...`.
+    pub(crate) fn monic(coef: &[f64]) -> Fir {
+        let mut all = Vec::with_capacity(coef.len() + 1);
+        all.push(1.0);
+        all.extend_from_slice(coef);
+        Fir::new(&all)
+    }
+    /// `out[s] = sum_j coef[j] x[s + off - j]` for `s < out.len()` (`off >= back`).
+    #[inline]
+    pub(crate) fn apply(&self, x: &[f64], off: usize, out: &mut [f64]) {
+        crate::kernels::combine(out, &self.coefs, &self.rel, &x[off - self.back..], false);
     }
 }
 
+/// `out[s] = x[s + off] + sum_{k=1..} coef[k-1] x[s + off - k]` for `s < out.len()`: the monic polynomial
+/// `1 + coef_1 q^-1 + ...` applied to a contiguous series (`off >= coef.len()`).
+#[cfg(test)]
+pub(crate) fn monic_fir(coef: &[f64], x: &[f64], off: usize, out: &mut [f64]) {
+    Fir::monic(coef).apply(x, off, out)
+}
+
 /// `out[s] = sum_{j} coef[j] x[s + off - j]` for `s < out.len()` (`off + 1 >= coef.len()`).
-#[inline]
+#[cfg(test)]
 pub(crate) fn fir(coef: &[f64], x: &[f64], off: usize, out: &mut [f64]) {
-    let len = out.len();
-    out.iter_mut().for_each(|v| *v = 0.0);
-    for (j, &cj) in coef.iter().enumerate() {
-        let s = off - j;
-        crate::lagged::axpy(cj, &x[s..s + len], out);
+    if coef.is_empty() {
+        out.iter_mut().for_each(|v| *v = 0.0);
+        return;
     }
+    Fir::new(coef).apply(x, off, out)
 }
 
 #[cfg(test)]

@@ -19,61 +19,7 @@ impl<'a> Channels<'a> {
     }
 }
 
-/// Dot product with eight independent accumulators (vectorises; the summation order is fixed).
-#[inline]
-pub fn dot(a: &[f64], b: &[f64]) -> f64 {
-    let n = a.len().min(b.len());
-    let (a, b) = (&a[..n], &b[..n]);
-    let mut acc = [0.0f64; 8];
-    let ca = a.chunks_exact(8);
-    let cb = b.chunks_exact(8);
-    let (ra, rb) = (ca.remainder(), cb.remainder());
-    for (x, y) in ca.zip(cb) {
-        for q in 0..8 {
-            acc[q] += x[q] * y[q];
-        }
-    }
-    let mut tail = 0.0;
-    for (x, y) in ra.iter().zip(rb) {
-        tail += x * y;
-    }
-    // Pairs the lanes as SSE2 registers hold them ([0,1], [2,3], ...): no shuffles in the loop.
-    (((acc[0] + acc[2]) + (acc[4] + acc[6])) + ((acc[1] + acc[3]) + (acc[5] + acc[7]))) + tail
-}
-
-/// Four dot products `a . b[s..s+len]` for `s = s0, s0-1, s0-2, s0-3` at once, reading `a` once.
-/// Requires `s0 >= 3` and `s0 + len <= b.len()`.
-#[inline]
-fn dot4_shifted(a: &[f64], b: &[f64], s0: usize) -> [f64; 4] {
-    let len = a.len();
-    let b0 = &b[s0..s0 + len];
-    let b1 = &b[s0 - 1..s0 - 1 + len];
-    let b2 = &b[s0 - 2..s0 - 2 + len];
-    let b3 = &b[s0 - 3..s0 - 3 + len];
-    let mut acc = [[0.0f64; 4]; 4];
-    let n4 = len / 4 * 4;
-    let mut t = 0;
-    while t < n4 {
-        for q in 0..4 {
-            let x = a[t + q];
-            acc[0][q] += x * b0[t + q];
-            acc[1][q] += x * b1[t + q];
-            acc[2][q] += x * b2[t + q];
-            acc[3][q] += x * b3[t + q];
-        }
-        t += 4;
-    }
-    let mut out = [0.0; 4];
-    for r in 0..4 {
-        let mut tail = 0.0;
-        for tt in n4..len {
-            let bb = [b0, b1, b2, b3][r];
-            tail += a[tt] * bb[tt];
-        }
-        out[r] = (acc[r][0] + acc[r][2]) + (acc[r][1] + acc[r][3]) + tail;
-    }
-    out
-}
+pub use crate::kernels::dot;
 
 /// `y += alpha * x`.
 #[inline]
@@ -95,26 +41,17 @@ fn correlate_row(
     out: &mut [f64],
 ) {
     let (t0, t1) = run;
-    let len = t1 - t0;
     let n_lags = out.len();
+    if n_lags == 0 {
+        return;
+    }
+    // Lag l reads z_c[t0 - lz - l ..]: windows at starts s0 - l of the channel.
+    let s0 = t0 - lz;
+    let starts: Vec<usize> = (0..n_lags).map(|l| s0 - l).collect();
     for &c in chans {
         let xc = &x.channel(c)[t0 - kx..t1 - kx];
-        let zc = z.channel(c);
-        let mut l = 0;
-        // Block: lags l..l+4 start at t0-lz-l, t0-lz-l-1, ...: shifted windows of zc.
-        while l + 4 <= n_lags {
-            let s0 = t0 - lz - l;
-            let r = dot4_shifted(xc, &zc[..s0 + len], s0);
-            for q in 0..4 {
-                out[l + q] += r[q];
-            }
-            l += 4;
-        }
-        while l < n_lags {
-            let s = t0 - lz - l;
-            out[l] += dot(xc, &zc[s..s + len]);
-            l += 1;
-        }
+        let zc = &z.channel(c)[..t1 - lz];
+        crate::kernels::dots(xc, zc, &starts, out, true);
     }
 }
 
@@ -190,12 +127,15 @@ pub fn lagged_products(
             gather_slab(z, chans, t0 - 1, lz, n_l - 1, &mut za);
             gather_slab(x, chans, t1 - 1, kx, n_k - 1, &mut xb);
             gather_slab(z, chans, t1 - 1, lz, n_l - 1, &mut zb);
+            let za_starts: Vec<usize> = (0..n_l - 1).map(|l| l * nc).collect();
+            let mut da = vec![0.0; n_l - 1];
+            let mut db = vec![0.0; n_l - 1];
             for k in 0..n_k - 1 {
                 let (xak, xbk) = (&xa[k * nc..(k + 1) * nc], &xb[k * nc..(k + 1) * nc]);
+                crate::kernels::dots(xak, &za, &za_starts, &mut da, false);
+                crate::kernels::dots(xbk, &zb, &za_starts, &mut db, false);
                 for l in 0..n_l - 1 {
-                    let d =
-                        dot(xak, &za[l * nc..(l + 1) * nc]) - dot(xbk, &zb[l * nc..(l + 1) * nc]);
-                    s[(k + 1) * n_l + l + 1] = s[k * n_l + l] + d;
+                    s[(k + 1) * n_l + l + 1] = s[k * n_l + l] + (da[l] - db[l]);
                 }
             }
         }
@@ -246,11 +186,6 @@ mod tests {
         let b = signal(45, 2.0);
         let want: f64 = a.iter().zip(&b[5..]).map(|(x, y)| x * y).sum();
         assert!((dot(&a, &b[5..42]) - want).abs() < 1e-12);
-        let r = dot4_shifted(&a, &b, 7);
-        for q in 0..4 {
-            let w: f64 = a.iter().zip(&b[7 - q..]).map(|(x, y)| x * y).sum();
-            assert!((r[q] - w).abs() < 1e-12);
-        }
     }
 
     #[test]

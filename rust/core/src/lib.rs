@@ -17,6 +17,7 @@
 pub mod basis;
 pub mod error;
 pub mod filter;
+pub mod kernels;
 pub mod lagged;
 pub mod solve;
 pub mod spatial;
@@ -28,6 +29,6 @@ pub mod window;
 pub use basis::Basis;
 pub use error::{CoreError, Result};
 pub use filter::lfilter;
-pub use solve::{solve_regularised, Solution};
+pub use solve::{solve_regularised, solve_regularised_with, Solution};
 pub use spatial::fit_spatial;
 pub use window::{Normal, Orders, TemporalFit, Window};

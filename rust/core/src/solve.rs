@@ -19,6 +19,17 @@ pub struct Solution {
 
 /// `x = (gram + penalty)^{-1} rhs`; `gram` and `penalty` row-major `(l, l)`, symmetric (the lower triangle is read).
 pub fn solve_regularised(gram: &[f64], rhs: &[f64], penalty: &[f64]) -> Result<Solution> {
+    solve_regularised_with(gram, rhs, penalty, true)
+}
+
+/// [`solve_regularised`]; with `condition == false` the eigendecomposition is skipped when Cholesky succeeds
+/// (the condition number is then NaN). The fall-back still uses it.
+pub fn solve_regularised_with(
+    gram: &[f64],
+    rhs: &[f64],
+    penalty: &[f64],
+    condition: bool,
+) -> Result<Solution> {
     let l = rhs.len();
     check_shape("gram", gram.len(), l, l)?;
     check_shape("penalty", penalty.len(), l, l)?;
@@ -49,6 +60,15 @@ pub fn solve_regularised(gram: &[f64], rhs: &[f64], penalty: &[f64]) -> Result<S
         }
         Err(_) => None,
     };
+    if !condition {
+        if let Some(x) = x {
+            return Ok(Solution {
+                x,
+                condition: f64::NAN,
+                used_fallback: false,
+            });
+        }
+    }
     let eig = a
         .self_adjoint_eigen(Side::Lower)
         .map_err(|e| CoreError::Singular {
@@ -100,6 +120,19 @@ mod tests {
         let (l1, l2) = ((7.0 - 5f64.sqrt()) / 2.0, (7.0 + 5f64.sqrt()) / 2.0);
         assert!((sol.condition - l2 / l1).abs() < 1e-12);
         assert!(!sol.used_fallback);
+    }
+
+    #[test]
+    fn without_condition_number() {
+        let gram = [4.0, 1.0, 1.0, 3.0];
+        let full = solve_regularised(&gram, &[1.0, 2.0], &[0.0; 4]).unwrap();
+        let fast = solve_regularised_with(&gram, &[1.0, 2.0], &[0.0; 4], false).unwrap();
+        assert_eq!(full.x, fast.x);
+        assert!(fast.condition.is_nan() && !fast.used_fallback);
+        // Singular: the fall-back runs (and reports its condition number) either way.
+        let sing = solve_regularised_with(&[1.0; 4], &[2.0, 2.0], &[0.0; 4], false).unwrap();
+        assert!(sing.used_fallback);
+        assert!((sing.x[0] - 1.0).abs() < 1e-12);
     }
 
     #[test]

@@ -118,7 +118,10 @@ fn lm(
                 c = ct;
                 lambda = (lambda / 3.0).max(1e-15);
                 accepted = true;
-                if rel < 1e-15 {
+                // Converged: the cost no longer moves (relative 1e-12, well below scipy's ftol = 1e-8) or the
+                // step is at rounding level.
+                let tiny = (0..4).all(|i| moved[i] <= 1e-12 * (1e-3 + th[i].abs()));
+                if rel < 1e-12 || tiny {
                     step_small = true;
                 }
                 break;

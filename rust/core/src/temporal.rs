@@ -10,76 +10,69 @@
 //! the best grid bracket (`xatol = 1e-10`). `sum yt^2` is the quadratic form of the window's `y`-lag Gram block.
 
 use crate::error::{check_finite, CoreError, Result};
-use crate::filter::monic_fir;
+use crate::filter::Fir;
+use crate::kernels::{recursion_pq1, recursion_pq2};
 use crate::window::{TemporalFit, Window};
 
-/// Time-major data of the recursion, for one run of usable times.
+/// One run of the recursion: rows `s_row .. s_row + n_rec` of `s`/`ms` (times `rec_start ..`), the first `n_pre`
+/// of which precede the accumulated times; rows `g_row .. g_row + n_rec - n_pre` of `gy`.
 struct RunData {
-    /// First time of the recursion (`r0 + na + d`), possibly after `t1` (then the run contributes nothing).
-    rec_start: usize,
-    t0: usize,
-    t1: usize,
-    /// Offset of this run's first usable time in the compact usable-time index.
-    off: usize,
+    s_row: usize,
+    n_rec: usize,
+    n_pre: usize,
+    g_row: usize,
 }
 
 struct Prepared {
-    n: usize,
+    /// Actuators padded to a multiple of 8 (padding zero).
+    n_pad: usize,
     runs: Vec<RunData>,
-    /// `s(t) = (A u)(t-d)` and `M s(t)`, time-major over the union of recursion ranges, run by run.
+    /// `s(t) = (A u)(t-d)` and `M s(t)`, time-major `(rows, n_pad)`, run by run.
     s: Vec<f64>,
     ms: Vec<f64>,
-    /// Start of each run's block in `s`/`ms` (in times).
-    s_off: Vec<usize>,
-    /// `G_v^T yt(t)` at the usable times, time-major `(T, n)`.
+    /// `G_v^T yt(t)` at the accumulated times, time-major `(rows, n_pad)`.
     gy: Vec<f64>,
     syt: f64,
 }
 
 impl Prepared {
-    /// `(P(f), Q(f))` for `K` values of `f` in one pass over the data. The loops run over contiguous actuators
-    /// (they vectorise); each time's inputs are reused `K` times from L1.
-    fn pq_batch<const K: usize>(&self, fs: [f64; K]) -> [(f64, f64); K] {
-        let n = self.n;
-        let mut xv = vec![0.0f64; K * n];
-        let mut vv = vec![0.0f64; K * n];
-        let mut pacc = vec![0.0f64; K * n];
-        let mut qacc = vec![0.0f64; K * n];
-        for (ri, run) in self.runs.iter().enumerate() {
-            if run.rec_start >= run.t1 {
-                continue;
-            }
-            xv.iter_mut().for_each(|v| *v = 0.0);
-            vv.iter_mut().for_each(|v| *v = 0.0);
-            for t in run.rec_start..run.t1 {
-                let row = (self.s_off[ri] + t - run.rec_start) * n;
-                let (st, mst) = (&self.s[row..row + n], &self.ms[row..row + n]);
-                let gyt = (t >= run.t0).then(|| {
-                    let gr = (run.off + t - run.t0) * n;
-                    &self.gy[gr..gr + n]
-                });
-                for (q, &fq) in fs.iter().enumerate() {
-                    let r = q * n..(q + 1) * n;
-                    let (x, v) = (&mut xv[r.clone()], &mut vv[r.clone()]);
-                    match gyt {
-                        Some(g) => {
-                            step_acc(fq, x, v, st, mst, g, &mut pacc[r.clone()], &mut qacc[r])
-                        }
-                        None => step(fq, x, v, st, mst),
-                    }
-                }
-            }
+    /// `(P(f), Q(f))` for two values of `f` in one pass over the data.
+    fn pq2(&self, fs: [f64; 2]) -> [(f64, f64); 2] {
+        let mut acc = [[0.0; 2]; 2];
+        let np = self.n_pad;
+        for r in &self.runs {
+            let sr = r.s_row * np..(r.s_row + r.n_rec) * np;
+            let gr = r.g_row * np..(r.g_row + r.n_rec - r.n_pre) * np;
+            recursion_pq2(
+                &fs,
+                np,
+                &self.s[sr.clone()],
+                &self.ms[sr],
+                &self.gy[gr],
+                r.n_pre,
+                &mut acc,
+            );
         }
-        let mut out = [(0.0, 0.0); K];
-        for (q, o) in out.iter_mut().enumerate() {
-            o.0 = pacc[q * n..(q + 1) * n].iter().sum();
-            o.1 = qacc[q * n..(q + 1) * n].iter().sum();
-        }
-        out
+        acc.map(|v| (v[0], v[1]))
     }
 
     fn pq(&self, f: f64) -> (f64, f64) {
-        self.pq_batch([f])[0]
+        let mut acc = [[0.0; 2]; 1];
+        let np = self.n_pad;
+        for r in &self.runs {
+            let sr = r.s_row * np..(r.s_row + r.n_rec) * np;
+            let gr = r.g_row * np..(r.g_row + r.n_rec - r.n_pre) * np;
+            recursion_pq1(
+                &[f],
+                np,
+                &self.s[sr.clone()],
+                &self.ms[sr],
+                &self.gy[gr],
+                r.n_pre,
+                &mut acc,
+            );
+        }
+        (acc[0][0], acc[0][1])
     }
 
     fn concentrate(&self, (p, q): (f64, f64)) -> f64 {
@@ -90,13 +83,13 @@ impl Prepared {
         }
     }
 
-    /// Concentrated loss on many `f` at once, eight per pass.
+    /// Concentrated loss on many `f` at once, two per pass.
     fn concentrated_many(&self, fs: &[f64]) -> Vec<f64> {
         let mut out = Vec::with_capacity(fs.len());
-        for chunk in fs.chunks(8) {
-            let mut lanes = [chunk[chunk.len() - 1]; 8];
+        for chunk in fs.chunks(2) {
+            let mut lanes = [chunk[chunk.len() - 1]; 2];
             lanes[..chunk.len()].copy_from_slice(chunk);
-            let r = self.pq_batch(lanes);
+            let r = self.pq2(lanes);
             out.extend(r[..chunk.len()].iter().map(|&pq| self.concentrate(pq)));
         }
         out
@@ -161,116 +154,87 @@ fn prepare(w: &Window, a: &[f64], g: &[f64]) -> Prepared {
     let parts = w.parts();
     let nt = parts.n_scans;
     let n = w.basis().n_actuators();
-    let tu = w.usable_times().len();
+    let n_pad = n.div_ceil(8) * 8;
     let maxlag = w.maxlag();
+    let fa = Fir::monic(a);
 
+    // Recursion from rec_start = r0 + na + d; accumulation over the usable times [t0, t1) from max(t0, rec_start).
     let mut runs = Vec::new();
-    let mut off = 0;
-    let mut total = 0;
-    let mut s_off = Vec::new();
+    let (mut s_rows, mut g_rows) = (0, 0);
     for &(t0, t1) in parts.runs {
         let rec_start = t0 - maxlag + o.na + o.delay;
+        if rec_start >= t1 {
+            continue;
+        }
+        let n_rec = t1 - rec_start;
+        let n_pre = t0.saturating_sub(rec_start);
         runs.push(RunData {
-            rec_start,
-            t0,
-            t1,
-            off,
+            s_row: s_rows,
+            n_rec,
+            n_pre,
+            g_row: g_rows,
         });
-        s_off.push(total);
-        total += t1.saturating_sub(rec_start);
-        off += t1 - t0;
+        s_rows += n_rec;
+        g_rows += n_rec - n_pre;
     }
-    // s(t) = (A u)(t - d), built actuator-major then transposed to time-major.
-    let mut s_am = vec![0.0; n * total];
+    // s(t) = (A u)(t - d), actuator-major, then M s; both transposed to time-major.
+    let mut s_am = vec![0.0; n * s_rows];
     for j in 0..n {
         let uj = &parts.u_am[j * nt..(j + 1) * nt];
-        for (ri, run) in runs.iter().enumerate() {
-            if run.rec_start >= run.t1 {
-                continue;
-            }
-            let len = run.t1 - run.rec_start;
-            let dst = &mut s_am[j * total + s_off[ri]..j * total + s_off[ri] + len];
-            monic_fir(a, uj, run.rec_start - o.delay, dst);
+        for (r, &(t0, _)) in runs.iter().zip(
+            parts
+                .runs
+                .iter()
+                .filter(|&&(t0, t1)| t0 - maxlag + o.na + o.delay < t1),
+        ) {
+            let rec_start = t0 - maxlag + o.na + o.delay;
+            let dst = &mut s_am[j * s_rows + r.s_row..j * s_rows + r.s_row + r.n_rec];
+            fa.apply(uj, rec_start - o.delay, dst);
         }
     }
     let mm = w.gtg_pub(g);
-    let ms_am = w.band_apply_pub(&mm, &s_am, total);
-    let s = transpose(&s_am, n, total);
-    let ms = transpose(&ms_am, n, total);
-
-    // G_v^T (A(q) y) = A(q) (G_v^T y): filter in actuator space at the usable times, then time-major.
+    let ms_am = w.band_apply_pub(&mm, &s_am, s_rows);
+    let s = transpose_pad(&s_am, n, s_rows, n_pad);
+    let ms = transpose_pad(&ms_am, n, s_rows, n_pad);
     let r = w.gt_y_pub(g);
-    let mut gy_am = vec![0.0; n * tu];
+
+    // G_v^T (A(q) y) = A(q) (G_v^T y): filter in actuator space at the accumulated times, then time-major.
+    let mut gy_am = vec![0.0; n * g_rows];
     for j in 0..n {
         let rj = &r[j * nt..(j + 1) * nt];
-        let mut off = 0;
-        for &(t0, t1) in parts.runs {
-            monic_fir(a, rj, t0, &mut gy_am[j * tu + off..j * tu + off + t1 - t0]);
-            off += t1 - t0;
+        for (rd, &(t0, t1)) in runs.iter().zip(
+            parts
+                .runs
+                .iter()
+                .filter(|&&(t0, t1)| t0 - maxlag + o.na + o.delay < t1),
+        ) {
+            let first = t1 - (rd.n_rec - rd.n_pre);
+            let _ = t0;
+            let dst = &mut gy_am[j * g_rows + rd.g_row..j * g_rows + rd.g_row + t1 - first];
+            fa.apply(rj, first, dst);
         }
     }
-    let gy = transpose(&gy_am, n, tu);
+    let gy = transpose_pad(&gy_am, n, g_rows, n_pad);
     let syt = w.filtered_energy(a);
     Prepared {
-        n,
+        n_pad,
         runs,
         s,
         ms,
-        s_off,
         gy,
         syt,
     }
 }
 
-/// One recursion step `x = f x + s`, `v = f v + ms` over the actuators.
-#[inline(always)]
-fn step(f: f64, x: &mut [f64], v: &mut [f64], s: &[f64], ms: &[f64]) {
-    let n = x.len();
-    let (v, s, ms) = (&mut v[..n], &s[..n], &ms[..n]);
-    for a in 0..n {
-        x[a] = f * x[a] + s[a];
-        v[a] = f * v[a] + ms[a];
-    }
-}
-
-/// A recursion step followed by the accumulation `P += g . x`, `Q += x . v` (per actuator).
-#[allow(clippy::too_many_arguments)]
-#[inline(always)]
-fn step_acc(
-    f: f64,
-    x: &mut [f64],
-    v: &mut [f64],
-    s: &[f64],
-    ms: &[f64],
-    g: &[f64],
-    pa: &mut [f64],
-    qa: &mut [f64],
-) {
-    let n = x.len();
-    let (v, s, ms, g, pa, qa) = (
-        &mut v[..n],
-        &s[..n],
-        &ms[..n],
-        &g[..n],
-        &mut pa[..n],
-        &mut qa[..n],
-    );
-    for a in 0..n {
-        let xn = f * x[a] + s[a];
-        let vn = f * v[a] + ms[a];
-        x[a] = xn;
-        v[a] = vn;
-        pa[a] += g[a] * xn;
-        qa[a] += xn * vn;
-    }
-}
-
-/// `(rows, cols)` row-major to `(cols, rows)` row-major.
-fn transpose(x: &[f64], rows: usize, cols: usize) -> Vec<f64> {
-    let mut out = vec![0.0; x.len()];
-    for r in 0..rows {
+/// `(rows, cols)` row-major to `(cols, width)` row-major (`width >= rows`, extra columns zero).
+fn transpose_pad(x: &[f64], rows: usize, cols: usize, width: usize) -> Vec<f64> {
+    let mut out = vec![0.0; cols * width];
+    const B: usize = 8;
+    for r0 in (0..rows).step_by(B) {
         for c in 0..cols {
-            out[c * rows + r] = x[r * cols + c];
+            for r in r0..(r0 + B).min(rows) {
+                out[c * width + r] = x[r * cols + c];
+            }
         }
     }
     out

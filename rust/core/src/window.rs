@@ -7,8 +7,9 @@
 
 use crate::basis::Basis;
 use crate::error::{check_finite, check_len, check_shape, CoreError, Result};
-use crate::filter::{fir, monic_fir};
-use crate::lagged::{axpy, dot, lagged_products, Channels};
+use crate::filter::Fir;
+use crate::kernels::{combine, combine_rows, dots};
+use crate::lagged::{dot, lagged_products, Channels};
 
 /// Model orders and delay of the identified model `A(q) y(t) = B(q) G(c) u(t - delay) + e(t)`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -55,6 +56,11 @@ pub struct Window {
     /// `S_yy(k, l) = sum_rows y_i(t-k) y_i(t-l)`, `k, l <= na`, row-major.
     syy: Vec<f64>,
     all_actuators: Vec<usize>,
+    /// The basis on the valid bins by actuator (compressed columns): for actuator `j`, entries
+    /// `act_ptr[j] .. act_ptr[j + 1]` of `act_pair` (index into `basis.pairs()`) and `act_bin` (the bin).
+    act_ptr: Vec<usize>,
+    act_pair: Vec<usize>,
+    act_bin: Vec<usize>,
 }
 
 fn invalid(name: &'static str, value: impl ToString, reason: &str) -> CoreError {
@@ -156,6 +162,28 @@ impl Window {
             }
         }
 
+        let mut act_count = vec![0usize; n + 1];
+        for &i in &valid_bins_idx {
+            for p in &basis.pairs()[basis.row_range(i)] {
+                act_count[p.actuator + 1] += 1;
+            }
+        }
+        let mut act_ptr = act_count;
+        for j in 0..n {
+            act_ptr[j + 1] += act_ptr[j];
+        }
+        let mut fill = act_ptr.clone();
+        let mut act_pair = vec![0usize; act_ptr[n]];
+        let mut act_bin = vec![0usize; act_ptr[n]];
+        for &i in &valid_bins_idx {
+            for q in basis.row_range(i) {
+                let j = basis.pairs()[q].actuator;
+                act_pair[fill[j]] = q;
+                act_bin[fill[j]] = i;
+                fill[j] += 1;
+            }
+        }
+
         let mut syy = vec![0.0; (na + 1) * (na + 1)];
         let yc = Channels {
             data: &y_bm,
@@ -188,6 +216,9 @@ impl Window {
             band,
             syy,
             all_actuators: (0..n).collect(),
+            act_ptr,
+            act_pair,
+            act_bin,
         })
     }
 
@@ -244,15 +275,19 @@ impl Window {
     fn gt_y(&self, g: &[f64]) -> Vec<f64> {
         let nt = self.n_scans;
         let n = self.basis.n_actuators();
-        let pairs = self.basis.pairs();
         let mut r = vec![0.0; n * nt];
-        for &i in &self.valid_bins {
-            let yi = &self.y_bm[i * nt..(i + 1) * nt];
-            for q in self.basis.row_range(i) {
-                let j = pairs[q].actuator;
-                axpy(g[q], yi, &mut r[j * nt..(j + 1) * nt]);
-            }
-        }
+        let coefs: Vec<f64> = self.act_pair.iter().map(|&q| g[q]).collect();
+        let starts: Vec<usize> = self.act_bin.iter().map(|&i| i * nt).collect();
+        combine_rows(
+            &mut r,
+            nt,
+            nt,
+            &self.act_ptr,
+            &coefs,
+            &starts,
+            &self.y_bm,
+            false,
+        );
         r
     }
 
@@ -260,16 +295,22 @@ impl Window {
     fn band_apply(&self, mm: &[f64], x: &[f64], len: usize) -> Vec<f64> {
         let n = self.basis.n_actuators();
         let mut v = vec![0.0; n * len];
+        let mut ptr = Vec::with_capacity(n + 1);
+        let mut coefs = Vec::new();
+        let mut starts = Vec::new();
+        ptr.push(0);
         for a in 0..n {
             let (lo, hi) = self.band[a];
-            let va = &mut v[a * len..(a + 1) * len];
             for b in lo..=hi {
                 let mab = mm[a * n + b];
                 if mab != 0.0 {
-                    axpy(mab, &x[b * len..(b + 1) * len], va);
+                    coefs.push(mab);
+                    starts.push(b * len);
                 }
             }
+            ptr.push(coefs.len());
         }
+        combine_rows(&mut v, len, len, &ptr, &coefs, &starts, x, false);
         v
     }
 
@@ -333,13 +374,14 @@ impl Window {
     fn filtered_target(&self, a: &[f64]) -> Vec<f64> {
         let nt = self.n_scans;
         let tu = self.usable.len();
+        let fa = Fir::monic(a);
         let mut ya = vec![0.0; self.valid_bins.len() * tu];
         for (vi, &i) in self.valid_bins.iter().enumerate() {
             let yi = &self.y_bm[i * nt..(i + 1) * nt];
             let out = &mut ya[vi * tu..(vi + 1) * tu];
             let mut off = 0;
             for &(t0, t1) in &self.runs {
-                monic_fir(a, yi, t0, &mut out[off..off + t1 - t0]);
+                fa.apply(yi, t0, &mut out[off..off + t1 - t0]);
                 off += t1 - t0;
             }
         }
@@ -352,13 +394,14 @@ impl Window {
         let tu = self.usable.len();
         let d = self.orders.delay;
         let n = self.basis.n_actuators();
+        let fb = Fir::new(b);
         let mut z = vec![0.0; n * tu];
         for j in 0..n {
             let uj = &self.u_am[j * nt..(j + 1) * nt];
             let out = &mut z[j * tu..(j + 1) * tu];
             let mut off = 0;
             for &(t0, t1) in &self.runs {
-                fir(b, uj, t0 - d, &mut out[off..off + t1 - t0]);
+                fb.apply(uj, t0 - d, &mut out[off..off + t1 - t0]);
                 off += t1 - t0;
             }
         }
@@ -381,77 +424,98 @@ impl Window {
         let na = self.orders.na;
         let ext = tu + na * self.runs.len();
         let mut zz = vec![0.0; n * ext];
+        let mut acoef = Vec::with_capacity(na + 1);
+        acoef.push(1.0);
+        acoef.extend_from_slice(a);
+        let ashift: Vec<usize> = (0..=na).collect();
+        let max_run = self.runs.iter().map(|&(t0, t1)| t1 - t0).max().unwrap_or(0);
+        let mut pz = vec![0.0; max_run + 2 * na];
         for j in 0..n {
             let zj = &z[j * tu..(j + 1) * tu];
             let out = &mut zz[j * ext..(j + 1) * ext];
             let (mut off, mut eoff) = (0, 0);
             for &(t0, t1) in &self.runs {
                 let len = t1 - t0;
-                let seg = &mut out[eoff..eoff + len + na];
-                for k in 0..=na {
-                    let ak = if k == 0 { 1.0 } else { a[k - 1] };
-                    // zz(s) += a_k z(s + k): segment index s' = s - (t0 - na), z index s' - na + k.
-                    axpy(ak, &zj[off..off + len], &mut seg[na - k..na - k + len]);
-                }
+                // Zero-padded copy: pz[na + s] = z(s), so zz(s') = sum_k a_k pz[s' + k], s' < len + na.
+                let pzr = &mut pz[..len + 2 * na];
+                pzr[..na].iter_mut().for_each(|v| *v = 0.0);
+                pzr[na..na + len].copy_from_slice(&zj[off..off + len]);
+                pzr[na + len..].iter_mut().for_each(|v| *v = 0.0);
+                combine(&mut out[eoff..eoff + len + na], &acoef, &ashift, pzr, false);
                 off += len;
                 eoff += len + na;
             }
         }
         // R = sum_t z z^T within the band (both halves filled).
         let mut rr = vec![0.0; n * n];
+        let mut starts = Vec::new();
+        let mut vals = Vec::new();
         for a_ in 0..n {
             let za = &z[a_ * tu..(a_ + 1) * tu];
             let (_, hi) = self.band[a_];
-            for b_ in a_..=hi {
-                let v = dot(za, &z[b_ * tu..(b_ + 1) * tu]);
+            starts.clear();
+            starts.extend((a_..=hi).map(|b_| b_ * tu));
+            vals.clear();
+            vals.resize(starts.len(), 0.0);
+            dots(za, &z, &starts, &mut vals, false);
+            for (k, &v) in vals.iter().enumerate() {
+                let b_ = a_ + k;
                 rr[a_ * n + b_] = v;
                 rr[b_ * n + a_] = v;
             }
         }
         let pairs = self.basis.pairs();
-        let mut gram = vec![0.0; p * p];
-        let mut rhs = vec![0.0; p];
+        // Padded (p + 1) x (p + 1) so that the weight on the implicit knot p (always 0) needs no branch.
+        let pp = p + 1;
+        let mut gpad = vec![0.0; pp * pp];
+        let mut rhs_pad = vec![0.0; pp];
+        let mut cij = Vec::new();
         for &i in &self.valid_bins {
             let yi = &self.y_bm[i * nt..(i + 1) * nt];
             let rg = self.basis.row_range(i);
-            for q in rg.clone() {
-                let pq = pairs[q];
-                let zzj = &zz[pq.actuator * ext..(pq.actuator + 1) * ext];
-                let mut cij = 0.0;
-                let mut eoff = 0;
-                for &(t0, t1) in &self.runs {
-                    let len = t1 - t0 + na;
-                    cij += dot(&yi[t0 - na..t1], &zzj[eoff..eoff + len]);
-                    eoff += len;
-                }
-                rhs[pq.k_lo] += pq.w_lo * cij;
-                if pq.w_hi != 0.0 {
-                    rhs[pq.k_lo + 1] += pq.w_hi * cij;
-                }
+            let prs = &pairs[rg];
+            cij.clear();
+            cij.resize(prs.len(), 0.0);
+            let mut eoff = 0;
+            for (ri, &(t0, t1)) in self.runs.iter().enumerate() {
+                let len = t1 - t0 + na;
+                starts.clear();
+                starts.extend(prs.iter().map(|pq| pq.actuator * ext + eoff));
+                dots(&yi[t0 - na..t1], &zz, &starts, &mut cij, ri > 0);
+                eoff += len;
+            }
+            for (pq, &cv) in prs.iter().zip(&cij) {
+                rhs_pad[pq.k_lo] += pq.w_lo * cv;
+                rhs_pad[pq.k_lo + 1] += pq.w_hi * cv;
                 let rrow = &rr[pq.actuator * n..(pq.actuator + 1) * n];
-                for q2 in rg.clone() {
-                    let p2 = pairs[q2];
+                let (r_lo, r_hi) = (pq.k_lo * pp, (pq.k_lo + 1) * pp);
+                for p2 in prs {
                     let rv = rrow[p2.actuator];
                     let (lo_lo, lo_hi) = (pq.w_lo * rv, pq.w_hi * rv);
-                    gram[pq.k_lo * p + p2.k_lo] += lo_lo * p2.w_lo;
-                    if p2.w_hi != 0.0 {
-                        gram[pq.k_lo * p + p2.k_lo + 1] += lo_lo * p2.w_hi;
-                    }
-                    if pq.w_hi != 0.0 {
-                        gram[(pq.k_lo + 1) * p + p2.k_lo] += lo_hi * p2.w_lo;
-                        if p2.w_hi != 0.0 {
-                            gram[(pq.k_lo + 1) * p + p2.k_lo + 1] += lo_hi * p2.w_hi;
-                        }
-                    }
+                    let k2 = p2.k_lo;
+                    gpad[r_lo + k2] += lo_lo * p2.w_lo;
+                    gpad[r_lo + k2 + 1] += lo_lo * p2.w_hi;
+                    gpad[r_hi + k2] += lo_hi * p2.w_lo;
+                    gpad[r_hi + k2 + 1] += lo_hi * p2.w_hi;
                 }
             }
         }
+        let mut gram = vec![0.0; p * p];
+        for r in 0..p {
+            gram[r * p..(r + 1) * p].copy_from_slice(&gpad[r * pp..r * pp + p]);
+        }
+        rhs_pad.truncate(p);
         symmetrise(&mut gram, p);
-        Ok(Normal { gram, rhs, yty })
+        Ok(Normal {
+            gram,
+            rhs: rhs_pad,
+            yty,
+        })
     }
 
-    /// Residuals `e_i(t) = A(q) y_i(t) - (G(c) B(q) u(t-d))_i`, valid-bin-major `(m_valid, T)`.
-    fn residuals(&self, a: &[f64], b: &[f64], c: &[f64]) -> Result<Vec<f64>> {
+    /// Residuals `e_i(t) = A(q) y_i(t) - (G(c) B(q) u(t-d))_i` of [`Window::loss`], valid-bin-major
+    /// `(m_valid, T)`: row `vi` holds valid bin `valid_bins()[vi]` at the usable times in order.
+    pub fn residuals(&self, a: &[f64], b: &[f64], c: &[f64]) -> Result<Vec<f64>> {
         self.check_a(a)?;
         self.check_b(b)?;
         let g = self.basis.pair_values(c)?;
@@ -459,12 +523,15 @@ impl Window {
         let mut e = self.filtered_target(a);
         let z = self.filtered_input(b);
         let pairs = self.basis.pairs();
+        let mut coefs = Vec::new();
+        let mut starts = Vec::new();
         for (vi, &i) in self.valid_bins.iter().enumerate() {
-            let ei = &mut e[vi * tu..(vi + 1) * tu];
-            for q in self.basis.row_range(i) {
-                let j = pairs[q].actuator;
-                axpy(-g[q], &z[j * tu..(j + 1) * tu], ei);
-            }
+            let rg = self.basis.row_range(i);
+            coefs.clear();
+            coefs.extend(g[rg.clone()].iter().map(|v| -v));
+            starts.clear();
+            starts.extend(pairs[rg].iter().map(|pq| pq.actuator * tu));
+            combine(&mut e[vi * tu..(vi + 1) * tu], &coefs, &starts, &z, true);
         }
         Ok(e)
     }
@@ -472,7 +539,7 @@ impl Window {
     /// Sum of squared residuals over the pooled rows (computed from the residuals, not the normal equations).
     pub fn loss(&self, a: &[f64], b: &[f64], c: &[f64]) -> Result<f64> {
         let e = self.residuals(a, b, c)?;
-        Ok(e.chunks(4096).map(|ch| dot(ch, ch)).sum())
+        Ok(dot(&e, &e))
     }
 
     /// `(1/T) sum_t e(t) e(t)^T` over the usable times, valid bins only: row-major `(m_valid, m_valid)`.
@@ -902,5 +969,106 @@ mod tests {
             w.loss(&[0.0; 5], &[0.0; 10], &[1.0, 0.5, 0.2]).unwrap(),
             0.0
         );
+    }
+}
+
+#[cfg(test)]
+mod prof {
+    use super::*;
+    use std::time::Instant;
+
+    fn time<R>(name: &str, reps: usize, mut f: impl FnMut() -> R) {
+        let t = Instant::now();
+        for _ in 0..reps {
+            std::hint::black_box(f());
+        }
+        eprintln!(
+            "{name:20} {:8.1} us",
+            t.elapsed().as_secs_f64() * 1e6 / reps as f64
+        );
+    }
+
+    #[test]
+    #[ignore]
+    fn prof_paper() {
+        let (m, n, nt, p) = (222usize, 74usize, 400usize, 30usize);
+        let mut rng = crate::testutil::Rng::new(1);
+        let k = m as f64 / n as f64;
+        let centres: Vec<f64> = (0..n).map(|j| k * j as f64 + (k - 1.0) / 2.0).collect();
+        let basis = Basis::new(m, &centres, p).unwrap();
+        let y = rng.vec(nt * m);
+        let u = rng.vec(nt * n);
+        let o = Orders {
+            delay: 2,
+            na: 20,
+            nb: 50,
+        };
+        let w = Window::new(&y, &u, nt, &basis, o, &vec![true; m], &vec![true; nt]).unwrap();
+        let c: Vec<f64> = (0..p).map(|q| (-(q as f64) / 5.0).exp()).collect();
+        let g = basis.pair_values(&c).unwrap();
+        let reps = 200;
+        time("gt_y", reps, || w.gt_y(&g));
+        time("gtg", reps, || w.gtg(&g));
+        let mm = w.gtg(&g);
+        time("band_apply", reps, || w.band_apply(&mm, &w.u_am, nt));
+        let r = w.gt_y(&g);
+        let v = w.band_apply(&mm, &w.u_am, nt);
+        let uc = Channels {
+            data: &w.u_am,
+            n_time: nt,
+        };
+        let rc = Channels {
+            data: &r,
+            n_time: nt,
+        };
+        let vc = Channels {
+            data: &v,
+            n_time: nt,
+        };
+        time("syw", reps, || {
+            let mut syw = vec![0.0; 21 * 51];
+            lagged_products(
+                rc,
+                uc,
+                &w.all_actuators,
+                &w.runs,
+                0,
+                21,
+                2,
+                51,
+                false,
+                &mut syw,
+            );
+            syw
+        });
+        time("sww", reps, || {
+            let mut sww = vec![0.0; 51 * 51];
+            lagged_products(
+                uc,
+                vc,
+                &w.all_actuators,
+                &w.runs,
+                2,
+                51,
+                2,
+                51,
+                true,
+                &mut sww,
+            );
+            sww
+        });
+        time("step1", reps, || w.step1(&c).unwrap());
+        let a: Vec<f64> = (0..20).map(|k| 0.01 * k as f64).collect();
+        let b: Vec<f64> = (0..51).map(|k| 1.0 / (1.0 + k as f64)).collect();
+        time("filtered_input", reps, || w.filtered_input(&b));
+        time("filtered_target", reps, || w.filtered_target(&a));
+        time("step3", reps, || w.step3(&a, &b).unwrap());
+        time("residuals", reps, || w.residuals(&a, &b, &c).unwrap());
+        time("temporal", 50, || {
+            w.temporal_fit(&a, &c, 1e-4, 0.9999).unwrap()
+        });
+        time("new", 50, || {
+            Window::new(&y, &u, nt, &basis, o, &vec![true; m], &vec![true; nt]).unwrap()
+        });
     }
 }

@@ -316,6 +316,26 @@ impl PyWindow {
         Ok(py.detach(|| self.inner.loss(&a, &b, &c))?)
     }
 
+    /// Residuals of `loss`, shape (n_usable_times, n_valid_bins) (Fortran order: no copy).
+    fn residuals<'py>(
+        &self,
+        py: Python<'py>,
+        a: PyReadonlyArray1<'py, f64>,
+        b: PyReadonlyArray1<'py, f64>,
+        c: PyReadonlyArray1<'py, f64>,
+    ) -> CoreResult<Bound<'py, PyArray2<f64>>> {
+        let (a, b, c) = (slice1(&a), slice1(&b), slice1(&c));
+        let e = py.detach(|| self.inner.residuals(&a, &b, &c))?;
+        let (mv, tu) = (
+            self.inner.valid_bins().len(),
+            self.inner.usable_times().len(),
+        );
+        // The core's layout is valid-bin-major (m_valid, T): its transpose is the (T, m_valid) result.
+        let arr = Array2::from_shape_vec((mv, tu), e)
+            .map_err(|err| dim_err("result", format!("({mv}, {tu})"), err.to_string()))?;
+        Ok(arr.reversed_axes().into_pyarray(py))
+    }
+
     fn residual_covariance<'py>(
         &self,
         py: Python<'py>,
@@ -356,11 +376,13 @@ impl PyWindow {
 }
 
 #[pyfunction]
+#[pyo3(signature = (gram, rhs, penalty, condition = true))]
 fn solve_regularised<'py>(
     py: Python<'py>,
     gram: PyReadonlyArray2<'py, f64>,
     rhs: PyReadonlyArray1<'py, f64>,
     penalty: PyReadonlyArray2<'py, f64>,
+    condition: bool,
 ) -> CoreResult<(Bound<'py, PyArray1<f64>>, f64)> {
     let (g, gr, gc) = slice2(&gram);
     let (p, pr, pc) = slice2(&penalty);
@@ -380,7 +402,7 @@ fn solve_regularised<'py>(
             format!("({pr}, {pc})"),
         ));
     }
-    let sol = py.detach(|| core::solve_regularised(&g, &r, &p))?;
+    let sol = py.detach(|| core::solve_regularised_with(&g, &r, &p, condition))?;
     Ok((sol.x.into_pyarray(py), sol.condition))
 }
 
