@@ -3,10 +3,9 @@ files that are not overwritten, errors that name the argument, windows that are 
 
 import json
 
+import cdmpm
 import numpy as np
 import pytest
-
-import cdmpm
 from cdmpm import MismatchMonitor, scenarios
 from cdmpm.monitor import OneClassModel
 from cdmpm.study import evaluate
@@ -27,7 +26,20 @@ def example2():
 
 
 def test_example_2_acceptance(example2):
-    scen, sim, mon, rep = example2
+    _example_2_acceptance(example2[-1])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_example_2_acceptance_more_seeds(seed):
+    scen = scenarios.paper_example_2()
+    sim = scen.run(seed)
+    a, b = scen.training
+    mon = make_monitor(scen.process).fit(sim.y[a:b], sim.u[a:b])
+    _example_2_acceptance(mon.score(sim.y[b:], sim.u[b:], t0=b))
+
+
+def _example_2_acceptance(rep):
     end, w = rep.end, rep.window
     before_width = end <= 8000  # windows between training and the width change (the noise change inside)
     noise_settled = end - w >= 6300
@@ -116,12 +128,16 @@ def test_save_load_scores_identically(example2, tmp_path):
         mon.save(tmp_path / "mon")
 
 
-def test_decision_matches_sklearn():
+@pytest.mark.parametrize("resampling", ["covariance", "per_coefficient"])
+def test_decision_matches_sklearn(resampling):
     from sklearn.svm import OneClassSVM
 
     X = np.random.default_rng(5).normal(size=(40, 6)) * [1, 2, 3, 4, 5, 6] + 10
-    model = OneClassModel.fit(X, 2.0, n_resample=200, nu=0.05, gamma="scale", rng=np.random.default_rng(1))
-    Z = np.random.default_rng(1).standard_normal((200, 6)) * np.sqrt(2.0)
+    model = OneClassModel.fit(X, 2.0, n_resample=200, nu=0.05, gamma="scale", rng=np.random.default_rng(1),
+                              resampling=resampling)
+    Z = model.resampled_
+    if resampling == "per_coefficient":
+        np.testing.assert_array_equal(Z, np.random.default_rng(1).standard_normal((200, 6)) * np.sqrt(2.0))
     ref = OneClassSVM(kernel="rbf", nu=0.05, gamma=model.gamma).fit(Z)
     test = np.random.default_rng(2).normal(size=(50, 6)) * 5 + 10
     np.testing.assert_allclose(model.decision(test), ref.decision_function(model.standardise(test)),
@@ -176,6 +192,10 @@ def test_not_identifiable_windows_are_never_mismatch(example2):
     ({"nu": 0.0}, "nu"),
     ({"gamma": "auto"}, "gamma"),
     ({"temporal_features": "fir"}, "temporal_features"),
+    ({"resampling": "isotropic"}, "resampling"),
+    ({"variance_kept": 0.0}, "variance_kept"),
+    ({"variance_floor": 0.0}, "variance_floor"),
+    ({"n_temporal_nonparametric": 1}, "n_temporal_nonparametric"),
     ({"priors": "never"}, "priors"),
     ({"n_temporal": 1}, "n_temporal"),
 ])

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["TEMPORAL_KINDS", "SPATIAL_KINDS", "temporal_features", "spatial_features", "noise_features", "output_variance"]
+__all__ = ["SPATIAL_KINDS", "TEMPORAL_KINDS", "noise_features", "output_variance", "spatial_features", "temporal_features"]
 
 #: The temporal feature vectors :func:`temporal_features` can build.
 TEMPORAL_KINDS = ("parametric", "nonparametric", "combined")
@@ -25,19 +25,21 @@ TEMPORAL_KINDS = ("parametric", "nonparametric", "combined")
 SPATIAL_KINDS = ("nonparametric", "rescaled")
 
 
-def temporal_features(res, n: int, kind: str) -> np.ndarray:
+def temporal_features(res, n: int, kind: str, *, n_nonparametric: int | None = None) -> np.ndarray:
     """Temporal feature vector of an :class:`~cdmpm.IdentificationResult`.
 
     ``"parametric"``: the unit-gain IR of ``q^-d h / (1 - f q^-1)`` (``n`` values); ``"nonparametric"``: the
-    unit-gain IR of ``q^-d B(q) / A(q)`` (``n`` values); ``"combined"``: both, concatenated (``2n`` values).
+    unit-gain IR of ``q^-d B(q) / A(q)`` (``n`` values); ``"combined"``: the parametric IR (``n`` values)
+    followed by the first ``n_nonparametric`` (default ``n``) values of the nonparametric one.
     """
     if kind == "parametric":
         return res.temporal_impulse_response(n, parametric=True)
     if kind == "nonparametric":
         return res.temporal_impulse_response(n, parametric=False)
     if kind == "combined":
+        m = n if n_nonparametric is None else int(n_nonparametric)
         return np.concatenate([res.temporal_impulse_response(n, parametric=True),
-                               res.temporal_impulse_response(n, parametric=False)])
+                               res.temporal_impulse_response(m, parametric=False)])
     raise ValueError(f"unknown temporal feature kind {kind!r}; use one of {TEMPORAL_KINDS}")
 
 

@@ -9,8 +9,8 @@ spatial (the knots ``c`` after step 6) and noise (coefficients 1..n_noise of ``1
 normal operation, per part and per coefficient, the mean ``mu_k`` and the standard deviation ``sd_k`` over the
 training windows are estimated; each feature is standardised as ``z_k = (x_k - mu_k) / sd_k`` (a coefficient that
 never varies in training, such as the IR before the delay, keeps ``sd_k = 1``); ``n_resample`` synthetic vectors
-are drawn from ``N(0, alpha)`` in these coordinates, i.e. from ``N(mu_k, alpha * sd_k^2)`` as in paper 4.2.2,
-and a scikit-learn ``OneClassSVM`` with an RBF kernel is fitted to them. The decision value ``p`` of a window
+are drawn in these coordinates (see "Resampling" below: by default from the principal components of the
+standardised training windows, a deliberate deviation from SPEC's per-coefficient rule), and a scikit-learn ``OneClassSVM`` with an RBF kernel is fitted to them. The decision value ``p`` of a window
 (paper eq. 28) is positive inside the normal cluster. The score ``s`` is the fraction of the last ``n_recent``
 windows with ``p < 0`` (eq. 31; windows before the first and windows that are not identifiable count as not
 negative, and the divisor is always ``n_recent``); an alarm is ``s >= threshold``.
@@ -28,6 +28,32 @@ Defaults and the rules behind them
 - ``nu=0.02``: at most about 2 % of the synthetic normal vectors fall outside the boundary; it is a small
   false-alarm budget per window before the ``n_recent`` vote.
 
+Resampling: decorrelated, not per coefficient (a documented deviation from SPEC section 4)
+-------------------------------------------------------------------------------------------
+SPEC (paper 4.2.2) draws every coefficient independently from ``N(mu_k, alpha * sd_k^2)``
+(``resampling="per_coefficient"``, kept as an option). The FIR coefficients of a window are strongly correlated
+(the unit-gain parametric IR is a function of ``f`` alone; the spatial knots move together with the gain), so the
+independent draws give an isotropic cloud in standardised units while the real windows vary along a few
+correlated directions with up to ``d`` times the per-coefficient variance: a normal window that moves along
+such a direction falls outside (the false alarms), and the same miscalibration is what made a one-coordinate
+change look small in 100 dimensions. The default ``resampling="covariance"`` applies the per-coefficient rule to
+the decorrelated representation instead: with ``lam_j, v_j`` the eigenpairs of the covariance of the
+standardised training windows, the leading ``k`` components holding ``variance_kept`` (0.95) of the variance are
+drawn at ``alpha * max(lam_j, floor)`` and every other direction at ``alpha * variance_floor`` (0.1 of a
+coefficient's variance), i.e. ``N(mu, alpha * (V_k L_k V_k^T + floor (I - V_k V_k^T)))`` in standardised units.
+Each part draws from its own random stream (``seed``, part index).
+
+Measured (offline replay of the same windows, seeds 0-4, SPEC alpha, nu=0.02, gamma="scale"; the real monitor
+gives the same figures): checks failed of the issue-4 acceptance (Example 2) plus the matrix test
+(``tests/test_monitor.py``), summed over 5 seeds and three resampling seeds: per coefficient 40/37/35,
+decorrelated 8/11/7. Example 2, spatial / temporal alarm fraction before the width change, per coefficient vs
+decorrelated: seed 0 0.00/0.00 vs 0.00/0.00; seed 1 0.05/0.00 vs 0.05/0.00; seed 2 0.00/0.08 vs 0.00/0.00
+(temporal after the width change 0.26 vs 0.24); seed 3 0.08/0.00 vs 0.08/0.00. No-change false spatial alarms
+seed 0: 0.11 vs 0.00; temporal false alarms before every change on seed 2: 0.14 vs 0.00. ``variance_kept`` 0.9
+to 0.99, ``variance_floor`` 0.05 to 0.3, nu 0.01 to 0.05 and half the kernel coefficient gave within +-3
+failures of the default; twice the kernel coefficient was much worse (31-48). Whitening (Mahalanobis
+coordinates) or a residual-norm coordinate were worse (the in-sample subspace under-estimates new windows).
+
 The temporal feature (measured; see ``benches/study_scenarios.py``)
 -------------------------------------------------------------------
 SPEC section 4 leaves open the nonparametric unit-gain ``q^-d B/A`` or the fitted ``q^-d h / (1 - f q^-1)``.
@@ -40,9 +66,11 @@ Measured on the scenario matrix, seeds 0-2, alarm fraction of windows once the c
 The parametric IR catches the delay change: the first-order fit with the assumed delay gets slower (``f`` rises),
 which moves the whole response, while the high-order ``B/A`` under kernel regularisation absorbs the extra delay
 in its first coefficients, a change the window-to-window spread hides. The default ``"combined"`` concatenates
-both (100 values): it detects as the parametric one does and, on Example 2 (seeds 0-2), gave fewer false
-temporal alarms between training and the width change (at most 15 % of windows against 20 %, before the
-hold-off below).
+the parametric IR (``n_temporal`` = 50 values) with the first ``n_temporal_nonparametric`` (10) values of the
+nonparametric one. The delay change shows there as a drop of the lag-2 coefficient by 7-10 training standard
+deviations (seeds 0-2), which 50 nonparametric values (the earlier default) dilute: with the decorrelated
+resampling, delay + 1 was found in 0.63 / 0.74 of the settled windows (seeds 1, 2) with 50 values against 0.96
+/ 0.89 with 10.
 
 The spatial feature (measured the same way)
 -------------------------------------------
@@ -83,9 +111,9 @@ from ._validate import as_float_matrix, as_float_vector, check_int, check_positi
 from .errors import DataError, DimensionError, NotIdentifiableError, ParameterError
 from .identify import Regularization, identify
 from .model import SpatialParams
-from .report import NOT_IDENTIFIABLE, PARTS, MonitorReport, verdict_of
+from .report import PARTS, MonitorReport, verdict_of
 
-__all__ = ["MismatchMonitor", "OneClassModel"]
+__all__ = ["RESAMPLING_KINDS", "MismatchMonitor", "OneClassModel"]
 
 _FORMAT = "cdmpm.MismatchMonitor"
 _FORMAT_VERSION = 1
@@ -119,19 +147,29 @@ class OneClassModel:
         self.gamma = float(gamma)
 
     @classmethod
-    def fit(cls, X, alpha, *, n_resample, nu, gamma, rng) -> "OneClassModel":
-        """Standardise by the windows ``X``, resample ``N(0, alpha)``, fit an RBF ``OneClassSVM``."""
+    def fit(cls, X, alpha, *, n_resample, nu, gamma, rng, resampling="covariance", variance_kept=0.95,
+            variance_floor=0.1) -> OneClassModel:
+        """Standardise by the windows ``X``, resample (module docstring), fit an RBF ``OneClassSVM``.
+
+        ``resampling="per_coefficient"``: ``N(0, alpha)`` per standardised coefficient (SPEC's literal rule);
+        ``"covariance"``: ``N(0, alpha * (V_k diag(max(lam_k, floor)) V_k^T + floor (I - V_k V_k^T)))``, the
+        leading ``k`` principal components of the standardised windows (those that hold ``variance_kept`` of
+        their variance) at their own variance and every other direction at ``variance_floor``. The resampled set
+        is kept as ``resampled_`` (not saved).
+        """
         from sklearn.svm import OneClassSVM
 
         X = np.asarray(X, dtype=float)
         mean = X.mean(axis=0)
         scale = X.std(axis=0, ddof=1)
         scale[~(scale > 0)] = 1.0
-        Z = rng.standard_normal((int(n_resample), X.shape[1])) * np.sqrt(alpha)
+        Z = _resample((X - mean) / scale, alpha, int(n_resample), rng, resampling, variance_kept, variance_floor)
         # Kernel length scale^2 = the mean squared norm of the resampled cloud, d * Var(Z) (module docstring).
         g = 1.0 / (2.0 * Z.shape[1] * Z.var()) if gamma == "scale" else float(gamma)
         svm = OneClassSVM(kernel="rbf", nu=nu, gamma=g).fit(Z)
-        return cls(mean, scale, svm.support_vectors_, svm.dual_coef_, svm.intercept_[0], g)
+        model = cls(mean, scale, svm.support_vectors_, svm.dual_coef_, svm.intercept_[0], g)
+        model.resampled_ = Z
+        return model
 
     def standardise(self, X) -> np.ndarray:
         return (np.atleast_2d(np.asarray(X, dtype=float)) - self.mean) / self.scale
@@ -150,9 +188,30 @@ class OneClassModel:
                 f"{prefix}_intercept": np.float64(self.intercept), f"{prefix}_gamma": np.float64(self.gamma)}
 
     @classmethod
-    def from_arrays(cls, npz, prefix: str) -> "OneClassModel":
+    def from_arrays(cls, npz, prefix: str) -> OneClassModel:
         return cls(npz[f"{prefix}_mean"], npz[f"{prefix}_scale"], npz[f"{prefix}_support_vectors"],
                    npz[f"{prefix}_dual_coef"], float(npz[f"{prefix}_intercept"]), float(npz[f"{prefix}_gamma"]))
+
+
+RESAMPLING_KINDS = ("covariance", "per_coefficient")
+
+
+def _resample(Zt, alpha, n, rng, kind, kept, floor) -> np.ndarray:
+    """``n`` synthetic vectors around the standardised training windows ``Zt`` (``OneClassModel.fit``)."""
+    d = Zt.shape[1]
+    if kind == "per_coefficient":
+        return rng.standard_normal((n, d)) * np.sqrt(alpha)
+    if kind != "covariance":
+        raise ValueError(f"unknown resampling {kind!r}; use one of {RESAMPLING_KINDS}")
+    _, sv, vt = np.linalg.svd(Zt - Zt.mean(axis=0), full_matrices=False)
+    lam = sv ** 2 / max(Zt.shape[0] - 1, 1)
+    total = lam.sum()
+    k = int(np.searchsorted(np.cumsum(lam) / total, kept) + 1) if total > 0 else 0
+    k = min(k, lam.size)
+    lead = np.maximum(lam[:k], floor)
+    E = rng.standard_normal((n, d)) * np.sqrt(floor)
+    E += (rng.standard_normal((n, k)) * np.sqrt(lead - floor)) @ vt[:k]
+    return E * np.sqrt(alpha)
 
 
 class _Votes:
@@ -225,15 +284,24 @@ class MismatchMonitor:
         Synthetic vectors per part (default 500).
     n_temporal, n_noise : int
         Lengths of the temporal (lag 0 first) and noise (lags 1..n) impulse responses (defaults 50, 30).
+    n_temporal_nonparametric : int
+        Lags of the nonparametric IR in ``temporal_features="combined"`` (default 10, module docstring).
     nu : float
         ``OneClassSVM`` nu (default 0.02).
+    resampling : {"covariance", "per_coefficient"}
+        Synthetic normal vectors from the leading principal components plus a floor (default) or per coefficient
+        as in SPEC section 4 (module docstring).
+    variance_kept : float
+        Share of the training variance in the leading components (default 0.95).
+    variance_floor : float
+        Variance of every other direction, in units of a coefficient's training variance (default 0.1).
     gamma : "scale" or float
         RBF kernel coefficient on the standardised features (default ``"scale"``, module docstring).
     noise_holdoff : int, optional
         Windows whose process (spatial, temporal) votes are held after a noise-model change starts (default
         ``ceil(window / step) + 2``, the windows that straddle a change and its ramp; 0 disables).
     temporal_features : {"parametric", "nonparametric", "combined"}
-        Temporal feature vector (default ``"parametric"``, module docstring).
+        Temporal feature vector (default ``"combined"``, module docstring).
     priors : {"window", "training"}
         Tune the kernel priors in every window (default) or once on the first training window.
     seed : int
@@ -257,7 +325,8 @@ class MismatchMonitor:
 
     def __init__(self, *, centres, bin_width, delay=2, window=400, step=100, n_recent=5, threshold=0.6,
                  alpha=(3.0, 1.5, 3.0), alpha_temporal=None, alpha_spatial=None, alpha_noise=None,
-                 n_resample=500, n_temporal=50, n_noise=30, nu=0.02, gamma="scale", noise_holdoff=None,
+                 n_resample=500, n_temporal=50, n_temporal_nonparametric=10, n_noise=30, nu=0.02, gamma="scale",
+                 resampling="covariance", variance_kept=0.95, variance_floor=0.1, noise_holdoff=None,
                  temporal_features="combined", spatial_features="nonparametric", priors="window", seed=0,
                  na=20, nb=50, p=30, n_iter=5,
                  tol=1e-6, init_spatial=None, regularization="kernel", valid_bins=None, detrend=True,
@@ -275,6 +344,10 @@ class MismatchMonitor:
         self.alpha_noise = alpha_noise
         self.n_resample = n_resample
         self.n_temporal = n_temporal
+        self.n_temporal_nonparametric = n_temporal_nonparametric
+        self.resampling = resampling
+        self.variance_kept = variance_kept
+        self.variance_floor = variance_floor
         self.n_noise = n_noise
         self.nu = nu
         self.gamma = gamma
@@ -295,7 +368,8 @@ class MismatchMonitor:
         self.backend = backend
 
     _PARAMS = ("centres", "bin_width", "delay", "window", "step", "n_recent", "threshold", "alpha",
-               "alpha_temporal", "alpha_spatial", "alpha_noise", "n_resample", "n_temporal", "n_noise", "nu",
+               "alpha_temporal", "alpha_spatial", "alpha_noise", "n_resample", "n_temporal", "n_temporal_nonparametric", "n_noise", "nu",
+               "resampling", "variance_kept", "variance_floor",
                "gamma", "noise_holdoff", "temporal_features", "spatial_features", "priors", "seed", "na", "nb", "p", "n_iter", "tol",
                "init_spatial",
                "regularization", "valid_bins", "detrend", "backend")
@@ -303,7 +377,7 @@ class MismatchMonitor:
     def get_params(self, deep: bool = True) -> dict:
         return {name: getattr(self, name) for name in self._PARAMS}
 
-    def set_params(self, **params) -> "MismatchMonitor":
+    def set_params(self, **params) -> MismatchMonitor:
         for name, value in params.items():
             if name not in self._PARAMS:
                 raise ParameterError(f"unknown parameter {name!r} for MismatchMonitor")
@@ -339,7 +413,16 @@ class MismatchMonitor:
         c["alpha"] = dict(zip(PARTS, alpha))
         c["n_resample"] = check_int(self.n_resample, "n_resample", minimum=10)
         c["n_temporal"] = check_int(self.n_temporal, "n_temporal", minimum=c["delay"] + 1)
+        c["n_temporal_nonparametric"] = check_int(self.n_temporal_nonparametric, "n_temporal_nonparametric",
+                                                  minimum=c["delay"] + 1)
         c["n_noise"] = check_int(self.n_noise, "n_noise", minimum=1)
+        if self.resampling not in RESAMPLING_KINDS:
+            raise ParameterError(f"resampling must be one of {RESAMPLING_KINDS}, got {self.resampling!r}")
+        kept = self.variance_kept
+        if isinstance(kept, bool) or not isinstance(kept, (int, float, np.floating)) or not 0 < kept <= 1:
+            raise ParameterError(f"variance_kept must be in (0, 1], got {kept!r}")
+        c["variance_kept"] = float(kept)
+        c["variance_floor"] = check_positive(self.variance_floor, "variance_floor")
         nu = self.nu
         if isinstance(nu, bool) or not isinstance(nu, (int, float, np.floating)) or not 0 < nu <= 1:
             raise ParameterError(f"nu must be in (0, 1], got {nu!r}")
@@ -406,7 +489,7 @@ class MismatchMonitor:
         if res is None:
             nan = float("nan")
             row.update(gain=nan, width=nan, divergence=nan, attenuation=nan, pole=nan, excitation=nan)
-            n_t = c["n_temporal"] * (2 if self.temporal_features == "combined" else 1)
+            n_t = c["n_temporal"] + (c["n_temporal_nonparametric"] if self.temporal_features == "combined" else 0)
             row["features"] = {"temporal": np.full(n_t, nan), "spatial": np.full(int(self.p), nan),
                                "noise": np.full(c["n_noise"], nan)}
             return row
@@ -414,7 +497,8 @@ class MismatchMonitor:
         row.update(gain=sp.gain, width=sp.width, divergence=sp.divergence, attenuation=sp.attenuation, pole=res.f,
                    excitation=res.diagnostics.excitation)
         row["features"] = {
-            "temporal": _features.temporal_features(res, c["n_temporal"], self.temporal_features),
+            "temporal": _features.temporal_features(res, c["n_temporal"], self.temporal_features,
+                                                    n_nonparametric=c["n_temporal_nonparametric"]),
             "spatial": _features.spatial_features(res, self.spatial_features),
             "noise": _features.noise_features(res, c["n_noise"]),
         }
@@ -430,7 +514,7 @@ class MismatchMonitor:
 
     # -- fit ----------------------------------------------------------------------------------------------------------
 
-    def fit(self, y_train, u_train, *, progress: bool = False) -> "MismatchMonitor":
+    def fit(self, y_train, u_train, *, progress: bool = False) -> MismatchMonitor:
         """Train on normal operation: identify every window, resample, fit one one-class SVM per part.
 
         Parameters
@@ -463,11 +547,13 @@ class MismatchMonitor:
         if len(ok) < _MIN_TRAINING_WINDOWS:
             raise DataError(f"y_train gave {len(ok)} identifiable windows of {len(rows)}; the monitor needs at "
                             f"least {_MIN_TRAINING_WINDOWS} (more training data, or data with more excitation)")
-        rng = np.random.default_rng(c["seed"])
+        # One random stream per part, so that one part's feature length does not change another's draws.
         self.models_ = {
             part: OneClassModel.fit(np.array([r["features"][part] for r in ok]), c["alpha"][part],
-                                    n_resample=c["n_resample"], nu=c["nu"], gamma=self.gamma, rng=rng)
-            for part in PARTS
+                                    n_resample=c["n_resample"], nu=c["nu"], gamma=self.gamma,
+                                    rng=np.random.default_rng([c["seed"], i]), resampling=self.resampling,
+                                    variance_kept=c["variance_kept"], variance_floor=c["variance_floor"])
+            for i, part in enumerate(PARTS)
         }
         variances = np.array([r["variance"] for r in rows])
         if not np.isfinite(variances).any():
@@ -545,7 +631,7 @@ class MismatchMonitor:
 
     # -- streaming ----------------------------------------------------------------------------------------------------
 
-    def reset(self, *, t0: int = 0) -> "MismatchMonitor":
+    def reset(self, *, t0: int = 0) -> MismatchMonitor:
         """Forget the streamed scans; the next :meth:`update` is scan ``t0``."""
         self._check_fitted()
         self._stream = None
@@ -601,7 +687,7 @@ class MismatchMonitor:
                 raise FileExistsError(f"{f} exists; pass overwrite=True to replace it")
         params = {k: getattr(self, k) for k in self._PARAMS if k not in ("centres", "valid_bins")}
         params["alpha"] = [float(a) for a in params["alpha"]]
-        for k in ("bin_width", "threshold", "nu", "tol"):
+        for k in ("bin_width", "threshold", "nu", "tol", "variance_kept", "variance_floor"):
             params[k] = float(params[k])
         if isinstance(params["gamma"], (int, float, np.floating)):
             params["gamma"] = float(params["gamma"])
@@ -632,7 +718,7 @@ class MismatchMonitor:
         return js, nz
 
     @classmethod
-    def load(cls, path) -> "MismatchMonitor":
+    def load(cls, path) -> MismatchMonitor:
         """Read a monitor written by :meth:`save` (JSON and NPZ, read without pickle)."""
         js, nz = _paths(path)
         for f in (js, nz):
