@@ -4,7 +4,7 @@
 
 #![allow(clippy::expect_used)]
 
-use cdmpm_core::{fit_spatial, solve_regularised, Basis, Orders, Window};
+use cdmpm_core::{fit_spatial, solve_regularised, solve_regularised_with, Basis, Orders, Window};
 use criterion::{criterion_group, criterion_main, Criterion};
 use std::hint::black_box;
 
@@ -89,6 +89,9 @@ fn bench_window(cr: &mut Criterion) {
         g.bench_function("loss", |bch| {
             bch.iter(|| black_box(w.loss(&cs.a, &cs.b, &cs.c).expect("loss")))
         });
+        g.bench_function("residuals", |bch| {
+            bch.iter(|| black_box(w.residuals(&cs.a, &cs.b, &cs.c).expect("residuals")))
+        });
         g.bench_function("full_window", |bch| {
             bch.iter(|| {
                 let w = window(&cs);
@@ -108,6 +111,13 @@ fn bench_window(cr: &mut Criterion) {
             g.bench_function("solve_regularised_71", |bch| {
                 bch.iter(|| black_box(solve_regularised(&nm.gram, &nm.rhs, &pen).expect("solve")))
             });
+            g.bench_function("solve_regularised_71_no_condition", |bch| {
+                bch.iter(|| {
+                    black_box(
+                        solve_regularised_with(&nm.gram, &nm.rhs, &pen, false).expect("solve"),
+                    )
+                })
+            });
             let knots: Vec<f64> = (0..30)
                 .map(|q| {
                     cdmpm_core::spatial::response(q as f64 * 20.8398, &[0.38, 269.0, 0.10, 1.5])
@@ -120,6 +130,26 @@ fn bench_window(cr: &mut Criterion) {
                             &knots,
                             20.8398,
                             &[0.3, 200.0, 0.2, 4.0],
+                            &[1e-6, 1.0, 0.0, 0.0],
+                            &[10.0, 5000.0, 1.0, 50.0],
+                        )
+                        .expect("fit"),
+                    )
+                })
+            });
+            // As identify calls it: eight starts (four widths x two shapes).
+            let starts: Vec<f64> = [1.0, 0.6, 1.5, 2.2]
+                .iter()
+                .flat_map(|w| [[0.3, 200.0 * w, 0.2, 4.0], [0.3, 200.0 * w, 0.05, 1.0]])
+                .flatten()
+                .collect();
+            g.bench_function("fit_spatial_8_starts", |bch| {
+                bch.iter(|| {
+                    black_box(
+                        fit_spatial(
+                            &knots,
+                            20.8398,
+                            &starts,
                             &[1e-6, 1.0, 0.0, 0.0],
                             &[10.0, 5000.0, 1.0, 50.0],
                         )
