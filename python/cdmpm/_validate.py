@@ -74,3 +74,36 @@ def check_int(value, name: str, *, minimum: int | None = None, maximum: int | No
     if maximum is not None and value > maximum:
         raise ParameterError(f"{name} must be <= {maximum}, got {value}")
     return value
+
+
+def check_real(value, name: str, *, allow_nan: bool = False) -> float:
+    """A finite real scalar (NaN allowed on request) as a float; a 0-d array counts as a scalar."""
+    if isinstance(value, np.ndarray) and value.ndim == 0:
+        value = value.item()
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise TypeError(f"{name} must be a real number, got {value!r}")
+    value = float(value)
+    if np.isinf(value) or (np.isnan(value) and not allow_nan):
+        raise ParameterError(f"{name} must be finite, got {value!r}")
+    return value
+
+
+def as_bool_mask(value, name: str, size: int) -> np.ndarray:
+    """A boolean mask of shape ``(size,)``: booleans, or numbers that are all exactly 0 or 1 (never NaN, 0.5)."""
+    if isinstance(value, (str, bytes)):
+        raise TypeError(f"{name} must be a boolean array, got {type(value).__name__}")
+    try:
+        arr = np.asarray(value)
+    except (ValueError, TypeError) as exc:
+        raise DimensionError(f"{name} could not be read as an array: {exc}") from None
+    if arr.shape != (size,):
+        raise DimensionError(f"{name} must have shape ({size},), got {arr.shape}")
+    if arr.dtype == bool:
+        return arr.copy()
+    if not np.issubdtype(arr.dtype, np.number) or np.iscomplexobj(arr):
+        raise TypeError(f"{name} must be a boolean array, got dtype {arr.dtype}")
+    bad = ~np.isin(arr, (0, 1))
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise ParameterError(f"{name} must hold booleans (or 0/1), got {arr[i]!r} at index {i}")
+    return arr.astype(bool)

@@ -194,9 +194,17 @@ def cmd_identify(args) -> int:
     return 0
 
 
+class _Parser(argparse.ArgumentParser):
+    """An argument parser whose errors are one line on stderr and exit code 2 (argparse's code, without the
+    usage block: the line names the bad argument and points to ``--help``)."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="cdmpm", description="Model-plant mismatch detection for CD processes")
-    sub = parser.add_subparsers(dest="command", required=True)
+    parser = _Parser(prog="cdmpm", description="Model-plant mismatch detection for CD processes")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     p = sub.add_parser("demo", help="the paper's Example 2 end to end: figures and tables in a folder")
     p.add_argument("--out", default="cdmpm-demo", help="folder for figures and tables (default cdmpm-demo)")

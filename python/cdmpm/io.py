@@ -4,11 +4,12 @@ row per scan (SPEC section 6). Nothing here unpickles: NPZ files are read with `
 from __future__ import annotations
 
 import pathlib
+import zipfile
 from dataclasses import dataclass
 
 import numpy as np
 
-from ._validate import as_float_matrix, as_float_vector, check_positive
+from ._validate import as_bool_mask, as_float_matrix, as_float_vector, check_positive, check_real
 from .errors import DataError, DimensionError
 
 __all__ = ["CDData", "load_data", "save_data", "load_csv"]
@@ -54,25 +55,39 @@ def _build(y, u, ts, centres, bin_width, valid_bins) -> CDData:
     y = as_float_matrix(y, "y", allow_nan=True)
     u = as_float_matrix(u, "u", allow_nan=True)
     centres = as_float_vector(centres, "centres")
-    valid = np.ones(y.shape[1], bool) if valid_bins is None else np.asarray(valid_bins).astype(bool).ravel()
-    return CDData(y, u, check_positive(float(ts), "ts"), centres, check_positive(float(bin_width), "bin_width"), valid)
+    valid = np.ones(y.shape[1], bool) if valid_bins is None else as_bool_mask(valid_bins, "valid_bins", y.shape[1])
+    ts = check_positive(check_real(ts, "ts"), "ts")
+    bin_width = check_positive(check_real(bin_width, "bin_width"), "bin_width")
+    return CDData(y, u, ts, centres, bin_width, valid)
 
 
 def load_data(path) -> CDData:
     """Read an NPZ data file (keys ``y, u, ts, centres, bin_width``, optional ``valid_bins``)."""
     path = pathlib.Path(path)
-    if not path.exists():
+    if not path.is_file():
         raise FileNotFoundError(f"no data file at {path}")
+    keys = ("y", "u", "ts", "centres", "bin_width")
     try:
-        with np.load(path, allow_pickle=False) as npz:
-            missing = [k for k in ("y", "u", "ts", "centres", "bin_width") if k not in npz.files]
+        # The file is opened here so that it is closed even when numpy fails to read it.
+        with open(path, "rb") as fh:
+            npz = np.load(fh, allow_pickle=False)
+            if not isinstance(npz, np.lib.npyio.NpzFile):  # a bare .npy array, not an archive
+                raise DataError(f"{path} is a single array, not an NPZ data file with keys {list(keys)}")
+            missing = [k for k in keys if k not in npz.files]
             if missing:
                 raise DataError(f"{path} lacks the keys {missing} (an NPZ data file holds y, u, ts, centres, bin_width)")
-            fields = {k: npz[k] for k in ("y", "u", "ts", "centres", "bin_width")}
+            fields = {k: npz[k] for k in keys}
             valid = npz["valid_bins"] if "valid_bins" in npz.files else None
-    except ValueError as exc:  # e.g. object arrays, which would need pickle
+    except DataError:
+        raise
+    except (ValueError, OSError, EOFError, KeyError, zipfile.BadZipFile) as exc:
+        # e.g. object arrays (which would need pickle), a truncated or non-zip file
         raise DataError(f"{path} is not a plain NPZ data file: {exc}") from None
-    return _build(fields["y"], fields["u"], float(fields["ts"]), fields["centres"], float(fields["bin_width"]), valid)
+    for k in ("ts", "bin_width"):
+        if fields[k].size != 1:
+            raise DataError(f"{path}: {k} must be a single number, got shape {fields[k].shape}")
+        fields[k] = fields[k].reshape(())
+    return _build(fields["y"], fields["u"], fields["ts"], fields["centres"], fields["bin_width"], valid)
 
 
 def save_data(path, data: CDData, *, overwrite: bool = False) -> pathlib.Path:
@@ -98,15 +113,21 @@ def load_csv(y_path, u_path, *, ts: float, centres, bin_width: float, valid_bins
 
 
 def _read_csv(path: pathlib.Path, name: str) -> np.ndarray:
-    if not path.exists():
+    if not path.is_file():
         raise FileNotFoundError(f"no {name} file at {path}")
-    lines = [ln for ln in path.read_text().splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
+    try:
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as exc:
+        raise DataError(f"{path} is not a text (UTF-8) CSV file: {exc}") from None
+    lines = [ln for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
     if not lines:
         raise DataError(f"{path} holds no data rows")
     try:
         [float(v) if v.strip() else np.nan for v in lines[0].split(",")]
     except ValueError:
         lines = lines[1:]  # a header row
+    if not lines:
+        raise DataError(f"{path} holds a header but no data rows")
     try:
         rows = [[float(v) if v.strip() else np.nan for v in ln.split(",")] for ln in lines]
     except ValueError as exc:

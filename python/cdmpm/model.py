@@ -16,8 +16,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import signal
 
-from .errors import ParameterError
-from ._validate import as_float_vector, check_positive
+from .errors import DimensionError, ParameterError
+from ._validate import as_float_vector, check_int, check_positive, check_real
 
 __all__ = [
     "SpatialParams",
@@ -57,9 +57,7 @@ class SpatialParams:
 
     def __post_init__(self) -> None:
         for name in ("gain", "width", "divergence", "attenuation"):
-            value = getattr(self, name)
-            if not np.isfinite(value):
-                raise ParameterError(f"SpatialParams.{name} must be finite, got {value!r}")
+            object.__setattr__(self, name, check_real(getattr(self, name), f"SpatialParams.{name}"))
         check_positive(self.width, "SpatialParams.width")
         if self.attenuation < 0:
             raise ParameterError(f"SpatialParams.attenuation must be >= 0, got {self.attenuation!r}")
@@ -70,7 +68,7 @@ class SpatialParams:
 
     @classmethod
     def from_array(cls, values) -> "SpatialParams":
-        v = np.asarray(values, dtype=float).ravel()
+        v = as_float_vector(values, "spatial parameters")
         if v.shape != (4,):
             raise ParameterError(f"spatial parameters need 4 values (gain, width, divergence, attenuation), got {v.shape}")
         return cls(float(v[0]), float(v[1]), float(v[2]), float(v[3]))
@@ -96,17 +94,14 @@ def spatial_response(x, params: SpatialParams) -> np.ndarray:
 def spatial_knots(params: SpatialParams, bin_width: float, p: int) -> np.ndarray:
     """Knot values ``c_k = b((k-1) * bin_width)``, k = 1..p: the spatial model in the basis of the ``E_k``."""
     check_positive(bin_width, "bin_width")
-    return spatial_response(np.arange(p) * float(bin_width), params)
+    return spatial_response(np.arange(check_int(p, "p", minimum=1)) * float(bin_width), params)
 
 
 def uniform_centres(n_actuators: int, bins_per_actuator: int) -> np.ndarray:
     """Response centres of a uniform mapping: ``centres[j] = k*j + (k-1)/2`` with ``k`` bins per actuator."""
-    if int(n_actuators) < 1:
-        raise ParameterError(f"n_actuators must be >= 1, got {n_actuators!r}")
-    if int(bins_per_actuator) < 1:
-        raise ParameterError(f"bins_per_actuator must be >= 1, got {bins_per_actuator!r}")
-    k = int(bins_per_actuator)
-    return k * np.arange(int(n_actuators), dtype=float) + (k - 1) / 2.0
+    n_actuators = check_int(n_actuators, "n_actuators", minimum=1)
+    k = check_int(bins_per_actuator, "bins_per_actuator", minimum=1)
+    return k * np.arange(n_actuators, dtype=float) + (k - 1) / 2.0
 
 
 def zone_centres(
@@ -126,13 +121,14 @@ def zone_centres(
 
     With ``zone_width = k * bin_width`` and no offset or shrinkage this equals :func:`uniform_centres`.
     """
-    check_positive(zone_width, "zone_width")
-    check_positive(bin_width, "bin_width")
+    zone_width = check_positive(zone_width, "zone_width")
+    bin_width = check_positive(bin_width, "bin_width")
+    offset = check_real(offset, "offset")
+    shrinkage = check_real(shrinkage, "shrinkage")
     if not 0.0 <= shrinkage < 1.0:
         raise ParameterError(f"shrinkage must be a fraction in [0, 1), got {shrinkage!r}")
-    if int(n_actuators) < 1:
-        raise ParameterError(f"n_actuators must be >= 1, got {n_actuators!r}")
-    position = offset + (1.0 - shrinkage) * (np.arange(int(n_actuators)) + 0.5) * zone_width
+    n_actuators = check_int(n_actuators, "n_actuators", minimum=1)
+    position = offset + (1.0 - shrinkage) * (np.arange(n_actuators) + 0.5) * zone_width
     return position / bin_width - 0.5
 
 
@@ -171,12 +167,10 @@ def basis_matrices(n_bins: int, centres, p: int) -> np.ndarray:
     tested against, and what small studies use.
     """
     centres = as_float_vector(centres, "centres")
-    if int(n_bins) < 1:
-        raise ParameterError(f"n_bins must be >= 1, got {n_bins!r}")
-    if int(p) < 1:
-        raise ParameterError(f"p must be >= 1, got {p!r}")
-    E = np.zeros((int(p), int(n_bins), centres.size))
-    rows, cols, knots, weights = _interp_weights(int(n_bins), centres, int(p))
+    n_bins = check_int(n_bins, "n_bins", minimum=1)
+    p = check_int(p, "p", minimum=1)
+    E = np.zeros((p, n_bins, centres.size))
+    rows, cols, knots, weights = _interp_weights(n_bins, centres, p)
     np.add.at(E, (knots, rows, cols), weights)
     return E
 
@@ -184,7 +178,9 @@ def basis_matrices(n_bins: int, centres, p: int) -> np.ndarray:
 def knots_to_matrix(c, n_bins: int, centres, p: int | None = None) -> np.ndarray:
     """``G(c) = sum_k c_k E_k`` of shape ``(n_bins, n_actuators)`` from knot values ``c`` of shape (p,)."""
     c = as_float_vector(c, "c")
-    E = basis_matrices(n_bins, centres, c.size if p is None else p)
+    if p is not None and check_int(p, "p", minimum=1) != c.size:
+        raise DimensionError(f"c has {c.size} knots but p = {p}")
+    E = basis_matrices(n_bins, centres, c.size)
     return np.tensordot(c, E, axes=1)
 
 
@@ -193,9 +189,13 @@ def response_matrix(params: SpatialParams, n_bins: int, centres, bin_width: floa
 
     Truncated at ``p`` bins: entries with ``|i - centres[j]| >= p`` are zero.
     """
+    if not isinstance(params, SpatialParams):
+        raise TypeError(f"params must be a SpatialParams, got {type(params).__name__}")
     centres = as_float_vector(centres, "centres")
     check_positive(bin_width, "bin_width")
-    dist = np.arange(int(n_bins), dtype=float)[:, None] - centres[None, :]
+    n_bins = check_int(n_bins, "n_bins", minimum=1)
+    p = check_int(p, "p", minimum=1)
+    dist = np.arange(n_bins, dtype=float)[:, None] - centres[None, :]
     G = spatial_response(dist * bin_width, params)
     G[np.abs(dist) >= p] = 0.0
     return G
@@ -230,13 +230,13 @@ class NoiseModel:
     rho: float = 0.0
 
     def __post_init__(self) -> None:
-        num = tuple(float(v) for v in np.atleast_1d(np.asarray(self.num, dtype=float)))
-        den = tuple(float(v) for v in np.atleast_1d(np.asarray(self.den, dtype=float)))
+        num = tuple(float(v) for v in as_float_vector(self.num, "NoiseModel.num"))
+        den = tuple(float(v) for v in as_float_vector(self.den, "NoiseModel.den"))
         object.__setattr__(self, "num", num)
         object.__setattr__(self, "den", den)
+        object.__setattr__(self, "variance", check_real(self.variance, "NoiseModel.variance"))
+        object.__setattr__(self, "rho", check_real(self.rho, "NoiseModel.rho"))
         for name, poly in (("num", num), ("den", den)):
-            if not np.all(np.isfinite(poly)):
-                raise ParameterError(f"NoiseModel.{name} must be finite, got {poly!r}")
             if abs(poly[0] - 1.0) > 1e-12:
                 raise ParameterError(f"NoiseModel.{name} must be monic (first coefficient 1), got {poly!r}")
             if len(poly) > 1 and np.max(np.abs(np.roots(poly))) >= 1.0:
@@ -253,19 +253,19 @@ class NoiseModel:
 
     def impulse_response(self, n: int) -> np.ndarray:
         """First ``n`` impulse-response coefficients of ``H`` (starting with h_0 = 1)."""
-        x = np.zeros(int(n))
+        x = np.zeros(check_int(n, "n", minimum=1))
         x[0] = 1.0
         return signal.lfilter(self.num, self.den, x)
 
     def inverse_impulse_response(self, n: int) -> np.ndarray:
         """First ``n`` coefficients of ``1/H``: the true ``A(q^-1)`` the identification approximates."""
-        x = np.zeros(int(n))
+        x = np.zeros(check_int(n, "n", minimum=1))
         x[0] = 1.0
         return signal.lfilter(self.den, self.num, x)
 
     def covariance(self, n_bins: int) -> np.ndarray:
         """Spatial covariance ``Sigma`` of ``e(t)``, shape (n_bins, n_bins)."""
-        idx = np.arange(int(n_bins))
+        idx = np.arange(check_int(n_bins, "n_bins", minimum=1))
         return self.variance * self.rho ** np.abs(idx[:, None] - idx[None, :])
 
     def replace(self, **changes) -> "NoiseModel":
@@ -316,19 +316,19 @@ class CDProcess:
         centres = as_float_vector(self.centres, "centres").copy()
         centres.setflags(write=False)
         object.__setattr__(self, "centres", centres)
-        if int(self.n_bins) != self.n_bins or self.n_bins < 1:
-            raise ParameterError(f"n_bins must be a positive integer, got {self.n_bins!r}")
-        object.__setattr__(self, "n_bins", int(self.n_bins))
-        check_positive(self.bin_width, "bin_width")
-        check_positive(self.ts, "ts")
-        if not (np.isfinite(self.pole) and 0.0 <= self.pole < 1.0):
+        object.__setattr__(self, "n_bins", check_int(self.n_bins, "n_bins", minimum=1))
+        object.__setattr__(self, "bin_width", check_positive(self.bin_width, "bin_width"))
+        object.__setattr__(self, "ts", check_positive(self.ts, "ts"))
+        pole = check_real(self.pole, "pole")
+        if not 0.0 <= pole < 1.0:
             raise ParameterError(f"pole must lie in [0, 1), got {self.pole!r}")
-        if int(self.delay) != self.delay or self.delay < 1:
-            raise ParameterError(f"delay must be an integer >= 1 sample, got {self.delay!r}")
-        object.__setattr__(self, "delay", int(self.delay))
-        if int(self.p) != self.p or self.p < 2:
-            raise ParameterError(f"p must be an integer >= 2, got {self.p!r}")
-        object.__setattr__(self, "p", int(self.p))
+        object.__setattr__(self, "pole", pole)
+        object.__setattr__(self, "delay", check_int(self.delay, "delay", minimum=1))
+        object.__setattr__(self, "p", check_int(self.p, "p", minimum=2))
+        if not isinstance(self.spatial, SpatialParams):
+            raise TypeError(f"spatial must be a SpatialParams, got {type(self.spatial).__name__}")
+        if not isinstance(self.noise, NoiseModel):
+            raise TypeError(f"noise must be a NoiseModel, got {type(self.noise).__name__}")
 
     @property
     def n_actuators(self) -> int:

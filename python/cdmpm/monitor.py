@@ -103,11 +103,19 @@ from __future__ import annotations
 import collections
 import json
 import pathlib
+import zipfile
 
 import numpy as np
 
 from . import features as _features
-from ._validate import as_float_matrix, as_float_vector, check_int, check_positive
+from ._validate import (
+    as_bool_mask,
+    as_float_matrix,
+    as_float_vector,
+    check_int,
+    check_positive,
+    check_real,
+)
 from .errors import DataError, DimensionError, NotIdentifiableError, ParameterError
 from .identify import Regularization, identify
 from .model import SpatialParams
@@ -189,8 +197,22 @@ class OneClassModel:
 
     @classmethod
     def from_arrays(cls, npz, prefix: str) -> OneClassModel:
-        return cls(npz[f"{prefix}_mean"], npz[f"{prefix}_scale"], npz[f"{prefix}_support_vectors"],
-                   npz[f"{prefix}_dual_coef"], float(npz[f"{prefix}_intercept"]), float(npz[f"{prefix}_gamma"]))
+        """The model saved under ``prefix``; shapes and values are checked (a saved file is outside data)."""
+        names = ("mean", "scale", "support_vectors", "dual_coef", "intercept", "gamma")
+        a = {k: np.asarray(npz[f"{prefix}_{k}"]) for k in names}
+        for k, v in a.items():
+            if not (np.issubdtype(v.dtype, np.number) and not np.iscomplexobj(v)) or not np.all(np.isfinite(v)):
+                raise DataError(f"{prefix}_{k} must hold finite real numbers")
+        d = a["mean"].size
+        sv = a["support_vectors"]
+        if (a["mean"].ndim != 1 or d == 0 or a["scale"].shape != (d,) or sv.ndim != 2 or sv.shape[1] != d
+                or a["dual_coef"].size != sv.shape[0] or a["intercept"].size != 1 or a["gamma"].size != 1):
+            raise DataError(f"{prefix}: inconsistent shapes mean {a['mean'].shape}, scale {a['scale'].shape}, "
+                            f"support_vectors {sv.shape}, dual_coef {a['dual_coef'].shape}")
+        if not (np.all(a["scale"] > 0) and float(a["gamma"].ravel()[0]) > 0):
+            raise DataError(f"{prefix}: scale and gamma must be > 0")
+        return cls(a["mean"], a["scale"], sv, a["dual_coef"], float(a["intercept"].ravel()[0]),
+                   float(a["gamma"].ravel()[0]))
 
 
 RESAMPLING_KINDS = ("covariance", "per_coefficient")
@@ -447,9 +469,15 @@ class MismatchMonitor:
         if self.init_spatial is not None and not isinstance(self.init_spatial, SpatialParams):
             raise ParameterError(f"init_spatial must be a SpatialParams or None, got {self.init_spatial!r}")
         if self.valid_bins is not None:
-            c["valid_bins"] = np.asarray(self.valid_bins).astype(bool).ravel()
+            vb = self.valid_bins if isinstance(self.valid_bins, (str, bytes)) else np.asarray(self.valid_bins)
+            if isinstance(vb, np.ndarray) and vb.ndim != 1:
+                raise DimensionError(f"valid_bins must be one-dimensional (n_bins,), got shape {vb.shape}")
+            c["valid_bins"] = as_bool_mask(vb, "valid_bins", getattr(vb, "size", 0))
         else:
             c["valid_bins"] = None
+        tol = check_real(self.tol, "tol")
+        if tol < 0:
+            raise ParameterError(f"tol must be >= 0, got {self.tol!r}")
         return c
 
     def _arrays(self, y, u, c, y_name: str, u_name: str):
@@ -461,6 +489,9 @@ class MismatchMonitor:
         if u.shape[1] != c["centres"].size:
             raise DimensionError(f"{u_name} has {u.shape[1]} actuator columns but centres has "
                                  f"{c['centres'].size} entries")
+        n_bins = getattr(self, "n_bins_", None)
+        if n_bins is not None and y.shape[1] != n_bins:
+            raise DimensionError(f"{y_name} has {y.shape[1]} bins but the monitor was fitted on {n_bins}")
         if c["valid_bins"] is not None and c["valid_bins"].shape != (y.shape[1],):
             raise DimensionError(f"valid_bins must have shape ({y.shape[1]},), got {c['valid_bins'].shape}")
         if y.shape[0] < c["window"]:
@@ -529,6 +560,7 @@ class MismatchMonitor:
         self
         """
         c = self._checked()
+        self.n_bins_ = None  # a refit may change the number of bins
         y, u = self._arrays(y_train, u_train, c, "y_train", "u_train")
         ends = _window_ends(y.shape[0], c["window"], c["step"])
         self.regularization_ = None
@@ -560,6 +592,7 @@ class MismatchMonitor:
             raise DataError("y_train has no bin with readings in any window")
         self.variance_train_ = float(np.nanmean(variances))
         self.n_train_windows_ = len(ok)
+        self.n_bins_ = int(y.shape[1])
         self.training_report_ = self._report(ends, rows, c, _Votes(c["n_recent"], c["noise_holdoff"]))
         self._stream = None
         return self
@@ -587,7 +620,7 @@ class MismatchMonitor:
         """
         self._check_fitted()
         c = self._checked()
-        t0 = check_int(t0, "t0")
+        t0 = check_int(t0, "t0", minimum=0)
         y, u = self._arrays(y, u, c, "y", "u")
         ends = _window_ends(y.shape[0], c["window"], c["step"])
         reg = self._regularization_for_windows()
@@ -635,7 +668,7 @@ class MismatchMonitor:
         """Forget the streamed scans; the next :meth:`update` is scan ``t0``."""
         self._check_fitted()
         self._stream = None
-        self._stream_t0 = check_int(t0, "t0")
+        self._stream_t0 = check_int(t0, "t0", minimum=0)
         return self
 
     def update(self, y_t, u_t) -> MonitorReport | None:
@@ -659,6 +692,9 @@ class MismatchMonitor:
         if st is None:
             st = self._stream = _Stream(c["window"], y_t.size, u_t.size, getattr(self, "_stream_t0", 0),
                                         c["n_recent"], c["noise_holdoff"])
+        n_bins = getattr(self, "n_bins_", None)
+        if n_bins is not None and y_t.size != n_bins:
+            raise DimensionError(f"y_t has {y_t.size} entries but the monitor was fitted on {n_bins} bins")
         if y_t.size != st.y.shape[1]:
             raise DimensionError(f"y_t has {y_t.size} entries but earlier scans had {st.y.shape[1]}")
         W = c["window"]
@@ -704,6 +740,7 @@ class MismatchMonitor:
             "fitted": {
                 "variance_train": self.variance_train_,
                 "n_train_windows": self.n_train_windows_,
+                "n_bins": getattr(self, "n_bins_", None),
                 "regularization": None if self.regularization_ is None else self.regularization_.to_dict(),
             },
         }
@@ -732,28 +769,54 @@ class MismatchMonitor:
             raise DataError(f"{js} is not a saved MismatchMonitor")
         if doc.get("version") != _FORMAT_VERSION:
             raise DataError(f"{js} has format version {doc.get('version')!r}; this cdmpm reads {_FORMAT_VERSION}")
-        params = dict(doc["params"])
-        if isinstance(params.get("init_spatial"), dict):
-            params["init_spatial"] = SpatialParams(**params["init_spatial"])
-        if isinstance(params.get("regularization"), dict):
-            params["regularization"] = Regularization.from_dict(params["regularization"]["priors"])
-        params["alpha"] = tuple(params["alpha"])
+        # Everything below reads outside data: any malformed entry becomes a DataError naming the file.
         try:
-            with np.load(nz, allow_pickle=False) as npz:
+            params = dict(doc["params"])
+            unknown = set(params) - set(cls._PARAMS)
+            if unknown:
+                raise DataError(f"unknown parameters {sorted(unknown)}")
+            if isinstance(params.get("init_spatial"), dict):
+                params["init_spatial"] = SpatialParams(**params["init_spatial"])
+            if isinstance(params.get("regularization"), dict):
+                params["regularization"] = Regularization.from_dict(params["regularization"]["priors"])
+            params["alpha"] = tuple(params["alpha"])
+            fitted = doc["fitted"]
+            variance_train = check_positive(fitted["variance_train"], "fitted.variance_train")
+            n_train = check_int(fitted["n_train_windows"], "fitted.n_train_windows", minimum=1)
+            n_bins = fitted.get("n_bins")
+            n_bins = None if n_bins is None else check_int(n_bins, "fitted.n_bins", minimum=1)
+            reg = fitted.get("regularization")
+            regularization_ = None if reg is None else Regularization.from_dict(reg)
+        except (KeyError, TypeError, ValueError, AttributeError) as exc:
+            raise DataError(f"{js} is not a valid saved MismatchMonitor: {type(exc).__name__}: {exc}") from None
+        try:
+            with open(nz, "rb") as fh:  # opened here so that it is closed even when numpy fails to read it
+                npz = np.load(fh, allow_pickle=False)
+                if not isinstance(npz, np.lib.npyio.NpzFile):
+                    raise DataError(f"{nz} is a single array, not a saved MismatchMonitor's array file")
                 params["centres"] = npz["centres"]
                 params["valid_bins"] = npz["valid_bins"] if "valid_bins" in npz.files else None
                 models = {part: OneClassModel.from_arrays(npz, part) for part in PARTS}
-        except (ValueError, KeyError) as exc:
+        except (ValueError, KeyError, OSError, EOFError, zipfile.BadZipFile) as exc:
             raise DataError(f"{nz} is not a saved MismatchMonitor's array file: {exc}") from None
         mon = cls(**params)
-        fitted = doc["fitted"]
         mon.models_ = models
-        mon.variance_train_ = float(fitted["variance_train"])
-        mon.n_train_windows_ = int(fitted["n_train_windows"])
-        reg = fitted.get("regularization")
-        mon.regularization_ = None if reg is None else Regularization.from_dict(reg)
+        mon.variance_train_ = variance_train
+        mon.n_train_windows_ = n_train
+        mon.n_bins_ = n_bins
+        mon.regularization_ = regularization_
         mon._stream = None
-        mon._checked()
+        try:
+            c = mon._checked()
+        except (TypeError, ValueError) as exc:
+            raise DataError(f"{js} holds invalid monitor settings: {exc}") from None
+        n_feat = {"temporal": c["n_temporal"] + (c["n_temporal_nonparametric"]
+                                                 if mon.temporal_features == "combined" else 0),
+                  "spatial": check_int(mon.p, "p", minimum=2), "noise": c["n_noise"]}
+        for part in PARTS:
+            if models[part].mean.size != n_feat[part]:
+                raise DataError(f"{nz}: the {part} model has {models[part].mean.size} features but the settings "
+                                f"in {js} give {n_feat[part]}")
         return mon
 
 
