@@ -127,7 +127,10 @@ class IdentificationResult:
     c_als : ndarray of shape (p,)
         The knots of the ARX-Hammerstein model that goes with ``b`` (before step 6).
     noise_cov : ndarray of shape (n_bins, n_bins)
-        Covariance of the residuals ``e(t)`` (NaN in rows and columns of unused bins).
+        Covariance of the residuals ``e(t)`` (NaN in rows and columns of unused bins). Computed on first use from
+        ``residuals``: it costs O(n_bins^2 N), more than the whole identification for wide sheets.
+    residuals : ndarray of shape (n_usable_times, n_bins_used)
+        One-step prediction errors ``e_i(t)`` at the usable times, for the bins used.
     loss_history : ndarray
         Regularised criterion ``J`` per pooled row after each iteration; never increases.
     fit_history : ndarray
@@ -145,12 +148,24 @@ class IdentificationResult:
     b: np.ndarray
     c: np.ndarray
     c_als: np.ndarray
-    noise_cov: np.ndarray
+    residuals: np.ndarray = field(repr=False)
     loss_history: np.ndarray
     fit_history: np.ndarray
     regularization: Regularization | None
     diagnostics: Diagnostics
     bin_width: float = field(default=1.0, repr=False)
+
+    @property
+    def noise_cov(self) -> np.ndarray:
+        cached = self.__dict__.get("_noise_cov")
+        if cached is None:
+            bins = self.diagnostics.valid_bins
+            e = self.residuals
+            cached = np.full((bins.size, bins.size), np.nan)
+            cached[np.ix_(bins, bins)] = e.T @ e / max(e.shape[0], 1)
+            cached.setflags(write=False)
+            object.__setattr__(self, "_noise_cov", cached)
+        return cached
 
     @property
     def time_constant(self) -> float:
@@ -199,7 +214,8 @@ def _prepare(y, u, centres, valid_bins, detrend):
     if u.shape[1] != centres.size:
         raise DimensionError(f"u has {u.shape[1]} actuator columns but centres has {centres.size} entries")
     m = y.shape[1]
-    bins = ~np.all(np.isnan(y), axis=0)
+    nan_y = np.isnan(y)
+    bins = ~nan_y.all(axis=0)
     if valid_bins is not None:
         mask = np.asarray(valid_bins)
         if mask.shape != (m,):
@@ -207,10 +223,13 @@ def _prepare(y, u, centres, valid_bins, detrend):
         bins &= mask.astype(bool)
     if not bins.any():
         raise NotIdentifiableError("no valid bins: every bin is NaN or masked out by valid_bins")
-    scans = ~np.isnan(y[:, bins]).any(axis=1) & ~np.isnan(u).any(axis=1)
+    scans = ~(nan_y if bins.all() else nan_y[:, bins]).any(axis=1) & ~np.isnan(u).any(axis=1)
     if detrend and scans.any():
-        y = y - np.where(bins, np.mean(y[scans], axis=0), 0.0)
-        u = u - np.mean(u[scans], axis=0)
+        # y and u are private copies (as_float_matrix), so the means come off in place.
+        y_mean = (y if scans.all() else y[scans]).mean(axis=0)
+        y_mean[~bins] = 0.0
+        y -= y_mean
+        u -= (u if scans.all() else u[scans]).mean(axis=0)
     return y, u, bins, scans
 
 
@@ -300,7 +319,6 @@ def identify(
             raise ParameterError(f"regularization priors have sizes {sizes}, expected ({na}, {nb + 1}, {p})")
     init = _default_init(centres, bin_width, p) if init_spatial is None else init_spatial
     y, u, bins, scans = _prepare(y, u, centres, valid_bins, detrend)
-    m = y.shape[1]
 
     win = _make_window(backend, y, u, centres, p, delay, na, nb, bins, scans)
     n_times = len(win.usable_times)
@@ -310,9 +328,9 @@ def identify(
             f"temporal parameters: the window is too short for delay + nb = {delay + nb} lags, or too many scans "
             f"are missing; usable regression rows: {win.n_rows}"
         )
-    if not np.any(np.ptp(u[scans], axis=0) > 0):
+    if not _varies(u, scans, None):
         raise NotIdentifiableError("u is constant over the window: no excitation to identify the process from")
-    if not np.any(np.ptp(y[scans][:, bins], axis=0) > 0):
+    if not _varies(y, scans, bins):
         raise NotIdentifiableError("y is constant over the window: nothing to identify the process from")
 
     solve = _solver(backend)
@@ -325,9 +343,7 @@ def identify(
     h = 1.0 - f
     spatial, spatial_cost = _fit_spatial(backend, c, bin_width, init)
 
-    cov_valid = win.residual_covariance(a, b, c_als)
-    noise_cov = np.full((m, m), np.nan)
-    noise_cov[np.ix_(bins, bins)] = cov_valid
+    residuals = np.asarray(win.residuals(a, b, c_als))
 
     diagnostics = Diagnostics(
         n_iter=als["n_iter"],
@@ -344,10 +360,18 @@ def identify(
         spatial_fit_cost=float(spatial_cost),
     )
     return IdentificationResult(
-        spatial=spatial, f=float(f), h=float(h), delay=delay, a=a, b=b, c=c, c_als=c_als, noise_cov=noise_cov,
+        spatial=spatial, f=float(f), h=float(h), delay=delay, a=a, b=b, c=c, c_als=c_als, residuals=residuals,
         loss_history=np.asarray(als["loss"]), fit_history=np.asarray(als["fit"]),
         regularization=als["regularization"], diagnostics=diagnostics, bin_width=bin_width,
     )
+
+
+def _varies(x: np.ndarray, scans: np.ndarray, columns) -> bool:
+    """Whether any (valid) column of ``x`` takes more than one value over the valid scans."""
+    rows = x if scans.all() else x[scans]
+    if columns is not None and not columns.all():
+        rows = rows[:, columns]
+    return bool(np.any(rows.max(axis=0) > rows.min(axis=0)))
 
 
 def _make_window(backend, y, u, centres, p, delay, na, nb, bins, scans):
@@ -393,6 +417,12 @@ def _fit_spatial(backend, c, bin_width, init: SpatialParams):
     return SpatialParams(float(theta[0]), float(theta[1]), float(theta[2]), float(theta[3])), float(cost)
 
 
+def _condition(M: np.ndarray) -> float:
+    """Ratio of the extreme eigenvalues of a symmetric matrix (inf when it is not positive definite)."""
+    ev = np.linalg.eigvalsh(0.5 * (M + M.T))
+    return float(ev[-1] / ev[0]) if ev[0] > 0 else float("inf")
+
+
 def _alternate(win, solve, c0, na, nb, p, n_iter, tol, regularization):
     """Steps 1-3 of Table 1, K times, under the scale-invariant regularised criterion (module docstring)."""
     L = na + nb + 1
@@ -404,7 +434,6 @@ def _alternate(win, solve, c0, na, nb, p, n_iter, tol, regularization):
     s2 = None
     losses, fits = [], []
     converged = False
-    cond1 = cond3 = float("nan")
     a = np.zeros(na)
     b = np.zeros(nb + 1)
     k = 0
@@ -439,7 +468,7 @@ def _alternate(win, solve, c0, na, nb, p, n_iter, tol, regularization):
             P1[na:, na:] = cc * prec_b
             if prec_c is not None:
                 P1[na:, na:] += float(c @ prec_c @ c) * np.eye(nb + 1)
-        theta, cond1 = solve(G1, r1, P1)
+        theta, _ = solve(G1, r1, P1, condition=False)
         theta = np.asarray(theta, dtype=float)
         a, b = theta[:na].copy(), theta[na:].copy()
 
@@ -457,7 +486,7 @@ def _alternate(win, solve, c0, na, nb, p, n_iter, tol, regularization):
         P3 = np.zeros((p, p))
         if not plain:
             P3 = float(b @ b) * prec_c + float(b @ prec_b @ b) * np.eye(p)
-        c, cond3 = solve(G3, r3, P3)
+        c, _ = solve(G3, r3, P3, condition=False)
         c = np.asarray(c, dtype=float)
 
         fit = float(yy3 - 2.0 * c @ r3 + c @ G3 @ c)
@@ -472,6 +501,8 @@ def _alternate(win, solve, c0, na, nb, p, n_iter, tol, regularization):
             converged = True
             break
 
+    # Diagnostics once, on the last iteration's matrices (the eigenvalues cost more than the solves).
+    cond1, cond3 = _condition(G1 + P1), _condition(G3 + P3)
     excitation = float(c @ G3 @ c) / (s2 * (nb + 1 + p))
     regularization_used = None if plain else Regularization(prior_a if na else None, prior_b, prior_c)
     return {

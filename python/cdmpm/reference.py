@@ -106,6 +106,10 @@ class NumpyWindow:
         theta = np.concatenate([np.asarray(a, dtype=float), np.asarray(b, dtype=float)])
         return (target - Phi @ theta).reshape(self.usable_times.size, -1)
 
+    def residuals(self, a, b, c) -> np.ndarray:
+        """Residuals of shape (usable times, valid bins)."""
+        return self._residuals(a, b, c)
+
     def loss(self, a, b, c) -> float:
         e = self._residuals(a, b, c)
         return float(np.sum(e * e))
@@ -168,10 +172,13 @@ def _runs(valid_scans: np.ndarray) -> list[tuple[int, int]]:
     return runs
 
 
-def solve_regularised(gram, rhs, penalty):
-    """``(gram + penalty)^-1 rhs`` and the condition number of ``gram + penalty`` (ratio of extreme eigenvalues)."""
+def solve_regularised(gram, rhs, penalty, condition: bool = True):
+    """``(gram + penalty)^-1 rhs`` and the condition number of ``gram + penalty`` (ratio of extreme eigenvalues;
+    NaN with ``condition=False``)."""
     M = np.asarray(gram) + np.asarray(penalty)
     x = np.linalg.solve(M, rhs)
+    if not condition:
+        return x, float("nan")
     ev = np.linalg.eigvalsh(M)
     return x, float(ev[-1] / ev[0]) if ev[0] > 0 else float("inf")
 

@@ -74,14 +74,14 @@ class KernelPrior:
 
 @functools.lru_cache(maxsize=64)
 def _indices(size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Index grids of a kernel of this size (1-based): ``max(i, j)``, ``i + j`` and ``|i - j|``."""
+    """Index grids of a kernel of this size (1-based): ``max(i, j)``, ``i + j`` and ``|i - j|`` (integers, for
+    table lookups) and the same as floats (for products), cached: the tuning asks for them at every step."""
     i = np.arange(1, size + 1)
-    grid_max = np.maximum(i[:, None], i[None, :])
-    grid_sum = i[:, None] + i[None, :]
-    grid_lag = np.abs(i[:, None] - i[None, :])
-    for g in (grid_max, grid_sum, grid_lag):
+    grids = (np.maximum(i[:, None], i[None, :]), i[:, None] + i[None, :], np.abs(i[:, None] - i[None, :]))
+    out = grids + tuple(g.astype(float) for g in grids)
+    for g in out:
         g.setflags(write=False)
-    return grid_max, grid_sum, grid_lag
+    return out
 
 
 def _powers(base: float, top: int) -> np.ndarray:
@@ -91,7 +91,7 @@ def _powers(base: float, top: int) -> np.ndarray:
 
 def kernel_matrix(kind: str, size: int, decay: float, corr: float = 0.0) -> np.ndarray:
     """The stable-spline kernel ``K`` of shape (size, size), indices 1..size."""
-    grid_max, grid_sum, grid_lag = _indices(size)
+    grid_max, grid_sum, grid_lag = _indices(size)[:3]
     if kind == "tc":
         return _powers(decay, size)[grid_max]
     if kind == "dc":
@@ -149,14 +149,17 @@ def _sqrt(kind: str, n: int, decay: float, corr: float) -> np.ndarray:
 
 def _dkernel(kind: str, n: int, decay: float, corr: float) -> list[np.ndarray]:
     """Derivatives of the unit-scale kernel with respect to logit(decay) [and atanh(corr)]."""
-    grid_max, grid_sum, grid_lag = _indices(n)
+    _, grid_sum_i, grid_lag_i, grid_max, grid_sum, grid_lag = _indices(n)
     K = kernel_matrix(kind, n, decay, corr)
     if kind == "tc":
         return [K * grid_max * (1.0 - decay)]
     d_decay = K * grid_sum * (0.5 * (1.0 - decay))
-    # d corr^l / d atanh(corr) = l corr^(l-1) (1 - corr^2), written without dividing by corr
-    lagged = _powers(np.sqrt(decay), 2 * n)[grid_sum] * np.concatenate([[0.0], _powers(corr, n - 1)])[grid_lag]
-    d_corr = lagged * grid_lag * (1.0 - corr * corr)
+    # d corr^l / d atanh(corr) = l corr^(l-1) (1 - corr^2)
+    if abs(corr) > 1e-6:
+        d_corr = K * grid_lag * ((1.0 - corr * corr) / corr)
+    else:  # written without dividing by corr
+        shifted = np.concatenate([[0.0], _powers(corr, n - 1)])[grid_lag_i]
+        d_corr = _powers(np.sqrt(decay), 2 * n)[grid_sum_i] * shifted * grid_lag * (1.0 - corr * corr)
     return [d_decay, d_corr]
 
 
@@ -298,5 +301,5 @@ def tune_priors(gram, rhs, yty, n_rows, blocks: list[tuple[str, int]], *, s2: fl
         return val, grad
 
     res = optimize.minimize(objective, x0, jac=True, method="L-BFGS-B", bounds=bounds,
-                            options={"maxiter": 200, "ftol": 1e-12, "gtol": 1e-6})
+                            options={"maxiter": 200, "ftol": 1e-9, "gtol": 1e-4})
     return TuningResult(priors_of(res.x), float(s2), float(res.fun), count[0], bool(res.success), str(res.message))
