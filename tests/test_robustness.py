@@ -811,3 +811,18 @@ def test_streaming_memory_stays_flat(monitor, proc, n_scans):
     monitor.reset()
     assert traced1 - traced0 < 2 * 2**20, f"Python allocations grew by {(traced1 - traced0) / 2**20:.2f} MB"
     assert rss1 - rss0 < 8.0, f"resident memory grew by {rss1 - rss0:.1f} MB"
+
+
+@pytest.mark.xfail(strict=True, reason="Rust Basis::new allocates n_bins-sized buffers unchecked: _core.Basis(10**12, "
+                                       "...) aborts the interpreter (memory allocation failed), not a DataError")
+def test_core_basis_with_absurd_size_does_not_abort(tmp_path):
+    # The child limits its address space, so the allocation fails at once instead of swapping.
+
+    code = ("import resource, numpy as np\n"
+            "resource.setrlimit(resource.RLIMIT_AS, (2 << 30, 2 << 30))\n"
+            "from cdmpm import _core\n"
+            "from cdmpm.errors import CdmpmError\n"
+            "try:\n    _core.Basis(10**12, np.array([1.0, 2.0]), 4)\n"
+            "except (CdmpmError, MemoryError) as e:\n    print('refused', type(e).__name__)\n")
+    proc = subprocess.run([sys.executable, "-c", code], check=False, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0 and "refused" in proc.stdout, proc.stderr[-300:]
