@@ -14,8 +14,6 @@ import argparse
 import statistics
 import time
 
-import numpy as np
-
 import cdmpm
 
 
@@ -37,10 +35,11 @@ def case(name, proc, data, *, repeat_rust, repeat_numpy, numpy=True):
     N = data.y.shape[0]
     print(f"\n{name}: m={m} bins, n={n} actuators, N={N} scans, na=20, nb=50, p={proc.p}, K=5")
     for label, args in (("tuned priors (default)", kw), ("fixed priors (monitor)", fixed)):
-        rust = median_time(lambda: cdmpm.identify(data.y, data.u, backend="rust", **args), repeat_rust)
+        rust = median_time(lambda args=args: cdmpm.identify(data.y, data.u, backend="rust", **args), repeat_rust)
         line = f"  {label:24s} rust {rust * 1e3:9.2f} ms   ({rust / (m * N) * 1e9:6.2f} ns per bin-scan)"
         if numpy:
-            ref = median_time(lambda: cdmpm.identify(data.y, data.u, backend="numpy", **args), repeat_numpy)
+            ref = median_time(lambda args=args: cdmpm.identify(data.y, data.u, backend="numpy", **args),
+                              repeat_numpy)
             line += f"   numpy {ref * 1e3:9.1f} ms   ratio {ref / rust:7.1f}x"
         print(line)
 

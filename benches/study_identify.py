@@ -11,9 +11,8 @@ from __future__ import annotations
 
 import argparse
 
-import numpy as np
-
 import cdmpm
+import numpy as np
 from cdmpm import reference
 
 

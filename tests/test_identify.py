@@ -1,9 +1,8 @@
 """Identification (SPEC section 2): recovery of the plant in open and closed loop, the loss, the backends, errors."""
 
+import cdmpm
 import numpy as np
 import pytest
-
-import cdmpm
 from cdmpm import CDProcess, identify, reference
 
 
@@ -147,7 +146,8 @@ def test_inputs_are_not_modified(proc, open_loop):
         (dict(bin_width=0.0), cdmpm.ParameterError, "bin_width"),
         (dict(regularization="ridge"), cdmpm.ParameterError, "regularization"),
         (dict(backend="fortran"), cdmpm.ParameterError, "backend"),
-        (dict(y=np.zeros((60, 222)), u=np.random.default_rng(0).normal(size=(60, 74))), cdmpm.NotIdentifiableError, "usable regression rows"),
+        (dict(y=np.zeros((60, 222)), u=np.random.default_rng(0).normal(size=(60, 74))), cdmpm.NotIdentifiableError,
+         "usable regression rows"),
         (dict(u=np.ones((400, 74))), cdmpm.NotIdentifiableError, "constant"),
         (dict(u=np.full((400, 74), np.inf)), cdmpm.ParameterError, "u contains infinite"),
         (dict(y=np.full((400, 222), "a")), TypeError, "y must hold real numbers"),

@@ -1,9 +1,8 @@
 """The CD model: spatial response, mappings, the spatial basis and G."""
 
+import cdmpm
 import numpy as np
 import pytest
-
-import cdmpm
 from cdmpm import CDProcess, NoiseModel, SpatialParams
 
 

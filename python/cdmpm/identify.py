@@ -57,7 +57,7 @@ class Regularization:
         return {"a": None if self.a is None else self.a.to_dict(), "b": self.b.to_dict(), "c": self.c.to_dict()}
 
     @classmethod
-    def from_dict(cls, d: dict) -> "Regularization":
+    def from_dict(cls, d: dict) -> Regularization:
         return cls(None if d["a"] is None else KernelPrior.from_dict(d["a"]), KernelPrior.from_dict(d["b"]),
                    KernelPrior.from_dict(d["c"]))
 
@@ -436,8 +436,7 @@ def _alternate(win, solve, c0, na, nb, p, n_iter, tol, regularization):
     converged = False
     a = np.zeros(na)
     b = np.zeros(nb + 1)
-    k = 0
-    for k in range(1, n_iter + 1):
+    for _ in range(n_iter):
         G1, r1, yy1 = win.step1(c)
         if s2 is None:
             ridge = 1e-8 * max(np.trace(G1) / L, 1e-300)
@@ -506,7 +505,7 @@ def _alternate(win, solve, c0, na, nb, p, n_iter, tol, regularization):
     excitation = float(c @ G3 @ c) / (s2 * (nb + 1 + p))
     regularization_used = None if plain else Regularization(prior_a if na else None, prior_b, prior_c)
     return {
-        "a": a, "b": b, "c": c, "loss": losses, "fit": fits, "n_iter": k, "converged": converged,
+        "a": a, "b": b, "c": c, "loss": losses, "fit": fits, "n_iter": len(losses), "converged": converged,
         "cond1": float(cond1), "cond3": float(cond3), "s2": s2, "excitation": excitation,
         "regularization": regularization_used,
     }
@@ -539,14 +538,14 @@ class ClosedLoopIdentifier:
     def get_params(self, deep: bool = True) -> dict:
         return {name: getattr(self, name) for name in self._PARAMS}
 
-    def set_params(self, **params) -> "ClosedLoopIdentifier":
+    def set_params(self, **params) -> ClosedLoopIdentifier:
         for name, value in params.items():
             if name not in self._PARAMS:
                 raise ParameterError(f"unknown parameter {name!r} for ClosedLoopIdentifier")
             setattr(self, name, value)
         return self
 
-    def fit(self, y, u, valid_bins=None) -> "ClosedLoopIdentifier":
+    def fit(self, y, u, valid_bins=None) -> ClosedLoopIdentifier:
         if self.centres is None or self.bin_width is None:
             raise ParameterError("ClosedLoopIdentifier needs centres and bin_width")
         self.result_ = identify(y, u, valid_bins=valid_bins, **self.get_params())

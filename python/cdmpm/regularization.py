@@ -68,7 +68,7 @@ class KernelPrior:
         return {"kind": self.kind, "size": self.size, "scale": self.scale, "decay": self.decay, "corr": self.corr}
 
     @classmethod
-    def from_dict(cls, d: dict) -> "KernelPrior":
+    def from_dict(cls, d: dict) -> KernelPrior:
         return cls(str(d["kind"]), int(d["size"]), float(d["scale"]), float(d["decay"]), float(d.get("corr", 0.0)))
 
 
