@@ -130,7 +130,6 @@ def _identify_cases(y, u, kw):
         ("every other scan missing",
          lambda: identify(np.where((np.arange(len(y)) % 2 == 0)[:, None], np.nan, y), u, **kw),
          NotIdentifiableError, ["usable scans"]),
-        ("y overflows", lambda: identify(y * 1e300, u, **kw), DataError, []),
         ("estimator without centres", lambda: ClosedLoopIdentifier().fit(y, u), ParameterError,
          ["centres", "bin_width"]),
         ("estimator bad delay", lambda: ClosedLoopIdentifier(**{**kw, "delay": 0}).fit(y, u), ParameterError,
@@ -147,32 +146,34 @@ def test_identify_refuses_bad_input(data, kw):
             raise AssertionError(f"case {name!r}: {e}") from None
 
 
-# Gaps of identify.py (not edited here, it is being worked on): each is a wrong exception type or a silent wrong
-# answer. strict: the marker must go once identify validates these.
-@pytest.mark.xfail(strict=True, reason="identify.py: init_spatial is not type-checked (AttributeError)")
+# Arguments identify once let through (a wrong exception type or a silent wrong answer).
 def test_identify_init_spatial_must_be_spatial_params(data, kw):
     _raises(lambda: identify(data.y, data.u, **kw, init_spatial=(0.3, 60, 0.2, 4)), TypeError, "init_spatial")
 
 
-@pytest.mark.xfail(strict=True, reason="identify.py: tol goes through float() (ValueError without the name)")
 def test_identify_tol_must_be_a_number(data, kw):
     _raises(lambda: identify(data.y, data.u, **kw, tol="small"), (TypeError, ParameterError), "tol")
 
 
-@pytest.mark.xfail(strict=True, reason="identify.py _prepare: valid_bins is cast with astype(bool), NaN -> True")
 def test_identify_valid_bins_must_be_boolean(data, kw):
     _raises(lambda: identify(data.y, data.u, **kw, valid_bins=np.full(12, np.nan)), (TypeError, ParameterError),
             "valid_bins")
 
 
-@pytest.mark.xfail(strict=True, reason="identify.py: delay/na/nb/p not bounded by the data before the Rust "
-                                       "conversion (OverflowError)")
 def test_identify_huge_delay(data, kw):
     _raises(lambda: identify(data.y, data.u, **{**kw, "delay": 2**70}), ParameterError, "delay")
 
 
-@pytest.mark.xfail(strict=True, reason="regularization.py:196: s2 * s2 underflows to 0 for tiny data "
-                                       "(RuntimeWarning: divide by zero), the s2 floor 1e-300 is too small")
+def test_identify_is_unit_free(data, kw):
+    """identify works in RMS-normalised units: y in other units scales the gain, nothing else."""
+    ref = identify(data.y, data.u, **kw)
+    for factor in (1e300, 1e-300, 7.5):
+        res = identify(data.y * factor, data.u, **kw)
+        np.testing.assert_allclose(res.c, ref.c * factor, rtol=1e-8)
+        assert res.f == pytest.approx(ref.f, rel=1e-10)
+        np.testing.assert_allclose(res.a, ref.a, rtol=1e-8, atol=1e-12)
+
+
 def test_identify_tiny_scale(data, kw):
     y = data.y * 1e-300
     try:
@@ -813,8 +814,6 @@ def test_streaming_memory_stays_flat(monitor, proc, n_scans):
     assert rss1 - rss0 < 8.0, f"resident memory grew by {rss1 - rss0:.1f} MB"
 
 
-@pytest.mark.xfail(strict=True, reason="Rust Basis::new allocates n_bins-sized buffers unchecked: _core.Basis(10**12, "
-                                       "...) aborts the interpreter (memory allocation failed), not a DataError")
 def test_core_basis_with_absurd_size_does_not_abort(tmp_path):
     # The child limits its address space, so the allocation fails at once instead of swapping.
 

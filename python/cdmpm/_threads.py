@@ -17,7 +17,12 @@ _controller = ThreadpoolController()  # inspecting the loaded libraries once; li
 def single_threaded_blas(fn):
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
-        with _controller.limit(limits=1, user_api="blas"):
+        with blas_limited():
             return fn(*args, **kwargs)
 
     return wrapper
+
+
+def blas_limited():
+    """Context manager: one BLAS thread inside the block."""
+    return _controller.limit(limits=1, user_api="blas")

@@ -24,8 +24,8 @@ import numpy as np
 from scipy import signal
 
 from . import reference
-from ._threads import single_threaded_blas
-from ._validate import as_float_matrix, as_float_vector, check_int, check_positive
+from ._threads import blas_limited, single_threaded_blas
+from ._validate import as_bool_mask, as_float_matrix, as_float_vector, check_int, check_positive, check_real
 from .errors import DimensionError, NotIdentifiableError, ParameterError
 from .model import SpatialParams, spatial_knots
 from .regularization import KernelPrior, tune_priors
@@ -44,7 +44,8 @@ class Regularization:
     """Fixed kernel priors for the three FIR blocks, in the scale-free form used by :func:`identify`.
 
     ``a`` is the prior of the noise part; ``b``'s scale is for ``|c| = 1`` and ``c``'s for ``|b| = 1`` (the
-    normalisation of step 2), so priors tuned on one window apply to another. The noise variance is estimated
+    normalisation of step 2), in units of the window's RMS-normalised ``y`` and ``u`` (identify works in those),
+    so priors tuned on one window apply to another. The noise variance is estimated
     per window. Pass ``result.regularization`` to later calls (the monitor does) to identify every window under
     the same prior, which keeps window-to-window differences due to the data, not to the tuning.
     """
@@ -162,7 +163,8 @@ class IdentificationResult:
             bins = self.diagnostics.valid_bins
             e = self.residuals
             cached = np.full((bins.size, bins.size), np.nan)
-            cached[np.ix_(bins, bins)] = e.T @ e / max(e.shape[0], 1)
+            with blas_limited():  # one BLAS thread: the same bits whatever the machine's thread settings
+                cached[np.ix_(bins, bins)] = e.T @ e / max(e.shape[0], 1)
             cached.setflags(write=False)
             object.__setattr__(self, "_noise_cov", cached)
         return cached
@@ -217,10 +219,7 @@ def _prepare(y, u, centres, valid_bins, detrend):
     nan_y = np.isnan(y)
     bins = ~nan_y.all(axis=0)
     if valid_bins is not None:
-        mask = np.asarray(valid_bins)
-        if mask.shape != (m,):
-            raise DimensionError(f"valid_bins must have shape ({m},), got {mask.shape}")
-        bins &= mask.astype(bool)
+        bins &= as_bool_mask(valid_bins, "valid_bins", m)
     if not bins.any():
         raise NotIdentifiableError("no valid bins: every bin is NaN or masked out by valid_bins")
     scans = ~(nan_y if bins.all() else nan_y[:, bins]).any(axis=1) & ~np.isnan(u).any(axis=1)
@@ -305,8 +304,8 @@ def identify(
     nb = check_int(nb, "nb", minimum=0)
     p = check_int(p, "p", minimum=2)
     n_iter = check_int(n_iter, "n_iter", minimum=1)
-    tol = float(tol)
-    if not (np.isfinite(tol) and tol >= 0):
+    tol = check_real(tol, "tol")
+    if tol < 0:
         raise ParameterError(f"tol must be >= 0, got {tol!r}")
     if backend not in ("rust", "numpy"):
         raise ParameterError(f"backend must be 'rust' or 'numpy', got {backend!r}")
@@ -317,9 +316,27 @@ def identify(
                  regularization.c.size)
         if sizes[1:] != (nb + 1, p) or (na > 0 and sizes[0] != na):
             raise ParameterError(f"regularization priors have sizes {sizes}, expected ({na}, {nb + 1}, {p})")
+    if init_spatial is not None and not isinstance(init_spatial, SpatialParams):
+        raise TypeError(f"init_spatial must be a cdmpm.SpatialParams, got {type(init_spatial).__name__}")
     init = _default_init(centres, bin_width, p) if init_spatial is None else init_spatial
     y, u, bins, scans = _prepare(y, u, centres, valid_bins, detrend)
+    n_scans = y.shape[0]
+    if not scans.any():
+        raise NotIdentifiableError("no complete scan: every scan has a NaN in a used bin or in u")
+    if delay + nb >= n_scans or na >= n_scans:
+        raise ParameterError(
+            f"delay + nb = {delay + nb} and na = {na} lags must be shorter than the window's {n_scans} scans"
+        )
 
+    if not _varies(u, scans, None):
+        raise NotIdentifiableError("u is constant over the window: no excitation to identify the process from")
+    if not _varies(y, scans, bins):
+        raise NotIdentifiableError("y is constant over the window: nothing to identify the process from")
+    # Work in RMS-normalised units: the priors, floors and tolerances then mean the same whatever the data's units
+    # (grams or tonnes, microns or percent), and the result is scaled back below.
+    y_scale, u_scale = _rms(y, scans, bins), _rms(u, scans, None)
+    y /= y_scale
+    u /= u_scale
     win = _make_window(backend, y, u, centres, p, delay, na, nb, bins, scans)
     n_times = len(win.usable_times)
     if n_times <= na + nb + 1:
@@ -328,10 +345,6 @@ def identify(
             f"temporal parameters: the window is too short for delay + nb = {delay + nb} lags, or too many scans "
             f"are missing; usable regression rows: {win.n_rows}"
         )
-    if not _varies(u, scans, None):
-        raise NotIdentifiableError("u is constant over the window: no excitation to identify the process from")
-    if not _varies(y, scans, bins):
-        raise NotIdentifiableError("y is constant over the window: nothing to identify the process from")
 
     solve = _solver(backend)
     c0 = spatial_knots(init, bin_width, p)
@@ -339,11 +352,14 @@ def identify(
     a, b, c_als = als["a"], als["b"], als["c"]
 
     h, f, temporal_sse = win.temporal_fit(a, c_als, _F_MIN, _F_MAX)
-    c = c_als * h / (1.0 - f)
+    gain_units = y_scale / u_scale
+    c = c_als * (h / (1.0 - f) * gain_units)
     h = 1.0 - f
     spatial, spatial_cost = _fit_spatial(backend, c, bin_width, init)
 
-    residuals = np.asarray(win.residuals(a, b, c_als))
+    residuals = np.asarray(win.residuals(a, b, c_als)) * y_scale
+    c_als = c_als * gain_units
+    power = y_scale * y_scale
 
     diagnostics = Diagnostics(
         n_iter=als["n_iter"],
@@ -355,15 +371,24 @@ def identify(
         n_usable_times=int(len(win.usable_times)),
         excitation=als["excitation"],
         identifiable=bool(als["excitation"] >= _MIN_EXCITATION),
-        noise_variance=als["s2"],
-        temporal_sse=float(temporal_sse),
+        noise_variance=als["s2"] * power,
+        temporal_sse=float(temporal_sse) * power,
         spatial_fit_cost=float(spatial_cost),
     )
     return IdentificationResult(
         spatial=spatial, f=float(f), h=float(h), delay=delay, a=a, b=b, c=c, c_als=c_als, residuals=residuals,
-        loss_history=np.asarray(als["loss"]), fit_history=np.asarray(als["fit"]),
+        loss_history=np.asarray(als["loss"]) * power, fit_history=np.asarray(als["fit"]) * power,
         regularization=als["regularization"], diagnostics=diagnostics, bin_width=bin_width,
     )
+
+
+def _rms(x: np.ndarray, scans: np.ndarray, columns) -> float:
+    """Root mean square of the valid part of ``x`` (positive: constant data were refused before)."""
+    rows = x if scans.all() else x[scans]
+    if columns is not None and not columns.all():
+        rows = rows[:, columns]
+    peak = float(np.max(np.abs(rows)))  # divide first: squares of values near 1e308 overflow
+    return peak * float(np.sqrt(np.mean(np.square(rows / peak))))
 
 
 def _varies(x: np.ndarray, scans: np.ndarray, columns) -> bool:

@@ -6,6 +6,8 @@ use crate::error::{check_finite, check_len, check_shape, CoreError, Result};
 
 /// Largest number of knots accepted (the step-3 Gram matrix is `p x p`).
 pub const MAX_KNOTS: usize = 1 << 16;
+/// Largest number of bins a basis accepts.
+pub const MAX_BINS: usize = 10_000_000;
 
 /// One (bin, actuator) pair within reach: weight `w_lo` on knot `k_lo`, weight `w_hi` on knot `k_lo + 1`
 /// (`w_hi == 0` when that entry does not exist).
@@ -43,11 +45,13 @@ pub struct Basis {
 impl Basis {
     /// Build the basis of `n_bins` bins, actuator response centres `centres` (bin coordinates) and `p` knots.
     pub fn new(n_bins: usize, centres: &[f64], p: usize) -> Result<Self> {
-        if n_bins < 1 {
+        // The upper bound keeps a mistaken size from turning into an allocation failure, which aborts the
+        // process instead of raising: no scanner measures ten million bins.
+        if !(1..=MAX_BINS).contains(&n_bins) {
             return Err(CoreError::InvalidArgument {
                 name: "n_bins",
                 value: n_bins.to_string(),
-                reason: "must be >= 1".into(),
+                reason: format!("must be in 1..={MAX_BINS}"),
             });
         }
         if !(1..=MAX_KNOTS).contains(&p) {
