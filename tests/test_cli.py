@@ -2,10 +2,9 @@
 
 import json
 
+import cdmpm
 import numpy as np
 import pytest
-
-import cdmpm
 from cdmpm.cli import main
 from cdmpm.io import CDData, save_data
 

@@ -2,14 +2,12 @@
 
 from __future__ import annotations
 
-
 import cdmpm
 import numpy as np
 import pytest
 from cdmpm.errors import DimensionError, ParameterError
 from cdmpm.mpc import CDMPC, CONSTRAINT_TYPES, MPCConfig, second_difference
 from scipy.optimize import nnls
-
 
 TOL = 1e-6
 

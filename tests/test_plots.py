@@ -1,9 +1,8 @@
 """Figures: each plot function writes a PNG and keeps an existing file unless told to overwrite."""
 
+import cdmpm
 import numpy as np
 import pytest
-
-import cdmpm
 from cdmpm import plots
 
 

@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
+import tomllib
+
 import cdmpm
 import numpy as np
 import pytest
-import tomllib
 from cdmpm import scenarios
 from cdmpm.errors import ParameterError
 from cdmpm.scenarios import Scenario

@@ -1,6 +1,8 @@
 """cdmpm: model-plant mismatch detection for cross-directional processes from routine closed-loop data."""
 
+from . import datasets, scenarios
 from .errors import CdmpmError, DataError, DimensionError, NotIdentifiableError, ParameterError
+from .identify import ClosedLoopIdentifier, Diagnostics, IdentificationResult, Regularization, identify
 from .model import (
     CDProcess,
     NoiseModel,
@@ -14,13 +16,10 @@ from .model import (
     uniform_centres,
     zone_centres,
 )
-from . import datasets, scenarios
-from .identify import ClosedLoopIdentifier, Diagnostics, IdentificationResult, Regularization, identify
-from .mpc import CDMPC, MPCConfig
-from .simulate import PlantChange, PlantHistory, Realism, SimulationResult, SolverStats, simulate
-
 from .monitor import MismatchMonitor, OneClassModel
+from .mpc import CDMPC, MPCConfig
 from .report import MonitorReport
+from .simulate import PlantChange, PlantHistory, Realism, SimulationResult, SolverStats, simulate
 
 __version__ = "0.1.0"
 

@@ -11,8 +11,6 @@ import pathlib
 import sys
 import time
 
-import numpy as np
-
 from . import scenarios
 from .errors import CdmpmError
 from .identify import identify
@@ -128,7 +126,7 @@ def cmd_monitor(args) -> int:
         print(f"saved the monitor to {args.save_monitor}(.json/.npz)")
     s = rep.summary()
     print(f"{len(rep)} windows; first alarms: " + ", ".join(f"{k} {v}" for k, v in s["first_alarm"].items()))
-    print(f"verdicts: " + ", ".join(f"{k} {v}" for k, v in s["verdict_counts"].items() if v))
+    print("verdicts: " + ", ".join(f"{k} {v}" for k, v in s["verdict_counts"].items() if v))
     print(f"wrote {csv_path} and {json_path}")
     return 0
 

@@ -17,7 +17,14 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["SPATIAL_KINDS", "TEMPORAL_KINDS", "noise_features", "output_variance", "spatial_features", "temporal_features"]
+__all__ = [
+    "SPATIAL_KINDS",
+    "TEMPORAL_KINDS",
+    "noise_features",
+    "output_variance",
+    "spatial_features",
+    "temporal_features",
+]
 
 #: The temporal feature vectors :func:`temporal_features` can build.
 TEMPORAL_KINDS = ("parametric", "nonparametric", "combined")

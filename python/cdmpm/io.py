@@ -41,13 +41,15 @@ class CDData:
 
     def __post_init__(self) -> None:
         if self.y.shape[0] != self.u.shape[0]:
-            raise DimensionError(f"y and u must have the same number of scans, got {self.y.shape[0]} and {self.u.shape[0]}")
+            raise DimensionError(
+                f"y and u must have the same number of scans, got {self.y.shape[0]} and {self.u.shape[0]}"
+            )
         if self.u.shape[1] != self.centres.size:
             raise DimensionError(f"u has {self.u.shape[1]} columns but centres has {self.centres.size} entries")
         if self.valid_bins.shape != (self.y.shape[1],):
             raise DimensionError(f"valid_bins must have shape ({self.y.shape[1]},), got {self.valid_bins.shape}")
 
-    def window(self, start: int, stop: int) -> "CDData":
+    def window(self, start: int, stop: int) -> CDData:
         return CDData(self.y[start:stop], self.u[start:stop], self.ts, self.centres, self.bin_width, self.valid_bins)
 
 
@@ -75,7 +77,9 @@ def load_data(path) -> CDData:
                 raise DataError(f"{path} is a single array, not an NPZ data file with keys {list(keys)}")
             missing = [k for k in keys if k not in npz.files]
             if missing:
-                raise DataError(f"{path} lacks the keys {missing} (an NPZ data file holds y, u, ts, centres, bin_width)")
+                raise DataError(
+                    f"{path} lacks the keys {missing} (an NPZ data file holds y, u, ts, centres, bin_width)"
+                )
             fields = {k: npz[k] for k in keys}
             valid = npz["valid_bins"] if "valid_bins" in npz.files else None
     except DataError:

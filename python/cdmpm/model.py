@@ -16,8 +16,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import signal
 
-from .errors import DimensionError, ParameterError
 from ._validate import as_float_vector, check_int, check_positive, check_real
+from .errors import DimensionError, ParameterError
 
 __all__ = [
     "SpatialParams",
@@ -67,13 +67,15 @@ class SpatialParams:
         return np.array([self.gain, self.width, self.divergence, self.attenuation], dtype=float)
 
     @classmethod
-    def from_array(cls, values) -> "SpatialParams":
+    def from_array(cls, values) -> SpatialParams:
         v = as_float_vector(values, "spatial parameters")
         if v.shape != (4,):
-            raise ParameterError(f"spatial parameters need 4 values (gain, width, divergence, attenuation), got {v.shape}")
+            raise ParameterError(
+                f"spatial parameters need 4 values (gain, width, divergence, attenuation), got {v.shape}"
+            )
         return cls(float(v[0]), float(v[1]), float(v[2]), float(v[3]))
 
-    def replace(self, **changes) -> "SpatialParams":
+    def replace(self, **changes) -> SpatialParams:
         return dataclasses.replace(self, **changes)
 
 
@@ -248,7 +250,7 @@ class NoiseModel:
             raise ParameterError(f"NoiseModel.rho must satisfy |rho| < 1, got {self.rho!r}")
 
     @classmethod
-    def white(cls, variance: float = 0.01, rho: float = 0.0) -> "NoiseModel":
+    def white(cls, variance: float = 0.01, rho: float = 0.0) -> NoiseModel:
         return cls((1.0,), (1.0,), variance, rho)
 
     def impulse_response(self, n: int) -> np.ndarray:
@@ -268,7 +270,7 @@ class NoiseModel:
         idx = np.arange(check_int(n_bins, "n_bins", minimum=1))
         return self.variance * self.rho ** np.abs(idx[:, None] - idx[None, :])
 
-    def replace(self, **changes) -> "NoiseModel":
+    def replace(self, **changes) -> NoiseModel:
         return dataclasses.replace(self, **changes)
 
 
@@ -362,11 +364,11 @@ class CDProcess:
         out[after] = self.gain * self.pole ** (k[after] - self.delay)
         return out
 
-    def replace(self, **changes) -> "CDProcess":
+    def replace(self, **changes) -> CDProcess:
         return dataclasses.replace(self, **changes)
 
     @classmethod
-    def paper_example(cls, noise: NoiseModel | None = None) -> "CDProcess":
+    def paper_example(cls, noise: NoiseModel | None = None) -> CDProcess:
         """The Example 1 plant (paper Sec. 5.1; SPEC section 5).
 
         m = 222 bins of 20.8398 mm, n = 74 actuators (3 bins each), Ts = 12 s, Tp = 126.5 s (f = 0.9095), d = 2,

@@ -10,7 +10,8 @@ normal operation, per part and per coefficient, the mean ``mu_k`` and the standa
 training windows are estimated; each feature is standardised as ``z_k = (x_k - mu_k) / sd_k`` (a coefficient that
 never varies in training, such as the IR before the delay, keeps ``sd_k = 1``); ``n_resample`` synthetic vectors
 are drawn in these coordinates (see "Resampling" below: by default from the principal components of the
-standardised training windows, a deliberate deviation from SPEC's per-coefficient rule), and a scikit-learn ``OneClassSVM`` with an RBF kernel is fitted to them. The decision value ``p`` of a window
+standardised training windows, a deliberate deviation from SPEC's per-coefficient rule), and a scikit-learn
+``OneClassSVM`` with an RBF kernel is fitted to them. The decision value ``p`` of a window
 (paper eq. 28) is positive inside the normal cluster. The score ``s`` is the fraction of the last ``n_recent``
 windows with ``p < 0`` (eq. 31; windows before the first and windows that are not identifiable count as not
 negative, and the divisor is always ``n_recent``); an alarm is ``s >= threshold``.
@@ -389,11 +390,10 @@ class MismatchMonitor:
         self.detrend = detrend
         self.backend = backend
 
-    _PARAMS = ("centres", "bin_width", "delay", "window", "step", "n_recent", "threshold", "alpha",
-               "alpha_temporal", "alpha_spatial", "alpha_noise", "n_resample", "n_temporal", "n_temporal_nonparametric", "n_noise", "nu",
-               "resampling", "variance_kept", "variance_floor",
-               "gamma", "noise_holdoff", "temporal_features", "spatial_features", "priors", "seed", "na", "nb", "p", "n_iter", "tol",
-               "init_spatial",
+    _PARAMS = ("centres", "bin_width", "delay", "window", "step", "n_recent", "threshold", "alpha", "alpha_temporal",
+               "alpha_spatial", "alpha_noise", "n_resample", "n_temporal", "n_temporal_nonparametric", "n_noise",
+               "nu", "resampling", "variance_kept", "variance_floor", "gamma", "noise_holdoff", "temporal_features",
+               "spatial_features", "priors", "seed", "na", "nb", "p", "n_iter", "tol", "init_spatial",
                "regularization", "valid_bins", "detrend", "backend")
 
     def get_params(self, deep: bool = True) -> dict:
@@ -424,7 +424,9 @@ class MismatchMonitor:
         try:
             alpha = [float(a) for a in self.alpha]
         except (TypeError, ValueError):
-            raise ParameterError(f"alpha must be three numbers (temporal, spatial, noise), got {self.alpha!r}") from None
+            raise ParameterError(
+                f"alpha must be three numbers (temporal, spatial, noise), got {self.alpha!r}"
+            ) from None
         if len(alpha) != 3:
             raise ParameterError(f"alpha must be three numbers (temporal, spatial, noise), got {self.alpha!r}")
         for i, name in enumerate(("alpha_temporal", "alpha_spatial", "alpha_noise")):
@@ -707,7 +709,7 @@ class MismatchMonitor:
         row = self._window_row(st.y[order], st.u[order], c, self._regularization_for_windows())
         return self._report(np.array([st.t0 + st.count]), [row], c, st.votes)
 
-    # -- save / load ----------------------------------------------------------------------------------------------------
+    # -- save / load ------------------------------------------------------------------------------------------------
 
     def save(self, path, *, overwrite: bool = False) -> tuple:
         """Write the fitted monitor as ``<path>.json`` (settings) and ``<path>.npz`` (arrays). No pickle.

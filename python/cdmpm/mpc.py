@@ -225,7 +225,9 @@ class CDMPC:
         else:
             valid = np.asarray(valid_bins)
             if valid.dtype != bool or valid.shape != (m,):
-                raise DimensionError(f"valid_bins must be a boolean array of shape ({m},), got {valid.dtype} {valid.shape}")
+                raise DimensionError(
+                    f"valid_bins must be a boolean array of shape ({m},), got {valid.dtype} {valid.shape}"
+                )
             if not valid.any():
                 raise ParameterError("valid_bins must keep at least one bin")
         self.valid_bins = valid.copy()

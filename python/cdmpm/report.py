@@ -159,7 +159,7 @@ class MonitorReport:
         return path
 
     @classmethod
-    def concat(cls, reports) -> "MonitorReport":
+    def concat(cls, reports) -> MonitorReport:
         """Join reports (e.g. the rows :meth:`cdmpm.MismatchMonitor.update` emits) in order."""
         reports = list(reports)
         if not reports:

@@ -99,13 +99,17 @@ class PlantChange:
             )
         if self.parameter == "noise":
             if not isinstance(self.value, NoiseModel):
-                raise ParameterError("PlantChange('noise') needs value=NoiseModel(...) (factor and offset do not apply)")
+                raise ParameterError(
+                    "PlantChange('noise') needs value=NoiseModel(...) (factor and offset do not apply)"
+                )
         else:
             for k in given:
                 object.__setattr__(self, k, _real(getattr(self, k), f"PlantChange.{k}"))
         if self.parameter == "delay":
             if self.ramp:
-                raise ParameterError("PlantChange('delay') must be a step (ramp=0): a delay is a whole number of samples")
+                raise ParameterError(
+                    "PlantChange('delay') must be a step (ramp=0): a delay is a whole number of samples"
+                )
             if self.factor is not None:
                 raise ParameterError("PlantChange('delay') takes value or offset, not factor")
             for k in ("value", "offset"):
