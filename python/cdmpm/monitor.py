@@ -5,7 +5,8 @@ How it works
 ------------
 Every ``step`` scans a window of the last ``window`` scans is identified with :func:`cdmpm.identify`. Each window
 gives three feature vectors (:mod:`cdmpm.features`): temporal (the unit-gain impulse response, see below),
-spatial (the knots ``c`` after step 6) and noise (coefficients 1..n_noise of ``1/A``). On training data of
+spatial (by default the knots ``c_als * B(1) / A(1)``; SPEC's ``c`` after step 6 on request, see below) and noise
+(coefficients 1..n_noise of ``1/A``). On training data of
 normal operation, per part and per coefficient, the mean ``mu_k`` and the standard deviation ``sd_k`` over the
 training windows are estimated; each feature is standardised as ``z_k = (x_k - mu_k) / sd_k`` (a coefficient that
 never varies in training, such as the IR before the delay, keeps ``sd_k = 1``); ``n_resample`` synthetic vectors
