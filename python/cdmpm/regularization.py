@@ -163,48 +163,46 @@ def _dkernel(kind: str, n: int, decay: float, corr: float) -> list[np.ndarray]:
     return [d_decay, d_corr]
 
 
-def _block_sqrt(priors: list[KernelPrior]) -> np.ndarray:
-    """Block-diagonal square root ``L`` of the joint prior covariance (``P = L L^T``)."""
-    total = sum(p.size for p in priors)
-    L = np.zeros((total, total))
-    start = 0
-    for p in priors:
-        L[start : start + p.size, start : start + p.size] = p.sqrt()
-        start += p.size
-    return L
-
-
 def _nlml(gram, rhs, yty, n_rows, s2, priors, *, gradient: bool):
     """``-2 log p(Y)`` and, optionally, its gradient in the packed hyperparameters (see :func:`_pack`).
 
     With ``W = Phi' Sigma^-1 Phi`` and ``g = Phi' Sigma^-1 y``, both from the Gram matrix, the derivative along a
     change ``dP`` of the prior covariance is ``tr(W dP) - g' dP g``.
     """
-    L = _block_sqrt(priors)
-    GL = gram @ L
-    S = L.T @ GL / s2
+    # The prior is block diagonal: every product with L is done block by block (a third less work than dense).
+    blocks, start = [], 0
+    for p in priors:
+        blocks.append((slice(start, start + p.size), p.sqrt()))
+        start += p.size
+    LtG = np.empty_like(gram)  # L' G
+    for blk, Lb in blocks:
+        LtG[blk] = Lb.T @ gram[blk]
+    S = np.empty_like(gram)  # I + L' G L / s2
+    for blk, Lb in blocks:
+        S[:, blk] = LtG[:, blk] @ Lb
+    S /= s2
     S[np.diag_indices_from(S)] += 1.0
+    Ltr = np.concatenate([Lb.T @ rhs[blk] for blk, Lb in blocks])
     # Raw LAPACK: these matrices are small, and scipy.linalg's wrappers cost more than the factorisation.
     ch, info = lapack.dpotrf(S, lower=1, clean=1)
     if info != 0:
         return (np.inf, None) if gradient else np.inf
-    v, _ = lapack.dtrtrs(ch, L.T @ rhs, lower=1)
+    v, _ = lapack.dtrtrs(ch, Ltr, lower=1)
     value = float((yty - float(v @ v) / s2) / s2 + 2.0 * np.sum(np.log(np.diag(ch))) + n_rows * np.log(s2))
     if not gradient:
         return value
     w, _ = lapack.dtrtrs(ch, v, lower=1, trans=1)
-    theta = L @ w / s2
+    theta = np.concatenate([Lb @ w[blk] for blk, Lb in blocks]) / s2
     g = (rhs - gram @ theta) / s2
-    X, _ = lapack.dtrtrs(ch, np.ascontiguousarray(GL.T), lower=1)  # ch^-1 L' G
-    W = gram / s2 - X.T @ X / (s2 * s2)
-    grad, start = [], 0
-    for p in priors:
-        blk = slice(start, start + p.size)
-        Wb, gb = W[blk, blk], g[blk]
+    X, _ = lapack.dtrtrs(ch, LtG, lower=1)  # ch^-1 L' G
+    grad = []
+    for p, (blk, _) in zip(priors, blocks):
+        Xb = X[:, blk]
+        Wb = gram[blk, blk] / s2 - Xb.T @ Xb / (s2 * s2)  # diagonal block of W = Phi' Sigma^-1 Phi
+        gb = g[blk]
         K = p.covariance()
         dPs = [K] + [p.scale * d for d in _dkernel(p.kind, p.size, p.decay, p.corr)]
         grad.extend(float(np.sum(Wb * dP) - gb @ dP @ gb) for dP in dPs)
-        start += p.size
     return value, np.asarray(grad)
 
 
