@@ -24,6 +24,7 @@ import numpy as np
 from scipy import signal
 
 from . import reference
+from ._params import ParamsMixin
 from ._threads import blas_limited, single_threaded_blas
 from ._validate import as_bool_mask, as_float_matrix, as_float_vector, check_int, check_positive, check_real
 from .errors import DimensionError, NotIdentifiableError, ParameterError
@@ -382,20 +383,22 @@ def identify(
     )
 
 
+def _valid_part(x: np.ndarray, scans: np.ndarray, columns) -> np.ndarray:
+    """The valid scans (and columns) of ``x``; no copy when everything is valid."""
+    rows = x if scans.all() else x[scans]
+    return rows if columns is None or columns.all() else rows[:, columns]
+
+
 def _rms(x: np.ndarray, scans: np.ndarray, columns) -> float:
     """Root mean square of the valid part of ``x`` (positive: constant data were refused before)."""
-    rows = x if scans.all() else x[scans]
-    if columns is not None and not columns.all():
-        rows = rows[:, columns]
+    rows = _valid_part(x, scans, columns)
     peak = float(np.max(np.abs(rows)))  # divide first: squares of values near 1e308 overflow
     return peak * float(np.sqrt(np.mean(np.square(rows / peak))))
 
 
 def _varies(x: np.ndarray, scans: np.ndarray, columns) -> bool:
     """Whether any (valid) column of ``x`` takes more than one value over the valid scans."""
-    rows = x if scans.all() else x[scans]
-    if columns is not None and not columns.all():
-        rows = rows[:, columns]
+    rows = _valid_part(x, scans, columns)
     return bool(np.any(rows.max(axis=0) > rows.min(axis=0)))
 
 
@@ -536,7 +539,7 @@ def _alternate(win, solve, c0, na, nb, p, n_iter, tol, regularization):
     }
 
 
-class ClosedLoopIdentifier:
+class ClosedLoopIdentifier(ParamsMixin):
     """scikit-learn-style wrapper of :func:`identify`: ``ClosedLoopIdentifier(...).fit(y, u).result_``.
 
     ``__init__`` only stores its keyword arguments (the estimator contract); see :func:`identify` for them.
@@ -559,16 +562,6 @@ class ClosedLoopIdentifier:
 
     _PARAMS = ("centres", "bin_width", "delay", "na", "nb", "p", "n_iter", "tol", "init_spatial",
                "regularization", "detrend", "backend")
-
-    def get_params(self, deep: bool = True) -> dict:
-        return {name: getattr(self, name) for name in self._PARAMS}
-
-    def set_params(self, **params) -> ClosedLoopIdentifier:
-        for name, value in params.items():
-            if name not in self._PARAMS:
-                raise ParameterError(f"unknown parameter {name!r} for ClosedLoopIdentifier")
-            setattr(self, name, value)
-        return self
 
     def fit(self, y, u, valid_bins=None) -> ClosedLoopIdentifier:
         if self.centres is None or self.bin_width is None:

@@ -110,6 +110,7 @@ import zipfile
 import numpy as np
 
 from . import features as _features
+from ._params import ParamsMixin
 from ._validate import (
     as_bool_mask,
     as_float_matrix,
@@ -281,7 +282,7 @@ class _Stream:
         self.votes = _Votes(n_recent, holdoff)
 
 
-class MismatchMonitor:
+class MismatchMonitor(ParamsMixin):
     """Detect model-plant mismatch per model part from routine closed-loop data (module docstring).
 
     ``__init__`` only stores its keyword arguments (scikit-learn's estimator contract); they are checked by
@@ -396,16 +397,6 @@ class MismatchMonitor:
                "nu", "resampling", "variance_kept", "variance_floor", "gamma", "noise_holdoff", "temporal_features",
                "spatial_features", "priors", "seed", "na", "nb", "p", "n_iter", "tol", "init_spatial",
                "regularization", "valid_bins", "detrend", "backend")
-
-    def get_params(self, deep: bool = True) -> dict:
-        return {name: getattr(self, name) for name in self._PARAMS}
-
-    def set_params(self, **params) -> MismatchMonitor:
-        for name, value in params.items():
-            if name not in self._PARAMS:
-                raise ParameterError(f"unknown parameter {name!r} for MismatchMonitor")
-            setattr(self, name, value)
-        return self
 
     # -- checks -------------------------------------------------------------------------------------------------------
 
