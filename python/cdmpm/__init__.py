@@ -1,6 +1,6 @@
 """cdmpm: model-plant mismatch detection for cross-directional processes from routine closed-loop data."""
 
-from . import datasets, scenarios
+from . import datasets, io, reference, scenarios
 from .errors import CdmpmError, DataError, DimensionError, NotIdentifiableError, ParameterError
 from .identify import ClosedLoopIdentifier, Diagnostics, IdentificationResult, Regularization, identify
 from .model import (
@@ -53,6 +53,8 @@ __all__ = [
     "SimulationResult",
     "SolverStats",
     "datasets",
+    "io",
+    "reference",
     "scenarios",
     "simulate",
     "MismatchMonitor",
