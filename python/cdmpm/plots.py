@@ -77,7 +77,8 @@ def plot_colormaps(y, u, path, *, events=(), overwrite: bool = False) -> pathlib
         im = a.imshow(np.asarray(data).T, aspect="auto", origin="lower", cmap="RdBu_r", vmin=-lim, vmax=lim,
                       interpolation="nearest", extent=(0, data.shape[0], 0, data.shape[1]))
         fig.colorbar(im, ax=a, pad=0.01)
-        a.set(title=name, ylabel=unit)
+        a.set_title(name, loc="left")  # left, so the event labels above the plot stay readable
+        a.set_ylabel(unit)
         for t, label in events:
             a.axvline(t, color="k", lw=1.2, ls="--")
             a.text(t, data.shape[1] * 1.01, label, fontsize=8, ha="left", va="bottom")
