@@ -180,3 +180,18 @@ def test_dead_bins_and_missing_scans_are_left_out(proc, open_loop):
     assert res.diagnostics.n_usable_times < 348  # rows whose lags reach a missing scan are dropped
     assert knot_error(res, proc) <= 0.08
     assert np.isnan(res.noise_cov[0]).all() and np.isfinite(res.noise_cov[np.ix_(used, used)]).all()
+
+
+def test_known_operating_point_can_replace_window_means(proc, closed_loop):
+    data = closed_loop[6]
+    rng = np.random.default_rng(3)
+    y_off, u_off = 42.0 + rng.normal(size=proc.n_bins), 50.0 + rng.normal(size=proc.n_actuators)
+    raw = run(proc, data, detrend=False)
+    shifted = identify(data.y + y_off, data.u + u_off, centres=proc.centres, bin_width=proc.bin_width, delay=2,
+                       detrend=(y_off, u_off))
+    np.testing.assert_allclose(shifted.c, raw.c, rtol=1e-6, atol=1e-9)
+    assert shifted.f == pytest.approx(raw.f, abs=1e-6)  # the pole fit is flat: rounding moves it ~1e-8
+    with pytest.raises(cdmpm.DimensionError, match="detrend offsets"):
+        run(proc, data, detrend=(y_off[:-1], u_off))
+    with pytest.raises(TypeError, match="detrend"):
+        run(proc, data, detrend="yes")

@@ -224,8 +224,23 @@ def _prepare(y, u, centres, valid_bins, detrend):
     if not bins.any():
         raise NotIdentifiableError("no valid bins: every bin is NaN or masked out by valid_bins")
     scans = ~(nan_y if bins.all() else nan_y[:, bins]).any(axis=1) & ~np.isnan(u).any(axis=1)
-    if detrend and scans.any():
-        # y and u are private copies (as_float_matrix), so the means come off in place.
+    # y and u are private copies (as_float_matrix), so offsets come off in place.
+    if isinstance(detrend, (tuple, list)):
+        if len(detrend) != 2:
+            raise ParameterError("detrend must be True, False or a pair (y_offset, u_offset)")
+        y_off = as_float_vector(detrend[0], "detrend[0] (y_offset)", allow_nan=True)
+        u_off = as_float_vector(detrend[1], "detrend[1] (u_offset)")
+        if y_off.shape != (m,) or u_off.shape != (u.shape[1],):
+            raise DimensionError(
+                f"detrend offsets must have shapes ({m},) and ({u.shape[1]},), got {y_off.shape} and {u_off.shape}"
+            )
+        if np.isnan(y_off[bins]).any():
+            raise ParameterError("detrend[0] (y_offset) is NaN in a bin that is used")
+        y -= np.where(bins, y_off, 0.0)
+        u -= u_off
+    elif not isinstance(detrend, (bool, np.bool_)):
+        raise TypeError(f"detrend must be True, False or a pair (y_offset, u_offset), got {type(detrend).__name__}")
+    elif detrend and scans.any():
         y_mean = (y if scans.all() else y[scans]).mean(axis=0)
         y_mean[~bins] = 0.0
         y -= y_mean
@@ -249,7 +264,7 @@ def identify(
     init_spatial: SpatialParams | None = None,
     regularization: str | Regularization = "kernel",
     valid_bins=None,
-    detrend: bool = True,
+    detrend: bool | tuple = True,
     backend: str = "rust",
 ) -> IdentificationResult:
     """Identify the CD process from one window of (closed-loop) data.
@@ -282,8 +297,12 @@ def identify(
         ``"none"``: plain least squares; a :class:`Regularization`: these priors, fixed.
     valid_bins : array_like of bool, shape (n_bins,), optional
         Bins to use (default: every bin that is not all NaN).
-    detrend : bool
-        Remove the per-bin mean of ``y`` and the per-actuator mean of ``u`` first.
+    detrend : bool or (y_offset, u_offset)
+        ``True`` (default) removes the window's per-bin mean of ``y`` and per-actuator mean of ``u``. In closed loop
+        those means correlate with the noise through the feedback, which biases the estimates by about 1/N (on
+        Example 1's 400-scan windows the pole by +0.008): when the operating point is known from a longer
+        record, pass it as ``(y_offset of shape (n_bins,), u_offset of shape (n_actuators,))`` instead.
+        ``False`` uses the data as they are (deviation variables).
     backend : {"rust", "numpy"}
         ``"numpy"`` runs the plain reference implementation (slow; the oracle for tests and benchmarks).
 
