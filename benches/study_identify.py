@@ -4,7 +4,9 @@
 
 For Example 1 (400 scans; closed loop: the CD-MPC of paper Table 2 after a 200-scan start-up), prints the median
 relative knot error, the median |f - f0| and, as a yardstick, the median |f - f0| of the output-error fit of step 5
-given the *true* A and G on the same (mean-removed) data: what the data allow for the pole.
+given the *true* A and G on the same (mean-removed) data: what the data allow for the pole. The last row takes the
+operating point from a longer record instead of the window means: the same 400-scan window at the end of a
+4400-scan run, offsets = the means of the 4000 scans before it (``identify(..., detrend=(y_offset, u_offset))``).
 """
 
 from __future__ import annotations
@@ -48,6 +50,14 @@ def main() -> None:
             name = f"{loop} loop, {'window means removed' if detrend else 'no mean removal'}"
             extra = f"{np.median(oracle):14.4f}" if detrend else ""
             print(f"{name:34s} {np.median(knots):9.3f} {np.median(poles):8.4f} {extra}")
+    knots, poles = [], []
+    for s in seeds:
+        sim = cdmpm.simulate(proc, 4400, warmup=200, seed=s)
+        offsets = (sim.y[:4000].mean(axis=0), sim.u[:4000].mean(axis=0))
+        res = cdmpm.identify(sim.y[4000:], sim.u[4000:], detrend=offsets, **kw)
+        knots.append(np.linalg.norm(res.c - proc.knots) / np.linalg.norm(proc.knots))
+        poles.append(abs(res.f - proc.pole))
+    print(f"{'closed loop, means of 4000 earlier':34s} {np.median(knots):9.3f} {np.median(poles):8.4f}")
 
 
 if __name__ == "__main__":
