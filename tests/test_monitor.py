@@ -231,3 +231,16 @@ def test_load_rejects_other_files(tmp_path):
         MismatchMonitor.load(tmp_path / "x")
     with pytest.raises(FileNotFoundError):
         MismatchMonitor.load(tmp_path / "missing")
+
+
+def test_operating_point_comes_from_the_training_period(example2):
+    scen, sim, mon, _ = example2
+    a, b = scen.training
+    y_off, u_off = mon.operating_point_
+    np.testing.assert_allclose(y_off, sim.y[a:b].mean(axis=0))
+    np.testing.assert_allclose(u_off, sim.u[a:b].mean(axis=0))
+    proc = scen.process
+    window = make_monitor(proc, operating_point="window", n_resample=50).fit(sim.y[a:a + 1500], sim.u[a:a + 1500])
+    assert window.operating_point_ is None
+    with pytest.raises(cdmpm.ParameterError, match="operating_point"):
+        make_monitor(proc, operating_point="median").fit(sim.y[a:b], sim.u[a:b])

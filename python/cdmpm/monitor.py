@@ -98,6 +98,21 @@ on training data and holding them fixed (``priors="training"``) is about 30 % fa
 spatial knots is not invariant to a change of the noise model: after Example 2's noise change the spread of the
 knots grew about 30-fold in variance and the spatial part alarmed on a pure noise change (the false alarm SPEC
 section 4 warns of). With per-window priors it stays at the training spread.
+
+Operating point from the training period
+----------------------------------------
+SPEC has identification remove each window's per-bin mean of ``y`` and per-actuator mean of ``u``. In closed loop
+those means correlate with the noise through the feedback, which biases every window's estimates by about
+1/window and adds window-to-window spread (:func:`cdmpm.identify`, parameter ``detrend``). By default
+(``operating_point="training"``, with ``detrend=True``) the monitor takes the offsets from the whole training
+period instead and removes the same offsets from every window, training and scoring alike; ``"window"`` restores
+SPEC's per-window means (use it when the operating point moves between training and scoring, e.g. across grade
+changes). Measured with everything else at its default: Example 2 on seeds 0-4 went from 3 of 5 seeds failing the
+acceptance (spatial false alarms 0.054 and 0.081 before the width change on seeds 1 and 3, temporal alarms 0.24
+after it on seed 2) to all five passing with no false alarm at all; on the scenario matrix (``cdmpm study --seeds
+0 1 2 3 4``) every false-alarm rate before a change is 0.00, the changed part alarms in 0.83-1.00 of the settled
+windows, and the only check left failing is time constant x2 on seed 2 (spatial alarms in 0.25 of the windows
+after the change, limit 0.2; verdict right in 0.75).
 """
 
 from __future__ import annotations
@@ -329,6 +344,12 @@ class MismatchMonitor(ParamsMixin):
         Temporal feature vector (default ``"combined"``, module docstring).
     priors : {"window", "training"}
         Tune the kernel priors in every window (default) or once on the first training window.
+    operating_point : {"training", "window"}
+        With ``detrend=True``: take the per-bin and per-actuator offsets removed before each identification from
+        the whole training period (default), or from each window (SPEC's convention). Window means correlate with
+        the noise through the feedback and bias every window's estimates by about 1/window (module docstring);
+        the training means do not. Use ``"window"`` when the operating point drifts (grade changes) between
+        training and scoring.
     seed : int
         Seed of the resampling.
     na, nb, p, n_iter, tol, init_spatial, regularization, valid_bins, detrend, backend
@@ -352,7 +373,8 @@ class MismatchMonitor(ParamsMixin):
                  alpha=(3.0, 1.5, 3.0), alpha_temporal=None, alpha_spatial=None, alpha_noise=None,
                  n_resample=500, n_temporal=50, n_temporal_nonparametric=10, n_noise=30, nu=0.02, gamma="scale",
                  resampling="covariance", variance_kept=0.95, variance_floor=0.1, noise_holdoff=None,
-                 temporal_features="combined", spatial_features="nonparametric", priors="window", seed=0,
+                 temporal_features="combined", spatial_features="nonparametric", priors="window",
+                 operating_point="training", seed=0,
                  na=20, nb=50, p=30, n_iter=5,
                  tol=1e-6, init_spatial=None, regularization="kernel", valid_bins=None, detrend=True,
                  backend="rust"):
@@ -380,6 +402,7 @@ class MismatchMonitor(ParamsMixin):
         self.temporal_features = temporal_features
         self.spatial_features = spatial_features
         self.priors = priors
+        self.operating_point = operating_point
         self.seed = seed
         self.na = na
         self.nb = nb
@@ -395,8 +418,8 @@ class MismatchMonitor(ParamsMixin):
     _PARAMS = ("centres", "bin_width", "delay", "window", "step", "n_recent", "threshold", "alpha", "alpha_temporal",
                "alpha_spatial", "alpha_noise", "n_resample", "n_temporal", "n_temporal_nonparametric", "n_noise",
                "nu", "resampling", "variance_kept", "variance_floor", "gamma", "noise_holdoff", "temporal_features",
-               "spatial_features", "priors", "seed", "na", "nb", "p", "n_iter", "tol", "init_spatial",
-               "regularization", "valid_bins", "detrend", "backend")
+               "spatial_features", "priors", "operating_point", "seed", "na", "nb", "p", "n_iter", "tol",
+               "init_spatial", "regularization", "valid_bins", "detrend", "backend")
 
     # -- checks -------------------------------------------------------------------------------------------------------
 
@@ -459,6 +482,8 @@ class MismatchMonitor(ParamsMixin):
                                  f"got {self.spatial_features!r}")
         if self.priors not in ("window", "training"):
             raise ParameterError(f"priors must be 'window' or 'training', got {self.priors!r}")
+        if self.operating_point not in ("training", "window"):
+            raise ParameterError(f"operating_point must be 'training' or 'window', got {self.operating_point!r}")
         c["seed"] = check_int(self.seed, "seed", minimum=0)
         if self.init_spatial is not None and not isinstance(self.init_spatial, SpatialParams):
             raise ParameterError(f"init_spatial must be a SpatialParams or None, got {self.init_spatial!r}")
@@ -502,11 +527,16 @@ class MismatchMonitor(ParamsMixin):
         try:
             res = identify(yw, uw, centres=c["centres"], bin_width=c["bin_width"], delay=c["delay"], na=self.na,
                            nb=self.nb, p=self.p, n_iter=self.n_iter, tol=self.tol, init_spatial=self.init_spatial,
-                           regularization=regularization, valid_bins=c["valid_bins"], detrend=self.detrend,
+                           regularization=regularization, valid_bins=c["valid_bins"], detrend=self._offsets(),
                            backend=self.backend)
         except NotIdentifiableError:
             return None
         return res if res.diagnostics.identifiable else None
+
+    def _offsets(self):
+        """What identify removes from each window: the training operating point, or ``detrend`` as given."""
+        point = getattr(self, "operating_point_", None)
+        return self.detrend if point is None else point
 
     def _window_row(self, yw, uw, c, regularization) -> dict:
         res = self._identify(yw, uw, c, regularization)
@@ -557,6 +587,9 @@ class MismatchMonitor(ParamsMixin):
         self.n_bins_ = None  # a refit may change the number of bins
         y, u = self._arrays(y_train, u_train, c, "y_train", "u_train")
         ends = _window_ends(y.shape[0], c["window"], c["step"])
+        self.operating_point_ = None
+        if self.operating_point == "training" and self.detrend is True:
+            self.operating_point_ = (_column_means(y), _column_means(u))
         self.regularization_ = None
         reg = self.regularization
         rows = []
@@ -741,6 +774,8 @@ class MismatchMonitor(ParamsMixin):
         arrays = {"centres": c["centres"]}
         if c["valid_bins"] is not None:
             arrays["valid_bins"] = c["valid_bins"]
+        if getattr(self, "operating_point_", None) is not None:
+            arrays["operating_point_y"], arrays["operating_point_u"] = self.operating_point_
         for part in PARTS:
             arrays.update(self.models_[part].arrays(part))
         js.write_text(json.dumps(doc, indent=2) + "\n", encoding="utf-8")
@@ -790,6 +825,10 @@ class MismatchMonitor(ParamsMixin):
                     raise DataError(f"{nz} is a single array, not a saved MismatchMonitor's array file")
                 params["centres"] = npz["centres"]
                 params["valid_bins"] = npz["valid_bins"] if "valid_bins" in npz.files else None
+                point = None
+                if "operating_point_y" in npz.files:
+                    point = (as_float_vector(npz["operating_point_y"], "operating_point_y"),
+                             as_float_vector(npz["operating_point_u"], "operating_point_u"))
                 models = {part: OneClassModel.from_arrays(npz, part) for part in PARTS}
         except (ValueError, KeyError, OSError, EOFError, zipfile.BadZipFile) as exc:
             raise DataError(f"{nz} is not a saved MismatchMonitor's array file: {exc}") from None
@@ -799,6 +838,11 @@ class MismatchMonitor(ParamsMixin):
         mon.n_train_windows_ = n_train
         mon.n_bins_ = n_bins
         mon.regularization_ = regularization_
+        if point is not None and ((n_bins is not None and point[0].size != n_bins)
+                                  or point[1].size != np.asarray(params["centres"]).size):
+            raise DataError(f"{nz}: the operating point has {point[0].size} bins and {point[1].size} actuators, "
+                            f"which do not match the monitor")
+        mon.operating_point_ = point
         mon._stream = None
         try:
             c = mon._checked()
@@ -818,6 +862,14 @@ def _paths(path) -> tuple:
     path = pathlib.Path(path)
     base = path.with_suffix("") if path.suffix in (".json", ".npz") else path
     return base.with_name(base.name + ".json"), base.with_name(base.name + ".npz")
+
+
+def _column_means(x: np.ndarray) -> np.ndarray:
+    """Per-column mean over the finite entries (0 for a column without any), without NaN warnings."""
+    finite = np.isfinite(x)
+    count = finite.sum(axis=0)
+    total = np.where(finite, x, 0.0).sum(axis=0)
+    return np.where(count > 0, total / np.maximum(count, 1), 0.0)
 
 
 def _window_ends(n_scans: int, window: int, step: int) -> np.ndarray:
