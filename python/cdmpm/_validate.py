@@ -4,6 +4,7 @@ so the Rust core only ever sees contiguous, finite, correctly shaped data."""
 from __future__ import annotations
 
 import numbers
+import pathlib
 
 import numpy as np
 
@@ -107,3 +108,10 @@ def as_bool_mask(value, name: str, size: int) -> np.ndarray:
         i = int(np.flatnonzero(bad)[0])
         raise ParameterError(f"{name} must hold booleans (or 0/1), got {arr[i]!r} at index {i}")
     return arr.astype(bool)
+
+
+def refuse_overwrite(path, overwrite: bool, *, flag: str = "overwrite=True") -> None:
+    """Raise FileExistsError when ``path`` exists and the caller did not ask to replace it: nothing a user
+    saved is overwritten silently."""
+    if not overwrite and pathlib.Path(path).exists():
+        raise FileExistsError(f"{path} exists; pass {flag} to replace it")

@@ -12,14 +12,14 @@ import sys
 import time
 
 from . import scenarios
+from ._validate import refuse_overwrite
 from .errors import CdmpmError
 from .identify import identify
 from .io import load_data
 
 
 def _write_json(path: pathlib.Path, doc: dict, overwrite: bool) -> None:
-    if path.exists() and not overwrite:
-        raise FileExistsError(f"{path} exists; pass --overwrite to replace it")
+    refuse_overwrite(path, overwrite, flag="--overwrite")
     path.write_text(json.dumps(doc, indent=2) + "\n")
 
 

@@ -9,7 +9,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ._validate import as_bool_mask, as_float_matrix, as_float_vector, check_positive, check_real
+from ._validate import (
+    as_bool_mask,
+    as_float_matrix,
+    as_float_vector,
+    check_positive,
+    check_real,
+    refuse_overwrite,
+)
 from .errors import DataError, DimensionError
 
 __all__ = ["CDData", "load_data", "save_data", "load_csv"]
@@ -97,8 +104,7 @@ def load_data(path) -> CDData:
 def save_data(path, data: CDData, *, overwrite: bool = False) -> pathlib.Path:
     """Write ``data`` as an NPZ data file; an existing file is kept unless ``overwrite=True``."""
     path = pathlib.Path(path)
-    if path.exists() and not overwrite:
-        raise FileExistsError(f"{path} exists; pass overwrite=True to replace it")
+    refuse_overwrite(path, overwrite)
     with open(path, "wb") as fh:
         np.savez(fh, y=data.y, u=data.u, ts=np.float64(data.ts), centres=data.centres,
                  bin_width=np.float64(data.bin_width), valid_bins=data.valid_bins)

@@ -133,6 +133,7 @@ from ._validate import (
     check_int,
     check_positive,
     check_real,
+    refuse_overwrite,
 )
 from .errors import DataError, DimensionError, NotIdentifiableError, ParameterError
 from .identify import Regularization, identify
@@ -746,8 +747,7 @@ class MismatchMonitor(ParamsMixin):
         c = self._checked()
         js, nz = _paths(path)
         for f in (js, nz):
-            if f.exists() and not overwrite:
-                raise FileExistsError(f"{f} exists; pass overwrite=True to replace it")
+            refuse_overwrite(f, overwrite)
         params = {k: getattr(self, k) for k in self._PARAMS if k not in ("centres", "valid_bins")}
         params["alpha"] = [float(a) for a in params["alpha"]]
         for k in ("bin_width", "threshold", "nu", "tol", "variance_kept", "variance_floor"):

@@ -13,6 +13,8 @@ import pathlib
 import numpy as np
 from scipy import signal
 
+from ._validate import refuse_overwrite
+
 __all__ = ["plot_identification", "plot_colormaps", "plot_detection"]
 
 
@@ -27,8 +29,7 @@ def _pyplot():
 
 def _save(fig, path, overwrite: bool) -> pathlib.Path:
     path = pathlib.Path(path)
-    if path.exists() and not overwrite:
-        raise FileExistsError(f"{path} exists; pass overwrite=True to replace it")
+    refuse_overwrite(path, overwrite)
     fig.savefig(path, dpi=110)
     import matplotlib.pyplot as plt
 

@@ -14,6 +14,8 @@ from dataclasses import dataclass, field, fields
 
 import numpy as np
 
+from ._validate import refuse_overwrite
+
 __all__ = ["MonitorReport", "VERDICTS", "NOT_IDENTIFIABLE", "verdict_of"]
 
 NOT_IDENTIFIABLE = "not identifiable"
@@ -149,8 +151,7 @@ class MonitorReport:
     def to_csv(self, path, *, overwrite: bool = False) -> pathlib.Path:
         """Write one row per window (columns :attr:`columns`); an existing file is kept unless ``overwrite``."""
         path = pathlib.Path(path)
-        if path.exists() and not overwrite:
-            raise FileExistsError(f"{path} exists; pass overwrite=True to replace it")
+        refuse_overwrite(path, overwrite)
         with open(path, "w", newline="", encoding="utf-8") as fh:
             w = csv.writer(fh)
             w.writerow(_COLUMNS)

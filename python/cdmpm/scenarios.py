@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ._validate import check_int
+from ._validate import check_int, refuse_overwrite
 from .errors import ParameterError
 from .model import CDProcess, NoiseModel, SpatialParams
 from .mpc import MPCConfig
@@ -256,8 +256,7 @@ class Scenario:
     def to_toml(self, path, *, overwrite: bool = False) -> pathlib.Path:
         """Write the scenario as a TOML file; refuses to replace an existing file unless ``overwrite=True``."""
         path = pathlib.Path(path)
-        if path.exists() and not overwrite:
-            raise FileExistsError(f"{path} exists; pass overwrite=True to replace it")
+        refuse_overwrite(path, overwrite)
         text = dumps_toml(self.to_dict())
         path.write_text(text, encoding="utf-8")
         return path

@@ -22,7 +22,7 @@ import numpy as np
 from scipy import signal
 
 from ._threads import single_threaded_blas
-from ._validate import as_float_matrix, as_float_vector, check_int
+from ._validate import as_float_matrix, as_float_vector, check_int, refuse_overwrite
 from .errors import DimensionError, ParameterError
 from .model import CDProcess, NoiseModel, SpatialParams, response_matrix
 from .mpc import CDMPC, CONSTRAINT_TYPES, MPCConfig
@@ -420,8 +420,7 @@ class SimulationResult:
         import pathlib
 
         path = pathlib.Path(path)
-        if path.exists() and not overwrite:
-            raise FileExistsError(f"{path} exists; pass overwrite=True to replace it")
+        refuse_overwrite(path, overwrite)
         extra = {f"true_{k}": v for k, v in dataclasses.asdict(self.plant).items()}
         with open(path, "wb") as fh:
             np.savez(
