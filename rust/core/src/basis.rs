@@ -216,8 +216,8 @@ mod tests {
         let centres = [0.3, 2.5, 4.75, 7.0, 9.99];
         let (m, p) = (12, 4);
         let c = [1.0, 0.7, -0.2, 0.05];
-        let b = Basis::new(m, &centres, p).unwrap();
-        let g = b.dense(&c).unwrap();
+        let b = Basis::new(m, &centres, p).unwrap(); // ok: test
+        let g = b.dense(&c).unwrap(); // ok: test
         let e = dense_basis(m, &centres, p);
         for i in 0..m {
             for j in 0..centres.len() {
@@ -229,19 +229,19 @@ mod tests {
 
     #[test]
     fn integer_distances_give_the_zero_one_basis() {
-        let b = Basis::new(9, &[4.0], 3).unwrap();
-        let g = b.dense(&[10.0, 20.0, 30.0]).unwrap();
+        let b = Basis::new(9, &[4.0], 3).unwrap(); // ok: test
+        let g = b.dense(&[10.0, 20.0, 30.0]).unwrap(); // ok: test
         assert_eq!(g, vec![0.0, 0.0, 30.0, 20.0, 10.0, 20.0, 30.0, 0.0, 0.0]);
     }
 
     #[test]
     fn apply_and_transpose_match_dense() {
         let centres = [0.5, 3.2, 5.9];
-        let b = Basis::new(8, &centres, 3).unwrap();
+        let b = Basis::new(8, &centres, 3).unwrap(); // ok: test
         let c = [0.9, -0.4, 0.3];
-        let g = b.dense(&c).unwrap();
+        let g = b.dense(&c).unwrap(); // ok: test
         let x = [1.0, 2.0, -1.0, 0.5, 0.0, 3.0];
-        let y = b.apply(&c, &x, 2).unwrap();
+        let y = b.apply(&c, &x, 2).unwrap(); // ok: test
         for t in 0..2 {
             for i in 0..8 {
                 let want: f64 = (0..3).map(|j| g[i * 3 + j] * x[t * 3 + j]).sum();
@@ -249,7 +249,7 @@ mod tests {
             }
         }
         let yt: Vec<f64> = (0..16).map(|v| (v as f64).sin()).collect();
-        let xt = b.apply_transpose(&c, &yt, 2).unwrap();
+        let xt = b.apply_transpose(&c, &yt, 2).unwrap(); // ok: test
         for t in 0..2 {
             for j in 0..3 {
                 let want: f64 = (0..8).map(|i| g[i * 3 + j] * yt[t * 8 + i]).sum();
@@ -275,7 +275,7 @@ mod tests {
                 ..
             })
         ));
-        let b = Basis::new(4, &[1.0], 2).unwrap();
+        let b = Basis::new(4, &[1.0], 2).unwrap(); // ok: test
         assert!(matches!(
             b.dense(&[1.0]),
             Err(CoreError::Dimension { name: "c", .. })

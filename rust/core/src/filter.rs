@@ -119,9 +119,9 @@ mod tests {
     fn lfilter_first_order_and_fir() {
         // y(t) = x(t) + 0.5 y(t-1) on an impulse: 1, 0.5, 0.25 ...; two columns, the second scaled.
         let x = [1.0, 2.0, 0.0, 0.0, 0.0, 0.0];
-        let y = lfilter(&[2.0], &[2.0, -1.0], &x, 3, 2).unwrap();
+        let y = lfilter(&[2.0], &[2.0, -1.0], &x, 3, 2).unwrap(); // ok: test
         assert_eq!(y, vec![1.0, 2.0, 0.5, 1.0, 0.25, 0.5]);
-        let y = lfilter(&[1.0, -1.0, 0.5], &[1.0], &[1.0, 0.0, 0.0, 0.0], 4, 1).unwrap();
+        let y = lfilter(&[1.0, -1.0, 0.5], &[1.0], &[1.0, 0.0, 0.0, 0.0], 4, 1).unwrap(); // ok: test
         assert_eq!(y, vec![1.0, -1.0, 0.5, 0.0]);
     }
 

@@ -115,7 +115,7 @@ mod tests {
     fn solves_spd_system() {
         let gram = [4.0, 1.0, 1.0, 3.0];
         let pen = [0.0, 0.0, 0.0, 0.0];
-        let sol = solve_regularised(&gram, &[1.0, 2.0], &pen).unwrap();
+        let sol = solve_regularised(&gram, &[1.0, 2.0], &pen).unwrap(); // ok: test
         assert!((sol.x[0] - 1.0 / 11.0).abs() < 1e-14 && (sol.x[1] - 7.0 / 11.0).abs() < 1e-14);
         let (l1, l2) = ((7.0 - 5f64.sqrt()) / 2.0, (7.0 + 5f64.sqrt()) / 2.0);
         assert!((sol.condition - l2 / l1).abs() < 1e-12);
@@ -125,12 +125,12 @@ mod tests {
     #[test]
     fn without_condition_number() {
         let gram = [4.0, 1.0, 1.0, 3.0];
-        let full = solve_regularised(&gram, &[1.0, 2.0], &[0.0; 4]).unwrap();
-        let fast = solve_regularised_with(&gram, &[1.0, 2.0], &[0.0; 4], false).unwrap();
+        let full = solve_regularised(&gram, &[1.0, 2.0], &[0.0; 4]).unwrap(); // ok: test
+        let fast = solve_regularised_with(&gram, &[1.0, 2.0], &[0.0; 4], false).unwrap(); // ok: test
         assert_eq!(full.x, fast.x);
         assert!(fast.condition.is_nan() && !fast.used_fallback);
         // Singular: the fall-back runs (and reports its condition number) either way.
-        let sing = solve_regularised_with(&[1.0; 4], &[2.0, 2.0], &[0.0; 4], false).unwrap();
+        let sing = solve_regularised_with(&[1.0; 4], &[2.0, 2.0], &[0.0; 4], false).unwrap(); // ok: test
         assert!(sing.used_fallback);
         assert!((sing.x[0] - 1.0).abs() < 1e-12);
     }
@@ -138,7 +138,7 @@ mod tests {
     #[test]
     fn singular_falls_back_to_pseudo_inverse() {
         let gram = [1.0, 1.0, 1.0, 1.0];
-        let sol = solve_regularised(&gram, &[2.0, 2.0], &[0.0; 4]).unwrap();
+        let sol = solve_regularised(&gram, &[2.0, 2.0], &[0.0; 4]).unwrap(); // ok: test
         assert!(sol.used_fallback);
         assert!((sol.x[0] - 1.0).abs() < 1e-12 && (sol.x[1] - 1.0).abs() < 1e-12);
         assert!(sol.condition.is_infinite() || sol.condition > 1e15);

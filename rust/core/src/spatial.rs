@@ -240,7 +240,7 @@ mod tests {
             &[1e-6, 1.0, 0.0, 0.0],
             &[10.0, 5000.0, 1.0, 50.0],
         )
-        .unwrap();
+        .unwrap(); // ok: test
         assert!(c < 1e-20, "cost {c}");
         for i in 0..4 {
             assert!(
@@ -282,7 +282,7 @@ mod tests {
             &[0.0, 1.0, 0.0, 2.0],
             &[0.3, 300.0, 0.05, 50.0],
         )
-        .unwrap();
+        .unwrap(); // ok: test
         assert!(c.is_finite());
         assert!(th[0] <= 0.3 && th[2] <= 0.05 && th[3] >= 2.0);
         assert!(matches!(

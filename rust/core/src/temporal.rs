@@ -356,10 +356,10 @@ mod tests {
         h: f64,
         f: f64,
     ) -> f64 {
-        let basis = Basis::new(pb.m, &pb.centres, pb.p).unwrap();
+        let basis = Basis::new(pb.m, &pb.centres, pb.p).unwrap(); // ok: test
         let (m, n, nt) = (pb.m, pb.n, pb.nt);
         let y = zeroed(&pb.y);
-        let w = basis.apply(c, &zeroed(&pb.u), nt).unwrap();
+        let w = basis.apply(c, &zeroed(&pb.u), nt).unwrap(); // ok: test
         let maxlag = o.na.max(o.delay + o.nb);
         let filt = |x: &[f64], t: usize, i: usize| {
             x[t * m + i]
@@ -404,7 +404,7 @@ mod tests {
             na: 3,
             nb: 6,
         };
-        let basis = Basis::new(pb.m, &pb.centres, pb.p).unwrap();
+        let basis = Basis::new(pb.m, &pb.centres, pb.p).unwrap(); // ok: test
         let w = Window::new(
             &pb.y,
             &pb.u,
@@ -414,10 +414,10 @@ mod tests {
             &pb.valid_bins,
             &pb.valid_scans,
         )
-        .unwrap();
+        .unwrap(); // ok: test
         let a = [0.4, -0.2, 0.1];
         let c = [1.0, 0.6, 0.2, -0.05];
-        let g = basis.pair_values(&c).unwrap();
+        let g = basis.pair_values(&c).unwrap(); // ok: test
         let prep = prepare(&w, &a, &g);
         for &(h, f) in &[(0.3, 0.5), (1.2, 0.9), (-0.4, 0.1)] {
             let (p, q) = prep.pq(f);
@@ -428,7 +428,7 @@ mod tests {
                 "h={h} f={f}: {sse} vs {want}"
             );
         }
-        let fit = w.temporal_fit(&a, &c, 0.01, 0.99).unwrap();
+        let fit = w.temporal_fit(&a, &c, 0.01, 0.99).unwrap(); // ok: test
         let want = brute_sse(&pb, o, &a, &c, fit.h, fit.f);
         assert!(close(fit.sse, want, want, 1e-11));
         // The fitted point is no worse than the grid.
@@ -445,11 +445,11 @@ mod tests {
         let (h0, f0, d, na) = (0.35, 0.72, 2, 2);
         let mut rng = Rng::new(5);
         let centres: Vec<f64> = (0..n).map(|j| 3.0 * j as f64 + 1.3).collect();
-        let basis = Basis::new(m, &centres, p).unwrap();
+        let basis = Basis::new(m, &centres, p).unwrap(); // ok: test
         let c = [1.0, 0.7, 0.3, 0.1, 0.02];
         let mut u = rng.vec(nt * n);
         u[..na * n].iter_mut().for_each(|v| *v = 0.0);
-        let gu = basis.apply(&c, &u, nt).unwrap();
+        let gu = basis.apply(&c, &u, nt).unwrap(); // ok: test
         let mut y = vec![0.0; nt * m];
         for t in d..nt {
             for i in 0..m {
@@ -462,8 +462,8 @@ mod tests {
             na,
             nb: 4,
         };
-        let w = Window::new(&y, &u, nt, &basis, o, &vec![true; m], &vec![true; nt]).unwrap();
-        let fit = w.temporal_fit(&[0.5, -0.1], &c, 0.0, 0.99).unwrap();
+        let w = Window::new(&y, &u, nt, &basis, o, &vec![true; m], &vec![true; nt]).unwrap(); // ok: test
+        let fit = w.temporal_fit(&[0.5, -0.1], &c, 0.0, 0.99).unwrap(); // ok: test
         assert!((fit.f - f0).abs() < 1e-6, "f {}", fit.f);
         assert!((fit.h - h0).abs() < 1e-6, "h {}", fit.h);
         assert!(fit.sse < 1e-10, "sse {}", fit.sse);
@@ -472,7 +472,7 @@ mod tests {
     #[test]
     fn temporal_errors() {
         let pb = problem(3, 8, 3, 30, 3, &[], &[]);
-        let basis = Basis::new(pb.m, &pb.centres, pb.p).unwrap();
+        let basis = Basis::new(pb.m, &pb.centres, pb.p).unwrap(); // ok: test
         let o = Orders {
             delay: 1,
             na: 1,
@@ -487,7 +487,7 @@ mod tests {
             &pb.valid_bins,
             &pb.valid_scans,
         )
-        .unwrap();
+        .unwrap(); // ok: test
         assert!(matches!(
             w.temporal_fit(&[0.1], &[1.0; 3], 0.9, 0.1),
             Err(CoreError::InvalidArgument { .. })
@@ -500,7 +500,7 @@ mod tests {
             w.temporal_fit(&[], &[1.0; 3], 0.1, 0.9),
             Err(CoreError::Dimension { name: "a", .. })
         ));
-        let fit = w.temporal_fit(&[0.1], &[1.0; 3], 0.5, 0.5).unwrap();
+        let fit = w.temporal_fit(&[0.1], &[1.0; 3], 0.5, 0.5).unwrap(); // ok: test
         assert_eq!(fit.f, 0.5);
     }
 }

@@ -765,7 +765,7 @@ mod tests {
     }
 
     fn window(pb: &Problem, o: Orders) -> Window {
-        let basis = Basis::new(pb.m, &pb.centres, pb.p).unwrap();
+        let basis = Basis::new(pb.m, &pb.centres, pb.p).unwrap(); // ok: test
         Window::new(
             &pb.y,
             &pb.u,
@@ -775,7 +775,7 @@ mod tests {
             &pb.valid_bins,
             &pb.valid_scans,
         )
-        .unwrap()
+        .unwrap() // ok: test
     }
 
     fn cases() -> Vec<(Problem, Orders)> {
@@ -836,7 +836,7 @@ mod tests {
         for (ci, (pb, o)) in cases().iter().enumerate() {
             let w = window(pb, *o);
             let c: Vec<f64> = (0..pb.p).map(|k| 1.0 / (1.0 + k as f64) - 0.1).collect();
-            let got = w.step1(&c).unwrap();
+            let got = w.step1(&c).unwrap(); // ok: test
             assert_normal_close(&got, &brute_step1(pb, *o, &c), &format!("case {ci} step1"));
             assert_eq!(w.n_rows(), brute(pb, *o).rows.len());
         }
@@ -848,7 +848,7 @@ mod tests {
             let w = window(pb, *o);
             let a: Vec<f64> = (0..o.na).map(|k| 0.3 / (1.0 + k as f64)).collect();
             let b: Vec<f64> = (0..=o.nb).map(|k| 1.0 - 0.2 * k as f64).collect();
-            let got = w.step3(&a, &b).unwrap();
+            let got = w.step3(&a, &b).unwrap(); // ok: test
             assert_normal_close(
                 &got,
                 &brute_step3(pb, *o, &a, &b),
@@ -864,7 +864,7 @@ mod tests {
             let a: Vec<f64> = (0..o.na).map(|k| -0.2 / (1.0 + k as f64)).collect();
             let b: Vec<f64> = (0..=o.nb).map(|k| 0.8 - 0.1 * k as f64).collect();
             let c: Vec<f64> = (0..pb.p).map(|k| 0.9 - 0.15 * k as f64).collect();
-            let loss = w.loss(&a, &b, &c).unwrap();
+            let loss = w.loss(&a, &b, &c).unwrap(); // ok: test
             let quad = |nm: &Normal, x: &[f64]| {
                 let l = x.len();
                 let mut q = nm.yty;
@@ -877,9 +877,9 @@ mod tests {
                 q
             };
             let th: Vec<f64> = a.iter().chain(&b).copied().collect();
-            let l1 = quad(&w.step1(&c).unwrap(), &th);
-            let l3 = quad(&w.step3(&a, &b).unwrap(), &c);
-            let scale = w.step1(&c).unwrap().yty;
+            let l1 = quad(&w.step1(&c).unwrap(), &th); // ok: test
+            let l3 = quad(&w.step3(&a, &b).unwrap(), &c); // ok: test
+            let scale = w.step1(&c).unwrap().yty; // ok: test
             assert!(
                 close(loss, l1, scale, 1e-11),
                 "case {ci}: {loss} vs step1 {l1}"
@@ -888,7 +888,7 @@ mod tests {
                 close(loss, l3, scale, 1e-11),
                 "case {ci}: {loss} vs step3 {l3}"
             );
-            let cov = w.residual_covariance(&a, &b, &c).unwrap();
+            let cov = w.residual_covariance(&a, &b, &c).unwrap(); // ok: test
             let mv = w.valid_bins().len();
             let tr: f64 = (0..mv).map(|i| cov[i * mv + i]).sum();
             let tu = w.usable_times().len() as f64;
@@ -899,8 +899,8 @@ mod tests {
     #[test]
     fn errors_name_the_argument() {
         let (pb, o) = &cases()[1];
-        let basis = Basis::new(pb.m, &pb.centres, pb.p).unwrap();
-        let bad = |r: Result<Window>| r.err().unwrap();
+        let basis = Basis::new(pb.m, &pb.centres, pb.p).unwrap(); // ok: test
+        let bad = |r: Result<Window>| r.err().unwrap(); // ok: test
         let e = bad(Window::new(
             &pb.y[1..],
             &pb.u,
@@ -963,10 +963,10 @@ mod tests {
             },
         );
         assert_eq!(w.n_rows(), 0);
-        let nm = w.step1(&[1.0, 0.5, 0.2]).unwrap();
+        let nm = w.step1(&[1.0, 0.5, 0.2]).unwrap(); // ok: test
         assert!(nm.gram.iter().all(|v| *v == 0.0) && nm.yty == 0.0);
         assert_eq!(
-            w.loss(&[0.0; 5], &[0.0; 10], &[1.0, 0.5, 0.2]).unwrap(),
+            w.loss(&[0.0; 5], &[0.0; 10], &[1.0, 0.5, 0.2]).unwrap(), // ok: test
             0.0
         );
     }
@@ -995,7 +995,7 @@ mod prof {
         let mut rng = crate::testutil::Rng::new(1);
         let k = m as f64 / n as f64;
         let centres: Vec<f64> = (0..n).map(|j| k * j as f64 + (k - 1.0) / 2.0).collect();
-        let basis = Basis::new(m, &centres, p).unwrap();
+        let basis = Basis::new(m, &centres, p).unwrap(); // ok: test
         let y = rng.vec(nt * m);
         let u = rng.vec(nt * n);
         let o = Orders {
@@ -1003,9 +1003,9 @@ mod prof {
             na: 20,
             nb: 50,
         };
-        let w = Window::new(&y, &u, nt, &basis, o, &vec![true; m], &vec![true; nt]).unwrap();
+        let w = Window::new(&y, &u, nt, &basis, o, &vec![true; m], &vec![true; nt]).unwrap(); // ok: test
         let c: Vec<f64> = (0..p).map(|q| (-(q as f64) / 5.0).exp()).collect();
-        let g = basis.pair_values(&c).unwrap();
+        let g = basis.pair_values(&c).unwrap(); // ok: test
         let reps = 200;
         time("gt_y", reps, || w.gt_y(&g));
         time("gtg", reps, || w.gtg(&g));
@@ -1057,18 +1057,19 @@ mod prof {
             );
             sww
         });
-        time("step1", reps, || w.step1(&c).unwrap());
+        time("step1", reps, || w.step1(&c).unwrap()); // ok: test
         let a: Vec<f64> = (0..20).map(|k| 0.01 * k as f64).collect();
         let b: Vec<f64> = (0..51).map(|k| 1.0 / (1.0 + k as f64)).collect();
         time("filtered_input", reps, || w.filtered_input(&b));
         time("filtered_target", reps, || w.filtered_target(&a));
-        time("step3", reps, || w.step3(&a, &b).unwrap());
-        time("residuals", reps, || w.residuals(&a, &b, &c).unwrap());
+        time("step3", reps, || w.step3(&a, &b).unwrap()); // ok: test
+        time("residuals", reps, || w.residuals(&a, &b, &c).unwrap()); // ok: test
         time("temporal", 50, || {
-            w.temporal_fit(&a, &c, 1e-4, 0.9999).unwrap()
+            w.temporal_fit(&a, &c, 1e-4, 0.9999).unwrap() // ok: test
         });
         time("new", 50, || {
-            Window::new(&y, &u, nt, &basis, o, &vec![true; m], &vec![true; nt]).unwrap()
+            let (vb, vs) = (vec![true; m], vec![true; nt]);
+            Window::new(&y, &u, nt, &basis, o, &vb, &vs).unwrap() // ok: test
         });
     }
 }
