@@ -198,6 +198,14 @@ def test_not_identifiable_windows_are_never_mismatch(example2):
     ({"n_temporal_nonparametric": 1}, "n_temporal_nonparametric"),
     ({"priors": "never"}, "priors"),
     ({"n_temporal": 1}, "n_temporal"),
+    ({"detector": "forest"}, "detector"),
+    ({"false_alarm_rate": 0.7}, "false_alarm_rate"),
+    ({"false_alarm_rate": None}, "false_alarm_rate"),
+    ({"shrinkage": 0.0}, "shrinkage"),
+    ({"n_folds": 1}, "n_folds"),
+    ({"n_average": 0}, "n_average"),
+    ({"n_average": 2, "detector": "svm"}, "n_average"),
+    ({"spatial_features": "knots"}, "spatial_features"),
 ])
 def test_bad_parameters_name_the_argument(kw, match):
     proc = cdmpm.CDProcess.paper_example()
@@ -244,3 +252,47 @@ def test_operating_point_comes_from_the_training_period(example2):
     assert window.operating_point_ is None
     with pytest.raises(cdmpm.ParameterError, match="operating_point"):
         make_monitor(proc, operating_point="median").fit(sim.y[a:b], sim.u[a:b])
+
+
+def test_calibration_is_reported_on_the_monitor_and_in_the_summary(example2):
+    _, _, mon, rep = example2
+    assert set(mon.calibration_) == {"temporal", "spatial", "noise"}
+    for part, cal in mon.calibration_.items():
+        assert cal.alarm_rate == mon.false_alarm_rate
+        # The vote over overlapping windows lets each window exceed more often than the alarm rate.
+        assert mon.false_alarm_rate < cal.target_rate < 0.1
+        # Held-out windows lie further out than the windows the detector was fitted on.
+        assert cal.held_out_mean > cal.in_sample_mean, part
+        assert cal.threshold > cal.held_out_mean and cal.held_out_rate <= 0.1
+    s = rep.summary()
+    assert s["calibration"]["spatial"]["alarm_rate"] == 0.01
+    json.dumps(s)
+
+
+def test_training_report_keeps_the_false_alarm_rate(example2):
+    # The training windows are scored by the detector fitted on them: no alarm may come from there.
+    _, _, mon, _ = example2
+    rep = mon.training_report_
+    for part in ("temporal", "spatial", "noise"):
+        assert getattr(rep, f"alarm_{part}").mean() <= mon.false_alarm_rate
+
+
+@pytest.mark.parametrize("options", [{"detector": "svm"}, {"detector": "svm", "false_alarm_rate": None},
+                                     {"n_average": 3}])
+def test_other_detectors_save_load_and_stream_identically(example2, tmp_path, options):
+    scen, sim, _, _ = example2
+    a, b = scen.training
+    mon = make_monitor(scen.process, n_resample=100, **options).fit(sim.y[a:b], sim.u[a:b])
+    y, u = sim.y[7600:8900], sim.u[7600:8900]
+    before = mon.score(y, u)
+    back = MismatchMonitor.load(mon.save(tmp_path / "mon")[0])
+    after = back.score(y, u)
+    for name in ("p_temporal", "p_spatial", "p_noise", "s_spatial"):
+        np.testing.assert_array_equal(getattr(before, name), getattr(after, name))
+    back.reset()
+    rows = [r for r in (back.update(y[t], u[t]) for t in range(y.shape[0])) if r is not None]
+    np.testing.assert_array_equal(cdmpm.MonitorReport.concat(rows).p_spatial, before.p_spatial)
+    if options.get("n_average", 1) > 1:
+        # Windows before n_average are in do not vote.
+        assert np.isnan(before.p_spatial[: options["n_average"] - 1]).all()
+        assert np.isfinite(before.p_spatial[options["n_average"] - 1:]).all()

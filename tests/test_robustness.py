@@ -380,10 +380,12 @@ def test_monitor_load_refuses_corrupt_files(monitor, tmp_path):
         variant(raw=b"garbage"),
         variant(raw=nz.read_bytes()[:200]),
         variant(arrs={"centres": np.array([object()], dtype=object)}),
-        variant(arrs={k: v for k, v in arrays.items() if k != "noise_gamma"}),
-        variant(arrs={**arrays, "spatial_support_vectors": arrays["spatial_support_vectors"][:, :2]}),
+        variant(arrs={k: v for k, v in arrays.items() if k != "noise_shrinkage"}),
+        variant(arrs={**arrays, "spatial_precision": arrays["spatial_precision"][:, :1]}),
         variant(arrs={**arrays, "spatial_scale": arrays["spatial_scale"] * np.nan}),
-        variant(arrs={**arrays, "temporal_dual_coef": arrays["temporal_dual_coef"][:-1]}),
+        variant(arrs={**arrays, "temporal_mean": arrays["temporal_mean"][:-1]}),
+        variant(doc_with(lambda d: d["fitted"]["calibration"]["spatial"].pop("threshold"))),
+        variant(doc_with(lambda d: d["fitted"].pop("calibration"))),
     ]
     for base in cases:
         _raises(lambda base=base: MismatchMonitor.load(base), DataError)

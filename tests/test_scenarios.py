@@ -134,3 +134,23 @@ def test_example_2_full_run():
     assert sim.plant.width[7999] == 269.0 and sim.plant.width[8300] == pytest.approx(403.5)
     assert sim.plant.noise_index[5999] == 0 and sim.plant.noise_index[6300] == 1
     assert sim.solver.n_failed == 0
+
+
+def test_condition_grid_changes_one_factor_at_a_time():
+    grid = scenarios.condition_grid()
+    assert list(grid) == ["reference", "rho=0", "rho=0.6", "variance=0.005", "variance=0.02", "noise=example_1",
+                          "noise=lowpass", "mpc=detuned", "training=2000"]
+    ref = grid["reference"]["no_change"]
+    assert ref.noise.rho == scenarios.MATRIX_RHO == 0.3 and ref.noise.variance == 0.01
+    assert scenarios.scenario_matrix()["no_change"].noise == ref.noise
+    assert grid["rho=0.6"]["no_change"].noise.rho == 0.6
+    assert grid["variance=0.02"]["no_change"].noise.variance == 0.02
+    assert grid["mpc=detuned"]["no_change"].controller.q2 == 4 * ref.controller.q2
+    assert grid["training=2000"]["gain_x1.5"].training == (0, 2000)
+    for name, cases in grid.items():
+        assert list(cases) == list(scenarios.scenario_matrix())
+        before = cases["no_change"].noise
+        after = cases["noise_change"].changes[0].value
+        # A noise change swaps the filter only: variance and rho stay those of the condition.
+        assert (after.variance, after.rho) == (before.variance, before.rho), name
+        assert (after.num, after.den) != (before.num, before.den), name

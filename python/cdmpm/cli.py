@@ -135,10 +135,40 @@ def cmd_study(args) -> int:
     """Scenario matrix over seeds: alarm rates before/after each change and delays to the first alarm."""
     from .study import format_study, run_study
 
-    if args.json and pathlib.Path(args.json).exists() and not args.overwrite:
-        raise FileExistsError(f"{args.json} exists; pass --overwrite to replace it")
+    for path in (args.json, args.csv):
+        if path and pathlib.Path(path).exists() and not args.overwrite:
+            raise FileExistsError(f"{path} exists; pass --overwrite to replace it")
+    if args.grid:
+        return _study_grid(args)
     results = run_study(args.scenarios or None, args.seeds, progress=not args.quiet)
     print(format_study(results))
+    if args.json:
+        _write_json(pathlib.Path(args.json), {"results": results}, args.overwrite)
+        print(f"wrote {args.json}")
+    return 0
+
+
+def _study_grid(args) -> int:
+    import ast
+
+    from . import grid
+
+    options = {}
+    for text in args.option:
+        name, sep, value = text.partition("=")
+        if not sep:
+            raise ValueError(f"--option takes name=value, got {text!r}")
+        try:
+            options[name] = ast.literal_eval(value)
+        except (ValueError, SyntaxError):
+            options[name] = value
+    seeds = range(args.n_seeds) if args.n_seeds is not None else args.seeds
+    results = grid.run_grid(args.conditions, args.scenarios, seeds, cache_dir=args.cache, jobs=args.jobs,
+                            options=options, progress=not args.quiet, identify=not args.cached_only)
+    print(grid.format_summary(grid.summarise(results)))
+    if args.csv:
+        grid.write_csv(args.csv, results)
+        print(f"wrote {args.csv}")
     if args.json:
         _write_json(pathlib.Path(args.json), {"results": results}, args.overwrite)
         print(f"wrote {args.json}")
@@ -225,10 +255,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_monitor)
 
-    p = sub.add_parser("study", help="the scenario matrix over several seeds (alarm rates, delays)")
+    p = sub.add_parser("study", help="the scenario matrix over several seeds (alarm rates, delays); --grid: the "
+                                     "condition grid of SPEC section 5")
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     p.add_argument("--scenarios", nargs="+", help="scenario names (default: the whole matrix)")
     p.add_argument("--json", help="also write the results to this JSON file")
+    p.add_argument("--grid", action="store_true", help="run every condition of the grid (cached; see cdmpm.grid)")
+    p.add_argument("--conditions", nargs="+", help="--grid: conditions (default: all)")
+    p.add_argument("--n-seeds", type=int, help="--grid: seeds 0..N-1 (instead of --seeds)")
+    p.add_argument("--cache", default=".cache/grid", help="--grid: folder of the identified windows")
+    p.add_argument("--jobs", type=int, default=1, help="--grid: processes for the identification")
+    p.add_argument("--option", action="append", default=[], help="--grid: monitor option name=value")
+    p.add_argument("--cached-only", action="store_true", help="--grid: score only the runs already in the cache")
+    p.add_argument("--csv", help="--grid: write one row per run to this CSV file")
     p.add_argument("--overwrite", action="store_true")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_study)

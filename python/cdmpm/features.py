@@ -15,9 +15,13 @@ the output variance in a window (paper Fig. 5, after Lu et al. 2017a).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
+from scipy import signal
 
 __all__ = [
+    "WindowEstimate",
     "SPATIAL_KINDS",
     "TEMPORAL_KINDS",
     "noise_features",
@@ -26,10 +30,80 @@ __all__ = [
     "temporal_features",
 ]
 
+@dataclass(frozen=True)
+class WindowEstimate:
+    """What the monitor keeps of one window's identification: enough to build every feature, in plain arrays.
+
+    Attributes
+    ----------
+    a, b, c, c_als, f, h, delay
+        As in :class:`cdmpm.IdentificationResult`.
+    spatial : ndarray of shape (4,)
+        ``theta_S`` as (gain, width, divergence, attenuation).
+    excitation : float
+    identifiable : bool
+        False for a window that could not be identified (every other field is then NaN).
+    """
+
+    a: np.ndarray
+    b: np.ndarray
+    c: np.ndarray
+    c_als: np.ndarray
+    f: float
+    h: float
+    delay: int
+    spatial: np.ndarray
+    excitation: float
+    identifiable: bool
+
+    _ARRAYS = ("a", "b", "c", "c_als", "spatial")
+    _SCALARS = ("f", "h", "delay", "excitation", "identifiable")
+
+    @classmethod
+    def from_result(cls, res) -> WindowEstimate:
+        s = res.spatial
+        return cls(np.asarray(res.a, float), np.asarray(res.b, float), np.asarray(res.c, float),
+                   np.asarray(res.c_als, float), float(res.f), float(res.h), int(res.delay),
+                   np.array([s.gain, s.width, s.divergence, s.attenuation]), float(res.diagnostics.excitation), True)
+
+    @classmethod
+    def missing(cls, na: int, nb: int, p: int, delay: int) -> WindowEstimate:
+        nan = float("nan")
+        return cls(np.full(na, nan), np.full(nb + 1, nan), np.full(p, nan), np.full(p, nan), nan, nan, int(delay),
+                   np.full(4, nan), nan, False)
+
+    def noise_impulse_response(self, n: int = 30) -> np.ndarray:
+        x = np.zeros(int(n) + 1)
+        x[0] = 1.0
+        return signal.lfilter([1.0], np.concatenate([[1.0], self.a]), x)[1:]
+
+    def temporal_impulse_response(self, n: int = 50, *, parametric: bool = True) -> np.ndarray:
+        from .identify import temporal_impulse_response
+
+        return temporal_impulse_response(self, n, parametric=parametric)
+
+    @staticmethod
+    def stack(estimates) -> dict:
+        """Arrays of a list of estimates, one row per window (for NPZ files)."""
+        estimates = list(estimates)
+        out = {k: np.array([getattr(e, k) for e in estimates]) for k in WindowEstimate._ARRAYS}
+        out.update({k: np.array([getattr(e, k) for e in estimates]) for k in WindowEstimate._SCALARS})
+        return out
+
+    @staticmethod
+    def unstack(arrays) -> list:
+        """The inverse of :meth:`stack`."""
+        n = len(arrays["f"])
+        return [WindowEstimate(*(np.asarray(arrays[k][i], float) for k in ("a", "b", "c", "c_als")),
+                               float(arrays["f"][i]), float(arrays["h"][i]), int(arrays["delay"][i]),
+                               np.asarray(arrays["spatial"][i], float), float(arrays["excitation"][i]),
+                               bool(arrays["identifiable"][i])) for i in range(n)]
+
+
 #: The temporal feature vectors :func:`temporal_features` can build.
-TEMPORAL_KINDS = ("parametric", "nonparametric", "combined")
+TEMPORAL_KINDS = ("summary", "pole", "parametric", "nonparametric", "combined")
 #: The spatial feature vectors :func:`spatial_features` can build.
-SPATIAL_KINDS = ("nonparametric", "rescaled")
+SPATIAL_KINDS = ("summary", "nonparametric", "rescaled")
 
 
 def temporal_features(res, n: int, kind: str, *, n_nonparametric: int | None = None) -> np.ndarray:
@@ -39,6 +113,10 @@ def temporal_features(res, n: int, kind: str, *, n_nonparametric: int | None = N
     unit-gain IR of ``q^-d B(q) / A(q)`` (``n`` values); ``"combined"``: the parametric IR (``n`` values)
     followed by the first ``n_nonparametric`` (default ``n``) values of the nonparametric one.
     """
+    if kind == "summary":
+        return temporal_summary(res)
+    if kind == "pole":
+        return temporal_summary(res)[:1]
     if kind == "parametric":
         return res.temporal_impulse_response(n, parametric=True)
     if kind == "nonparametric":
@@ -50,13 +128,42 @@ def temporal_features(res, n: int, kind: str, *, n_nonparametric: int | None = N
     raise ValueError(f"unknown temporal feature kind {kind!r}; use one of {TEMPORAL_KINDS}")
 
 
-def spatial_features(res, kind: str = "nonparametric") -> np.ndarray:
+def temporal_summary(res) -> np.ndarray:
+    """``[logit f, ir_d / ir_(d+1)]``: the first-order pole on a scale where its spread is symmetric, and the
+    ratio of the first two lags of the nonparametric unit-gain response (which a longer delay lowers)."""
+    f = float(np.clip(res.f, 1e-12, 1 - 1e-12))
+    d = int(res.delay)
+    ir = res.temporal_impulse_response(d + 2, parametric=False)
+    return np.array([np.log(f / (1.0 - f)), ir[d] / ir[d + 1] if ir[d + 1] != 0 else np.nan])
+
+
+def spatial_summary(res, n_local: int) -> np.ndarray:
+    """``[log g_near, log g_far]``: the logarithms of the steady-state response summed over the bins within
+    ``n_local - 1`` and within ``2 n_local - 1`` of an actuator's centre (``c_0 + 2 (c_1 + ... + c_(k-1))``,
+    SPEC's knots ``c`` after step 6).
+
+    A gain change moves both alike; a wider (or narrower) response moves the far sum against the near one. Sums
+    of knots average out the knot-to-knot noise of a closed-loop window, and neither leans on the four-parameter
+    fit of step 7 (whose gain, width and divergence trade along a flat valley).
+    """
+    c = np.asarray(res.c, dtype=float)
+    out = []
+    for k in (n_local, 2 * n_local):
+        k = int(min(max(k, 1), c.size))
+        total = c[0] + 2.0 * np.sum(c[1:k])
+        out.append(np.log(total) if total > 0 else np.nan)
+    return np.array(out)
+
+
+def spatial_features(res, kind: str = "nonparametric", *, n_local: int = 6) -> np.ndarray:
     """Steady-state spatial response at the knots, shape (p,).
 
     ``"rescaled"``: ``c`` after step 6 (gain from the first-order fit of step 5); ``"nonparametric"``: the knots of
     the identified ARX-Hammerstein model times its steady-state temporal gain, ``c_als * B(1) / A(1)``, which does
     not lean on the first-order fit (so a temporal mismatch moves it less).
     """
+    if kind == "summary":
+        return spatial_summary(res, n_local)
     if kind == "rescaled":
         return np.asarray(res.c, dtype=float).copy()
     if kind == "nonparametric":

@@ -187,20 +187,26 @@ class IdentificationResult:
         ``parametric=True`` gives ``q^-d h / (1 - f q^-1)``; ``False`` the nonparametric ``q^-d B(q) / A(q)``
         scaled to unit steady-state gain.
         """
-        n = int(n)
-        out = np.zeros(n)
-        if parametric:
-            k = np.arange(n - self.delay) if n > self.delay else np.zeros(0)
-            out[self.delay :] = self.h * self.f**k
-            return out
-        x = np.zeros(n)
-        x[0] = 1.0
-        A = np.concatenate([[1.0], self.a])
-        ir = signal.lfilter(self.b, A, x)
-        dc = np.sum(self.b) / np.sum(A)
-        ir = ir / dc if dc != 0 else ir
-        out[self.delay :] = ir[: n - self.delay]
+        return temporal_impulse_response(self, n, parametric=parametric)
+
+
+def temporal_impulse_response(est, n: int, *, parametric: bool) -> np.ndarray:
+    """:meth:`IdentificationResult.temporal_impulse_response` of anything with ``a, b, f, h, delay``."""
+    n = int(n)
+    out = np.zeros(n)
+    delay = int(est.delay)
+    if parametric:
+        k = np.arange(n - delay) if n > delay else np.zeros(0)
+        out[delay:] = est.h * est.f**k
         return out
+    x = np.zeros(n)
+    x[0] = 1.0
+    A = np.concatenate([[1.0], est.a])
+    ir = signal.lfilter(est.b, A, x)
+    dc = np.sum(est.b) / np.sum(A)
+    ir = ir / dc if dc != 0 else ir
+    out[delay:] = ir[: n - delay]
+    return out
 
 
 def _default_init(centres: np.ndarray, bin_width: float, p: int) -> SpatialParams:

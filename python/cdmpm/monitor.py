@@ -1,118 +1,45 @@
-"""Model-plant mismatch monitor (SPEC section 4, paper Sec. 4): moving-window identification, one resampled
-one-class SVM per model part, scores, alarms, verdicts, and the variance-based baseline.
+"""Model-plant mismatch monitor (SPEC section 4, paper Sec. 4): moving-window identification, one detector per
+model part with a calibrated false-alarm rate, scores, alarms, verdicts, and the variance-based baseline.
 
 How it works
 ------------
-Every ``step`` scans a window of the last ``window`` scans is identified with :func:`cdmpm.identify`. Each window
-gives three feature vectors (:mod:`cdmpm.features`): temporal (the unit-gain impulse response, see below),
-spatial (by default the knots ``c_als * B(1) / A(1)``; SPEC's ``c`` after step 6 on request, see below) and noise
-(coefficients 1..n_noise of ``1/A``). On training data of
-normal operation, per part and per coefficient, the mean ``mu_k`` and the standard deviation ``sd_k`` over the
-training windows are estimated; each feature is standardised as ``z_k = (x_k - mu_k) / sd_k`` (a coefficient that
-never varies in training, such as the IR before the delay, keeps ``sd_k = 1``); ``n_resample`` synthetic vectors
-are drawn in these coordinates (see "Resampling" below: by default from the principal components of the
-standardised training windows, a deliberate deviation from SPEC's per-coefficient rule), and a scikit-learn
-``OneClassSVM`` with an RBF kernel is fitted to them. The decision value ``p`` of a window
-(paper eq. 28) is positive inside the normal cluster. The score ``s`` is the fraction of the last ``n_recent``
-windows with ``p < 0`` (eq. 31; windows before the first and windows that are not identifiable count as not
-negative, and the divisor is always ``n_recent``); an alarm is ``s >= threshold``.
+Every ``step`` scans the last ``window`` scans are identified with :func:`cdmpm.identify`. Each window gives one
+feature vector per part (:mod:`cdmpm.features`); the defaults are low-dimensional summaries:
 
-Defaults and the rules behind them
-----------------------------------
-- ``window=400``, ``step=100``, ``n_recent=5``, ``threshold=0.6``, ``alpha=(3, 1.5, 3)`` for (temporal, spatial,
-  noise), ``n_resample=500``: the paper's values (Table 3 and Sec. 5.2).
-- Standardisation before the SVM: the RBF kernel compares distances, and the raw coefficients differ in scale by
-  orders of magnitude (IR tails against the peak); standardising makes each coefficient count in units of its
-  own training spread.
-- ``gamma="scale"``: ``1 / (n_features * Var(Z))`` of the resampled set ``Z`` (scikit-learn's rule), which is
-  ``~ 1 / (alpha * n_features)``: the kernel width follows the spread of the cluster and its dimension, not one
-  example.
-- ``nu=0.02``: at most about 2 % of the synthetic normal vectors fall outside the boundary; it is a small
-  false-alarm budget per window before the ``n_recent`` vote.
+- temporal (``temporal_features="summary"``): ``logit f`` of the first-order fit and the ratio of the first two
+  lags of the nonparametric unit-gain response ``B/A`` after the delay;
+- spatial (``spatial_features="summary"``): the logarithms of the steady-state response summed within about two
+  and about four zones of an actuator's centre (from SPEC's knots ``c``);
+- noise: coefficients 1..``n_noise`` of ``1/A``.
 
-Resampling: decorrelated, not per coefficient (a documented deviation from SPEC section 4)
--------------------------------------------------------------------------------------------
-SPEC (paper 4.2.2) draws every coefficient independently from ``N(mu_k, alpha * sd_k^2)``
-(``resampling="per_coefficient"``, kept as an option). The FIR coefficients of a window are strongly correlated
-(the unit-gain parametric IR is a function of ``f`` alone; the spatial knots move together with the gain), so the
-independent draws give an isotropic cloud in standardised units while the real windows vary along a few
-correlated directions with up to ``d`` times the per-coefficient variance: a normal window that moves along
-such a direction falls outside (the false alarms), and the same miscalibration is what made a one-coordinate
-change look small in 100 dimensions. The default ``resampling="covariance"`` applies the per-coefficient rule to
-the decorrelated representation instead: with ``lam_j, v_j`` the eigenpairs of the covariance of the
-standardised training windows, the leading ``k`` components holding ``variance_kept`` (0.95) of the variance are
-drawn at ``alpha * max(lam_j, floor)`` and every other direction at ``alpha * variance_floor`` (0.1 of a
-coefficient's variance), i.e. ``N(mu, alpha * (V_k L_k V_k^T + floor (I - V_k V_k^T)))`` in standardised units.
-Each part draws from its own random stream (``seed``, part index).
+A detector per part (:mod:`cdmpm.detectors`) is fitted on the training windows: by default
+(``detector="gaussian"``) a Gaussian model with a shrunk correlation matrix whose statistic is the squared
+Mahalanobis distance per feature; ``detector="svm"`` is the paper's resampled one-class SVM. Its alarm threshold
+is calibrated on training windows that it did not see (blocked cross-validation in time, with a guard of the
+windows that share scans), so that alarms on new normal data come at about ``false_alarm_rate`` or less: the
+per-window exceedance rate is chosen so that the vote below fires at that rate for overlapping windows
+(:func:`cdmpm.detectors.window_rate`), and the threshold is the Student prediction bound of the held-out
+statistics at that rate (:func:`cdmpm.detectors.calibrate`). The decision value ``p = threshold - g(statistic)``
+is positive inside the normal cluster, as the paper's eq. 28. ``false_alarm_rate=None`` with ``detector="svm"``
+keeps the paper's uncalibrated SVM decision.
 
-Measured (offline replay of the same windows, seeds 0-4, SPEC alpha, nu=0.02, gamma="scale"; the real monitor
-gives the same figures): checks failed of the issue-4 acceptance (Example 2) plus the matrix test
-(``tests/test_monitor.py``), summed over 5 seeds and three resampling seeds: per coefficient 40/37/35,
-decorrelated 8/11/7. Example 2, spatial / temporal alarm fraction before the width change, per coefficient vs
-decorrelated: seed 0 0.00/0.00 vs 0.00/0.00; seed 1 0.05/0.00 vs 0.05/0.00; seed 2 0.00/0.08 vs 0.00/0.00
-(temporal after the width change 0.26 vs 0.24); seed 3 0.08/0.00 vs 0.08/0.00. No-change false spatial alarms
-seed 0: 0.11 vs 0.00; temporal false alarms before every change on seed 2: 0.14 vs 0.00. ``variance_kept`` 0.9
-to 0.99, ``variance_floor`` 0.05 to 0.3, nu 0.01 to 0.05 and half the kernel coefficient gave within +-3
-failures of the default; twice the kernel coefficient was much worse (31-48). Whitening (Mahalanobis
-coordinates) or a residual-norm coordinate were worse (the in-sample subspace under-estimates new windows).
+The score ``s`` is the fraction of the last ``n_recent`` windows with ``p < 0`` (eq. 31; windows before the first
+and windows that are not identifiable count as not negative, and the divisor is always ``n_recent``); an alarm is
+``s >= threshold``. With ``n_average > 1`` each window is scored on the mean of the features of the last
+``n_average`` identifiable windows (the statistic rescaled by the variance of such a mean, so the calibration
+holds); windows before ``n_average`` are in do not vote.
 
-The temporal feature (measured; see ``benches/study_scenarios.py``)
--------------------------------------------------------------------
-SPEC section 4 leaves open the nonparametric unit-gain ``q^-d B/A`` or the fitted ``q^-d h / (1 - f q^-1)``.
-Measured on the scenario matrix, seeds 0-2, alarm fraction of windows once the change has settled
-(``temporal_features=...``; see the report of issue 4 for the table):
+Noise-onset hold-off: a window that straddles a change of the noise model holds two noise models, which one
+``A(q)`` cannot fit; in closed loop the coloured residual then biases the process estimates for as long as the
+window overlaps the change. So when the noise part turns negative after a window inside, the spatial and temporal
+votes of that window and of the next ``noise_holdoff - 1`` are counted as not negative (the report's
+``noise_hold`` column); if the noise part returns inside during the hold, the held votes count again.
 
-- parametric: time constant x2 -> 1.00, delay + 1 -> ~1.00, noise change -> <= 0.12, no change -> 0.00;
-- nonparametric: time constant x2 -> 1.00, delay + 1 -> 0.00-0.37 (missed), noise change -> 0.00.
+Operating point: by default (``operating_point="training"``) every window has the training period's per-bin and
+per-actuator means removed rather than its own (in closed loop a window's means correlate with the noise through
+the feedback); use ``"window"`` when the operating point moves between training and scoring.
 
-The parametric IR catches the delay change: the first-order fit with the assumed delay gets slower (``f`` rises),
-which moves the whole response, while the high-order ``B/A`` under kernel regularisation absorbs the extra delay
-in its first coefficients, a change the window-to-window spread hides. The default ``"combined"`` concatenates
-the parametric IR (``n_temporal`` = 50 values) with the first ``n_temporal_nonparametric`` (10) values of the
-nonparametric one. The delay change shows there as a drop of the lag-2 coefficient by 7-10 training standard
-deviations (seeds 0-2), which 50 nonparametric values (the earlier default) dilute: with the decorrelated
-resampling, delay + 1 was found in 0.63 / 0.74 of the settled windows (seeds 1, 2) with 50 values against 0.96
-/ 0.89 with 10.
-
-The spatial feature (measured the same way)
--------------------------------------------
-``spatial_features="rescaled"`` is SPEC's ``c`` after step 6; it carries the gain of the first-order fit, so a
-temporal mismatch leaks into it: spatial alarm fraction after the change 0.38-0.62 (time constant x2) and
-0.19-0.67 (delay + 1). The default ``"nonparametric"``, ``c_als * B(1) / A(1)``, gave 0.12-0.50 and 0.00-0.07,
-and the same detection of gain and width changes.
-
-Noise-onset hold-off
---------------------
-A window that straddles a change of the noise model holds two noise models, which one ``A(q)`` cannot fit; in
-closed loop the coloured residual then biases ``B`` and ``c`` for as long as the window overlaps the change (in
-Example 2 the spatial part voted "outside" in the 6 windows ending 6100-6600, then returned inside). So when the
-noise part turns negative after a window inside (the start of a run outside), the spatial and temporal votes of
-that window and of the next ``noise_holdoff - 1`` are counted as not negative (the report's ``noise_hold``
-column). If the noise part returns inside during the hold, the onset was a blip: the hold ends and the held
-votes count again. A process mismatch that starts with the noise change is found once the hold ends.
-
-Kernel priors per window
-------------------------
-By default (``priors="window"``) every window tunes its own kernel priors by marginal likelihood. Tuning them once
-on training data and holding them fixed (``priors="training"``) is about 30 % faster, but the fixed prior of the
-spatial knots is not invariant to a change of the noise model: after Example 2's noise change the spread of the
-knots grew about 30-fold in variance and the spatial part alarmed on a pure noise change (the false alarm SPEC
-section 4 warns of). With per-window priors it stays at the training spread.
-
-Operating point from the training period
-----------------------------------------
-SPEC has identification remove each window's per-bin mean of ``y`` and per-actuator mean of ``u``. In closed loop
-those means correlate with the noise through the feedback, which biases every window's estimates by about
-1/window and adds window-to-window spread (:func:`cdmpm.identify`, parameter ``detrend``). By default
-(``operating_point="training"``, with ``detrend=True``) the monitor takes the offsets from the whole training
-period instead and removes the same offsets from every window, training and scoring alike; ``"window"`` restores
-SPEC's per-window means (use it when the operating point moves between training and scoring, e.g. across grade
-changes). Measured with everything else at its default: Example 2 on seeds 0-4 went from 3 of 5 seeds failing the
-acceptance (spatial false alarms 0.054 and 0.081 before the width change on seeds 1 and 3, temporal alarms 0.24
-after it on seed 2) to all five passing with no false alarm at all; on the scenario matrix (``cdmpm study --seeds
-0 1 2 3 4``) every false-alarm rate before a change is 0.00, the changed part alarms in 0.83-1.00 of the settled
-windows, and the only check left failing is time constant x2 on seed 2 (spatial alarms in 0.25 of the windows
-after the change, limit 0.2; verdict right in 0.75).
+The measurements behind each default, on the condition grid of SPEC section 5, are in ``docs/monitoring.md``.
 """
 
 from __future__ import annotations
@@ -135,132 +62,36 @@ from ._validate import (
     check_real,
     refuse_overwrite,
 )
+from .detectors import (
+    DETECTORS,
+    RESAMPLING_KINDS,
+    Calibration,
+    GaussianModel,
+    OneClassModel,
+    calibrate,
+    window_correlation,
+    window_rate,
+)
 from .errors import DataError, DimensionError, NotIdentifiableError, ParameterError
 from .identify import Regularization, identify
 from .model import SpatialParams
 from .report import PARTS, MonitorReport, verdict_of
 
-__all__ = ["RESAMPLING_KINDS", "MismatchMonitor", "OneClassModel"]
+__all__ = ["RESAMPLING_KINDS", "MismatchMonitor", "OneClassModel", "GaussianModel"]
 
 _FORMAT = "cdmpm.MismatchMonitor"
 _FORMAT_VERSION = 1
 _MIN_TRAINING_WINDOWS = 3
 
 
-class OneClassModel:
-    """A fitted one-class SVM of one model part, evaluated in NumPy (so it saves and reloads exactly).
-
-    ``decision(X) = sum_i dual_coef_i exp(-gamma |z - sv_i|^2) + intercept`` with ``z = (X - mean) / scale``;
-    identical to ``sklearn.svm.OneClassSVM.decision_function`` of the model it was taken from.
-
-    Attributes
-    ----------
-    mean, scale : ndarray of shape (n_features,)
-        Standardisation from the training windows.
-    support_vectors : ndarray of shape (n_sv, n_features)
-        In standardised coordinates.
-    dual_coef : ndarray of shape (n_sv,)
-    intercept : float
-        ``-rho``.
-    gamma : float
-    """
-
-    def __init__(self, mean, scale, support_vectors, dual_coef, intercept, gamma):
-        self.mean = np.asarray(mean, dtype=float)
-        self.scale = np.asarray(scale, dtype=float)
-        self.support_vectors = np.asarray(support_vectors, dtype=float)
-        self.dual_coef = np.asarray(dual_coef, dtype=float).ravel()
-        self.intercept = float(intercept)
-        self.gamma = float(gamma)
-
-    @classmethod
-    def fit(cls, X, alpha, *, n_resample, nu, gamma, rng, resampling="covariance", variance_kept=0.95,
-            variance_floor=0.1) -> OneClassModel:
-        """Standardise by the windows ``X``, resample (module docstring), fit an RBF ``OneClassSVM``.
-
-        ``resampling="per_coefficient"``: ``N(0, alpha)`` per standardised coefficient (SPEC's literal rule);
-        ``"covariance"``: ``N(0, alpha * (V_k diag(max(lam_k, floor)) V_k^T + floor (I - V_k V_k^T)))``, the
-        leading ``k`` principal components of the standardised windows (those that hold ``variance_kept`` of
-        their variance) at their own variance and every other direction at ``variance_floor``. The resampled set
-        is kept as ``resampled_`` (not saved).
-        """
-        from sklearn.svm import OneClassSVM
-
-        X = np.asarray(X, dtype=float)
-        mean = X.mean(axis=0)
-        scale = X.std(axis=0, ddof=1)
-        scale[~(scale > 0)] = 1.0
-        Z = _resample((X - mean) / scale, alpha, int(n_resample), rng, resampling, variance_kept, variance_floor)
-        # Kernel length scale^2 = the mean squared norm of the resampled cloud, d * Var(Z) (module docstring).
-        g = 1.0 / (2.0 * Z.shape[1] * Z.var()) if gamma == "scale" else float(gamma)
-        svm = OneClassSVM(kernel="rbf", nu=nu, gamma=g).fit(Z)
-        model = cls(mean, scale, svm.support_vectors_, svm.dual_coef_, svm.intercept_[0], g)
-        model.resampled_ = Z
-        return model
-
-    def standardise(self, X) -> np.ndarray:
-        return (np.atleast_2d(np.asarray(X, dtype=float)) - self.mean) / self.scale
-
-    def decision(self, X) -> np.ndarray:
-        """Decision values of the rows of ``X`` (raw features), shape (n,); NaN rows give NaN."""
-        Z = self.standardise(X)
-        d2 = np.sum((Z[:, None, :] - self.support_vectors[None, :, :]) ** 2, axis=2)
-        # A row-wise sum, not a matrix product: BLAS blocking would make a row's value depend on how many rows are
-        # evaluated together, and streaming (one window) must equal batch scoring bit for bit.
-        return np.sum(np.exp(-self.gamma * d2) * self.dual_coef, axis=1) + self.intercept
-
-    def arrays(self, prefix: str) -> dict:
-        return {f"{prefix}_mean": self.mean, f"{prefix}_scale": self.scale,
-                f"{prefix}_support_vectors": self.support_vectors, f"{prefix}_dual_coef": self.dual_coef,
-                f"{prefix}_intercept": np.float64(self.intercept), f"{prefix}_gamma": np.float64(self.gamma)}
-
-    @classmethod
-    def from_arrays(cls, npz, prefix: str) -> OneClassModel:
-        """The model saved under ``prefix``; shapes and values are checked (a saved file is outside data)."""
-        names = ("mean", "scale", "support_vectors", "dual_coef", "intercept", "gamma")
-        a = {k: np.asarray(npz[f"{prefix}_{k}"]) for k in names}
-        for k, v in a.items():
-            if not (np.issubdtype(v.dtype, np.number) and not np.iscomplexobj(v)) or not np.all(np.isfinite(v)):
-                raise DataError(f"{prefix}_{k} must hold finite real numbers")
-        d = a["mean"].size
-        sv = a["support_vectors"]
-        if (a["mean"].ndim != 1 or d == 0 or a["scale"].shape != (d,) or sv.ndim != 2 or sv.shape[1] != d
-                or a["dual_coef"].size != sv.shape[0] or a["intercept"].size != 1 or a["gamma"].size != 1):
-            raise DataError(f"{prefix}: inconsistent shapes mean {a['mean'].shape}, scale {a['scale'].shape}, "
-                            f"support_vectors {sv.shape}, dual_coef {a['dual_coef'].shape}")
-        if not (np.all(a["scale"] > 0) and float(a["gamma"].ravel()[0]) > 0):
-            raise DataError(f"{prefix}: scale and gamma must be > 0")
-        return cls(a["mean"], a["scale"], sv, a["dual_coef"], float(a["intercept"].ravel()[0]),
-                   float(a["gamma"].ravel()[0]))
-
-
-RESAMPLING_KINDS = ("covariance", "per_coefficient")
-
-
-def _resample(Zt, alpha, n, rng, kind, kept, floor) -> np.ndarray:
-    """``n`` synthetic vectors around the standardised training windows ``Zt`` (``OneClassModel.fit``)."""
-    d = Zt.shape[1]
-    if kind == "per_coefficient":
-        return rng.standard_normal((n, d)) * np.sqrt(alpha)
-    if kind != "covariance":
-        raise ValueError(f"unknown resampling {kind!r}; use one of {RESAMPLING_KINDS}")
-    _, sv, vt = np.linalg.svd(Zt - Zt.mean(axis=0), full_matrices=False)
-    lam = sv ** 2 / max(Zt.shape[0] - 1, 1)
-    total = lam.sum()
-    k = int(np.searchsorted(np.cumsum(lam) / total, kept) + 1) if total > 0 else 0
-    k = min(k, lam.size)
-    lead = np.maximum(lam[:k], floor)
-    E = rng.standard_normal((n, d)) * np.sqrt(floor)
-    E += (rng.standard_normal((n, k)) * np.sqrt(lead - floor)) @ vt[:k]
-    return E * np.sqrt(alpha)
-
-
 class _Votes:
     """The last ``n_recent`` negative decisions per part (paper eq. 31), with the noise-onset hold-off."""
 
-    def __init__(self, n_recent: int, holdoff: int):
+    def __init__(self, n_recent: int, holdoff: int, n_average: int = 1):
         self.n = n_recent
         self.holdoff = holdoff
+        # Feature vectors of the last n_average identifiable windows, per part (their mean is what is scored).
+        self.history = {part: collections.deque(maxlen=n_average) for part in PARTS}
         self.hold = 0
         self.noise_was_negative = False
         # per part: [negative, held] of the last n_recent windows
@@ -290,12 +121,12 @@ class _Votes:
 class _Stream:
     """Ring buffer of the last ``window`` scans for :meth:`MismatchMonitor.update` (memory stays flat)."""
 
-    def __init__(self, window: int, m: int, n: int, t0: int, n_recent: int, holdoff: int):
+    def __init__(self, window: int, m: int, n: int, t0: int, n_recent: int, holdoff: int, n_average: int):
         self.y = np.full((window, m), np.nan)
         self.u = np.full((window, n), np.nan)
         self.count = 0
         self.t0 = t0
-        self.votes = _Votes(n_recent, holdoff)
+        self.votes = _Votes(n_recent, holdoff, n_average)
 
 
 class MismatchMonitor(ParamsMixin):
@@ -319,12 +150,15 @@ class MismatchMonitor(ParamsMixin):
     threshold : float
         Alarm when ``s >= threshold`` (default 0.6: 3 of the last 5 windows outside).
     alpha : tuple of 3 floats
-        Variance inflation of the resampling for (temporal, spatial, noise), default (3, 1.5, 3);
+        SVM only: variance inflation of the resampling for (temporal, spatial, noise), default (3, 1.5, 3);
         ``alpha_temporal``, ``alpha_spatial``, ``alpha_noise`` override single entries.
     n_resample : int
         Synthetic vectors per part (default 500).
     n_temporal, n_noise : int
-        Lengths of the temporal (lag 0 first) and noise (lags 1..n) impulse responses (defaults 50, 30).
+        Lengths of the temporal impulse response (lag 0 first; ``"parametric"``, ``"nonparametric"`` and
+        ``"combined"`` temporal features, default 50) and of the noise feature (lags 1..n of ``1/A``, default 5:
+        SPEC's 30 coefficients add dimensions that the few training windows cannot calibrate, and the first five
+        carry every noise change of the condition grid; docs/monitoring.md).
     n_temporal_nonparametric : int
         Lags of the nonparametric IR in ``temporal_features="combined"`` (default 10, module docstring).
     nu : float
@@ -340,9 +174,12 @@ class MismatchMonitor(ParamsMixin):
         RBF kernel coefficient on the standardised features (default ``"scale"``, module docstring).
     noise_holdoff : int, optional
         Windows whose process (spatial, temporal) votes are held after a noise-model change starts (default
-        ``ceil(window / step) + 2``, the windows that straddle a change and its ramp; 0 disables).
-    temporal_features : {"parametric", "nonparametric", "combined"}
-        Temporal feature vector (default ``"combined"``, module docstring).
+        ``ceil(window / step) + 2 + n_average - 1``, the windows that straddle a change and its ramp and the means
+        that still hold one of them; 0 disables).
+    temporal_features : {"summary", "parametric", "nonparametric", "combined"}
+        Temporal feature vector (default ``"summary"``, module docstring; :func:`cdmpm.features.temporal_features`).
+    spatial_features : {"summary", "nonparametric", "rescaled"}
+        Spatial feature vector (default ``"summary"``; :func:`cdmpm.features.spatial_features`).
     priors : {"window", "training"}
         Tune the kernel priors in every window (default) or once on the first training window.
     operating_point : {"training", "window"}
@@ -352,14 +189,27 @@ class MismatchMonitor(ParamsMixin):
         the training means do not. Use ``"window"`` when the operating point drifts (grade changes) between
         training and scoring.
     seed : int
-        Seed of the resampling.
+        Seed of the SVM's resampling.
+    detector : {"gaussian", "svm"}
+        The detector of every part (default ``"gaussian"``, :mod:`cdmpm.detectors`).
+    false_alarm_rate : float or None
+        Target rate of alarms per part on normal windows (default 0.01); None (SVM only) keeps the SVM's own
+        decision uncalibrated, as in the paper.
+    shrinkage : float
+        Weight of the identity in the Gaussian model's correlation matrix, in (0, 1] (default 0.3).
+    n_folds : int
+        Blocks of the cross-validation that calibrates the thresholds (default 5).
+    n_average : int
+        Windows whose mean features are scored (default 1: each window alone; Gaussian detector only).
     na, nb, p, n_iter, tol, init_spatial, regularization, valid_bins, detrend, backend
         Passed to :func:`cdmpm.identify` (a :class:`cdmpm.Regularization` fixes the priors for every window).
 
     Attributes
     ----------
-    models_ : dict of str to OneClassModel
-        One per part.
+    models_ : dict of str to GaussianModel or OneClassModel
+        One detector per part.
+    calibration_ : dict of str to Calibration or None
+        How each part's alarm threshold was set (None: the SVM's own decision, ``false_alarm_rate=None``).
     variance_train_ : float
         ``J_train``: mean over training windows of the mean output variance over bins.
     regularization_ : Regularization or None
@@ -372,10 +222,11 @@ class MismatchMonitor(ParamsMixin):
 
     def __init__(self, *, centres, bin_width, delay=2, window=400, step=100, n_recent=5, threshold=0.6,
                  alpha=(3.0, 1.5, 3.0), alpha_temporal=None, alpha_spatial=None, alpha_noise=None,
-                 n_resample=500, n_temporal=50, n_temporal_nonparametric=10, n_noise=30, nu=0.02, gamma="scale",
+                 n_resample=500, n_temporal=50, n_temporal_nonparametric=10, n_noise=5, nu=0.02, gamma="scale",
                  resampling="covariance", variance_kept=0.95, variance_floor=0.1, noise_holdoff=None,
-                 temporal_features="combined", spatial_features="nonparametric", priors="window",
-                 operating_point="training", seed=0,
+                 temporal_features="summary", spatial_features="summary", priors="window",
+                 operating_point="training", seed=0, detector="gaussian", false_alarm_rate=0.01, shrinkage=0.3,
+                 n_folds=5, n_average=1,
                  na=20, nb=50, p=30, n_iter=5,
                  tol=1e-6, init_spatial=None, regularization="kernel", valid_bins=None, detrend=True,
                  backend="rust"):
@@ -405,6 +256,11 @@ class MismatchMonitor(ParamsMixin):
         self.priors = priors
         self.operating_point = operating_point
         self.seed = seed
+        self.detector = detector
+        self.false_alarm_rate = false_alarm_rate
+        self.shrinkage = shrinkage
+        self.n_folds = n_folds
+        self.n_average = n_average
         self.na = na
         self.nb = nb
         self.p = p
@@ -419,7 +275,8 @@ class MismatchMonitor(ParamsMixin):
     _PARAMS = ("centres", "bin_width", "delay", "window", "step", "n_recent", "threshold", "alpha", "alpha_temporal",
                "alpha_spatial", "alpha_noise", "n_resample", "n_temporal", "n_temporal_nonparametric", "n_noise",
                "nu", "resampling", "variance_kept", "variance_floor", "gamma", "noise_holdoff", "temporal_features",
-               "spatial_features", "priors", "operating_point", "seed", "na", "nb", "p", "n_iter", "tol",
+               "spatial_features", "priors", "operating_point", "seed", "detector", "false_alarm_rate",
+               "shrinkage", "n_folds", "n_average", "na", "nb", "p", "n_iter", "tol",
                "init_spatial", "regularization", "valid_bins", "detrend", "backend")
 
     # -- checks -------------------------------------------------------------------------------------------------------
@@ -429,6 +286,9 @@ class MismatchMonitor(ParamsMixin):
         c = {}
         c["centres"] = as_float_vector(self.centres, "centres")
         c["bin_width"] = check_positive(self.bin_width, "bin_width")
+        spacing = float(np.median(np.abs(np.diff(c["centres"])))) if c["centres"].size > 1 else 1.0
+        # The local gain of spatial_features="summary" sums the knots within about two zones of the centre.
+        c["n_local"] = max(2, int(round(2.0 * spacing)))
         c["delay"] = check_int(self.delay, "delay", minimum=1)
         c["window"] = check_int(self.window, "window", minimum=2)
         c["step"] = check_int(self.step, "step", minimum=1)
@@ -472,7 +332,9 @@ class MismatchMonitor(ParamsMixin):
                                           and self.gamma > 0)):
             raise ParameterError(f"gamma must be 'scale' or a number > 0, got {self.gamma!r}")
         if self.noise_holdoff is None:
-            c["noise_holdoff"] = -(-c["window"] // c["step"]) + 2
+            # The windows that straddle the change and its ramp, and the averages that still hold one of them.
+            n_average = check_int(self.n_average, "n_average", minimum=1)
+            c["noise_holdoff"] = -(-c["window"] // c["step"]) + 2 + n_average - 1
         else:
             c["noise_holdoff"] = check_int(self.noise_holdoff, "noise_holdoff", minimum=0)
         if self.temporal_features not in _features.TEMPORAL_KINDS:
@@ -486,6 +348,24 @@ class MismatchMonitor(ParamsMixin):
         if self.operating_point not in ("training", "window"):
             raise ParameterError(f"operating_point must be 'training' or 'window', got {self.operating_point!r}")
         c["seed"] = check_int(self.seed, "seed", minimum=0)
+        if self.detector not in DETECTORS:
+            raise ParameterError(f"detector must be one of {DETECTORS}, got {self.detector!r}")
+        rate = self.false_alarm_rate
+        if rate is None:
+            if self.detector != "svm":
+                raise ParameterError("false_alarm_rate=None (the paper's uncalibrated decision) needs detector='svm'")
+        elif isinstance(rate, bool) or not isinstance(rate, (int, float, np.floating)) or not 0 < rate < 0.5:
+            raise ParameterError(f"false_alarm_rate must be in (0, 0.5) or None, got {rate!r}")
+        c["false_alarm_rate"] = None if rate is None else float(rate)
+        sh = self.shrinkage
+        if isinstance(sh, bool) or not isinstance(sh, (int, float, np.floating)) or not 0 < sh <= 1:
+            raise ParameterError(f"shrinkage must be in (0, 1], got {sh!r}")
+        c["shrinkage"] = float(sh)
+        c["n_folds"] = check_int(self.n_folds, "n_folds", minimum=2)
+        c["n_average"] = check_int(self.n_average, "n_average", minimum=1)
+        if c["n_average"] > 1 and self.detector != "gaussian":
+            raise ParameterError("n_average > 1 needs detector='gaussian' (the SVM's decision has no known "
+                                 "distribution for a mean of windows)")
         if self.init_spatial is not None and not isinstance(self.init_spatial, SpatialParams):
             raise ParameterError(f"init_spatial must be a SpatialParams or None, got {self.init_spatial!r}")
         if self.valid_bins is not None:
@@ -540,26 +420,34 @@ class MismatchMonitor(ParamsMixin):
         return self.detrend if point is None else point
 
     def _window_row(self, yw, uw, c, regularization) -> dict:
+        """Identify one window: its output variance and :class:`~cdmpm.features.WindowEstimate`."""
         res = self._identify(yw, uw, c, regularization)
-        row = {"variance": _features.output_variance(yw, c["valid_bins"]), "identifiable": res is not None}
-        if res is None:
-            nan = float("nan")
-            row.update(gain=nan, width=nan, divergence=nan, attenuation=nan, pole=nan, excitation=nan)
-            n_t = c["n_temporal"] + (c["n_temporal_nonparametric"] if self.temporal_features == "combined" else 0)
-            row["features"] = {"temporal": np.full(n_t, nan), "spatial": np.full(int(self.p), nan),
-                               "noise": np.full(c["n_noise"], nan)}
-            return row
-        sp = res.spatial
-        row.update(gain=sp.gain, width=sp.width, divergence=sp.divergence, attenuation=sp.attenuation, pole=res.f,
-                   excitation=res.diagnostics.excitation)
-        row["features"] = {
-            "temporal": _features.temporal_features(res, c["n_temporal"], self.temporal_features,
-                                                    n_nonparametric=c["n_temporal_nonparametric"]),
-            "spatial": _features.spatial_features(res, self.spatial_features),
-            "noise": _features.noise_features(res, c["n_noise"]),
-        }
-        row["result"] = res
+        est = (_features.WindowEstimate.missing(int(self.na), int(self.nb), int(self.p), c["delay"]) if res is None
+               else _features.WindowEstimate.from_result(res))
+        row = {"variance": _features.output_variance(yw, c["valid_bins"]), "identifiable": res is not None,
+               "estimate": est}
+        if res is not None:
+            row["result"] = res
         return row
+
+    def _feature_sizes(self, c) -> dict:
+        n_t = {"summary": 2, "pole": 1, "parametric": c["n_temporal"], "nonparametric": c["n_temporal"],
+               "combined": c["n_temporal"] + c["n_temporal_nonparametric"]}[self.temporal_features]
+        n_s = 2 if self.spatial_features == "summary" else int(self.p)
+        return {"temporal": n_t, "spatial": n_s, "noise": c["n_noise"]}
+
+    def _features(self, est, c) -> dict:
+        """The feature vector of each part of one window (NaN for a window that is not identifiable)."""
+        if not est.identifiable:
+            nan = float("nan")
+            n = self._feature_sizes(c)
+            return {part: np.full(n[part], nan) for part in PARTS}
+        return {
+            "temporal": _features.temporal_features(est, c["n_temporal"], self.temporal_features,
+                                                    n_nonparametric=c["n_temporal_nonparametric"]),
+            "spatial": _features.spatial_features(est, self.spatial_features, n_local=c["n_local"]),
+            "noise": _features.noise_features(est, c["n_noise"]),
+        }
 
     def _regularization_for_windows(self):
         if isinstance(self.regularization, Regularization):
@@ -584,6 +472,11 @@ class MismatchMonitor(ParamsMixin):
         -------
         self
         """
+        ends, rows = self._training_rows(y_train, u_train, progress=progress)
+        return self._fit_rows(ends, rows)
+
+    def _training_rows(self, y_train, u_train, *, progress: bool = False) -> tuple:
+        """Checks, the operating point and the priors of the training period, and its identified windows."""
         c = self._checked()
         self.n_bins_ = None  # a refit may change the number of bins
         y, u = self._arrays(y_train, u_train, c, "y_train", "u_train")
@@ -603,27 +496,72 @@ class MismatchMonitor(ParamsMixin):
                 reg = self.regularization_
                 row = self._window_row(y[end - c["window"]:end], u[end - c["window"]:end], c, reg)
             rows.append(row)
+        self.n_bins_ = int(y.shape[1])
+        return ends, rows
+
+    def _fit_rows(self, ends, rows) -> MismatchMonitor:
+        """Fit the detectors of every part on identified training windows."""
+        c = self._checked()
         ok = [r for r in rows if r["identifiable"]]
         if len(ok) < _MIN_TRAINING_WINDOWS:
             raise DataError(f"y_train gave {len(ok)} identifiable windows of {len(rows)}; the monitor needs at "
                             f"least {_MIN_TRAINING_WINDOWS} (more training data, or data with more excitation)")
-        # One random stream per part, so that one part's feature length does not change another's draws.
-        self.models_ = {
-            part: OneClassModel.fit(np.array([r["features"][part] for r in ok]), c["alpha"][part],
-                                    n_resample=c["n_resample"], nu=c["nu"], gamma=self.gamma,
-                                    rng=np.random.default_rng([c["seed"], i]), resampling=self.resampling,
-                                    variance_kept=c["variance_kept"], variance_floor=c["variance_floor"])
-            for i, part in enumerate(PARTS)
-        }
+        feats = [self._features(r["estimate"], c) for r in ok]
+        k = c["n_average"]
+        self.models_, self.calibration_ = {}, {}
+        fraction = min(1.0, c["step"] / c["window"])
+        if c["false_alarm_rate"] is not None:
+            # The target is the rate of alarms (a vote over n_recent windows); each window may exceed more often.
+            rate = window_rate(c["false_alarm_rate"], n_recent=c["n_recent"], window_fraction=fraction,
+                               votes=int(np.ceil(c["threshold"] * c["n_recent"] - 1e-9)), n_average=k)
+        for i, part in enumerate(PARTS):
+            X = np.array([f[part] for f in feats])
+            fit = self._detector_fit(part, i, c)
+            if c["false_alarm_rate"] is None:
+                self.models_[part], self.calibration_[part] = fit(X), None
+                continue
+            # Windows within ceil(window / step) - 1 of a held-out block share scans with it.
+            self.models_[part], self.calibration_[part] = calibrate(
+                X, fit, rate=rate, guard=-(-c["window"] // c["step"]) - 1, n_folds=c["n_folds"],
+                window_fraction=fraction, alarm_rate=c["false_alarm_rate"])
         variances = np.array([r["variance"] for r in rows])
         if not np.isfinite(variances).any():
             raise DataError("y_train has no bin with readings in any window")
         self.variance_train_ = float(np.nanmean(variances))
         self.n_train_windows_ = len(ok)
-        self.n_bins_ = int(y.shape[1])
-        self.training_report_ = self._report(ends, rows, c, _Votes(c["n_recent"], c["noise_holdoff"]))
+        self.training_report_ = self._report(ends, rows, c, self._votes(c))
         self._stream = None
         return self
+
+    def _detector_fit(self, part: str, index: int, c: dict):
+        """``fit(X) -> detector`` of one part (the same for the final fit and every cross-validation fold)."""
+        if self.detector == "gaussian":
+            return lambda X: GaussianModel.fit(X, shrinkage=c["shrinkage"])
+        # One random stream per part, so that one part's feature length does not change another's draws.
+        return lambda X: OneClassModel.fit(X, c["alpha"][part], n_resample=c["n_resample"], nu=c["nu"],
+                                           gamma=self.gamma, rng=np.random.default_rng([c["seed"], index]),
+                                           resampling=self.resampling, variance_kept=c["variance_kept"],
+                                           variance_floor=c["variance_floor"])
+
+    def _decision(self, part: str, X, c) -> np.ndarray:
+        """Decision values ``p`` of one part (> 0 inside) of features averaged over ``n_average`` windows:
+        calibrated, or the SVM's own without calibration.
+
+        The detector and its threshold are those of one window; the mean of ``n_average`` overlapping windows has
+        ``kappa`` times the covariance of one (:func:`cdmpm.detectors.window_correlation`), so its Gaussian
+        statistic is divided by ``kappa`` and keeps the calibrated distribution.
+        """
+        model, cal = self.models_[part], self.calibration_.get(part)
+        if cal is None:
+            return model.decision(X)
+        stat = model.statistic(X)
+        if c["n_average"] > 1:
+            stat = stat / _averaging_factor(c)
+        return cal.threshold - model.transform(stat)
+
+    def _votes(self, c=None) -> _Votes:
+        c = self._checked() if c is None else c
+        return _Votes(c["n_recent"], c["noise_holdoff"], c["n_average"])
 
     # -- score --------------------------------------------------------------------------------------------------------
 
@@ -654,7 +592,7 @@ class MismatchMonitor(ParamsMixin):
         reg = self._regularization_for_windows()
         rows = [self._window_row(y[e - c["window"]:e], u[e - c["window"]:e], c, reg)
                 for e in _progress(ends, progress, "windows")]
-        return self._report(ends + t0, rows, c, _Votes(c["n_recent"], c["noise_holdoff"]))
+        return self._report(ends + t0, rows, c, self._votes(c))
 
     def _report(self, ends, rows, c, votes: _Votes) -> MonitorReport:
         n = len(rows)
@@ -663,14 +601,18 @@ class MismatchMonitor(ParamsMixin):
                                          "attenuation", "pole", "excitation")}
         alarms = {part: np.zeros(n, bool) for part in PARTS}
         ident = np.array([r["identifiable"] for r in rows], bool)
-        feats = {part: np.array([r["features"][part] for r in rows]).reshape(n, -1) for part in PARTS}
+        per_window = [self._features(r["estimate"], c) for r in rows]
+        feats = {part: np.array([f[part] for f in per_window]).reshape(n, -1) for part in PARTS}
         p = {part: np.full(n, np.nan) for part in PARTS}
-        if ident.any():
-            for part in PARTS:
-                p[part][ident] = self.models_[part].decision(feats[part][ident])
         verdicts = []
         held = np.zeros(n, bool)
         for i, r in enumerate(rows):
+            for part in PARTS:
+                if ident[i]:
+                    votes.history[part].append(feats[part][i])
+                    # Scored once n_average windows are in (before that the window does not vote).
+                    if len(votes.history[part]) == votes.history[part].maxlen:
+                        p[part][i] = self._decision(part, np.mean(votes.history[part], axis=0)[None], c)[0]
             s, held[i] = votes.push({part: p[part][i] for part in PARTS})
             for part in PARTS:
                 cols[f"p_{part}"][i] = p[part][i]
@@ -679,8 +621,11 @@ class MismatchMonitor(ParamsMixin):
             J = r["variance"]
             cols["baseline_index"][i] = min(1.0, self.variance_train_ / J) if J > 0 else (1.0 if J == 0 else np.nan)
             cols["output_variance"][i] = J
-            for k in ("gain", "width", "divergence", "attenuation", "pole", "excitation"):
-                cols[k][i] = r[k]
+            est = r["estimate"]
+            for k, v in zip(("gain", "width", "divergence", "attenuation"), est.spatial):
+                cols[k][i] = v
+            cols["pole"][i] = est.f
+            cols["excitation"][i] = est.excitation
             verdicts.append(verdict_of(bool(ident[i]), alarms["temporal"][i], alarms["spatial"][i],
                                        alarms["noise"][i]))
         return MonitorReport(
@@ -688,6 +633,8 @@ class MismatchMonitor(ParamsMixin):
             alarm_temporal=alarms["temporal"], alarm_spatial=alarms["spatial"], alarm_noise=alarms["noise"],
             verdict=np.array(verdicts, dtype=object).astype(str) if n else np.array([], dtype=str),
             identifiable=ident, noise_hold=held, features=feats, window=c["window"],
+            calibration={part: None if cal is None else cal.to_dict()
+                         for part, cal in getattr(self, "calibration_", {}).items()},
         )
 
     # -- streaming ----------------------------------------------------------------------------------------------------
@@ -719,7 +666,7 @@ class MismatchMonitor(ParamsMixin):
         st = getattr(self, "_stream", None)
         if st is None:
             st = self._stream = _Stream(c["window"], y_t.size, u_t.size, getattr(self, "_stream_t0", 0),
-                                        c["n_recent"], c["noise_holdoff"])
+                                        c["n_recent"], c["noise_holdoff"], c["n_average"])
         n_bins = getattr(self, "n_bins_", None)
         if n_bins is not None and y_t.size != n_bins:
             raise DimensionError(f"y_t has {y_t.size} entries but the monitor was fitted on {n_bins} bins")
@@ -750,8 +697,10 @@ class MismatchMonitor(ParamsMixin):
             refuse_overwrite(f, overwrite)
         params = {k: getattr(self, k) for k in self._PARAMS if k not in ("centres", "valid_bins")}
         params["alpha"] = [float(a) for a in params["alpha"]]
-        for k in ("bin_width", "threshold", "nu", "tol", "variance_kept", "variance_floor"):
+        for k in ("bin_width", "threshold", "nu", "tol", "variance_kept", "variance_floor", "shrinkage"):
             params[k] = float(params[k])
+        if params["false_alarm_rate"] is not None:
+            params["false_alarm_rate"] = float(params["false_alarm_rate"])
         if isinstance(params["gamma"], (int, float, np.floating)):
             params["gamma"] = float(params["gamma"])
         if isinstance(self.init_spatial, SpatialParams):
@@ -769,6 +718,8 @@ class MismatchMonitor(ParamsMixin):
                 "n_train_windows": self.n_train_windows_,
                 "n_bins": getattr(self, "n_bins_", None),
                 "regularization": None if self.regularization_ is None else self.regularization_.to_dict(),
+                "calibration": {part: None if cal is None else cal.to_dict()
+                                for part, cal in self.calibration_.items()},
             },
         }
         arrays = {"centres": c["centres"]}
@@ -816,6 +767,8 @@ class MismatchMonitor(ParamsMixin):
             n_bins = None if n_bins is None else check_int(n_bins, "fitted.n_bins", minimum=1)
             reg = fitted.get("regularization")
             regularization_ = None if reg is None else Regularization.from_dict(reg)
+            calibration = {part: None if fitted["calibration"][part] is None
+                           else Calibration.from_dict(fitted["calibration"][part]) for part in PARTS}
         except (KeyError, TypeError, ValueError, AttributeError) as exc:
             raise DataError(f"{js} is not a valid saved MismatchMonitor: {type(exc).__name__}: {exc}") from None
         try:
@@ -829,11 +782,13 @@ class MismatchMonitor(ParamsMixin):
                 if "operating_point_y" in npz.files:
                     point = (as_float_vector(npz["operating_point_y"], "operating_point_y"),
                              as_float_vector(npz["operating_point_u"], "operating_point_u"))
-                models = {part: OneClassModel.from_arrays(npz, part) for part in PARTS}
+                kind = GaussianModel if params.get("detector", "gaussian") == "gaussian" else OneClassModel
+                models = {part: kind.from_arrays(npz, part) for part in PARTS}
         except (ValueError, KeyError, OSError, EOFError, zipfile.BadZipFile) as exc:
             raise DataError(f"{nz} is not a saved MismatchMonitor's array file: {exc}") from None
         mon = cls(**params)
         mon.models_ = models
+        mon.calibration_ = calibration
         mon.variance_train_ = variance_train
         mon.n_train_windows_ = n_train
         mon.n_bins_ = n_bins
@@ -848,9 +803,7 @@ class MismatchMonitor(ParamsMixin):
             c = mon._checked()
         except (TypeError, ValueError) as exc:
             raise DataError(f"{js} holds invalid monitor settings: {exc}") from None
-        n_feat = {"temporal": c["n_temporal"] + (c["n_temporal_nonparametric"]
-                                                 if mon.temporal_features == "combined" else 0),
-                  "spatial": check_int(mon.p, "p", minimum=2), "noise": c["n_noise"]}
+        n_feat = mon._feature_sizes(c)
         for part in PARTS:
             if models[part].mean.size != n_feat[part]:
                 raise DataError(f"{nz}: the {part} model has {models[part].mean.size} features but the settings "
@@ -870,6 +823,13 @@ def _column_means(x: np.ndarray) -> np.ndarray:
     count = finite.sum(axis=0)
     total = np.where(finite, x, 0.0).sum(axis=0)
     return np.where(count > 0, total / np.maximum(count, 1), 0.0)
+
+
+def _averaging_factor(c) -> float:
+    """Variance of the mean of ``n_average`` consecutive windows relative to one window."""
+    k = c["n_average"]
+    lags = np.arange(k)[:, None] - np.arange(k)[None, :]
+    return float(window_correlation(lags, min(1.0, c["step"] / c["window"])).mean())
 
 
 def _window_ends(n_scans: int, window: int, step: int) -> np.ndarray:

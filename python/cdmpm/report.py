@@ -72,6 +72,9 @@ class MonitorReport:
         not written to CSV.
     window : int
         Window length in scans.
+    calibration : dict of str to dict or None
+        Per part, how the monitor's alarm threshold was set (:class:`cdmpm.detectors.Calibration` as a dict;
+        None for an uncalibrated SVM); in :meth:`summary`.
     """
 
     end: np.ndarray
@@ -97,6 +100,7 @@ class MonitorReport:
     excitation: np.ndarray
     features: dict = field(default_factory=dict, repr=False)
     window: int = 0
+    calibration: dict = field(default_factory=dict, repr=False)
 
     def __len__(self) -> int:
         return int(self.end.size)
@@ -146,6 +150,7 @@ class MonitorReport:
                                for part in PARTS},
             "verdict_counts": counts,
             "verdict_timeline": self.verdict_timeline(),
+            "calibration": self.calibration,
         }
 
     def to_csv(self, path, *, overwrite: bool = False) -> pathlib.Path:
@@ -169,8 +174,8 @@ class MonitorReport:
         for f in fields(cls):
             if f.name == "features":
                 kw["features"] = {k: np.concatenate([r.features[k] for r in reports]) for k in reports[0].features}
-            elif f.name == "window":
-                kw["window"] = reports[0].window
+            elif f.name in ("window", "calibration"):
+                kw[f.name] = getattr(reports[0], f.name)
             else:
                 kw[f.name] = np.concatenate([getattr(r, f.name) for r in reports])
         return cls(**kw)

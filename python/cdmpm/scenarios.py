@@ -30,6 +30,7 @@ __all__ = [
     "PARTS",
     "Scenario",
     "TruthEvent",
+    "condition_grid",
     "get",
     "names",
     "paper_example_1",
@@ -373,45 +374,106 @@ def paper_example_2() -> Scenario:
 MATRIX_SAMPLES = 8000
 MATRIX_CHANGE = 5000
 MATRIX_RAMP = 300
+#: Spatial correlation of the noise between neighbouring bins in the scenario matrix and at the centre of the
+#: condition grid (SPEC section 1: real profiles are correlated; the paper's examples are rho = 0).
+MATRIX_RHO = 0.3
 
 
-def scenario_matrix() -> dict:
+def _with(noise: NoiseModel, *, variance: float | None = None, rho: float | None = None) -> NoiseModel:
+    return NoiseModel(noise.num, noise.den, noise.variance if variance is None else variance,
+                      noise.rho if rho is None else rho)
+
+
+def scenario_matrix(*, noise: NoiseModel | None = None, noise_after: NoiseModel | None = None,
+                    controller: MPCConfig | None = None, training: tuple = (0, 4000), tag: str = "") -> dict:
     """The SPEC section 5 scenario matrix, by name.
 
-    Each case is Example 2's plant and noise under the Table 2 MPC, 8000 samples after 200 dropped, trained on
-    0..3999, with one change starting at sample 5000 (a 300-sample ramp, except the delay, a step):
-    ``no_change``, ``noise_change``, ``gain_x1.5``, ``width_x1.5``, ``time_constant_x2``, ``delay_plus_1``,
-    ``noise_and_width`` (both at once).
+    Each case is Example 2's plant under the Table 2 MPC, 8000 samples after 200 dropped, trained on 0..3999,
+    with one change starting at sample 5000 (a 300-sample ramp, except the delay, a step): ``no_change``,
+    ``noise_change``, ``gain_x1.5``, ``width_x1.5``, ``time_constant_x2``, ``delay_plus_1``, ``noise_and_width``
+    (both at once).
+
+    Parameters
+    ----------
+    noise : NoiseModel, optional
+        The noise before any change (default Example 2's filter with ``rho = MATRIX_RHO``).
+    noise_after : NoiseModel, optional
+        The noise after a noise change (default Example 2's filter after its change, with the variance and rho of
+        ``noise``: only the filter changes).
+    controller : MPCConfig, optional
+        Default: Table 2.
+    training : (int, int)
+        The normal interval to train on.
+    tag : str
+        Appended to each scenario's description (the condition of :func:`condition_grid`).
     """
-    base = CDProcess.paper_example(noise=EXAMPLE_2_NOISE)
+    noise = _with(EXAMPLE_2_NOISE, rho=MATRIX_RHO) if noise is None else noise
+    if noise_after is None:
+        noise_after = _with(EXAMPLE_2_NOISE_AFTER, variance=noise.variance, rho=noise.rho)
+    controller = MPCConfig() if controller is None else controller
+    base = CDProcess.paper_example(noise=noise)
     s, r = MATRIX_CHANGE, MATRIX_RAMP
     cases = {
         "no_change": ((), "no change"),
-        "noise_change": ((PlantChange("noise", s, value=EXAMPLE_2_NOISE_AFTER, ramp=r),), "noise filter change only"),
+        "noise_change": ((PlantChange("noise", s, value=noise_after, ramp=r),), "noise filter change only"),
         "gain_x1.5": ((PlantChange("gain", s, factor=1.5, ramp=r),), "spatial gain x1.5"),
         "width_x1.5": ((PlantChange("width", s, factor=1.5, ramp=r),), "spatial width x1.5"),
         "time_constant_x2": ((PlantChange("time_constant", s, factor=2.0, ramp=r),), "time constant x2"),
         "delay_plus_1": ((PlantChange("delay", s, offset=1),), "delay + 1 sample (step)"),
         "noise_and_width": (
             (
-                PlantChange("noise", s, value=EXAMPLE_2_NOISE_AFTER, ramp=r),
+                PlantChange("noise", s, value=noise_after, ramp=r),
                 PlantChange("width", s, factor=1.5, ramp=r),
             ),
             "noise filter change and spatial width x1.5 together",
         ),
     }
+    suffix = f" ({tag})" if tag else ""
     return {
         name: Scenario(
             name=name,
-            description=f"Scenario matrix: {text} from sample {s}",
+            description=f"Scenario matrix: {text} from sample {s}{suffix}",
             process=base,
             n_samples=MATRIX_SAMPLES,
             warmup=200,
+            controller=controller,
             changes=changes,
-            training=(0, 4000),
+            training=tuple(training),
         )
         for name, (changes, text) in cases.items()
     }
+
+
+def condition_grid() -> dict:
+    """The SPEC section 5 condition grid: one factor at a time around the scenario matrix's centre.
+
+    The centre (``"reference"``) is Example 2's noise filter with variance 0.01 and ``rho = 0.3``, the Table 2
+    MPC, training on 4000 scans. The other conditions change one factor: ``rho`` 0 or 0.6, the variance 0.005 or
+    0.02, the noise filter of Example 1 (high-pass) or its low-pass variant, a detuned MPC (``q2`` x 4), training
+    on 2000 scans. A noise change always swaps the filter only (variance and rho stay); from the low-pass filter it
+    goes to Example 2's (high-pass) one, from the others to Example 2's low-pass one after its change.
+
+    Returns
+    -------
+    dict of str to dict of str to Scenario
+        ``grid[condition][case]``, each case as in :func:`scenario_matrix`.
+    """
+    ref = _with(EXAMPLE_2_NOISE, rho=MATRIX_RHO)
+    ex1 = CDProcess.paper_example().noise
+    detuned = MPCConfig(q2=4 * MPCConfig().q2)
+    settings = {
+        "reference": {},
+        "rho=0": {"noise": _with(ref, rho=0.0)},
+        "rho=0.6": {"noise": _with(ref, rho=0.6)},
+        "variance=0.005": {"noise": _with(ref, variance=0.005)},
+        "variance=0.02": {"noise": _with(ref, variance=0.02)},
+        "noise=example_1": {"noise": _with(ex1, variance=ref.variance, rho=ref.rho)},
+        "noise=lowpass": {"noise": _with(EXAMPLE_1_LOWPASS_NOISE, variance=ref.variance, rho=ref.rho),
+                          "noise_after": ref},
+        "mpc=detuned": {"controller": detuned},
+        "training=2000": {"training": (0, 2000)},
+    }
+    return {name: scenario_matrix(tag=name, **kw) for name, kw in settings.items()}
 
 
 def names() -> list:

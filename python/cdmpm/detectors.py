@@ -1,0 +1,365 @@
+"""Detectors of the mismatch monitor: one per model part, fitted on the feature vectors of normal windows.
+
+Two detectors share one calibration:
+
+- :class:`GaussianModel` (the default): a shrunk Gaussian model of the standardised features, whose statistic is
+  the squared Mahalanobis distance per feature, ``T2 = z' S^-1 z / d``.
+- :class:`OneClassModel`: the paper's resampled one-class SVM (Sec. 4.2), whose outlyingness is ``-decision``.
+
+:func:`calibrate` sets the alarm threshold of either from training windows that the detector did not see:
+blocked cross-validation over the training period in time order, with a guard so that a held-out window shares
+no scan with a window the fold was fitted on. The held-out statistics are the reference for new normal windows
+(the in-sample ones are too small: a detector fitted on few windows hugs them). The threshold is a one-sided
+prediction bound of their distribution at the target false-alarm rate ``q`` per window: with ``g`` the held-out
+statistics on a normalising scale (``T2^(1/3)``, or the SVM's ``-decision``), mean ``m`` and standard deviation
+``s``, and ``n_eff`` the number of independent windows they hold (windows times ``step / window``),
+``threshold = m + t_{n_eff - 1}(1 - q) * s * sqrt(1 + 1 / n_eff)``, the Student bound for one new draw. The
+decision value is ``p = threshold - g(x)``: positive inside, as the paper's eq. 28.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import stats
+
+from .errors import DataError
+
+__all__ = ["DETECTORS", "Calibration", "GaussianModel", "OneClassModel", "RESAMPLING_KINDS", "calibrate"]
+
+#: The detectors a part can use.
+DETECTORS = ("gaussian", "svm")
+
+
+class GaussianModel:
+    """A Gaussian model of one part's features with a shrunk correlation matrix.
+
+    ``z = (x - mean) / scale`` per coefficient; ``S = (1 - shrinkage) R + shrinkage I`` with ``R`` the correlation
+    of the training windows; ``statistic(x) = z' S^-1 z / d``. Shrinkage toward the identity keeps every direction
+    at a variance of at least ``shrinkage`` times a coefficient's training variance: a few dozen overlapping
+    windows cannot estimate the small eigenvalues of a 30-dimensional covariance, and a plain inverse would
+    make every new window look far out along them.
+
+    Attributes
+    ----------
+    mean, scale : ndarray of shape (n_features,)
+    precision : ndarray of shape (n_features, n_features)
+        ``S^-1``.
+    dof : float
+        Satterthwaite degrees of freedom of the statistic (:meth:`bound`).
+    shrinkage : float
+    """
+
+    kind = "gaussian"
+    # Wilson-Hilferty: the cube root of a chi-square variable is close to normal in its upper tail, whatever the
+    # dimension (the logarithm is not: its long lower tail inflates the spread and pushes the bound out).
+    transform = staticmethod(np.cbrt)
+
+    def __init__(self, mean, scale, precision, shrinkage, dof):
+        self.mean = np.asarray(mean, dtype=float)
+        self.scale = np.asarray(scale, dtype=float)
+        self.precision = np.asarray(precision, dtype=float)
+        self.shrinkage = float(shrinkage)
+        self.dof = float(dof)
+
+    @classmethod
+    def fit(cls, X, *, shrinkage: float = 0.3) -> GaussianModel:
+        X = np.asarray(X, dtype=float)
+        mean = X.mean(axis=0)
+        scale = X.std(axis=0, ddof=1)
+        scale[~(scale > 0)] = 1.0
+        Z = (X - mean) / scale
+        R = Z.T @ Z / max(X.shape[0] - 1, 1)
+        d = R.shape[0]
+        S = (1.0 - shrinkage) * R + shrinkage * np.eye(d)
+        lam, V = np.linalg.eigh(S)
+        lam = np.maximum(lam, shrinkage * 1e-3)
+        # With the precision shrunk, T2 is a weighted sum of chi2(1) terms, weights r / ((1 - s) r + s) for the
+        # eigenvalues r of R; its tail is that of chi2 with Satterthwaite's degrees of freedom, not with d.
+        r = np.maximum(np.linalg.eigvalsh(R), 0.0)
+        w = r / ((1.0 - shrinkage) * r + shrinkage)
+        dof = float(np.sum(w) ** 2 / np.sum(w**2)) if np.sum(w**2) > 0 else float(d)
+        return cls(mean, scale, (V / lam) @ V.T, shrinkage, dof)
+
+    def bound(self, held: np.ndarray, rate: float, n_eff: float) -> float:
+        """Threshold of ``statistic`` from held-out values, on the ``transform`` scale.
+
+        Out of sample the standardised features are modelled as Gaussian with ``k`` times the fitted covariance
+        (the fit is too tight by an unknown factor), so that the statistic is ``k chi2_nu / nu`` with ``nu`` the
+        Satterthwaite degrees of freedom ``dof`` of the shrunk statistic (``d`` without shrinkage). ``k`` is the
+        mean of the held-out statistics, which pools ``n_eff * nu`` degrees of freedom, so a new window's
+        statistic over ``k_hat`` follows ``F(nu, n_eff nu)``: the bound is ``k_hat F^-1(1 - rate; nu, n_eff nu)``.
+        One scale, not a mean and a spread, is estimated from the few independent training windows, so the bound
+        is much tighter than a distribution-free one, and close to exact for Gaussian features.
+        """
+        k = float(np.mean(self.inverse(held)))
+        return float(self.transform(k * stats.f.ppf(1.0 - rate, self.dof, n_eff * self.dof)))
+
+    @staticmethod
+    def inverse(g):
+        return np.asarray(g, dtype=float) ** 3
+
+    def statistic(self, X) -> np.ndarray:
+        """``z' S^-1 z / d`` of the rows of ``X`` (raw features), shape (n,); NaN rows give NaN."""
+        Z = (np.atleast_2d(np.asarray(X, dtype=float)) - self.mean) / self.scale
+        # Row by row (no BLAS blocking across rows), so one window's value does not depend on its batch.
+        return np.einsum("ij,jk,ik->i", Z, self.precision, Z, optimize=False) / Z.shape[1]
+
+    def arrays(self, prefix: str) -> dict:
+        return {f"{prefix}_mean": self.mean, f"{prefix}_scale": self.scale, f"{prefix}_precision": self.precision,
+                f"{prefix}_shrinkage": np.float64(self.shrinkage), f"{prefix}_dof": np.float64(self.dof)}
+
+    @classmethod
+    def from_arrays(cls, npz, prefix: str) -> GaussianModel:
+        a = _finite_arrays(npz, prefix, ("mean", "scale", "precision", "shrinkage", "dof"))
+        d = a["mean"].size
+        if a["mean"].ndim != 1 or d == 0 or a["scale"].shape != (d,) or a["precision"].shape != (d, d):
+            raise DataError(f"{prefix}: inconsistent shapes mean {a['mean'].shape}, scale {a['scale'].shape}, "
+                            f"precision {a['precision'].shape}")
+        if not (np.all(a["scale"] > 0) and float(a["dof"].ravel()[0]) > 0):
+            raise DataError(f"{prefix}: scale and dof must be > 0")
+        return cls(a["mean"], a["scale"], a["precision"], float(a["shrinkage"].ravel()[0]), float(a["dof"].ravel()[0]))
+
+
+def _finite_arrays(npz, prefix: str, names) -> dict:
+    a = {k: np.asarray(npz[f"{prefix}_{k}"]) for k in names}
+    for k, v in a.items():
+        if not (np.issubdtype(v.dtype, np.number) and not np.iscomplexobj(v)) or not np.all(np.isfinite(v)):
+            raise DataError(f"{prefix}_{k} must hold finite real numbers")
+    return a
+
+
+class OneClassModel:
+    """A fitted one-class SVM of one model part, evaluated in NumPy (so it saves and reloads exactly).
+
+    ``decision(X) = sum_i dual_coef_i exp(-gamma |z - sv_i|^2) + intercept`` with ``z = (X - mean) / scale``;
+    identical to ``sklearn.svm.OneClassSVM.decision_function`` of the model it was taken from.
+
+    Attributes
+    ----------
+    mean, scale : ndarray of shape (n_features,)
+        Standardisation from the training windows.
+    support_vectors : ndarray of shape (n_sv, n_features)
+        In standardised coordinates.
+    dual_coef : ndarray of shape (n_sv,)
+    intercept : float
+        ``-rho``.
+    gamma : float
+    """
+
+    def __init__(self, mean, scale, support_vectors, dual_coef, intercept, gamma):
+        self.mean = np.asarray(mean, dtype=float)
+        self.scale = np.asarray(scale, dtype=float)
+        self.support_vectors = np.asarray(support_vectors, dtype=float)
+        self.dual_coef = np.asarray(dual_coef, dtype=float).ravel()
+        self.intercept = float(intercept)
+        self.gamma = float(gamma)
+
+    @classmethod
+    def fit(cls, X, alpha, *, n_resample, nu, gamma, rng, resampling="covariance", variance_kept=0.95,
+            variance_floor=0.1) -> OneClassModel:
+        """Standardise by the windows ``X``, resample (module docstring), fit an RBF ``OneClassSVM``.
+
+        ``resampling="per_coefficient"``: ``N(0, alpha)`` per standardised coefficient (SPEC's literal rule);
+        ``"covariance"``: ``N(0, alpha * (V_k diag(max(lam_k, floor)) V_k^T + floor (I - V_k V_k^T)))``, the
+        leading ``k`` principal components of the standardised windows (those that hold ``variance_kept`` of
+        their variance) at their own variance and every other direction at ``variance_floor``. The resampled set
+        is kept as ``resampled_`` (not saved).
+        """
+        from sklearn.svm import OneClassSVM
+
+        X = np.asarray(X, dtype=float)
+        mean = X.mean(axis=0)
+        scale = X.std(axis=0, ddof=1)
+        scale[~(scale > 0)] = 1.0
+        Z = _resample((X - mean) / scale, alpha, int(n_resample), rng, resampling, variance_kept, variance_floor)
+        # Kernel length scale^2 = the mean squared norm of the resampled cloud, d * Var(Z) (module docstring).
+        g = 1.0 / (2.0 * Z.shape[1] * Z.var()) if gamma == "scale" else float(gamma)
+        svm = OneClassSVM(kernel="rbf", nu=nu, gamma=g).fit(Z)
+        model = cls(mean, scale, svm.support_vectors_, svm.dual_coef_, svm.intercept_[0], g)
+        model.resampled_ = Z
+        return model
+
+    kind = "svm"
+    transform = staticmethod(lambda s: s)
+
+    def statistic(self, X) -> np.ndarray:
+        """Outlyingness ``-decision(X)``: larger is further out."""
+        return -self.decision(X)
+
+    def bound(self, held: np.ndarray, rate: float, n_eff: float) -> float:
+        """Threshold of ``statistic`` from held-out values: the Student prediction bound (module docstring)."""
+        m, s = float(np.mean(held)), float(np.std(held, ddof=1))
+        return m + float(stats.t.ppf(1.0 - rate, df=n_eff - 1.0)) * s * np.sqrt(1.0 + 1.0 / n_eff)
+
+    def standardise(self, X) -> np.ndarray:
+        return (np.atleast_2d(np.asarray(X, dtype=float)) - self.mean) / self.scale
+
+    def decision(self, X) -> np.ndarray:
+        """Decision values of the rows of ``X`` (raw features), shape (n,); NaN rows give NaN."""
+        Z = self.standardise(X)
+        d2 = np.sum((Z[:, None, :] - self.support_vectors[None, :, :]) ** 2, axis=2)
+        # A row-wise sum, not a matrix product: BLAS blocking would make a row's value depend on how many rows are
+        # evaluated together, and streaming (one window) must equal batch scoring bit for bit.
+        return np.sum(np.exp(-self.gamma * d2) * self.dual_coef, axis=1) + self.intercept
+
+    def arrays(self, prefix: str) -> dict:
+        return {f"{prefix}_mean": self.mean, f"{prefix}_scale": self.scale,
+                f"{prefix}_support_vectors": self.support_vectors, f"{prefix}_dual_coef": self.dual_coef,
+                f"{prefix}_intercept": np.float64(self.intercept), f"{prefix}_gamma": np.float64(self.gamma)}
+
+    @classmethod
+    def from_arrays(cls, npz, prefix: str) -> OneClassModel:
+        """The model saved under ``prefix``; shapes and values are checked (a saved file is outside data)."""
+        a = _finite_arrays(npz, prefix, ("mean", "scale", "support_vectors", "dual_coef", "intercept", "gamma"))
+        d = a["mean"].size
+        sv = a["support_vectors"]
+        if (a["mean"].ndim != 1 or d == 0 or a["scale"].shape != (d,) or sv.ndim != 2 or sv.shape[1] != d
+                or a["dual_coef"].size != sv.shape[0] or a["intercept"].size != 1 or a["gamma"].size != 1):
+            raise DataError(f"{prefix}: inconsistent shapes mean {a['mean'].shape}, scale {a['scale'].shape}, "
+                            f"support_vectors {sv.shape}, dual_coef {a['dual_coef'].shape}")
+        if not (np.all(a["scale"] > 0) and float(a["gamma"].ravel()[0]) > 0):
+            raise DataError(f"{prefix}: scale and gamma must be > 0")
+        return cls(a["mean"], a["scale"], sv, a["dual_coef"], float(a["intercept"].ravel()[0]),
+                   float(a["gamma"].ravel()[0]))
+
+
+RESAMPLING_KINDS = ("covariance", "per_coefficient")
+
+
+def _resample(Zt, alpha, n, rng, kind, kept, floor) -> np.ndarray:
+    """``n`` synthetic vectors around the standardised training windows ``Zt`` (``OneClassModel.fit``)."""
+    d = Zt.shape[1]
+    if kind == "per_coefficient":
+        return rng.standard_normal((n, d)) * np.sqrt(alpha)
+    if kind != "covariance":
+        raise ValueError(f"unknown resampling {kind!r}; use one of {RESAMPLING_KINDS}")
+    _, sv, vt = np.linalg.svd(Zt - Zt.mean(axis=0), full_matrices=False)
+    lam = sv ** 2 / max(Zt.shape[0] - 1, 1)
+    total = lam.sum()
+    k = int(np.searchsorted(np.cumsum(lam) / total, kept) + 1) if total > 0 else 0
+    k = min(k, lam.size)
+    lead = np.maximum(lam[:k], floor)
+    E = rng.standard_normal((n, d)) * np.sqrt(floor)
+    E += (rng.standard_normal((n, k)) * np.sqrt(lead - floor)) @ vt[:k]
+    return E * np.sqrt(alpha)
+
+
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """The alarm threshold of one part and how it was set (:func:`calibrate`).
+
+    Attributes
+    ----------
+    threshold : float
+        On the detector's normalising scale; ``p = threshold - g(statistic)``.
+    alarm_rate : float
+        The expected rate of alarms on normal windows (the monitor's ``false_alarm_rate``).
+    target_rate : float
+        The rate per window of ``p < 0`` on normal windows that gives ``alarm_rate`` after the vote.
+    held_out_mean, held_out_sd : float
+        Mean and standard deviation of the held-out statistics on that scale.
+    n_effective : float
+        Independent windows the held-out statistics stand for.
+    held_out_rate : float
+        Fraction of the held-out training windows beyond the threshold (an empirical check of ``target_rate``).
+    in_sample_mean : float
+        Mean of the in-sample statistics of the final detector (the gap to ``held_out_mean`` is what fitting
+        on the same windows hides).
+    """
+
+    threshold: float
+    alarm_rate: float
+    target_rate: float
+    held_out_mean: float
+    held_out_sd: float
+    n_effective: float
+    held_out_rate: float
+    in_sample_mean: float
+
+    def to_dict(self) -> dict:
+        return {k: float(getattr(self, k)) for k in self.__dataclass_fields__}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> Calibration:
+        return cls(**{k: float(d[k]) for k in cls.__dataclass_fields__})
+
+
+def window_correlation(lag, window_fraction: float, n_average: int = 1) -> np.ndarray:
+    """Correlation of a window statistic ``lag`` windows apart: windows correlate as the scans they share,
+    ``max(0, 1 - lag * window_fraction)``, and a mean over ``n_average`` consecutive windows as the mean of those."""
+    lag = np.abs(np.asarray(lag, dtype=float))
+    i = np.arange(n_average)
+    d = i[:, None] - i[None, :]
+    base = lambda k: np.maximum(0.0, 1.0 - np.abs(k) * window_fraction)  # noqa: E731
+    num = np.array([base(x + d).sum() for x in lag.ravel()]).reshape(lag.shape)
+    return num / base(d).sum()
+
+
+def window_rate(alarm_rate: float, *, n_recent: int, votes: int, window_fraction: float,
+                n_average: int = 1) -> float:
+    """The per-window exceedance probability that makes ``votes`` of ``n_recent`` windows exceed with probability
+    ``alarm_rate``, for a stationary Gaussian statistic correlated as :func:`window_correlation`.
+
+    From a fixed Monte-Carlo sample (deterministic); never below ``alarm_rate`` itself.
+    """
+    k = np.arange(n_recent)
+    corr = window_correlation(k[:, None] - k[None, :], window_fraction, n_average)
+    L = np.linalg.cholesky(corr + 1e-12 * np.eye(n_recent))
+    draws = np.sort(np.random.default_rng(20261215).standard_normal((200_000, n_recent)) @ L.T, axis=1)
+    # The vote fires when the votes-th largest of the n_recent draws is beyond the threshold.
+    kth = draws[:, n_recent - votes]
+    z = float(np.quantile(kth, 1.0 - alarm_rate))
+    return float(max(stats.norm.sf(z), alarm_rate))
+
+
+def calibrate(X, fit, *, rate: float, guard: int, n_folds: int, window_fraction: float, alarm_rate=None):
+    """Fit a detector on all rows of ``X`` and set its threshold from blocked cross-validation.
+
+    Parameters
+    ----------
+    X : ndarray of shape (n_windows, n_features)
+        Features of the training windows, in time order.
+    fit : callable
+        ``fit(X_subset) -> detector`` (a :class:`GaussianModel` or :class:`OneClassModel`).
+    rate : float
+        Target false-alarm rate per window, in (0, 0.5).
+    alarm_rate : float, optional
+        The alarm rate ``rate`` stands for (recorded in the calibration; default ``rate``).
+    guard : int
+        Windows on each side of a held-out block left out of its fold's fit (those that share scans with it).
+    n_folds : int
+        Contiguous blocks in time.
+    window_fraction : float
+        ``step / window``: independent windows per window.
+
+    Returns
+    -------
+    (detector, Calibration)
+    """
+    X = np.asarray(X, dtype=float)
+    n = X.shape[0]
+    model = fit(X)
+    g_in = model.transform(model.statistic(X))
+    folds = np.array_split(np.arange(n), min(n_folds, n))
+    held = np.full(n, np.nan)
+    for block in folds:
+        keep = np.ones(n, bool)
+        keep[max(block[0] - guard, 0):block[-1] + guard + 1] = False
+        if keep.sum() < 3:
+            continue
+        held[block] = model.transform(fit(X[keep]).statistic(X[block]))
+    held = held[np.isfinite(held)]
+    if held.size < 3:
+        raise DataError(f"{n} training windows are too few to calibrate the alarm threshold by cross-validation "
+                        f"(each fold must keep 3 windows that share no scan with it): train on more data")
+    n_eff = max(held.size * window_fraction, 2.0)  # window_fraction: independent windows per window
+    m, s = float(held.mean()), float(held.std(ddof=1))
+    thr = model.bound(held, rate, n_eff)
+    cal = Calibration(threshold=thr, alarm_rate=rate if alarm_rate is None else float(alarm_rate), target_rate=rate,
+                      held_out_mean=m, held_out_sd=s, n_effective=n_eff, held_out_rate=float(np.mean(held > thr)),
+                      in_sample_mean=float(np.mean(g_in)))
+    return model, cal

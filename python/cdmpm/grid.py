@@ -1,0 +1,284 @@
+"""The condition-grid study (SPEC section 5): the monitor on the scenario matrix under every grid condition.
+
+The study has two stages, because they cost very different amounts:
+
+1. :func:`identify_case` simulates one (condition, case, seed) and identifies every window with the monitor's
+   identification settings; the per-window estimates (:class:`cdmpm.features.WindowEstimate`) are kept in a
+   cache folder as NPZ, one file per run. This is the expensive part (seconds per run).
+2. :func:`score_case` fits the monitor's detectors on the training windows of a cached run and scores the rest,
+   then :func:`cdmpm.study.evaluate` measures it against the scenario's ground truth. This takes milliseconds, so
+   every detection choice can be compared on the whole grid from one cache.
+
+Windows that end before the change are the same in every case of a condition and seed (the simulation draws the
+same noise), so each case after the first reuses them from ``no_change``.
+"""
+
+from __future__ import annotations
+
+import csv
+import multiprocessing as mp
+import pathlib
+import sys
+import time
+
+import numpy as np
+
+from . import scenarios as _scenarios
+from .features import WindowEstimate
+from .monitor import MismatchMonitor, _window_ends
+from .study import evaluate
+
+__all__ = ["IDENTIFICATION_PARAMS", "cache_path", "format_summary", "identify_case", "load_record", "run_grid",
+           "save_record", "score_case", "summarise", "write_csv"]
+
+#: Monitor parameters that change the identification of a window (the cache depends on these only).
+IDENTIFICATION_PARAMS = ("window", "step", "na", "nb", "p", "n_iter", "tol", "init_spatial", "regularization",
+                         "priors", "valid_bins", "detrend", "operating_point", "backend")
+
+
+def cache_path(cache_dir, condition: str, case: str, seed: int) -> pathlib.Path:
+    safe = condition.replace("=", "_")
+    return pathlib.Path(cache_dir) / safe / case / f"seed{int(seed):03d}.npz"
+
+
+def _monitor(scenario, options) -> MismatchMonitor:
+    proc = scenario.process
+    return MismatchMonitor(centres=proc.centres, bin_width=proc.bin_width, delay=proc.delay, **options)
+
+
+def identify_case(condition: str, case: str, seed: int, cache_dir, *, options=None, reuse=None) -> dict:
+    """Simulate one run, identify all its windows (training and scoring), and cache the estimates.
+
+    ``reuse``: the cached record of ``no_change`` for the same condition and seed; its windows that end at or
+    before the change are taken from it. Returns the record (also written to ``cache_path``).
+    """
+    options = dict(options or {})
+    scen = _scenarios.condition_grid()[condition][case]
+    path = cache_path(cache_dir, condition, case, seed)
+    if path.exists():
+        return load_record(path)
+    sim = scen.run(seed)
+    mon = _monitor(scen, options)
+    a, b = scen.training
+    ends_train, rows_train = mon._training_rows(sim.y[a:b], sim.u[a:b]) if reuse is None else (
+        reuse["train_end"], reuse["train_rows"])
+    c = mon._checked()
+    if reuse is not None:
+        mon.operating_point_ = reuse["operating_point"]
+        mon.regularization_ = None
+    ends = _window_ends(sim.y.shape[0] - b, c["window"], c["step"]) + b
+    change = _scenarios.MATRIX_CHANGE
+    reg = mon._regularization_for_windows()
+    rows = []
+    for e in ends:
+        if reuse is not None and e <= change:
+            rows.append(reuse["score_rows"][int(np.flatnonzero(reuse["score_end"] == e)[0])])
+        else:
+            rows.append(mon._window_row(sim.y[e - c["window"]:e], sim.u[e - c["window"]:e], c, reg))
+    record = {"train_end": np.asarray(ends_train), "train_rows": rows_train, "score_end": ends, "score_rows": rows,
+              "operating_point": mon.operating_point_}
+    save_record(path, record)
+    return record
+
+
+def _rows_arrays(rows, prefix: str) -> dict:
+    est = WindowEstimate.stack([r["estimate"] for r in rows])
+    out = {f"{prefix}_{k}": v for k, v in est.items()}
+    out[f"{prefix}_variance"] = np.array([r["variance"] for r in rows])
+    return out
+
+
+def _rows_from(npz, prefix: str) -> list:
+    ests = WindowEstimate.unstack({k[len(prefix) + 1:]: npz[k] for k in npz.files if k.startswith(prefix + "_")
+                                   and k != f"{prefix}_variance" and k != f"{prefix}_end"})
+    var = npz[f"{prefix}_variance"]
+    return [{"estimate": e, "variance": float(v), "identifiable": e.identifiable} for e, v in zip(ests, var)]
+
+
+def save_record(path, record) -> None:
+    path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    arrays = {"train_end": record["train_end"], "score_end": record["score_end"]}
+    arrays.update(_rows_arrays(record["train_rows"], "train"))
+    arrays.update(_rows_arrays(record["score_rows"], "score"))
+    if record["operating_point"] is not None:
+        arrays["op_y"], arrays["op_u"] = record["operating_point"]
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as fh:
+        np.savez(fh, **arrays)
+    tmp.replace(path)
+
+
+def load_record(path) -> dict:
+    with np.load(path, allow_pickle=False) as npz:
+        op = (npz["op_y"], npz["op_u"]) if "op_y" in npz.files else None
+        return {"train_end": npz["train_end"], "score_end": npz["score_end"], "train_rows": _rows_from(npz, "train"),
+                "score_rows": _rows_from(npz, "score"), "operating_point": op}
+
+
+def score_case(condition: str, case: str, record: dict, *, options=None) -> dict:
+    """Fit the detectors on a cached run's training windows, score the rest, evaluate against the truth."""
+    scen = _scenarios.condition_grid()[condition][case]
+    mon = _monitor(scen, dict(options or {}))
+    mon._fit_rows(record["train_end"], record["train_rows"])
+    rep = mon._report(record["score_end"], record["score_rows"], mon._checked(), mon._votes())
+    out = evaluate(scen, rep)
+    out["condition"] = condition
+    truth = scen.truth
+    out["ramp"] = (max(ev.end for ev in truth) - min(ev.start for ev in truth)) if truth else 0
+    return out
+
+
+def summarise(results) -> dict:
+    """Per condition and case: mean over seeds of the study's measures (see :func:`format_summary`)."""
+    groups: dict = {}
+    for r in results:
+        groups.setdefault((r["condition"], r["scenario"]), []).append(r)
+    table = {}
+    for key, rs in groups.items():
+        table[key] = _measures(rs)
+    return table
+
+
+def _measures(rs) -> dict:
+    """False process / noise alarms before the change, detection of the changed part, wrong-part alarms after it."""
+    out = {"seeds": len(rs)}
+    pre_proc = [max(r["parts"]["spatial"]["alarm_pre"], r["parts"]["temporal"]["alarm_pre"]) for r in rs]
+    out["false_process"] = float(np.mean(pre_proc))
+    out["false_noise"] = float(np.mean([r["parts"]["noise"]["alarm_pre"] for r in rs]))
+    changed = [p for p, d in rs[0]["parts"].items() if d["changed"]]
+    if changed:
+        det = [min(r["parts"][p]["alarm_post"] for p in changed) for r in rs]
+        out["detected"] = float(np.mean(det))
+        out["detected_min"] = float(np.min(det))
+        wrong = [max([r["parts"][p]["alarm_post"] for p in ("spatial", "temporal") if p not in changed] or [0.0])
+                 for r in rs]
+        out["wrong_part"] = float(np.mean(wrong))
+        out["wrong_part_max"] = float(np.max(wrong))
+        delays = [max(r["parts"][p]["delay"] if r["parts"][p]["delay"] is not None else np.inf for p in changed)
+                  - r["ramp"] for r in rs]
+        out["delay_median"] = float(np.median(delays))
+    return out
+
+
+_MEASURES = (("false_process", "false proc"), ("false_noise", "false noise"), ("detected", "detected"),
+             ("detected_min", "det. min"), ("wrong_part", "wrong part"), ("wrong_part_max", "wrong max"),
+             ("delay_median", "delay med"))
+
+
+def format_summary(table: dict) -> str:
+    """Plain-text table of :func:`summarise`, then the worst condition per measure and the grid averages.
+
+    Rates are fractions of windows: before the change (false alarms), once the change has settled (detection:
+    the changed part's alarm; wrong part: a process part that did not change). ``det. min`` and ``wrong max``
+    are the worst seed; ``delay med`` is the median over seeds of the first right alarm after the change
+    settled, in samples.
+    """
+    head = f"{'condition':16s} {'case':18s} " + " ".join(f"{t:>11s}" for _, t in _MEASURES)
+    lines = [head]
+    for (cond, case), m in table.items():
+        cells = [("" if k not in m else f"{m[k]:11.3f}" if k != "delay_median" else f"{m[k]:11.0f}").rjust(11)
+                 for k, _ in _MEASURES]
+        lines.append(f"{cond:16s} {case:18s} " + " ".join(cells))
+    lines.append("")
+    lines.append("worst condition per measure (mean over seeds):")
+    worst = {
+        "false process alarms, normal windows": ("false_process", max, lambda case: True),
+        "false noise alarms, normal windows": ("false_noise", max, lambda case: case != "noise_change"),
+        "process alarms after a noise-only change": ("wrong_part", max, lambda case: case == "noise_change"),
+        "wrong-part alarms after a process change": ("wrong_part", max,
+                                                     lambda case: case not in ("noise_change", "no_change")),
+        "detection of the changed part": ("detected", min, lambda case: case != "no_change"),
+    }
+    for text, (key, pick, use) in worst.items():
+        items = [(m[key], cond, case) for (cond, case), m in table.items() if key in m and use(case)]
+        if items:
+            v, cond, case = pick(items)
+            avg = float(np.mean([i[0] for i in items]))
+            lines.append(f"  {text:45s} grid mean {avg:6.3f}   worst {v:6.3f} ({cond}, {case})")
+    return "\n".join(lines)
+
+
+def _identify_seed(job) -> tuple:
+    condition, seed, cache_dir, cases = job
+    base = identify_case(condition, "no_change", seed, cache_dir)
+    for case in cases:
+        if case != "no_change":
+            identify_case(condition, case, seed, cache_dir, reuse=base)
+    return condition, seed
+
+
+def run_grid(conditions=None, cases=None, seeds=range(20), *, cache_dir=".cache/grid", jobs: int = 1,
+             options=None, progress: bool = False, identify: bool = True) -> list:
+    """Run the condition grid: identify what the cache lacks (``jobs`` processes), then score every run.
+
+    Parameters
+    ----------
+    conditions, cases : list of str, optional
+        Default: every condition of :func:`cdmpm.scenarios.condition_grid` and every matrix case.
+    seeds : iterable of int
+    cache_dir : path
+        Folder of the per-run estimates (created; a run already there is not identified again).
+    jobs : int
+        Processes for the identification stage.
+    options : dict, optional
+        Monitor options of the detection stage (identification options are the monitor's defaults).
+    identify : bool
+        False scores only the runs already in the cache.
+
+    Returns
+    -------
+    list of dict
+        One :func:`cdmpm.study.evaluate` result per (condition, case, seed), with ``condition`` and ``seed``.
+    """
+    grid = _scenarios.condition_grid()
+    conditions = list(grid) if conditions is None else list(conditions)
+    cases = list(_scenarios.scenario_matrix()) if cases is None else list(cases)
+    unknown = [c for c in conditions if c not in grid] + [c for c in cases if c not in _scenarios.scenario_matrix()]
+    if unknown:
+        raise ValueError(f"unknown grid condition or case {unknown}; conditions {list(grid)}, "
+                         f"cases {list(_scenarios.scenario_matrix())}")
+    seeds = [int(s) for s in seeds]
+    if identify:
+        todo = [(c, s, cache_dir, cases) for s in seeds for c in conditions]  # seed-major: early seeds first
+        t = time.perf_counter()
+        if jobs > 1:
+            with mp.get_context("spawn").Pool(jobs) as pool:
+                done = pool.imap_unordered(_identify_seed, todo)
+                _report_progress(done, len(todo), t, progress)
+        else:
+            _report_progress(map(_identify_seed, todo), len(todo), t, progress)
+    results = []
+    for c in conditions:
+        for case in cases:
+            for s in seeds:
+                path = cache_path(cache_dir, c, case, s)
+                if not identify and not path.exists():
+                    continue
+                r = score_case(c, case, load_record(path), options=options)
+                r["seed"] = s
+                results.append(r)
+    return results
+
+
+def _report_progress(done, total: int, t0: float, show: bool) -> None:
+    for i, (c, s) in enumerate(done, 1):
+        if show:
+            print(f"\ridentified {i}/{total} ({c}, seed {s}) {time.perf_counter() - t0:.0f} s", end="",
+                  file=sys.stderr, flush=True)
+    if show:
+        print(file=sys.stderr)
+
+
+def write_csv(path, results) -> pathlib.Path:
+    """One row per (condition, case, seed): alarm rates before and after the change and delays per part."""
+    path = pathlib.Path(path)
+    fields = ["condition", "scenario", "seed", "windows_pre", "windows_post", "verdict_pre_ok", "verdict_post_ok"]
+    keys = ("changed", "alarm_pre", "alarm_post", "delay")
+    parts = ("spatial", "temporal", "noise")
+    with open(path, "w", newline="", encoding="utf-8") as fh:
+        w = csv.writer(fh)
+        w.writerow(fields + [f"{p}_{k}" for p in parts for k in keys])
+        for r in results:
+            w.writerow([r[f] for f in fields] + [r["parts"][p][k] for p in parts for k in keys])
+    return path

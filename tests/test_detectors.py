@@ -1,0 +1,95 @@
+"""Detectors and their calibration (cdmpm.detectors): the statistic, the vote model, and false-alarm rates that
+hold on new data drawn like the training windows."""
+
+import io
+
+import numpy as np
+import pytest
+from cdmpm.detectors import GaussianModel, OneClassModel, calibrate, window_correlation, window_rate
+from cdmpm.errors import DataError
+from scipy import stats
+
+
+def test_gaussian_statistic_is_the_shrunk_mahalanobis_distance():
+    rng = np.random.default_rng(0)
+    X = rng.standard_normal((40, 3)) @ np.array([[1.0, 0.5, 0.0], [0.0, 2.0, 0.3], [0.0, 0.0, 0.1]]) + 5.0
+    model = GaussianModel.fit(X, shrinkage=0.3)
+    Z = (X - X.mean(0)) / X.std(0, ddof=1)
+    S = 0.7 * np.corrcoef(X.T) + 0.3 * np.eye(3)
+    x = rng.standard_normal((5, 3))
+    z = (x - X.mean(0)) / X.std(0, ddof=1)
+    expected = np.einsum("ij,jk,ik->i", z, np.linalg.inv(S), z) / 3
+    np.testing.assert_allclose(model.statistic(x), expected, rtol=1e-10)
+    # One row alone gives the same bits as in a batch (streaming equals batch scoring).
+    assert model.statistic(x[2:3])[0] == model.statistic(x)[2]
+    assert Z.shape == X.shape
+
+
+def test_gaussian_model_round_trips_through_npz():
+    X = np.random.default_rng(1).standard_normal((30, 4))
+    model = GaussianModel.fit(X, shrinkage=0.2)
+    buf = io.BytesIO()
+    np.savez(buf, **model.arrays("spatial"))
+    buf.seek(0)
+    back = GaussianModel.from_arrays(np.load(buf, allow_pickle=False), "spatial")
+    np.testing.assert_array_equal(back.statistic(X), model.statistic(X))
+
+
+def test_gaussian_model_refuses_inconsistent_arrays():
+    model = GaussianModel.fit(np.random.default_rng(2).standard_normal((20, 3)))
+    arrays = model.arrays("noise")
+    arrays["noise_precision"] = np.eye(2)
+    with pytest.raises(DataError, match="inconsistent shapes"):
+        GaussianModel.from_arrays(arrays, "noise")
+
+
+def test_window_rate_matches_the_binomial_vote_for_independent_windows():
+    # Independent windows (window_fraction = 1): P(Bin(5, q) >= 3) must equal the alarm rate.
+    q = window_rate(0.01, n_recent=5, votes=3, window_fraction=1.0)
+    assert stats.binom.sf(2, 5, q) == pytest.approx(0.01, rel=0.03)
+    # Overlapping windows vote together more often, so each may exceed less often... but never below the rate.
+    q_overlap = window_rate(0.01, n_recent=5, votes=3, window_fraction=0.25)
+    assert 0.01 <= q_overlap < q
+
+
+def test_window_correlation_of_overlapping_windows_and_their_means():
+    assert window_correlation(np.array([0, 1, 2, 4]), 0.25).tolist() == [1.0, 0.75, 0.5, 0.0]
+    # A mean of two windows: corr(1) = (rho0 + rho1 + rho1 + rho2) / (2 rho0 + 2 rho1) with rho = 1 - k/4.
+    assert window_correlation(np.array([1]), 0.25, 2)[0] == pytest.approx((1 + 0.75 + 0.75 + 0.5) / 3.5)
+
+
+@pytest.mark.parametrize("d", [2, 5])
+def test_calibrated_gaussian_keeps_its_false_alarm_rate_on_new_windows(d):
+    # Training windows drawn independently from a Gaussian with correlated features: the rate of new windows
+    # beyond the calibrated threshold must be the target (the F bound is exact here), averaged over training sets.
+    rng = np.random.default_rng(3)
+    L = np.tril(rng.standard_normal((d, d))) + 2 * np.eye(d)
+    rate, rates = 0.05, []
+    for _ in range(150):
+        X = rng.standard_normal((40, d)) @ L.T
+        model, cal = calibrate(X, lambda Xs: GaussianModel.fit(Xs, shrinkage=0.3), rate=rate, guard=0, n_folds=5,
+                               window_fraction=1.0)
+        new = rng.standard_normal((400, d)) @ L.T
+        p = cal.threshold - model.transform(model.statistic(new))
+        rates.append(np.mean(p < 0))
+    # Conservative by construction (the folds fit on fewer windows than the final model), but not by much.
+    assert 0.025 <= np.mean(rates) <= rate + 0.005, np.mean(rates)
+
+
+def test_calibration_refuses_too_few_windows():
+    X = np.random.default_rng(4).standard_normal((6, 2))
+    with pytest.raises(DataError, match="too few to calibrate"):
+        calibrate(X, lambda Xs: GaussianModel.fit(Xs), rate=0.01, guard=3, n_folds=5, window_fraction=0.25)
+
+
+def test_calibrated_svm_has_a_threshold_beyond_the_held_out_windows():
+    rng = np.random.default_rng(5)
+    X = rng.standard_normal((40, 3))
+
+    def fit(Xs):
+        return OneClassModel.fit(Xs, 1.5, n_resample=200, nu=0.05, gamma="scale", rng=np.random.default_rng(0))
+
+    model, cal = calibrate(X, fit, rate=0.02, guard=1, n_folds=5, window_fraction=0.5)
+    assert cal.held_out_rate <= 0.1 and cal.threshold > cal.held_out_mean
+    far = X.mean(0) + 10 * X.std(0)
+    assert cal.threshold - model.transform(model.statistic(far[None]))[0] < 0

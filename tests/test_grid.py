@@ -1,0 +1,56 @@
+"""The condition-grid study (cdmpm.grid): the cached two-stage study measures exactly the monitor a user runs."""
+
+import json
+
+import numpy as np
+import pytest
+from cdmpm import MismatchMonitor, grid, scenarios
+
+
+@pytest.fixture(scope="module")
+def cached(tmp_path_factory):
+    cache = tmp_path_factory.mktemp("grid")
+    results = grid.run_grid(["reference"], ["no_change", "gain_x1.5"], [0], cache_dir=cache)
+    return cache, results
+
+
+def test_cached_study_equals_the_monitor_run_directly(cached):
+    cache, _ = cached
+    scen = scenarios.condition_grid()["reference"]["gain_x1.5"]
+    sim = scen.run(0)
+    a, b = scen.training
+    proc = scen.process
+    mon = MismatchMonitor(centres=proc.centres, bin_width=proc.bin_width, delay=proc.delay).fit(sim.y[a:b],
+                                                                                             sim.u[a:b])
+    direct = mon.score(sim.y[b:], sim.u[b:], t0=b)
+    rec = grid.load_record(grid.cache_path(cache, "reference", "gain_x1.5", 0))
+    mon2 = MismatchMonitor(centres=proc.centres, bin_width=proc.bin_width, delay=proc.delay)
+    mon2._fit_rows(rec["train_end"], rec["train_rows"])
+    replay = mon2._report(rec["score_end"], rec["score_rows"], mon2._checked(), mon2._votes())
+    np.testing.assert_array_equal(direct.end, replay.end)
+    for name in ("p_temporal", "p_spatial", "p_noise", "s_spatial"):
+        # Windows before the change come from the no-change run of the same seed: the same scans, the same bits.
+        np.testing.assert_array_equal(getattr(direct, name), getattr(replay, name), err_msg=name)
+
+
+def test_grid_results_and_table(cached, tmp_path):
+    cache, results = cached
+    assert [(r["condition"], r["scenario"], r["seed"]) for r in results] == [("reference", "no_change", 0),
+                                                                               ("reference", "gain_x1.5", 0)]
+    table = grid.summarise(results)
+    assert table[("reference", "no_change")]["false_process"] == 0.0
+    gain = table[("reference", "gain_x1.5")]
+    assert gain["detected"] >= 0.8 and gain["wrong_part"] == 0.0
+    text = grid.format_summary(table)
+    assert "worst condition per measure" in text and "gain_x1.5" in text
+    path = grid.write_csv(tmp_path / "grid.csv", results)
+    lines = path.read_text().splitlines()
+    assert lines[0].startswith("condition,scenario,seed") and len(lines) == 3
+    # Scoring again from the cache only gives the same results.
+    again = grid.run_grid(["reference"], ["no_change", "gain_x1.5"], [0], cache_dir=cache, identify=False)
+    assert json.dumps(again) == json.dumps(results)  # (NaN rates where a run has no such windows)
+
+
+def test_unknown_condition_is_refused(tmp_path):
+    with pytest.raises(ValueError, match="rho=0.9"):
+        grid.run_grid(["rho=0.9"], None, [0], cache_dir=tmp_path)
