@@ -1,6 +1,7 @@
 """The condition-grid study (cdmpm.grid): the cached two-stage study measures exactly the monitor a user runs."""
 
 import json
+import pathlib
 
 import numpy as np
 import pytest
@@ -54,3 +55,60 @@ def test_grid_results_and_table(cached, tmp_path):
 def test_unknown_condition_is_refused(tmp_path):
     with pytest.raises(ValueError, match="rho=0.9"):
         grid.run_grid(["rho=0.9"], None, [0], cache_dir=tmp_path)
+
+
+# -- the full grid, on demand (about 45 minutes on 2 cores the first time; the cache makes later runs quick) -----
+
+_CACHE = pathlib.Path(__file__).resolve().parents[1] / ".cache" / "grid"
+
+
+@pytest.fixture(scope="module")
+def full_grid():
+    results = grid.run_grid(None, None, range(20), cache_dir=_CACHE, jobs=2)
+    return grid.summarise(results)
+
+
+def _rates(table, key, cases):
+    return {k: m[key] for k, m in table.items() if k[1] in cases and key in m}
+
+
+_NORMAL = ("no_change", "noise_change", "gain_x1.5", "width_x1.5", "time_constant_x2", "delay_plus_1",
+           "noise_and_width")
+_PROCESS = ("gain_x1.5", "width_x1.5", "time_constant_x2", "delay_plus_1", "noise_and_width")
+
+
+@pytest.mark.slow
+def test_grid_false_process_alarms(full_grid):
+    rates = _rates(full_grid, "false_process", _NORMAL)
+    assert np.mean(list(rates.values())) <= 0.01 and max(rates.values()) <= 0.03, rates
+
+
+@pytest.mark.slow
+def test_grid_false_noise_alarms(full_grid):
+    rates = _rates(full_grid, "false_noise", _NORMAL)
+    assert np.mean(list(rates.values())) <= 0.01, rates
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="measured: 0.26 process alarms after a noise change from the low-pass filter "
+                                       "(temporal features move with the noise model; docs/monitoring.md)")
+def test_grid_noise_change_raises_no_process_alarm(full_grid):
+    rates = _rates(full_grid, "wrong_part", ("noise_change",))
+    assert max(rates.values()) <= 0.02, rates
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="measured: wrong-part alarms up to 0.39 in the low-pass condition "
+                                       "(docs/monitoring.md)")
+def test_grid_wrong_part_alarms(full_grid):
+    rates = _rates(full_grid, "wrong_part", _PROCESS)
+    assert max(rates.values()) <= 0.05, rates
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="measured: detection 0.88 averaged over the grid; gain x1.5 and delay + 1 "
+                                       "miss windows, training on 2000 scans most (docs/monitoring.md)")
+def test_grid_detection(full_grid):
+    det = _rates(full_grid, "detected", _PROCESS + ("noise_change",))
+    worst = _rates(full_grid, "detected_min", _PROCESS + ("noise_change",))
+    assert np.mean(list(det.values())) >= 0.95 and min(worst.values()) >= 0.8, (det, worst)

@@ -1,6 +1,7 @@
 """cdmpm: model-plant mismatch detection for cross-directional processes from routine closed-loop data."""
 
-from . import datasets, io, reference, scenarios
+from . import datasets, detectors, grid, io, reference, scenarios
+from .detectors import Calibration, GaussianModel, OneClassModel
 from .errors import CdmpmError, DataError, DimensionError, NotIdentifiableError, ParameterError
 from .identify import ClosedLoopIdentifier, Diagnostics, IdentificationResult, Regularization, identify
 from .model import (
@@ -16,7 +17,7 @@ from .model import (
     uniform_centres,
     zone_centres,
 )
-from .monitor import MismatchMonitor, OneClassModel
+from .monitor import MismatchMonitor
 from .mpc import CDMPC, MPCConfig
 from .report import MonitorReport
 from .simulate import PlantChange, PlantHistory, Realism, SimulationResult, SolverStats, simulate
@@ -53,6 +54,8 @@ __all__ = [
     "SimulationResult",
     "SolverStats",
     "datasets",
+    "detectors",
+    "grid",
     "io",
     "reference",
     "scenarios",
@@ -60,4 +63,6 @@ __all__ = [
     "MismatchMonitor",
     "MonitorReport",
     "OneClassModel",
+    "GaussianModel",
+    "Calibration",
 ]

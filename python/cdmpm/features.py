@@ -1,13 +1,16 @@
 """Per-window features of the mismatch monitor (SPEC section 4) and the variance-based baseline.
 
-Each identified window gives three vectors, one per model part:
+Each identified window (kept as a :class:`WindowEstimate`) gives three vectors, one per model part:
 
-- temporal: the first ``n_temporal`` impulse-response coefficients (lag 0 first) of the identified temporal model
-  at unit steady-state gain (:func:`temporal_features`; which model is chosen is documented in
-  :mod:`cdmpm.monitor`),
-- spatial: the steady-state spatial response at 0..p-1 bins from an actuator's centre (:func:`spatial_features`:
-  the knots ``c`` after step 6, or those of the ARX-Hammerstein model itself, ``c_als * B(1) / A(1)``),
+- temporal (:func:`temporal_features`): by default the summary ``[logit f, ir_d / ir_(d+1)]``
+  (:func:`temporal_summary`); or impulse-response coefficients of the temporal model at unit steady-state gain
+  (parametric, nonparametric, or both),
+- spatial (:func:`spatial_features`): by default the summary of two log gains, near and far from an actuator's
+  centre (:func:`spatial_summary`); or the steady-state response at 0..p-1 bins (the knots ``c`` after step 6,
+  or those of the ARX-Hammerstein model itself, ``c_als * B(1) / A(1)``),
 - noise: coefficients 1..``n_noise`` of the impulse response of ``1/A(q)``.
+
+Why the summaries are the defaults, measured on the condition grid: ``docs/monitoring.md``.
 
 The baseline is the variance-based performance index ``eta = min(1, J_train / J)``, ``J`` the mean over bins of
 the output variance in a window (paper Fig. 5, after Lu et al. 2017a).
@@ -107,8 +110,9 @@ SPATIAL_KINDS = ("summary", "nonparametric", "rescaled")
 
 
 def temporal_features(res, n: int, kind: str, *, n_nonparametric: int | None = None) -> np.ndarray:
-    """Temporal feature vector of an :class:`~cdmpm.IdentificationResult`.
+    """Temporal feature vector of an :class:`~cdmpm.IdentificationResult` or :class:`WindowEstimate`.
 
+    ``"summary"``: :func:`temporal_summary` (2 values); ``"pole"``: its first value, ``logit f``;
     ``"parametric"``: the unit-gain IR of ``q^-d h / (1 - f q^-1)`` (``n`` values); ``"nonparametric"``: the
     unit-gain IR of ``q^-d B(q) / A(q)`` (``n`` values); ``"combined"``: the parametric IR (``n`` values)
     followed by the first ``n_nonparametric`` (default ``n``) values of the nonparametric one.
@@ -156,7 +160,8 @@ def spatial_summary(res, n_local: int) -> np.ndarray:
 
 
 def spatial_features(res, kind: str = "nonparametric", *, n_local: int = 6) -> np.ndarray:
-    """Steady-state spatial response at the knots, shape (p,).
+    """Spatial feature vector: ``"summary"``, :func:`spatial_summary` (2 values), or the steady-state response at
+    the knots, shape (p,).
 
     ``"rescaled"``: ``c`` after step 6 (gain from the first-order fit of step 5); ``"nonparametric"``: the knots of
     the identified ARX-Hammerstein model times its steady-state temporal gain, ``c_als * B(1) / A(1)``, which does
