@@ -10,11 +10,13 @@ Two detectors share one calibration:
 blocked cross-validation over the training period in time order, with a guard so that a held-out window shares
 no scan with a window the fold was fitted on. The held-out statistics are the reference for new normal windows
 (the in-sample ones are too small: a detector fitted on few windows hugs them). The threshold is a one-sided
-prediction bound of their distribution at the target false-alarm rate ``q`` per window: with ``g`` the held-out
-statistics on a normalising scale (``T2^(1/3)``, or the SVM's ``-decision``), mean ``m`` and standard deviation
-``s``, and ``n_eff`` the number of independent windows they hold (windows times ``step / window``),
-``threshold = m + t_{n_eff - 1}(1 - q) * s * sqrt(1 + 1 / n_eff)``, the Student bound for one new draw. The
-decision value is ``p = threshold - g(x)``: positive inside, as the paper's eq. 28.
+prediction bound of their distribution at the target rate ``q`` per window, with ``n_eff`` the number of
+independent windows they hold (windows times ``step / window``): for the Gaussian model a scaled F bound
+(:meth:`GaussianModel.bound`: one scale estimated, the shape known), for the SVM the Student bound
+``m + t_{n_eff - 1}(1 - q) s sqrt(1 + 1 / n_eff)`` of the held-out mean ``m`` and spread ``s``. The decision value
+is ``p = threshold - g(statistic)`` on the detector's normalising scale ``g`` (``T2^(1/3)`` for the Gaussian
+model, the identity for the SVM's ``-decision``): positive inside, as the paper's eq. 28.
+:func:`window_rate` turns a target rate of alarms (a vote over several overlapping windows) into ``q``.
 """
 
 from __future__ import annotations
@@ -159,7 +161,11 @@ class OneClassModel:
     @classmethod
     def fit(cls, X, alpha, *, n_resample, nu, gamma, rng, resampling="covariance", variance_kept=0.95,
             variance_floor=0.1) -> OneClassModel:
-        """Standardise by the windows ``X``, resample (module docstring), fit an RBF ``OneClassSVM``.
+        """Standardise by the windows ``X``, resample, fit an RBF ``OneClassSVM`` (the paper's Sec. 4.2).
+
+        The resampling is the paper's rule applied in decorrelated coordinates by default: the windows' features
+        are strongly correlated (the knots move together with the gain), so independent per-coefficient draws make
+        an isotropic cloud while real windows vary along a few directions (docs/monitoring.md).
 
         ``resampling="per_coefficient"``: ``N(0, alpha)`` per standardised coefficient (SPEC's literal rule);
         ``"covariance"``: ``N(0, alpha * (V_k diag(max(lam_k, floor)) V_k^T + floor (I - V_k V_k^T)))``, the
@@ -174,7 +180,8 @@ class OneClassModel:
         scale = X.std(axis=0, ddof=1)
         scale[~(scale > 0)] = 1.0
         Z = _resample((X - mean) / scale, alpha, int(n_resample), rng, resampling, variance_kept, variance_floor)
-        # Kernel length scale^2 = the mean squared norm of the resampled cloud, d * Var(Z) (module docstring).
+        # Kernel length scale^2 = the mean squared norm of the resampled cloud, d * Var(Z): the kernel width follows
+        # the spread of the cloud and its dimension (scikit-learn's "scale" rule).
         g = 1.0 / (2.0 * Z.shape[1] * Z.var()) if gamma == "scale" else float(gamma)
         svm = OneClassSVM(kernel="rbf", nu=nu, gamma=g).fit(Z)
         model = cls(mean, scale, svm.support_vectors_, svm.dual_coef_, svm.intercept_[0], g)

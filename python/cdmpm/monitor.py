@@ -160,18 +160,19 @@ class MismatchMonitor(ParamsMixin):
         SPEC's 30 coefficients add dimensions that the few training windows cannot calibrate, and the first five
         carry every noise change of the condition grid; docs/monitoring.md).
     n_temporal_nonparametric : int
-        Lags of the nonparametric IR in ``temporal_features="combined"`` (default 10, module docstring).
+        Lags of the nonparametric IR in ``temporal_features="combined"`` (default 10).
     nu : float
         ``OneClassSVM`` nu (default 0.02).
     resampling : {"covariance", "per_coefficient"}
         Synthetic normal vectors from the leading principal components plus a floor (default) or per coefficient
-        as in SPEC section 4 (module docstring).
+        as in SPEC section 4 (SVM only; :meth:`cdmpm.detectors.OneClassModel.fit`).
     variance_kept : float
         Share of the training variance in the leading components (default 0.95).
     variance_floor : float
         Variance of every other direction, in units of a coefficient's training variance (default 0.1).
     gamma : "scale" or float
-        RBF kernel coefficient on the standardised features (default ``"scale"``, module docstring).
+        SVM only: RBF kernel coefficient on the standardised features (default ``"scale"``: ``1 / (2 d Var(Z))``
+        of the resampled set ``Z``).
     noise_holdoff : int, optional
         Windows whose process (spatial, temporal) votes are held after a noise-model change starts (default
         ``ceil(window / step) + 2 + n_average - 1``, the windows that straddle a change and its ramp and the means
