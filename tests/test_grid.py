@@ -52,9 +52,12 @@ def test_grid_results_and_table(cached, tmp_path):
     assert json.dumps(again) == json.dumps(results)  # (NaN rates where a run has no such windows)
 
 
-def test_unknown_condition_is_refused(tmp_path):
+def test_unknown_condition_and_identification_options_are_refused(cached, tmp_path):
     with pytest.raises(ValueError, match="rho=0.9"):
         grid.run_grid(["rho=0.9"], None, [0], cache_dir=tmp_path)
+    cache, _ = cached
+    with pytest.raises(ValueError, match="window"):
+        grid.run_grid(["reference"], ["no_change"], [0], cache_dir=cache, options={"window": 200}, identify=False)
 
 
 # -- the full grid, on demand (about 45 minutes on 2 cores the first time; the cache makes later runs quick) -----

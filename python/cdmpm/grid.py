@@ -3,14 +3,19 @@
 The study has two stages, because they cost very different amounts:
 
 1. :func:`identify_case` simulates one (condition, case, seed) and identifies every window with the monitor's
-   identification settings; the per-window estimates (:class:`cdmpm.features.WindowEstimate`) are kept in a
-   cache folder as NPZ, one file per run. This is the expensive part (seconds per run).
+   default identification settings (:data:`IDENTIFICATION_PARAMS` at their defaults); the per-window estimates
+   (:class:`cdmpm.features.WindowEstimate`) are kept in a cache folder as NPZ, one file per run. This is the
+   expensive part (seconds per run).
 2. :func:`score_case` fits the monitor's detectors on the training windows of a cached run and scores the rest,
    then :func:`cdmpm.study.evaluate` measures it against the scenario's ground truth. This takes milliseconds, so
    every detection choice can be compared on the whole grid from one cache.
 
 Windows that end before the change are the same in every case of a condition and seed (the simulation draws the
 same noise), so each case after the first reuses them from ``no_change``.
+
+A cached run records the identification settings and the cdmpm version it was made with; a run made otherwise is
+identified again. A change to the identification code itself under the same version is not seen: clear the cache
+after one.
 """
 
 from __future__ import annotations
@@ -36,6 +41,17 @@ IDENTIFICATION_PARAMS = ("window", "step", "na", "nb", "p", "n_iter", "tol", "in
                          "priors", "valid_bins", "detrend", "operating_point", "backend")
 
 
+def _fingerprint() -> str:
+    """The identification settings and version a cached run is valid for."""
+    import json
+
+    from . import __version__
+
+    mon = MismatchMonitor(centres=[0.0], bin_width=1.0)
+    return json.dumps({"version": __version__, **{k: repr(getattr(mon, k)) for k in IDENTIFICATION_PARAMS}},
+                      sort_keys=True)
+
+
 def cache_path(cache_dir, condition: str, case: str, seed: int) -> pathlib.Path:
     safe = condition.replace("=", "_")
     return pathlib.Path(cache_dir) / safe / case / f"seed{int(seed):03d}.npz"
@@ -46,26 +62,29 @@ def _monitor(scenario, options) -> MismatchMonitor:
     return MismatchMonitor(centres=proc.centres, bin_width=proc.bin_width, delay=proc.delay, **options)
 
 
-def identify_case(condition: str, case: str, seed: int, cache_dir, *, options=None, reuse=None) -> dict:
+def identify_case(condition: str, case: str, seed: int, cache_dir, *, reuse=None) -> dict:
     """Simulate one run, identify all its windows (training and scoring), and cache the estimates.
 
     ``reuse``: the cached record of ``no_change`` for the same condition and seed; its windows that end at or
-    before the change are taken from it. Returns the record (also written to ``cache_path``).
+    before the change are taken from it. A run already in the cache is read, not redone. Returns the record
+    (also written to ``cache_path``).
     """
-    options = dict(options or {})
     scen = _scenarios.condition_grid()[condition][case]
     path = cache_path(cache_dir, condition, case, seed)
     if path.exists():
-        return load_record(path)
+        try:
+            return load_record(path)
+        except ValueError:  # made with other settings: identify again
+            pass
     sim = scen.run(seed)
-    mon = _monitor(scen, options)
+    mon = _monitor(scen, {})
     a, b = scen.training
     ends_train, rows_train = mon._training_rows(sim.y[a:b], sim.u[a:b]) if reuse is None else (
         reuse["train_end"], reuse["train_rows"])
     c = mon._checked()
     if reuse is not None:
         mon.operating_point_ = reuse["operating_point"]
-        mon.regularization_ = None
+        mon.regularization_ = None  # the default priors="window": every window tunes its own
     ends = _window_ends(sim.y.shape[0] - b, c["window"], c["step"]) + b
     change = _scenarios.MATRIX_CHANGE
     reg = mon._regularization_for_windows()
@@ -98,7 +117,7 @@ def _rows_from(npz, prefix: str) -> list:
 def save_record(path, record) -> None:
     path = pathlib.Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    arrays = {"train_end": record["train_end"], "score_end": record["score_end"]}
+    arrays = {"train_end": record["train_end"], "score_end": record["score_end"], "fingerprint": _fingerprint()}
     arrays.update(_rows_arrays(record["train_rows"], "train"))
     arrays.update(_rows_arrays(record["score_rows"], "score"))
     if record["operating_point"] is not None:
@@ -110,16 +129,28 @@ def save_record(path, record) -> None:
 
 
 def load_record(path) -> dict:
+    """A cached run; ValueError if it was made with other identification settings or another cdmpm version."""
     with np.load(path, allow_pickle=False) as npz:
+        if "fingerprint" not in npz.files or str(npz["fingerprint"]) != _fingerprint():
+            raise ValueError(f"{path} was identified with other settings or another cdmpm version")
         op = (npz["op_y"], npz["op_u"]) if "op_y" in npz.files else None
         return {"train_end": npz["train_end"], "score_end": npz["score_end"], "train_rows": _rows_from(npz, "train"),
                 "score_rows": _rows_from(npz, "score"), "operating_point": op}
 
 
 def score_case(condition: str, case: str, record: dict, *, options=None) -> dict:
-    """Fit the detectors on a cached run's training windows, score the rest, evaluate against the truth."""
+    """Fit the detectors on a cached run's training windows, score the rest, evaluate against the truth.
+
+    ``options`` are monitor parameters of the detection stage; those of :data:`IDENTIFICATION_PARAMS` are refused,
+    because the cached windows were identified with their defaults.
+    """
+    options = dict(options or {})
+    fixed = sorted(set(options) & set(IDENTIFICATION_PARAMS))
+    if fixed:
+        raise ValueError(f"options {fixed} change the identification, which the cache holds at the monitor's "
+                         f"defaults; only detection options can be compared on cached windows")
     scen = _scenarios.condition_grid()[condition][case]
-    mon = _monitor(scen, dict(options or {}))
+    mon = _monitor(scen, options)
     mon._fit_rows(record["train_end"], record["train_rows"])
     rep = mon._report(record["score_end"], record["score_rows"], mon._checked(), mon._votes())
     out = evaluate(scen, rep)

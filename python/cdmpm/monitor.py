@@ -18,8 +18,8 @@ Mahalanobis distance per feature; ``detector="svm"`` is the paper's resampled on
 is calibrated on training windows that it did not see (blocked cross-validation in time, with a guard of the
 windows that share scans), so that alarms on new normal data come at about ``false_alarm_rate`` or less: the
 per-window exceedance rate is chosen so that the vote below fires at that rate for overlapping windows
-(:func:`cdmpm.detectors.window_rate`), and the threshold is the Student prediction bound of the held-out
-statistics at that rate (:func:`cdmpm.detectors.calibrate`). The decision value ``p = threshold - g(statistic)``
+(:func:`cdmpm.detectors.window_rate`), and the threshold is a prediction bound of the held-out statistics at
+that rate (:func:`cdmpm.detectors.calibrate`). The decision value ``p = threshold - g(statistic)``
 is positive inside the normal cluster, as the paper's eq. 28. ``false_alarm_rate=None`` with ``detector="svm"``
 keeps the paper's uncalibrated SVM decision.
 
