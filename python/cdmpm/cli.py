@@ -87,6 +87,7 @@ def cmd_demo(args) -> int:
                    seconds=time.perf_counter() - t0)
     _write_json(targets[4], summary, args.overwrite)
     print(f"{scen.name}, seed {args.seed}: {len(rep)} windows scored after training on {a}..{b - 1}")
+    print("  " + _calibration_line(rep.summary()["calibration"]))
     for ev in scen.truth:
         print(f"  event: {ev.part} ({ev.parameter}) from {ev.start}, settled at {ev.end}")
     for part, first in summary["first_alarm"].items():
@@ -126,9 +127,20 @@ def cmd_monitor(args) -> int:
         print(f"saved the monitor to {args.save_monitor}(.json/.npz)")
     s = rep.summary()
     print(f"{len(rep)} windows; first alarms: " + ", ".join(f"{k} {v}" for k, v in s["first_alarm"].items()))
+    print(_calibration_line(s["calibration"]))
     print("verdicts: " + ", ".join(f"{k} {v}" for k, v in s["verdict_counts"].items() if v))
     print(f"wrote {csv_path} and {json_path}")
     return 0
+
+
+def _calibration_line(calibration: dict) -> str:
+    """One line on how the alarm thresholds were set (``MonitorReport.summary()["calibration"]``)."""
+    cals = [c for c in calibration.values() if c is not None]
+    if not cals:
+        return "alarm thresholds: the SVMs' own decisions (not calibrated)"
+    windows = ", ".join(f"{part} {c['target_rate']:.3f}" for part, c in calibration.items() if c is not None)
+    return (f"alarm thresholds calibrated for {cals[0]['alarm_rate']:.1%} false alarms per part on normal windows "
+            f"(per-window rate {windows})")
 
 
 def cmd_study(args) -> int:

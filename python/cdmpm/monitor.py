@@ -420,14 +420,15 @@ class MismatchMonitor(ParamsMixin):
         point = getattr(self, "operating_point_", None)
         return self.detrend if point is None else point
 
-    def _window_row(self, yw, uw, c, regularization) -> dict:
-        """Identify one window: its output variance and :class:`~cdmpm.features.WindowEstimate`."""
+    def _window_row(self, yw, uw, c, regularization, *, keep_result: bool = False) -> dict:
+        """Identify one window: its output variance and :class:`~cdmpm.features.WindowEstimate` (and the whole
+        result if ``keep_result``: it holds the residuals, about a window of data)."""
         res = self._identify(yw, uw, c, regularization)
         est = (_features.WindowEstimate.missing(int(self.na), int(self.nb), int(self.p), c["delay"]) if res is None
                else _features.WindowEstimate.from_result(res))
         row = {"variance": _features.output_variance(yw, c["valid_bins"]), "identifiable": res is not None,
                "estimate": est}
-        if res is not None:
+        if res is not None and keep_result:
             row["result"] = res
         return row
 
@@ -489,7 +490,8 @@ class MismatchMonitor(ParamsMixin):
         reg = self.regularization
         rows = []
         for end in _progress(ends, progress, "training windows"):
-            row = self._window_row(y[end - c["window"]:end], u[end - c["window"]:end], c, reg)
+            row = self._window_row(y[end - c["window"]:end], u[end - c["window"]:end], c, reg,
+                                   keep_result=self.priors == "training")
             if (self.priors == "training" and reg == "kernel" and row["identifiable"]
                     and self.regularization_ is None):
                 # Hold the priors of the first identifiable window fixed; identify that one again under them.
