@@ -2,8 +2,8 @@
 
 - :func:`plot_identification`: impulse responses of the true and estimated noise, temporal and spatial models.
 - :func:`plot_colormaps`: colormaps of ``y`` and ``u`` over time with the scheduled events marked.
-- :func:`plot_detection`: parameter estimates per window against the truth, and the three decision values and scores next to
-  the variance-based baseline index.
+- :func:`plot_detection`: parameter estimates per window against the truth, and the three decision values and
+  scores next to the variance-based baseline index.
 """
 
 from __future__ import annotations
@@ -109,7 +109,8 @@ def plot_detection(report, path, *, truth=None, training=None, events=(), overwr
     ax[4, 0].set_xlabel("window end [sample]")
     for i, part in enumerate(("noise", "temporal", "spatial")):
         a = ax[i, 1]
-        a.plot(end, np.concatenate([getattr(r, f"p_{part}") for r in reports]), "b.-", lw=0.8, label="p (decision, > 0 normal)")
+        a.plot(end, np.concatenate([getattr(r, f"p_{part}") for r in reports]), "b.-", lw=0.8,
+               label="p (decision, > 0 normal)")
         a.axhline(0, color="k", lw=0.6)
         a2 = a.twinx()
         a2.step(end, np.concatenate([getattr(r, f"s_{part}") for r in reports]), "m-", where="post", lw=1,
