@@ -21,7 +21,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import signal
 
 __all__ = [
     "WindowEstimate",
@@ -76,9 +75,9 @@ class WindowEstimate:
                    np.full(4, nan), nan, False)
 
     def noise_impulse_response(self, n: int = 30) -> np.ndarray:
-        x = np.zeros(int(n) + 1)
-        x[0] = 1.0
-        return signal.lfilter([1.0], np.concatenate([[1.0], self.a]), x)[1:]
+        from .identify import noise_impulse_response
+
+        return noise_impulse_response(self, n)
 
     def temporal_impulse_response(self, n: int = 50, *, parametric: bool = True) -> np.ndarray:
         from .identify import temporal_impulse_response
@@ -89,9 +88,8 @@ class WindowEstimate:
     def stack(estimates) -> dict:
         """Arrays of a list of estimates, one row per window (for NPZ files)."""
         estimates = list(estimates)
-        out = {k: np.array([getattr(e, k) for e in estimates]) for k in WindowEstimate._ARRAYS}
-        out.update({k: np.array([getattr(e, k) for e in estimates]) for k in WindowEstimate._SCALARS})
-        return out
+        return {k: np.array([getattr(e, k) for e in estimates])
+                for k in WindowEstimate._ARRAYS + WindowEstimate._SCALARS}
 
     @staticmethod
     def unstack(arrays) -> list:

@@ -21,6 +21,7 @@ after one.
 from __future__ import annotations
 
 import csv
+import functools
 import multiprocessing as mp
 import pathlib
 import sys
@@ -41,6 +42,7 @@ IDENTIFICATION_PARAMS = ("window", "step", "na", "nb", "p", "n_iter", "tol", "in
                          "priors", "valid_bins", "detrend", "operating_point", "backend")
 
 
+@functools.cache
 def _fingerprint() -> str:
     """The identification settings and version a cached run is valid for."""
     import json

@@ -177,9 +177,7 @@ class IdentificationResult:
 
     def noise_impulse_response(self, n: int = 30) -> np.ndarray:
         """Coefficients 1..n of ``1/A(q)`` (the identified noise model ``H``), shape (n,)."""
-        x = np.zeros(int(n) + 1)
-        x[0] = 1.0
-        return signal.lfilter([1.0], np.concatenate([[1.0], self.a]), x)[1:]
+        return noise_impulse_response(self, n)
 
     def temporal_impulse_response(self, n: int = 50, *, parametric: bool = True) -> np.ndarray:
         """First ``n`` coefficients (lag 0 first) of the temporal model at unit steady-state gain.
@@ -188,6 +186,13 @@ class IdentificationResult:
         scaled to unit steady-state gain.
         """
         return temporal_impulse_response(self, n, parametric=parametric)
+
+
+def noise_impulse_response(est, n: int) -> np.ndarray:
+    """:meth:`IdentificationResult.noise_impulse_response` of anything with ``a``."""
+    x = np.zeros(int(n) + 1)
+    x[0] = 1.0
+    return signal.lfilter([1.0], np.concatenate([[1.0], est.a]), x)[1:]
 
 
 def temporal_impulse_response(est, n: int, *, parametric: bool) -> np.ndarray:
