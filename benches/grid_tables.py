@@ -14,17 +14,16 @@ import argparse
 import numpy as np
 from cdmpm import grid
 
+FIRST_ROUND_FEATURES = dict(features__temporal__kind="combined", features__spatial__kind="nonparametric",
+                            features__noise__n_lags=30)
 VARIANTS = {
     "first round (uncalibrated SVM, knots and IR features)": dict(
-        detector="svm", false_alarm_rate=None, temporal_features="combined", spatial_features="nonparametric",
-        n_noise=30),
-    "calibrated SVM, first-round features": dict(detector="svm", temporal_features="combined",
-                                                 spatial_features="nonparametric", n_noise=30),
-    "calibrated Gaussian, first-round features": dict(temporal_features="combined", spatial_features="nonparametric",
-                                                      n_noise=30),
-    "calibrated SVM, summary features": dict(detector="svm"),
+        detector__kind="svm", detector__false_alarm_rate=None, **FIRST_ROUND_FEATURES),
+    "calibrated SVM, first-round features": dict(detector__kind="svm", **FIRST_ROUND_FEATURES),
+    "calibrated Gaussian, first-round features": dict(FIRST_ROUND_FEATURES),
+    "calibrated SVM, summary features": dict(detector__kind="svm"),
     "default (calibrated Gaussian, summary features)": {},
-    "default, features averaged over 3 windows": dict(n_average=3),
+    "default, features averaged over 3 windows": dict(votes__n_average=3),
 }
 PROCESS = ("gain_x1.5", "width_x1.5", "time_constant_x2", "delay_plus_1", "noise_and_width")
 
@@ -80,7 +79,7 @@ def main(argv=None) -> int:
           "detection, mean |")
     print("| --- | --- | --- | --- |")
     for rate in (0.003, 0.01, 0.03, 0.1):
-        m = measures(table({"false_alarm_rate": rate}))
+        m = measures(table({"detector__false_alarm_rate": rate}))
         fp, fn, det = m["false process alarms"], m["false noise alarms"], m["detection of the changed part"]
         print(f"| {rate} | {fp[0]:.3f} ({fp[1]:.3f}) | {fn[0]:.3f} ({fn[1]:.3f}) | {det[0]:.3f} |")
     return 0

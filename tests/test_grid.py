@@ -25,9 +25,11 @@ def test_cached_study_equals_the_monitor_run_directly(cached):
                                                                                              sim.u[a:b])
     direct = mon.score(sim.y[b:], sim.u[b:], t0=b)
     rec = grid.load_record(grid.cache_path(cache, "reference", "gain_x1.5", 0))
-    mon2 = MismatchMonitor(centres=proc.centres, bin_width=proc.bin_width, delay=proc.delay)
-    mon2._fit_rows(rec["train_end"], rec["train_rows"])
-    replay = mon2._report(rec["score_end"], rec["score_rows"], mon2._checked(), mon2._votes())
+    mon2 = grid._monitor(scen)
+    setup = mon2._setup()
+    mon2._fit_rows(rec["train_end"], rec["train_rows"], rec["identifier"], setup)
+    replay, _ = mon2._report(rec["score_end"], np.full(len(rec["score_end"]), np.nan), rec["score_rows"],
+                             setup.votes.start(setup.parts), setup)
     np.testing.assert_array_equal(direct.end, replay.end)
     for name in ("p_temporal", "p_spatial", "p_noise", "s_spatial"):
         # Windows before the change come from the no-change run of the same seed: the same scans, the same bits.

@@ -2,12 +2,13 @@
 files that are not overwritten, errors that name the argument, windows that are not identifiable."""
 
 import json
+import pathlib
 
 import cdmpm
 import numpy as np
 import pytest
-from cdmpm import MismatchMonitor, scenarios
-from cdmpm.monitor import OneClassModel
+from cdmpm import MismatchMonitor, PartDetector, TemporalFeatures, VoteRule, WindowIdentifier, scenarios
+from cdmpm.detectors import OneClassModel
 from cdmpm.study import evaluate
 
 
@@ -130,7 +131,7 @@ def test_save_load_scores_identically(example2, tmp_path):
             np.testing.assert_array_equal(a, b)
         else:
             assert list(a) == list(b), name
-    assert back.get_params()["alpha"] == tuple(mon.alpha)
+    assert back.get_params()["votes__n_recent"] == mon.get_params()["votes__n_recent"] == 5
     with pytest.raises(FileExistsError):
         mon.save(tmp_path / "mon")
 
@@ -151,22 +152,156 @@ def test_decision_matches_sklearn(resampling):
                                rtol=1e-10, atol=1e-12)
 
 
+def _assert_same_rows(a, b):
+    assert len(a) == len(b)
+    for name in a.columns:
+        x, y = getattr(a, name), getattr(b, name)
+        if x.dtype.kind == "f":
+            np.testing.assert_array_equal(x, y, err_msg=name)
+        else:
+            assert list(x) == list(y), name
+
+
 def test_streaming_equals_batch(example2):
     _, sim, mon, _ = example2
     y, u = sim.y[5800:7000], sim.u[5800:7000]
     batch = mon.score(y, u, t0=5800)
     mon.reset(t0=5800)
-    rows = [r for r in (mon.update(y[t], u[t]) for t in range(y.shape[0])) if r is not None]
-    stream = cdmpm.MonitorReport.concat(rows)
-    assert len(stream) == len(batch)
-    for name in batch.columns:
-        a, b = getattr(batch, name), getattr(stream, name)
-        if a.dtype.kind == "f":
-            np.testing.assert_array_equal(a, b)
-        else:
-            assert list(a) == list(b), name
-    # memory stays flat: the buffer is one window
-    assert mon._stream.y.shape == (mon.window, y.shape[1])
+    rows = [mon.update(y[t], u[t]) for t in range(y.shape[0])]
+    assert sum(len(r) > 0 for r in rows) == len(batch)
+    _assert_same_rows(batch, cdmpm.MonitorReport.concat(rows))
+    # memory stays flat: the buffer holds what a later window can still use
+    assert mon.state_.y.shape == (mon.window - 1, y.shape[1]) and mon.state_.count == y.shape[0]
+
+
+def test_chunks_of_any_size_equal_batch_and_votes_carry_over(example2):
+    _, sim, mon, _ = example2
+    y, u = sim.y[4000:8800], sim.u[4000:8800]
+    ts = 12.0 * np.arange(4000, 8800)
+    batch = mon.score(y, u, t0=4000, ts=ts)
+    rng = np.random.default_rng(7)
+    mon.reset(t0=4000)
+    reports, t = [], 0
+    while t < y.shape[0]:
+        k = int(rng.integers(1, 1001))
+        reports.append(mon.update(y[t:t + k], u[t:t + k], ts=ts[t:t + k]))
+        t += k
+    _assert_same_rows(batch, cdmpm.MonitorReport.concat(reports))
+    np.testing.assert_array_equal(batch.ts, ts[batch.end - 4000 - 1])
+
+
+def test_save_load_mid_stream_resumes_bit_for_bit(example2, tmp_path):
+    _, sim, mon, _ = example2
+    y, u = sim.y[5000:7300], sim.u[5000:7300]
+    whole = mon.score(y, u, t0=5000)
+    cut = int(np.random.default_rng(3).integers(450, 1700))
+    mon.reset(t0=5000)
+    first = mon.update(y[:cut], u[:cut])
+    mon.save(tmp_path / "live")
+    back = MismatchMonitor.load(tmp_path / "live")
+    assert back.state_.count == cut
+    rest = back.update(y[cut:], u[cut:])
+    _assert_same_rows(whole, cdmpm.MonitorReport.concat([first, rest]))
+
+
+def test_bad_scans_are_rejected_and_leave_the_stream_as_it_was(example2):
+    _, sim, mon, _ = example2
+    y, u = sim.y[6000:6900], sim.u[6000:6900]
+    clean = mon.score(y, u, t0=6000)
+    mon.reset(t0=6000)
+    with pytest.raises(cdmpm.DimensionError, match="y"):
+        mon.update(y[0, :100], u[0])  # a wrong-width first scan
+    reports = []
+    for t in range(y.shape[0]):
+        if t == 450:
+            with pytest.raises(cdmpm.DimensionError, match="y"):
+                mon.update(y[t, :-1], u[t])  # a wrong width mid-stream
+            with pytest.raises(TypeError, match="y"):
+                mon.update("scan", u[t])
+            with pytest.raises(cdmpm.DimensionError, match="u"):
+                mon.update(y[t], u[t, :3])
+            with pytest.raises(cdmpm.DimensionError, match="ts"):
+                mon.update(y[t:t + 2], u[t:t + 2], ts=[1.0])
+        reports.append(mon.update(y[t], u[t]))
+    _assert_same_rows(clean, cdmpm.MonitorReport.concat(reports))
+
+
+def test_a_missing_scan_streams_as_in_batch(example2):
+    _, sim, mon, _ = example2
+    y, u = sim.y[6000:6700].copy(), sim.u[6000:6700]
+    y[420] = np.nan
+    batch = mon.score(y, u)
+    mon.reset()
+    _assert_same_rows(batch, cdmpm.MonitorReport.concat([mon.update(y[:421], u[:421]), mon.update(y[421:], u[421:])]))
+
+
+def test_an_interrupted_save_leaves_a_loadable_monitor(example2, tmp_path, monkeypatch):
+    import os
+
+    _, sim, mon, _ = example2
+    mon.reset()
+    mon.update(sim.y[6000:6300], sim.u[6000:6300])
+    mon.save(tmp_path / "m")
+    mon.update(sim.y[6300:6500], sim.u[6300:6500])
+    real_replace = os.replace
+    for crash_after in (0, 1):  # before any file is replaced, and between the NPZ and the JSON
+        calls = []
+
+        def replace(src, dst, calls=calls, crash_after=crash_after):
+            if len(calls) == crash_after:
+                raise KeyboardInterrupt("killed")
+            calls.append(dst)
+            real_replace(src, dst)
+
+        monkeypatch.setattr(os, "replace", replace)
+        with pytest.raises(KeyboardInterrupt):
+            mon.save(tmp_path / "m", overwrite=True)
+        monkeypatch.setattr(os, "replace", real_replace)
+        back = MismatchMonitor.load(tmp_path / "m")
+        # The previous save, or (once its NPZ was in place) the new one: never a mix.
+        assert back.state_.count == (300 if crash_after == 0 else 500)
+    mon.save(tmp_path / "m", overwrite=True)
+    assert MismatchMonitor.load(tmp_path / "m").state_.count == 500
+
+
+def test_parts_compose_and_deep_params_reach_them(example2):
+    scen, _, mon, _ = example2
+    p = mon.get_params(deep=True)
+    assert p["identifier__na"] == 20 and p["votes__threshold"] == 0.6 and p["detector__false_alarm_rate"] == 0.01
+    proc = scen.process
+    other = MismatchMonitor(centres=proc.centres, bin_width=proc.bin_width, delay=proc.delay)
+    other.set_params(votes__n_recent=3, identifier__nb=40, detector__shrinkage=0.5,
+                     features__temporal__kind="pole")
+    assert other.votes.n_recent == 3 and other.identifier.nb == 40 and other.detector.shrinkage == 0.5
+    assert other.features["temporal"].kind == "pole"
+    with pytest.raises(cdmpm.ParameterError, match="bogus"):
+        other.set_params(votes__bogus=1)
+    with pytest.raises(cdmpm.ParameterError, match="features__"):
+        other.set_params(features__alignment__kind="x")
+
+
+def test_flat_arguments_of_the_first_release_are_deprecated_aliases():
+    proc = cdmpm.CDProcess.paper_example()
+    kw = dict(centres=proc.centres, bin_width=proc.bin_width)
+    with pytest.warns(DeprecationWarning, match="n_recent"):
+        old = MismatchMonitor(**kw, n_recent=3, na=10, alpha=(2.0, 1.0, 2.0), gamma=0.5, temporal_features="pole",
+                              detector="svm", detrend=False)
+    assert old.votes.n_recent == 3 and old.identifier.na == 10 and old.identifier.operating_point == "none"
+    assert old.features["temporal"].kind == "pole"
+    assert {p: d.inflation for p, d in old.detector.items()} == {"temporal": 2.0, "spatial": 1.0, "noise": 2.0}
+    assert all(d.kind == "svm" and d.rbf_gamma == 0.5 for d in old.detector.values())
+    with pytest.raises(TypeError, match="bogus"):
+        MismatchMonitor(**kw, bogus=1)
+
+
+def test_a_monitor_saved_by_the_first_release_loads_and_scores_as_it_did(example2):
+    _, sim, _, _ = example2
+    here = pathlib.Path(__file__).parent / "data"  # written by cdmpm 0.1.0 (format version 1)
+    back = MismatchMonitor.load(here / "monitor_v1")
+    rep = back.score(sim.y[7600:8800], sim.u[7600:8800])
+    with np.load(here / "monitor_v1_expected.npz") as want:
+        for name in want.files:
+            np.testing.assert_array_equal(getattr(rep, name), want[name], err_msg=name)
 
 
 def test_files_are_not_overwritten(example2, tmp_path):
@@ -193,26 +328,30 @@ def test_not_identifiable_windows_are_never_mismatch(example2):
 @pytest.mark.parametrize("kw, match", [
     ({"window": 0}, "window"),
     ({"step": -1}, "step"),
-    ({"threshold": 1.5}, "threshold"),
-    ({"alpha": (1.0, 2.0)}, "alpha"),
-    ({"alpha_spatial": -1.0}, "alpha_spatial"),
-    ({"nu": 0.0}, "nu"),
-    ({"gamma": "auto"}, "gamma"),
-    ({"temporal_features": "fir"}, "temporal_features"),
-    ({"resampling": "isotropic"}, "resampling"),
-    ({"variance_kept": 0.0}, "variance_kept"),
-    ({"variance_floor": 0.0}, "variance_floor"),
-    ({"n_temporal_nonparametric": 1}, "n_temporal_nonparametric"),
-    ({"priors": "never"}, "priors"),
-    ({"n_temporal": 1}, "n_temporal"),
-    ({"detector": "forest"}, "detector"),
-    ({"false_alarm_rate": 0.7}, "false_alarm_rate"),
-    ({"false_alarm_rate": None}, "false_alarm_rate"),
-    ({"shrinkage": 0.0}, "shrinkage"),
-    ({"n_folds": 1}, "n_folds"),
-    ({"n_average": 0}, "n_average"),
-    ({"n_average": 2, "detector": "svm"}, "n_average"),
-    ({"spatial_features": "knots"}, "spatial_features"),
+    ({"votes": VoteRule(threshold=1.5)}, "threshold"),
+    ({"votes": VoteRule(n_average=0)}, "n_average"),
+    ({"votes": VoteRule(n_average=2), "detector": PartDetector(kind="svm")}, "n_average"),
+    ({"votes": "3 of 5"}, "votes"),
+    ({"detector": PartDetector(inflation=-1.0)}, "inflation"),
+    ({"detector": PartDetector(nu=0.0)}, "nu"),
+    ({"detector": PartDetector(rbf_gamma="auto")}, "rbf_gamma"),
+    ({"detector": PartDetector(resampling="isotropic")}, "resampling"),
+    ({"detector": PartDetector(variance_kept=0.0)}, "variance_kept"),
+    ({"detector": PartDetector(variance_floor=0.0)}, "variance_floor"),
+    ({"detector": PartDetector(kind="forest")}, "kind"),
+    ({"detector": PartDetector(false_alarm_rate=0.7)}, "false_alarm_rate"),
+    ({"detector": PartDetector(false_alarm_rate=None)}, "false_alarm_rate"),
+    ({"detector": PartDetector(shrinkage=0.0)}, "shrinkage"),
+    ({"detector": PartDetector(n_folds=1)}, "n_folds"),
+    ({"detector": {"alignment": PartDetector()}}, "detector"),
+    ({"features": {"temporal": TemporalFeatures(kind="fir")}}, "kind"),
+    ({"features": {"temporal": TemporalFeatures(n_nonparametric=1)}}, "n_nonparametric"),
+    ({"features": {"temporal": TemporalFeatures(n_lags=1)}}, "n_lags"),
+    ({"features": {"spatial": TemporalFeatures()}}, "features"),
+    ({"features": {"spatial": cdmpm.SpatialFeatures(kind="knots")}}, "kind"),
+    ({"identifier": WindowIdentifier(priors="never")}, "priors"),
+    ({"identifier": WindowIdentifier(operating_point="median")}, "operating_point"),
+    ({"identifier": {"na": 3}}, "identifier"),
 ])
 def test_bad_parameters_name_the_argument(kw, match):
     proc = cdmpm.CDProcess.paper_example()
@@ -233,7 +372,7 @@ def test_bad_data_name_the_argument(example2):
         make_monitor(proc).fit(sim.y[:300], sim.u[:300])
     with pytest.raises(cdmpm.ParameterError, match="y"):
         mon.score(np.full((500, proc.n_bins), np.inf), sim.u[:500])
-    with pytest.raises(cdmpm.DimensionError, match="u_t"):
+    with pytest.raises(cdmpm.DimensionError, match="u"):
         mon.update(sim.y[0], sim.u[0, :3])
     with pytest.raises(cdmpm.ParameterError, match="not fitted"):
         make_monitor(proc).score(sim.y[:500], sim.u[:500])
@@ -251,23 +390,22 @@ def test_load_rejects_other_files(tmp_path):
 def test_operating_point_comes_from_the_training_period(example2):
     scen, sim, mon, _ = example2
     a, b = scen.training
-    y_off, u_off = mon.operating_point_
+    y_off, u_off = mon.identifier_.offsets_
     np.testing.assert_allclose(y_off, sim.y[a:b].mean(axis=0))
     np.testing.assert_allclose(u_off, sim.u[a:b].mean(axis=0))
     proc = scen.process
-    window = make_monitor(proc, operating_point="window", n_resample=50).fit(sim.y[a:a + 1500], sim.u[a:a + 1500])
-    assert window.operating_point_ is None
-    with pytest.raises(cdmpm.ParameterError, match="operating_point"):
-        make_monitor(proc, operating_point="median").fit(sim.y[a:b], sim.u[a:b])
+    window = make_monitor(proc, identifier=WindowIdentifier(operating_point="window"))
+    window.fit(sim.y[a:a + 1500], sim.u[a:a + 1500])
+    assert window.identifier_.offsets_ is None and window.identifier.operating_point == "window"
 
 
 def test_calibration_is_reported_on_the_monitor_and_in_the_summary(example2):
     _, _, mon, rep = example2
     assert set(mon.calibration_) == {"temporal", "spatial", "noise"}
     for part, cal in mon.calibration_.items():
-        assert cal.alarm_rate == mon.false_alarm_rate
+        assert cal.alarm_rate == 0.01
         # The vote over overlapping windows lets each window exceed more often than the alarm rate.
-        assert mon.false_alarm_rate < cal.target_rate < 0.1
+        assert 0.01 < cal.target_rate < 0.1
         # Held-out windows lie further out than the windows the detector was fitted on.
         assert cal.held_out_mean > cal.in_sample_mean, part
         assert cal.threshold > cal.held_out_mean and cal.held_out_rate <= 0.1
@@ -281,15 +419,16 @@ def test_training_report_keeps_the_false_alarm_rate(example2):
     _, _, mon, _ = example2
     rep = mon.training_report_
     for part in ("temporal", "spatial", "noise"):
-        assert getattr(rep, f"alarm_{part}").mean() <= mon.false_alarm_rate
+        assert rep.alarm[part].mean() <= 0.01
 
 
-@pytest.mark.parametrize("options", [{"detector": "svm"}, {"detector": "svm", "false_alarm_rate": None},
-                                     {"n_average": 3}])
+@pytest.mark.parametrize("options", [{"detector": PartDetector(kind="svm", n_resample=100)},
+                                     {"detector": PartDetector(kind="svm", n_resample=100, false_alarm_rate=None)},
+                                     {"votes": VoteRule(n_average=3)}])
 def test_other_detectors_save_load_and_stream_identically(example2, tmp_path, options):
     scen, sim, _, _ = example2
     a, b = scen.training
-    mon = make_monitor(scen.process, n_resample=100, **options).fit(sim.y[a:b], sim.u[a:b])
+    mon = make_monitor(scen.process, **options).fit(sim.y[a:b], sim.u[a:b])
     y, u = sim.y[7600:8900], sim.u[7600:8900]
     before = mon.score(y, u)
     back = MismatchMonitor.load(mon.save(tmp_path / "mon")[0])
@@ -297,9 +436,49 @@ def test_other_detectors_save_load_and_stream_identically(example2, tmp_path, op
     for name in ("p_temporal", "p_spatial", "p_noise", "s_spatial"):
         np.testing.assert_array_equal(getattr(before, name), getattr(after, name))
     back.reset()
-    rows = [r for r in (back.update(y[t], u[t]) for t in range(y.shape[0])) if r is not None]
+    rows = [back.update(y[t], u[t]) for t in range(y.shape[0])]
     np.testing.assert_array_equal(cdmpm.MonitorReport.concat(rows).p_spatial, before.p_spatial)
-    if options.get("n_average", 1) > 1:
+    if "votes" in options:
         # Windows before n_average are in do not vote.
-        assert np.isnan(before.p_spatial[: options["n_average"] - 1]).all()
-        assert np.isfinite(before.p_spatial[options["n_average"] - 1:]).all()
+        assert np.isnan(before.p_spatial[:2]).all() and np.isfinite(before.p_spatial[2:]).all()
+
+
+class _ExcitationFeatures(cdmpm.FeatureMap):
+    """A made-up fourth part: the log of each window's excitation diagnostic."""
+
+    name = "excitation"
+    _PARAMS = ("scale",)
+
+    def __init__(self, scale=1.0):
+        self.scale = scale
+
+    def check(self, nominal):
+        if not self.scale > 0:
+            raise cdmpm.ParameterError("scale must be > 0")
+
+    def size(self, nominal):
+        return 1
+
+    def __call__(self, est, nominal):
+        return np.array([np.log(est.excitation * self.scale)])
+
+
+def test_a_registered_part_is_added_without_touching_the_others(example2, tmp_path, monkeypatch):
+    scen, sim, mon, base = example2
+    monkeypatch.setattr(cdmpm.features, "FEATURE_PARTS", dict(cdmpm.features.FEATURE_PARTS))
+    cdmpm.register_part(_ExcitationFeatures)
+    proc = scen.process
+    a, b = scen.training
+    four = make_monitor(proc, features={"excitation": _ExcitationFeatures()}).fit(sim.y[a:b], sim.u[a:b])
+    y, u = sim.y[7600:8800], sim.u[7600:8800]
+    rep = four.score(y, u)
+    assert rep.parts == ("temporal", "spatial", "noise", "excitation")
+    assert {"p_excitation", "s_excitation", "alarm_excitation"} <= set(rep.columns)
+    assert rep.p_excitation.shape == (len(rep),) and set(four.calibration_) == set(rep.parts)
+    # The three built-in parts score as they do without the fourth.
+    three = mon.score(y, u)
+    for part in ("temporal", "spatial", "noise"):
+        np.testing.assert_array_equal(rep.p[part], three.p[part])
+    back = MismatchMonitor.load(four.save(tmp_path / "four")[0])
+    np.testing.assert_array_equal(back.score(y, u).p_excitation, rep.p_excitation)
+    assert base.parts == ("temporal", "spatial", "noise")

@@ -7,6 +7,8 @@ The dead-bins-and-missing-scans accuracy check of Example 1 lives in
 
 from __future__ import annotations
 
+import copy
+import hashlib
 import json
 import os
 import pathlib
@@ -44,7 +46,15 @@ from hypothesis import strategies as st
 
 # A small process (12 bins, 4 actuators) keeps every call in milliseconds.
 SMALL = {"na": 2, "nb": 6, "p": 6}
-MON = dict(window=80, step=20, n_temporal=10, n_temporal_nonparametric=5, n_noise=5, n_resample=50, **SMALL)
+MON = dict(window=80, step=20, identifier=cdmpm.WindowIdentifier(**SMALL),
+           features={"temporal": cdmpm.TemporalFeatures(n_lags=10, n_nonparametric=5)},
+           detector=cdmpm.PartDetector(n_resample=50))
+
+
+def _parts(**changes):
+    """MON with some parts' parameters changed: ``identifier__na=-1``, ``detector__nu=0``, ..."""
+    mon = MismatchMonitor(centres=[0.0], bin_width=1.0, **copy.deepcopy(MON)).set_params(**changes)
+    return {k: mon.get_params(deep=False)[k] for k in (*MON, "votes")}
 
 
 @pytest.fixture(scope="module")
@@ -289,23 +299,22 @@ def test_monitor_refuses_bad_input(proc, data, monitor):
         (fit(window=1), ParameterError, ["window"]),
         (fit(window=1000), DataError, ["1000"]),
         (fit(step=0), ParameterError, ["step"]),
-        (fit(threshold=2), ParameterError, ["threshold"]),
-        (fit(alpha=(1, 2)), ParameterError, ["alpha"]),
-        (fit(alpha_spatial=-1), ParameterError, ["alpha_spatial"]),
+        (fit(**_parts(votes__threshold=2)), ParameterError, ["threshold"]),
+        (fit(**_parts(detector__inflation=-1)), ParameterError, ["inflation"]),
         (fit(centres=None), TypeError, ["centres"]),
         (fit(bin_width=-1), ParameterError, ["bin_width"]),
-        (fit(valid_bins=np.ones(5, bool)), DimensionError, ["valid_bins"]),
-        (fit(valid_bins=np.full(12, np.nan)), ParameterError, ["valid_bins", "nan"]),
-        (fit(valid_bins=np.ones((3, 4), bool)), DimensionError, ["valid_bins"]),
-        (fit(na=-1), ParameterError, ["na"]),
-        (fit(nb="x"), TypeError, ["nb"]),
-        (fit(tol="x"), TypeError, ["tol"]),
-        (fit(nu=0), ParameterError, ["nu"]),
-        (fit(gamma="auto"), ParameterError, ["gamma"]),
-        (fit(resampling="bootstrap"), ParameterError, ["resampling"]),
-        (fit(seed=-1), ParameterError, ["seed"]),
-        (fit(init_spatial=(1, 2, 3, 4)), ParameterError, ["init_spatial"]),
-        (fit(n_temporal=1), ParameterError, ["n_temporal"]),
+        (fit(**_parts(identifier__valid_bins=np.ones(5, bool))), DimensionError, ["valid_bins"]),
+        (fit(**_parts(identifier__valid_bins=np.full(12, np.nan))), ParameterError, ["valid_bins", "nan"]),
+        (fit(**_parts(identifier__valid_bins=np.ones((3, 4), bool))), DimensionError, ["valid_bins"]),
+        (fit(**_parts(identifier__na=-1)), ParameterError, ["na"]),
+        (fit(**_parts(identifier__nb="x")), TypeError, ["nb"]),
+        (fit(**_parts(identifier__tol="x")), TypeError, ["tol"]),
+        (fit(**_parts(detector__nu=0)), ParameterError, ["nu"]),
+        (fit(**_parts(detector__rbf_gamma="auto")), ParameterError, ["rbf_gamma"]),
+        (fit(**_parts(detector__resampling="bootstrap")), ParameterError, ["resampling"]),
+        (fit(**_parts(detector__seed=-1)), ParameterError, ["seed"]),
+        (fit(**_parts(identifier__init_spatial=(1, 2, 3, 4))), ParameterError, ["init_spatial"]),
+        (fit(**_parts(features__temporal__n_lags=1)), ParameterError, ["n_lags"]),
         (lambda: MismatchMonitor(**base).fit(y, np.ones_like(u)), DataError, ["identifiable windows"]),
         (lambda: MismatchMonitor(**base).fit(np.full_like(y, np.nan), u), DataError, ["identifiable windows"]),
         (lambda: MismatchMonitor(**base).fit(y, u[:, :2]), DimensionError, ["u_train", "2"]),
@@ -317,11 +326,14 @@ def test_monitor_refuses_bad_input(proc, data, monitor):
         (lambda: monitor.score(y, u, t0="a"), TypeError, ["t0"]),
         (lambda: monitor.score(y, u, t0=-1), ParameterError, ["t0"]),
         (lambda: monitor.score(np.where(np.eye(*y.shape) > 0, np.inf, y), u), ParameterError, ["y", "infinite"]),
-        (lambda: monitor.update(y[0], u[0, :2]), DimensionError, ["u_t", "2"]),
-        (lambda: monitor.update(y[:2], u[:2]), DimensionError, ["y_t"]),
-        (lambda: monitor.update(y[0, :5], u[0]), DimensionError, ["y_t", "5"]),
-        (lambda: monitor.update(np.full(12, np.inf), u[0]), ParameterError, ["y_t", "infinite"]),
-        (lambda: monitor.update("scan", u[0]), TypeError, ["y_t"]),
+        (lambda: monitor.update(y[0], u[0, :2]), DimensionError, ["u", "2"]),
+        (lambda: monitor.update(y[:2], u[:3]), DimensionError, ["y", "u"]),
+        (lambda: monitor.update(y[None, :2], u[:2]), DimensionError, ["y", "shape"]),
+        (lambda: monitor.update(y[0, :5], u[0]), DimensionError, ["y", "5"]),
+        (lambda: monitor.update(np.full(12, np.inf), u[0]), ParameterError, ["y", "infinite"]),
+        (lambda: monitor.update("scan", u[0]), TypeError, ["y"]),
+        (lambda: monitor.update(y[0], u[0], ts="now"), TypeError, ["ts"]),
+        (lambda: monitor.update(y[0], u[0], ts=np.inf), ParameterError, ["ts"]),
         (lambda: monitor.reset(t0=-5), ParameterError, ["t0"]),
     ]
     for fn, exc, words in cases:
@@ -348,15 +360,20 @@ def test_monitor_load_refuses_corrupt_files(monitor, tmp_path):
     n = [0]
 
     def variant(jtext=None, arrs=None, raw=None):
+        """A damaged copy; a damaged NPZ gets its hash recorded, so that what is checked is its content."""
         n[0] += 1
         base = tmp_path / f"v{n[0]}"
-        base.with_suffix(".json").write_text(js.read_text() if jtext is None else jtext)
         if raw is not None:
             base.with_suffix(".npz").write_bytes(raw)
         elif arrs is not None:
             np.savez(base.with_suffix(".npz"), **arrs)
         else:
             shutil.copy(nz, base.with_suffix(".npz"))
+        if jtext is None:
+            d = json.loads(js.read_text())
+            d["npz_sha256"] = hashlib.sha256(base.with_suffix(".npz").read_bytes()).hexdigest()
+            jtext = json.dumps(d)
+        base.with_suffix(".json").write_text(jtext)
         return base
 
     def doc_with(fn):
@@ -371,12 +388,22 @@ def test_monitor_load_refuses_corrupt_files(monitor, tmp_path):
         variant(doc_with(lambda d: d.pop("fitted"))),
         variant(doc_with(lambda d: d["params"].update(window="x"))),
         variant(doc_with(lambda d: d["params"].update(bogus=1))),
-        variant(doc_with(lambda d: d["params"].update(alpha=3))),
-        variant(doc_with(lambda d: d["params"].update(init_spatial={"gain": 1}))),
+        variant(doc_with(lambda d: d["params"]["detector"]["spatial"].update(inflation="x"))),
+        variant(doc_with(lambda d: d["params"]["detector"].update(alignment={}))),
+        variant(doc_with(lambda d: d["params"]["votes"].update(n_recent=0))),
+        variant(doc_with(lambda d: d["params"]["features"][0].update(part="unknown"))),
+        variant(doc_with(lambda d: d["identifier"]["params"].update(init_spatial={"gain": 1}))),
+        variant(doc_with(lambda d: d["identifier"]["params"].update(priors="sometimes"))),
+        variant(doc_with(lambda d: d["state"].update(count=-1))),
+        variant(doc_with(lambda d: d["state"]["votes"]["votes"].update(spatial="x"))),
+        variant(doc_with(lambda d: d["state"]["votes"]["votes"].pop("noise"))),
+        variant(doc_with(lambda d: d.pop("npz_sha256"))),
+        variant(doc_with(lambda d: d.update(npz_sha256="0" * 64))),
         variant(doc_with(lambda d: d["fitted"].update(variance_train="x"))),
         variant(doc_with(lambda d: d["fitted"].update(variance_train=-1.0))),
         variant(doc_with(lambda d: d.update(version=99))),
-        variant(doc_with(lambda d: d["params"].update(n_noise=7))),  # features no longer match the models
+        variant(doc_with(lambda d: d["params"]["features"][2]["params"].update(n_lags=7))),  # != the models
+        variant(arrs={**arrays, "state_y": arrays["state_y"][:, :3]}),
         variant(raw=b"garbage"),
         variant(raw=nz.read_bytes()[:200]),
         variant(arrs={"centres": np.array([object()], dtype=object)}),
@@ -583,7 +610,7 @@ def test_inputs_are_left_untouched(proc, data, kw, monitor):
     for t in range(90):
         monitor.update(y[t], u[t])
     monitor.reset()
-    mon = MismatchMonitor(centres=centres, bin_width=20.0, delay=1, valid_bins=vb, **MON)
+    mon = MismatchMonitor(centres=centres, bin_width=20.0, delay=1, **_parts(identifier__valid_bins=vb))
     mon.fit(data.y[:300].copy(), data.u[:300].copy())
     for a, b in zip((y, u, centres, vb), keep):
         np.testing.assert_array_equal(a, b)

@@ -1,8 +1,9 @@
 """cdmpm: model-plant mismatch detection for cross-directional processes from routine closed-loop data."""
 
-from . import datasets, detectors, grid, io, reference, scenarios
-from .detectors import Calibration, GaussianModel, OneClassModel
+from . import datasets, detectors, features, grid, io, reference, scenarios, votes, windows
+from .detectors import Calibration, GaussianModel, OneClassModel, PartDetector
 from .errors import CdmpmError, DataError, DimensionError, NotIdentifiableError, ParameterError
+from .features import FeatureMap, NoiseFeatures, SpatialFeatures, TemporalFeatures, register_part
 from .identify import ClosedLoopIdentifier, Diagnostics, IdentificationResult, Regularization, identify
 from .model import (
     CDProcess,
@@ -21,8 +22,11 @@ from .monitor import MismatchMonitor
 from .mpc import CDMPC, MPCConfig
 from .report import MonitorReport
 from .simulate import PlantChange, PlantHistory, Realism, SimulationResult, SolverStats, simulate
+from .stream import StreamState
+from .votes import VoteRule, VoteState
+from .windows import WindowIdentifier
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 
 __all__ = [
     "CDProcess",
@@ -65,4 +69,17 @@ __all__ = [
     "OneClassModel",
     "GaussianModel",
     "Calibration",
+    "FeatureMap",
+    "NoiseFeatures",
+    "PartDetector",
+    "SpatialFeatures",
+    "StreamState",
+    "TemporalFeatures",
+    "VoteRule",
+    "VoteState",
+    "WindowIdentifier",
+    "features",
+    "register_part",
+    "votes",
+    "windows",
 ]

@@ -29,7 +29,7 @@ def _estimates(res) -> dict:
         "width_mm": res.spatial.width,
         "divergence": res.spatial.divergence,
         "attenuation": res.spatial.attenuation,
-        "pole": res.f,
+        "f": res.f,
         "temporal_gain_h": res.h,
         "delay": res.delay,
         "knots": res.c.tolist(),
@@ -74,7 +74,7 @@ def cmd_demo(args) -> int:
     plots.plot_colormaps(sim.y, sim.u, targets[1], events=events, overwrite=args.overwrite)
     hist = sim.plant
     truth = {"gain": hist.gain, "width": hist.width, "divergence": hist.divergence, "attenuation": hist.attenuation,
-             "pole": hist.pole}
+             "f": hist.pole}
     plots.plot_detection(rep, targets[2], truth=truth, training=mon.training_report_, events=events,
                          overwrite=args.overwrite)
     rep.to_csv(targets[3], overwrite=args.overwrite)
@@ -102,6 +102,7 @@ def cmd_demo(args) -> int:
 def cmd_monitor(args) -> int:
     """Train a monitor on one data file and score another; write the report (and the monitor)."""
     from .monitor import MismatchMonitor
+    from .windows import WindowIdentifier
 
     if args.out and args.output:
         raise CdmpmError("give either --out DIR or -o REPORT.csv, not both")
@@ -116,7 +117,7 @@ def cmd_monitor(args) -> int:
         raise CdmpmError(f"--train has {train.y.shape[1]} bins x {train.u.shape[1]} actuators but --data has "
                          f"{data.y.shape[1]} x {data.u.shape[1]}")
     mon = MismatchMonitor(centres=train.centres, bin_width=train.bin_width, delay=args.delay, window=args.window,
-                          step=args.step, valid_bins=train.valid_bins)
+                          step=args.step, identifier=WindowIdentifier(valid_bins=train.valid_bins))
     mon.fit(train.y, train.u, progress=not args.quiet)
     rep = mon.score(data.y, data.u, progress=not args.quiet)
     csv_path.parent.mkdir(parents=True, exist_ok=True)
@@ -226,7 +227,7 @@ def cmd_identify(args) -> int:
                    delay=args.delay, na=args.na, nb=args.nb, p=args.p, n_iter=args.n_iter,
                    valid_bins=data.valid_bins)
     est = _estimates(res)
-    for key in ("gain", "width_mm", "divergence", "attenuation", "pole", "delay", "iterations", "identifiable"):
+    for key in ("gain", "width_mm", "divergence", "attenuation", "f", "delay", "iterations", "identifiable"):
         print(f"{key:14s} {est[key]}")
     if args.json:
         _write_json(pathlib.Path(args.json), est, args.overwrite)
@@ -277,7 +278,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--n-seeds", type=int, help="--grid: seeds 0..N-1 (instead of --seeds)")
     p.add_argument("--cache", default=".cache/grid", help="--grid: folder of the identified windows")
     p.add_argument("--jobs", type=int, default=1, help="--grid: processes for the identification")
-    p.add_argument("--option", action="append", default=[], help="--grid: monitor option name=value")
+    p.add_argument("--option", action="append", default=[], help="--grid: a detection option as set_params takes it, "
+                   "name=value (detector__false_alarm_rate=0.03, votes__n_recent=3, features__temporal__kind=pole)")
     p.add_argument("--cached-only", action="store_true", help="--grid: score only the runs already in the cache")
     p.add_argument("--csv", help="--grid: write one row per run to this CSV file")
     p.add_argument("--overwrite", action="store_true")

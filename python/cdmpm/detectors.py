@@ -26,9 +26,12 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import stats
 
-from .errors import DataError
+from ._params import ParamsMixin
+from ._validate import check_int, check_positive
+from .errors import DataError, ParameterError
 
-__all__ = ["DETECTORS", "Calibration", "GaussianModel", "OneClassModel", "RESAMPLING_KINDS", "calibrate"]
+__all__ = ["DETECTORS", "Calibration", "GaussianModel", "OneClassModel", "PartDetector", "RESAMPLING_KINDS",
+           "calibrate"]
 
 #: The detectors a part can use.
 DETECTORS = ("gaussian", "svm")
@@ -370,3 +373,152 @@ def calibrate(X, fit, *, rate: float, guard: int, n_folds: int, window_fraction:
                       held_out_mean=m, held_out_sd=s, n_effective=n_eff, held_out_rate=float(np.mean(held > thr)),
                       in_sample_mean=float(np.mean(g_in)))
     return model, cal
+
+
+#: The paper's variance inflation of the SVM's resampling per part (SPEC section 4: alpha_T, alpha_S, alpha_N).
+SVM_INFLATION = {"temporal": 3.0, "spatial": 1.5, "noise": 3.0}
+
+
+def _fraction(x, name: str, lo: float, hi: float, *, closed_hi: bool = True) -> float:
+    if isinstance(x, bool) or not isinstance(x, (int, float, np.floating)):
+        raise ParameterError(f"{name} must be a number in ({lo}, {hi}{']' if closed_hi else ')'}, got {x!r}")
+    if not (lo < x < hi or (closed_hi and x == hi)):
+        raise ParameterError(f"{name} must be in ({lo}, {hi}{']' if closed_hi else ')'}, got {x!r}")
+    return float(x)
+
+
+class PartDetector(ParamsMixin):
+    """The detector of one model part and its calibration: configuration, and after :meth:`fit` the fitted model.
+
+    Parameters
+    ----------
+    kind : {"gaussian", "svm"}
+        :class:`GaussianModel` (default) or the paper's resampled one-class SVM (:class:`OneClassModel`).
+    false_alarm_rate : float or None
+        Target rate of alarms on normal windows (default 0.01); None (SVM only) keeps the SVM's own decision
+        uncalibrated, as in the paper.
+    shrinkage : float
+        Gaussian: weight of the identity in the correlation matrix, in (0, 1] (default 0.3).
+    n_folds : int
+        Blocks of the cross-validation that calibrates the threshold (default 5).
+    inflation : float, optional
+        SVM: variance inflation of the resampling (default the paper's 3 temporal, 1.5 spatial, 3 noise).
+    n_resample : int
+        SVM: synthetic vectors (default 500).
+    nu : float
+        SVM: ``OneClassSVM`` nu, in (0, 1] (default 0.02).
+    rbf_gamma : "scale" or float
+        SVM: RBF kernel coefficient on the standardised features (default ``"scale"``: ``1 / (2 d Var(Z))`` of
+        the resampled set ``Z``).
+    resampling : {"covariance", "per_coefficient"}
+        SVM: synthetic vectors from the leading principal components plus a floor (default) or per coefficient as
+        in SPEC section 4 (:meth:`OneClassModel.fit`).
+    variance_kept, variance_floor : float
+        SVM: share of the training variance in the leading components (default 0.95) and the variance of every
+        other direction in units of a coefficient's training variance (default 0.1).
+    seed : int
+        SVM: seed of the resampling (each part draws from its own stream).
+
+    Attributes
+    ----------
+    model_ : GaussianModel or OneClassModel
+    calibration_ : Calibration or None
+        None for the SVM's own decision (``false_alarm_rate=None``).
+    """
+
+    _PARAMS = ("kind", "false_alarm_rate", "shrinkage", "n_folds", "inflation", "n_resample", "nu", "rbf_gamma",
+               "resampling", "variance_kept", "variance_floor", "seed")
+
+    def __init__(self, kind="gaussian", false_alarm_rate=0.01, shrinkage=0.3, n_folds=5, inflation=None,
+                 n_resample=500, nu=0.02, rbf_gamma="scale", resampling="covariance", variance_kept=0.95,
+                 variance_floor=0.1, seed=0):
+        self.kind = kind
+        self.false_alarm_rate = false_alarm_rate
+        self.shrinkage = shrinkage
+        self.n_folds = n_folds
+        self.inflation = inflation
+        self.n_resample = n_resample
+        self.nu = nu
+        self.rbf_gamma = rbf_gamma
+        self.resampling = resampling
+        self.variance_kept = variance_kept
+        self.variance_floor = variance_floor
+        self.seed = seed
+
+    def check(self) -> None:
+        """Raise :class:`~cdmpm.errors.ParameterError` naming the first bad parameter."""
+        if self.kind not in DETECTORS:
+            raise ParameterError(f"detector kind must be one of {DETECTORS}, got {self.kind!r}")
+        if self.false_alarm_rate is None:
+            if self.kind != "svm":
+                raise ParameterError("false_alarm_rate=None (the paper's uncalibrated decision) needs kind='svm'")
+        else:
+            _fraction(self.false_alarm_rate, "false_alarm_rate", 0.0, 0.5, closed_hi=False)
+        _fraction(self.shrinkage, "shrinkage", 0.0, 1.0)
+        check_int(self.n_folds, "n_folds", minimum=2)
+        if self.inflation is not None:
+            check_positive(self.inflation, "inflation")
+        check_int(self.n_resample, "n_resample", minimum=10)
+        _fraction(self.nu, "nu", 0.0, 1.0)
+        g = self.rbf_gamma
+        if not (g == "scale" or (isinstance(g, (int, float, np.floating)) and not isinstance(g, bool)
+                                 and np.isfinite(g) and g > 0)):
+            raise ParameterError(f"rbf_gamma must be 'scale' or a number > 0, got {g!r}")
+        if self.resampling not in RESAMPLING_KINDS:
+            raise ParameterError(f"resampling must be one of {RESAMPLING_KINDS}, got {self.resampling!r}")
+        _fraction(self.variance_kept, "variance_kept", 0.0, 1.0)
+        check_positive(self.variance_floor, "variance_floor")
+        check_int(self.seed, "seed", minimum=0)
+
+    @property
+    def model_class(self) -> type:
+        return GaussianModel if self.kind == "gaussian" else OneClassModel
+
+    def _fit_function(self, part: str, index: int):
+        """``fit(X) -> model`` (the same for the final fit and every cross-validation fold)."""
+        if self.kind == "gaussian":
+            return lambda X: GaussianModel.fit(X, shrinkage=float(self.shrinkage))
+        inflation = SVM_INFLATION.get(part, 3.0) if self.inflation is None else float(self.inflation)
+        # One random stream per part, so that one part's feature length does not change another's draws.
+        return lambda X: OneClassModel.fit(
+            X, inflation, n_resample=int(self.n_resample), nu=float(self.nu), gamma=self.rbf_gamma,
+            rng=np.random.default_rng([int(self.seed), index]), resampling=self.resampling,
+            variance_kept=float(self.variance_kept), variance_floor=float(self.variance_floor))
+
+    def fit(self, X, *, part: str, index: int, window_rate: float, guard: int,
+            window_fraction: float) -> PartDetector:
+        """Fit the model on the training windows' features ``X`` (time order) and calibrate its threshold.
+
+        ``window_rate`` is the per-window rate the vote turns into ``false_alarm_rate`` (:func:`window_rate`);
+        ``guard`` and ``window_fraction`` as in :func:`calibrate`; ``part`` and ``index`` select the SVM's
+        inflation and random stream.
+        """
+        fit = self._fit_function(part, index)
+        if self.false_alarm_rate is None:
+            self.model_, self.calibration_ = fit(X), None
+        else:
+            self.model_, self.calibration_ = calibrate(
+                X, fit, rate=window_rate, guard=guard, n_folds=int(self.n_folds), window_fraction=window_fraction,
+                alarm_rate=float(self.false_alarm_rate))
+        return self
+
+    def decision(self, X, *, variance_factor: float = 1.0) -> np.ndarray:
+        """Decision values ``p`` (> 0 inside) of feature rows ``X``.
+
+        ``variance_factor``: the rows are means of windows whose covariance is this times a window's (the Gaussian
+        statistic is divided by it, so the calibration holds).
+        """
+        if self.calibration_ is None:
+            return self.model_.decision(X)
+        stat = self.model_.statistic(X)
+        if variance_factor != 1.0:
+            stat = stat / variance_factor
+        return self.calibration_.threshold - self.model_.transform(stat)
+
+    def clone(self) -> PartDetector:
+        """An unfitted copy with the same parameters."""
+        return type(self)(**self.get_params())
+
+    def __repr__(self) -> str:
+        changed = {k: v for k, v in self.get_params().items() if v != type(self)().get_params()[k]}
+        return f"PartDetector({', '.join(f'{k}={v!r}' for k, v in changed.items())})"

@@ -22,8 +22,20 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ._params import ParamsMixin
+from ._validate import check_int
+from .errors import DataError, ParameterError
+
 __all__ = [
+    "FEATURE_PARTS",
+    "FeatureMap",
+    "Nominal",
+    "NoiseFeatures",
+    "SpatialFeatures",
+    "TemporalFeatures",
     "WindowEstimate",
+    "default_features",
+    "register_part",
     "SPATIAL_KINDS",
     "TEMPORAL_KINDS",
     "noise_features",
@@ -193,3 +205,172 @@ def output_variance(y: np.ndarray, valid_bins: np.ndarray | None = None) -> floa
     if not ok.any():
         return float("nan")
     return float(np.mean(np.nanvar(y[:, ok], axis=0, ddof=1)))
+
+
+# -- the feature map of each model part -------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Nominal:
+    """The model the monitor's windows are read against: the controller's actuator centres (bins), the bin width
+    (mm), the delay (samples), and the number ``p`` of spatial knots identified."""
+
+    centres: np.ndarray
+    bin_width: float
+    delay: int
+    p: int
+
+    @property
+    def n_local(self) -> int:
+        """Bins within about two zones of a centre (twice the median actuator spacing, at least 2)."""
+        c = np.asarray(self.centres, dtype=float)
+        spacing = float(np.median(np.abs(np.diff(c)))) if c.size > 1 else 1.0
+        return max(2, int(round(2.0 * spacing)))
+
+
+class FeatureMap(ParamsMixin):
+    """A model part's feature map: ``part(est, nominal)`` is the feature vector of one window.
+
+    Subclasses set ``name`` (the part's name in reports) and ``process`` (True for a part of the process model,
+    whose votes the noise-onset hold-off holds), and implement ``size``, ``check`` and ``__call__``.
+    """
+
+    name = ""
+    process = True
+
+    def check(self, nominal) -> None:  # pragma: no cover - every registered part overrides it
+        raise NotImplementedError
+
+    def size(self, nominal) -> int:  # pragma: no cover
+        raise NotImplementedError
+
+    def __call__(self, est: WindowEstimate, nominal) -> np.ndarray:  # pragma: no cover
+        raise NotImplementedError
+
+    def to_dict(self) -> dict:
+        return {"part": self.name, "params": self.get_params()}
+
+    def __repr__(self) -> str:
+        args = ", ".join(f"{k}={v!r}" for k, v in self.get_params().items())
+        return f"{type(self).__name__}({args})"
+
+    def __eq__(self, other) -> bool:
+        return type(self) is type(other) and self.get_params() == other.get_params()
+
+    __hash__ = None  # mutable, as scikit-learn's estimators
+
+
+class TemporalFeatures(FeatureMap):
+    """Temporal feature vector (:func:`temporal_features`).
+
+    Parameters
+    ----------
+    kind : {"summary", "pole", "parametric", "nonparametric", "combined"}
+        Default ``"summary"``, ``[logit f, ir_d / ir_(d+1)]`` (docs/monitoring.md).
+    n_lags : int
+        Impulse-response length of the IR kinds (lag 0 first, default 50, at least ``delay + 1``).
+    n_nonparametric : int
+        Lags of the nonparametric IR in ``"combined"`` (default 10).
+    """
+
+    name = "temporal"
+    _PARAMS = ("kind", "n_lags", "n_nonparametric")
+
+    def __init__(self, kind="summary", n_lags=50, n_nonparametric=10):
+        self.kind = kind
+        self.n_lags = n_lags
+        self.n_nonparametric = n_nonparametric
+
+    def check(self, nominal) -> None:
+        if self.kind not in TEMPORAL_KINDS:
+            raise ParameterError(f"temporal features kind must be one of {TEMPORAL_KINDS}, got {self.kind!r}")
+        check_int(self.n_lags, "n_lags", minimum=nominal.delay + 1)
+        check_int(self.n_nonparametric, "n_nonparametric", minimum=nominal.delay + 1)
+
+    def size(self, nominal) -> int:
+        return {"summary": 2, "pole": 1, "parametric": int(self.n_lags), "nonparametric": int(self.n_lags),
+                "combined": int(self.n_lags) + int(self.n_nonparametric)}[self.kind]
+
+    def __call__(self, est, nominal) -> np.ndarray:
+        return temporal_features(est, int(self.n_lags), self.kind, n_nonparametric=int(self.n_nonparametric))
+
+
+class SpatialFeatures(FeatureMap):
+    """Spatial feature vector (:func:`spatial_features`).
+
+    Parameters
+    ----------
+    kind : {"summary", "nonparametric", "rescaled"}
+        Default ``"summary"``: the log gains within about two and four zones of a centre (``n_local`` of the
+        nominal model, twice the actuator spacing in bins).
+    """
+
+    name = "spatial"
+    _PARAMS = ("kind",)
+
+    def __init__(self, kind="summary"):
+        self.kind = kind
+
+    def check(self, nominal) -> None:
+        if self.kind not in SPATIAL_KINDS:
+            raise ParameterError(f"spatial features kind must be one of {SPATIAL_KINDS}, got {self.kind!r}")
+
+    def size(self, nominal) -> int:
+        return 2 if self.kind == "summary" else int(nominal.p)
+
+    def __call__(self, est, nominal) -> np.ndarray:
+        return spatial_features(est, self.kind, n_local=nominal.n_local)
+
+
+class NoiseFeatures(FeatureMap):
+    """Noise feature vector: coefficients 1..``n_lags`` of ``1/A(q)`` (default 5).
+
+    SPEC's 30 coefficients add dimensions that the few training windows cannot calibrate; the first five carry
+    every noise change of the condition grid (docs/monitoring.md).
+    """
+
+    name = "noise"
+    process = False
+    _PARAMS = ("n_lags",)
+
+    def __init__(self, n_lags=5):
+        self.n_lags = n_lags
+
+    def check(self, nominal) -> None:
+        check_int(self.n_lags, "n_lags", minimum=1)
+
+    def size(self, nominal) -> int:
+        return int(self.n_lags)
+
+    def __call__(self, est, nominal) -> np.ndarray:
+        return noise_features(est, int(self.n_lags))
+
+
+#: Feature maps by part name; :func:`register_part` adds one (reports and verdicts name parts by these keys).
+FEATURE_PARTS: dict = {"temporal": TemporalFeatures, "spatial": SpatialFeatures, "noise": NoiseFeatures}
+
+
+def register_part(cls) -> type:
+    """Make a :class:`FeatureMap` subclass available to monitors and their saved files under ``cls.name``.
+
+    The class sets ``name``, ``process`` and ``_PARAMS`` (its keyword arguments) and implements ``check``,
+    ``size`` and ``__call__``; usable as a decorator.
+    """
+    if not (isinstance(cls, type) and issubclass(cls, FeatureMap)) or not cls.name:
+        raise ParameterError("register_part needs a feature-map class with a name")
+    FEATURE_PARTS[cls.name] = cls
+    return cls
+
+
+def default_features() -> dict:
+    """The default feature map of every built-in part, in report order (temporal, spatial, noise)."""
+    return {"temporal": TemporalFeatures(), "spatial": SpatialFeatures(), "noise": NoiseFeatures()}
+
+
+def feature_from_dict(d: dict) -> FeatureMap:
+    """The inverse of ``part.to_dict()``."""
+    try:
+        cls = FEATURE_PARTS[d["part"]]
+        return cls(**d["params"])
+    except (KeyError, TypeError) as exc:
+        raise DataError(f"not a saved feature map: {type(exc).__name__}: {exc}") from None

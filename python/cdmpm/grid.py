@@ -3,7 +3,7 @@
 The study has two stages, because they cost very different amounts:
 
 1. :func:`identify_case` simulates one (condition, case, seed) and identifies every window with the monitor's
-   default identification settings (:data:`IDENTIFICATION_PARAMS` at their defaults); the per-window estimates
+   default identification settings (a default :class:`cdmpm.WindowIdentifier`); the per-window estimates
    (:class:`cdmpm.features.WindowEstimate`) are kept in a cache folder as NPZ, one file per run. This is the
    expensive part (seconds per run).
 2. :func:`score_case` fits the monitor's detectors on the training windows of a cached run and scores the rest,
@@ -20,6 +20,7 @@ after one.
 
 from __future__ import annotations
 
+import copy
 import csv
 import functools
 import multiprocessing as mp
@@ -31,27 +32,23 @@ import numpy as np
 
 from . import scenarios as _scenarios
 from .features import WindowEstimate
-from .monitor import MismatchMonitor, _window_ends
+from .monitor import MismatchMonitor
 from .study import evaluate
+from .windows import WindowIdentifier, window_ends
 
-__all__ = ["IDENTIFICATION_PARAMS", "cache_path", "format_summary", "identify_case", "load_record", "run_grid",
+__all__ = ["cache_path", "format_summary", "identify_case", "load_record", "run_grid",
            "save_record", "score_case", "summarise", "write_csv"]
-
-#: Monitor parameters that change the identification of a window (the cache depends on these only).
-IDENTIFICATION_PARAMS = ("window", "step", "na", "nb", "p", "n_iter", "tol", "init_spatial", "regularization",
-                         "priors", "valid_bins", "detrend", "operating_point", "backend")
-
 
 @functools.cache
 def _fingerprint() -> str:
-    """The identification settings and version a cached run is valid for."""
+    """The identification settings and version a cached run is valid for (the monitor's defaults)."""
     import json
 
     from . import __version__
 
     mon = MismatchMonitor(centres=[0.0], bin_width=1.0)
-    return json.dumps({"version": __version__, **{k: repr(getattr(mon, k)) for k in IDENTIFICATION_PARAMS}},
-                      sort_keys=True)
+    settings = {"window": mon.window, "step": mon.step, **WindowIdentifier().get_params()}
+    return json.dumps({"version": __version__, **{k: repr(v) for k, v in settings.items()}}, sort_keys=True)
 
 
 def cache_path(cache_dir, condition: str, case: str, seed: int) -> pathlib.Path:
@@ -59,9 +56,11 @@ def cache_path(cache_dir, condition: str, case: str, seed: int) -> pathlib.Path:
     return pathlib.Path(cache_dir) / safe / case / f"seed{int(seed):03d}.npz"
 
 
-def _monitor(scenario, options) -> MismatchMonitor:
+def _monitor(scenario) -> MismatchMonitor:
     proc = scenario.process
-    return MismatchMonitor(centres=proc.centres, bin_width=proc.bin_width, delay=proc.delay, **options)
+    mon = MismatchMonitor(centres=proc.centres, bin_width=proc.bin_width, delay=proc.delay)
+    mon.n_bins_ = proc.n_bins
+    return mon
 
 
 def identify_case(condition: str, case: str, seed: int, cache_dir, *, reuse=None) -> dict:
@@ -79,25 +78,27 @@ def identify_case(condition: str, case: str, seed: int, cache_dir, *, reuse=None
         except ValueError:  # made with other settings: identify again
             pass
     sim = scen.run(seed)
-    mon = _monitor(scen, {})
+    mon = _monitor(scen)
+    setup = mon._setup()
+    W, S = setup.window, setup.step
     a, b = scen.training
-    ends_train, rows_train = mon._training_rows(sim.y[a:b], sim.u[a:b]) if reuse is None else (
-        reuse["train_end"], reuse["train_rows"])
-    c = mon._checked()
-    if reuse is not None:
-        mon.operating_point_ = reuse["operating_point"]
-        mon.regularization_ = None  # the default priors="window": every window tunes its own
-    ends = _window_ends(sim.y.shape[0] - b, c["window"], c["step"]) + b
+    if reuse is None:
+        y, u = mon._arrays(sim.y[a:b], sim.u[a:b], setup, "y_train", "u_train")
+        ident = copy.deepcopy(setup.identifier).fit(y, u, setup.nominal, window=W, step=S)
+        ends_train = window_ends(y.shape[0], W, S)
+        rows_train = mon._rows(y, u, ends_train, ident, setup)
+    else:
+        ident, ends_train, rows_train = reuse["identifier"], reuse["train_end"], reuse["train_rows"]
+    ends = window_ends(sim.y.shape[0] - b, W, S) + b
     change = _scenarios.MATRIX_CHANGE
-    reg = mon._regularization_for_windows()
     rows = []
     for e in ends:
         if reuse is not None and e <= change:
             rows.append(reuse["score_rows"][int(np.flatnonzero(reuse["score_end"] == e)[0])])
         else:
-            rows.append(mon._window_row(sim.y[e - c["window"]:e], sim.u[e - c["window"]:e], c, reg))
+            rows.append(mon._row(sim.y[e - W:e], sim.u[e - W:e], ident, setup))
     record = {"train_end": np.asarray(ends_train), "train_rows": rows_train, "score_end": ends, "score_rows": rows,
-              "operating_point": mon.operating_point_}
+              "identifier": ident}
     save_record(path, record)
     return record
 
@@ -113,7 +114,7 @@ def _rows_from(npz, prefix: str) -> list:
     ests = WindowEstimate.unstack({k[len(prefix) + 1:]: npz[k] for k in npz.files if k.startswith(prefix + "_")
                                    and k != f"{prefix}_variance" and k != f"{prefix}_end"})
     var = npz[f"{prefix}_variance"]
-    return [{"estimate": e, "variance": float(v), "identifiable": e.identifiable} for e, v in zip(ests, var)]
+    return [{"estimate": e, "variance": float(v)} for e, v in zip(ests, var)]
 
 
 def save_record(path, record) -> None:
@@ -122,8 +123,8 @@ def save_record(path, record) -> None:
     arrays = {"train_end": record["train_end"], "score_end": record["score_end"], "fingerprint": _fingerprint()}
     arrays.update(_rows_arrays(record["train_rows"], "train"))
     arrays.update(_rows_arrays(record["score_rows"], "score"))
-    if record["operating_point"] is not None:
-        arrays["op_y"], arrays["op_u"] = record["operating_point"]
+    if record["identifier"].offsets_ is not None:
+        arrays["op_y"], arrays["op_u"] = record["identifier"].offsets_
     tmp = path.with_name(path.name + ".tmp")
     with open(tmp, "wb") as fh:
         np.savez(fh, **arrays)
@@ -135,26 +136,33 @@ def load_record(path) -> dict:
     with np.load(path, allow_pickle=False) as npz:
         if "fingerprint" not in npz.files or str(npz["fingerprint"]) != _fingerprint():
             raise ValueError(f"{path} was identified with other settings or another cdmpm version")
-        op = (npz["op_y"], npz["op_u"]) if "op_y" in npz.files else None
+        ident = WindowIdentifier()
+        ident.offsets_ = (npz["op_y"], npz["op_u"]) if "op_y" in npz.files else None
+        ident.regularization_ = None  # the default priors="window": every window tunes its own
         return {"train_end": npz["train_end"], "score_end": npz["score_end"], "train_rows": _rows_from(npz, "train"),
-                "score_rows": _rows_from(npz, "score"), "operating_point": op}
+                "score_rows": _rows_from(npz, "score"), "identifier": ident}
 
 
 def score_case(condition: str, case: str, record: dict, *, options=None) -> dict:
     """Fit the detectors on a cached run's training windows, score the rest, evaluate against the truth.
 
-    ``options`` are monitor parameters of the detection stage; those of :data:`IDENTIFICATION_PARAMS` are refused,
-    because the cached windows were identified with their defaults.
+    ``options`` are monitor parameters of the detection stage, as :meth:`cdmpm.MismatchMonitor.set_params` takes
+    them (``detector__false_alarm_rate``, ``votes__n_recent``, ``features__temporal__kind``, ...); the
+    identifier's and the window's are refused, because the cached windows were identified with their defaults.
     """
     options = dict(options or {})
-    fixed = sorted(set(options) & set(IDENTIFICATION_PARAMS))
+    fixed = sorted(k for k in options if k.split("__")[0] in ("identifier", "window", "step", "centres",
+                                                             "bin_width", "delay"))
     if fixed:
         raise ValueError(f"options {fixed} change the identification, which the cache holds at the monitor's "
                          f"defaults; only detection options can be compared on cached windows")
     scen = _scenarios.condition_grid()[condition][case]
-    mon = _monitor(scen, options)
-    mon._fit_rows(record["train_end"], record["train_rows"])
-    rep = mon._report(record["score_end"], record["score_rows"], mon._checked(), mon._votes())
+    mon = _monitor(scen).set_params(**options)
+    setup = mon._setup()
+    mon._fit_rows(record["train_end"], record["train_rows"], record["identifier"], setup)
+    ends = record["score_end"]
+    rep, _ = mon._report(ends, np.full(len(ends), np.nan), record["score_rows"], setup.votes.start(setup.parts),
+                         setup)
     out = evaluate(scen, rep)
     out["condition"] = condition
     truth = scen.truth

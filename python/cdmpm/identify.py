@@ -171,9 +171,18 @@ class IdentificationResult:
         return cached
 
     @property
-    def time_constant(self) -> float:
+    def time_constant_samples(self) -> float:
         """``Tp / Ts = -1 / ln f`` in samples (multiply by the scan time for seconds)."""
         return float(-1.0 / np.log(self.f)) if 0 < self.f < 1 else float("nan")
+
+    @property
+    def time_constant(self) -> float:
+        """Deprecated: the time constant in samples (``CDProcess.time_constant`` is in seconds)."""
+        import warnings
+
+        warnings.warn("IdentificationResult.time_constant is deprecated; use time_constant_samples (samples)",
+                      DeprecationWarning, stacklevel=2)
+        return self.time_constant_samples
 
     def noise_impulse_response(self, n: int = 30) -> np.ndarray:
         """Coefficients 1..n of ``1/A(q)`` (the identified noise model ``H``), shape (n,)."""

@@ -337,9 +337,18 @@ class CDProcess:
         return int(self.centres.size)
 
     @property
-    def gain(self) -> float:
-        """Temporal gain ``h = 1 - f`` (unit steady-state gain)."""
+    def h(self) -> float:
+        """Temporal gain ``h = 1 - f`` (unit steady-state gain; the spatial gain is ``spatial.gain``)."""
         return 1.0 - self.pole
+
+    @property
+    def gain(self) -> float:
+        """Deprecated: the temporal gain ``h`` (``gain`` means the spatial gain everywhere else)."""
+        import warnings
+
+        warnings.warn("CDProcess.gain is deprecated; use CDProcess.h (temporal) or CDProcess.spatial.gain",
+                      DeprecationWarning, stacklevel=2)
+        return self.h
 
     @property
     def time_constant(self) -> float:
@@ -361,7 +370,7 @@ class CDProcess:
         k = np.arange(int(n))
         out = np.zeros(int(n))
         after = k >= self.delay
-        out[after] = self.gain * self.pole ** (k[after] - self.delay)
+        out[after] = self.h * self.pole ** (k[after] - self.delay)
         return out
 
     def replace(self, **changes) -> CDProcess:

@@ -1,467 +1,241 @@
-"""Model-plant mismatch monitor (SPEC section 4, paper Sec. 4): moving-window identification, one detector per
-model part with a calibrated false-alarm rate, scores, alarms, verdicts, and the variance-based baseline.
+"""Model-plant mismatch monitor (SPEC section 4, paper Sec. 4), composed of parts with one job each.
 
-How it works
-------------
-Every ``step`` scans the last ``window`` scans are identified with :func:`cdmpm.identify`. Each window gives one
-feature vector per part (:mod:`cdmpm.features`); the defaults are low-dimensional summaries:
+- :class:`cdmpm.windows.WindowIdentifier`: every ``step`` scans, the last ``window`` scans -> one
+  :class:`cdmpm.features.WindowEstimate`;
+- a feature map per model part (:mod:`cdmpm.features`: temporal, spatial, noise, and any registered part):
+  estimate -> feature vector;
+- a :class:`cdmpm.detectors.PartDetector` per part, fitted on the training windows' features, whose alarm
+  threshold is calibrated so that alarms on new normal data come at ``false_alarm_rate`` or less;
+- the :class:`cdmpm.votes.VoteRule` over recent windows, with the noise-onset hold-off.
 
-- temporal (``temporal_features="summary"``): ``logit f`` of the first-order fit and the ratio of the first two
-  lags of the nonparametric unit-gain response ``B/A`` after the delay;
-- spatial (``spatial_features="summary"``): the logarithms of the steady-state response summed within about two
-  and about four zones of an actuator's centre (from SPEC's knots ``c``);
-- noise: coefficients 1..``n_noise`` of ``1/A``.
-
-A detector per part (:mod:`cdmpm.detectors`) is fitted on the training windows: by default
-(``detector="gaussian"``) a Gaussian model with a shrunk correlation matrix whose statistic is the squared
-Mahalanobis distance per feature; ``detector="svm"`` is the paper's resampled one-class SVM. Its alarm threshold
-is calibrated on training windows that it did not see (blocked cross-validation in time, with a guard of the
-windows that share scans), so that alarms on new normal data come at about ``false_alarm_rate`` or less: the
-per-window exceedance rate is chosen so that the vote below fires at that rate for overlapping windows
-(:func:`cdmpm.detectors.window_rate`), and the threshold is a prediction bound of the held-out statistics at
-that rate (:func:`cdmpm.detectors.calibrate`). The decision value ``p = threshold - g(statistic)``
-is positive inside the normal cluster, as the paper's eq. 28. ``false_alarm_rate=None`` with ``detector="svm"``
-keeps the paper's uncalibrated SVM decision.
-
-The score ``s`` is the fraction of the last ``n_recent`` windows with ``p < 0`` (eq. 31; windows before the first
-and windows that are not identifiable count as not negative, and the divisor is always ``n_recent``); an alarm is
-``s >= threshold``. With ``n_average > 1`` each window is scored on the mean of the features of the last
-``n_average`` identifiable windows (the statistic rescaled by the variance of such a mean, so the calibration
-holds); windows before ``n_average`` are in do not vote.
-
-Noise-onset hold-off: a window that straddles a change of the noise model holds two noise models, which one
-``A(q)`` cannot fit; in closed loop the coloured residual then biases the process estimates for as long as the
-window overlaps the change. So when the noise part turns negative after a window inside, the spatial and temporal
-votes of that window and of the next ``noise_holdoff - 1`` are counted as not negative (the report's
-``noise_hold`` column); if the noise part returns inside during the hold, the held votes count again.
-
-Operating point: by default (``operating_point="training"``) every window has the training period's per-bin and
-per-actuator means removed rather than its own (in closed loop a window's means correlate with the noise through
-the feedback); use ``"window"`` when the operating point moves between training and scoring.
+The monitor's stream (the last scans, the votes, the time index) is one value, :class:`StreamState`, kept as
+``state_``: :meth:`MismatchMonitor.update` takes a scan or a block of scans and replaces it only once the scans are
+accepted, and :meth:`MismatchMonitor.save` writes it with the fitted parts, so a loaded monitor resumes exactly.
 
 The measurements behind each default, on the condition grid of SPEC section 5, are in ``docs/monitoring.md``.
 """
 
 from __future__ import annotations
 
-import collections
-import json
-import pathlib
-import zipfile
+import copy
+import warnings
 
 import numpy as np
 
-from . import features as _features
+from . import persist
 from ._params import ParamsMixin
-from ._validate import (
-    as_bool_mask,
-    as_float_matrix,
-    as_float_vector,
-    check_int,
-    check_positive,
-    check_real,
-    refuse_overwrite,
-)
-from .detectors import (
-    DETECTORS,
-    RESAMPLING_KINDS,
-    Calibration,
-    GaussianModel,
-    OneClassModel,
-    calibrate,
-    window_correlation,
-    window_rate,
-)
-from .errors import DataError, DimensionError, NotIdentifiableError, ParameterError
-from .identify import Regularization, identify
-from .model import SpatialParams
-from .report import PARTS, MonitorReport, verdict_of
+from ._validate import as_float_matrix, as_float_vector, check_int, check_positive
+from .detectors import PartDetector, window_correlation, window_rate
+from .errors import DataError, DimensionError, ParameterError
+from .features import FEATURE_PARTS, FeatureMap, Nominal, WindowEstimate, default_features
+from .features import output_variance as _output_variance
+from .report import MonitorReport, verdict_of
+from .stream import StreamState, as_block, timestamps
+from .votes import VoteRule, VoteState
+from .windows import WindowIdentifier, window_ends
 
-__all__ = ["RESAMPLING_KINDS", "MismatchMonitor", "OneClassModel", "GaussianModel"]
+__all__ = ["MismatchMonitor", "StreamState"]
 
 _FORMAT = "cdmpm.MismatchMonitor"
-_FORMAT_VERSION = 1
+_FORMAT_VERSION = 2
 _MIN_TRAINING_WINDOWS = 3
 
 
-class _Votes:
-    """The last ``n_recent`` negative decisions per part (paper eq. 31), with the noise-onset hold-off."""
+class _Setup:
+    """The checked configuration of a monitor (built once per call)."""
 
-    def __init__(self, n_recent: int, holdoff: int, n_average: int = 1):
-        self.n = n_recent
-        self.holdoff = holdoff
-        # Feature vectors of the last n_average identifiable windows, per part (their mean is what is scored).
-        self.history = {part: collections.deque(maxlen=n_average) for part in PARTS}
-        self.hold = 0
-        self.noise_was_negative = False
-        # per part: [negative, held] of the last n_recent windows
-        self.votes = {part: collections.deque(maxlen=n_recent) for part in PARTS}
+    def __init__(self, mon: MismatchMonitor):
+        centres = as_float_vector(mon.centres, "centres")
+        self.window = check_int(mon.window, "window", minimum=2)
+        self.step = check_int(mon.step, "step", minimum=1)
+        self.identifier = mon.identifier if mon.identifier is not None else WindowIdentifier()
+        if not isinstance(self.identifier, WindowIdentifier):
+            raise ParameterError(f"identifier must be a cdmpm.WindowIdentifier, got {type(mon.identifier).__name__}")
+        self.identifier.check()
+        self.nominal = Nominal(centres, check_positive(mon.bin_width, "bin_width"),
+                               check_int(mon.delay, "delay", minimum=1), int(self.identifier.p))
+        self.features = _features_of(mon.features)
+        for f in self.features.values():
+            f.check(self.nominal)
+        self.parts = tuple(self.features)
+        self.process_parts = tuple(part for part, f in self.features.items() if f.process)
+        self.detectors = _detectors_of(mon.detector, self.parts)
+        for d in self.detectors.values():
+            d.check()
+        self.votes = mon.votes if mon.votes is not None else VoteRule()
+        if not isinstance(self.votes, VoteRule):
+            raise ParameterError(f"votes must be a cdmpm.VoteRule, got {type(mon.votes).__name__}")
+        self.votes.check()
+        if int(self.votes.n_average) > 1 and any(d.kind != "gaussian" for d in self.detectors.values()):
+            raise ParameterError("n_average > 1 needs the Gaussian detector (the SVM's decision has no known "
+                                 "distribution for a mean of windows)")
+        self.fraction = min(1.0, self.step / self.window)
+        k = int(self.votes.n_average)
+        lags = np.arange(k)[:, None] - np.arange(k)[None, :]
+        # Variance of the mean of n_average consecutive windows relative to one window.
+        self.variance_factor = float(window_correlation(lags, self.fraction).mean()) if k > 1 else 1.0
 
-    def push(self, p: dict) -> tuple:
-        noise_neg = bool(p["noise"] < 0)
-        if self.hold and not noise_neg:
-            # The noise part is back inside: the onset was a blip, not a change. Count the held votes again.
-            self.hold = 0
-            for part in ("spatial", "temporal"):
-                for v in self.votes[part]:
-                    v[1] = False
-        elif noise_neg and not self.noise_was_negative:
-            self.hold = self.holdoff  # a noise-model change starts: hold the process votes (module docstring)
-        self.noise_was_negative = noise_neg
-        held = self.hold > 0
-        self.hold = max(self.hold - 1, 0)
-        s = {}
-        for part in PARTS:
-            negative = bool(p[part] < 0)  # NaN (not identifiable) is not negative
-            self.votes[part].append([negative, held and part != "noise"])
-            s[part] = sum(neg and not h for neg, h in self.votes[part]) / self.n
-        return s, held
+    def sizes(self) -> dict:
+        return {part: f.size(self.nominal) for part, f in self.features.items()}
 
 
-class _Stream:
-    """Ring buffer of the last ``window`` scans for :meth:`MismatchMonitor.update` (memory stays flat)."""
+def _features_of(features) -> dict:
+    out = default_features()
+    if features is None:
+        return out
+    if not isinstance(features, dict):
+        raise ParameterError("features must be a dict of part name to feature map (cdmpm.TemporalFeatures, ...)")
+    for part, f in features.items():
+        if not isinstance(f, FeatureMap) or f.name != part:
+            raise ParameterError(f"features[{part!r}] must be a feature map of part {part!r}, got {f!r}")
+        out[part] = f
+    return out
 
-    def __init__(self, window: int, m: int, n: int, t0: int, n_recent: int, holdoff: int, n_average: int):
-        self.y = np.full((window, m), np.nan)
-        self.u = np.full((window, n), np.nan)
-        self.count = 0
-        self.t0 = t0
-        self.votes = _Votes(n_recent, holdoff, n_average)
+
+def _detectors_of(detector, parts) -> dict:
+    if detector is None or isinstance(detector, PartDetector):
+        base = detector if detector is not None else PartDetector()
+        return {part: base for part in parts}
+    if not isinstance(detector, dict) or set(detector) - set(parts):
+        raise ParameterError(f"detector must be a PartDetector or a dict of part ({parts}) to PartDetector, got "
+                             f"{detector!r}")
+    out = {}
+    for part in parts:
+        d = detector.get(part, PartDetector())
+        if not isinstance(d, PartDetector):
+            raise ParameterError(f"detector[{part!r}] must be a PartDetector, got {d!r}")
+        out[part] = d
+    return out
 
 
 class MismatchMonitor(ParamsMixin):
     """Detect model-plant mismatch per model part from routine closed-loop data (module docstring).
 
     ``__init__`` only stores its keyword arguments (scikit-learn's estimator contract); they are checked by
-    :meth:`fit`. Fitted attributes end in ``_``.
+    :meth:`fit`. Fitted attributes end in ``_``; ``get_params(deep=True)`` reaches the parts' parameters as
+    ``identifier__na``, ``votes__n_recent``, and so on.
 
     Parameters
     ----------
     centres : array_like of shape (n_actuators,)
-        Actuator response centres in bin coordinates.
+        The controller's actuator response centres in bin coordinates.
     bin_width : float
         CD bin width in mm.
     delay : int
-        Assumed delay in samples (the controller's model).
+        The controller's delay in samples.
     window, step : int
-        Window length and the number of scans between window ends (paper: 400 and 100, 80 and 20 min at 12 s).
-    n_recent : int
-        Windows in the score ``s`` (paper ``n_T``, default 5).
-    threshold : float
-        Alarm when ``s >= threshold`` (default 0.6: 3 of the last 5 windows outside).
-    alpha : tuple of 3 floats
-        SVM only: variance inflation of the resampling for (temporal, spatial, noise), default (3, 1.5, 3);
-        ``alpha_temporal``, ``alpha_spatial``, ``alpha_noise`` override single entries.
-    n_resample : int
-        Synthetic vectors per part (default 500).
-    n_temporal, n_noise : int
-        Lengths of the temporal impulse response (lag 0 first; ``"parametric"``, ``"nonparametric"`` and
-        ``"combined"`` temporal features, default 50) and of the noise feature (lags 1..n of ``1/A``, default 5:
-        SPEC's 30 coefficients add dimensions that the few training windows cannot calibrate, and the first five
-        carry every noise change of the condition grid; docs/monitoring.md).
-    n_temporal_nonparametric : int
-        Lags of the nonparametric IR in ``temporal_features="combined"`` (default 10).
-    nu : float
-        ``OneClassSVM`` nu (default 0.02).
-    resampling : {"covariance", "per_coefficient"}
-        Synthetic normal vectors from the leading principal components plus a floor (default) or per coefficient
-        as in SPEC section 4 (SVM only; :meth:`cdmpm.detectors.OneClassModel.fit`).
-    variance_kept : float
-        Share of the training variance in the leading components (default 0.95).
-    variance_floor : float
-        Variance of every other direction, in units of a coefficient's training variance (default 0.1).
-    gamma : "scale" or float
-        SVM only: RBF kernel coefficient on the standardised features (default ``"scale"``: ``1 / (2 d Var(Z))``
-        of the resampled set ``Z``).
-    noise_holdoff : int, optional
-        Windows whose process (spatial, temporal) votes are held after a noise-model change starts (default
-        ``ceil(window / step) + 2 + n_average - 1``, the windows that straddle a change and its ramp and the means
-        that still hold one of them; 0 disables).
-    temporal_features : {"summary", "parametric", "nonparametric", "combined"}
-        Temporal feature vector (default ``"summary"``, module docstring; :func:`cdmpm.features.temporal_features`).
-    spatial_features : {"summary", "nonparametric", "rescaled"}
-        Spatial feature vector (default ``"summary"``; :func:`cdmpm.features.spatial_features`).
-    priors : {"window", "training"}
-        Tune the kernel priors in every window (default) or once on the first training window.
-    operating_point : {"training", "window"}
-        With ``detrend=True``: take the per-bin and per-actuator offsets removed before each identification from
-        the whole training period (default), or from each window (SPEC's convention). Window means correlate with
-        the noise through the feedback and bias every window's estimates by about 1/window (module docstring);
-        the training means do not. Use ``"window"`` when the operating point drifts (grade changes) between
-        training and scoring.
-    seed : int
-        Seed of the SVM's resampling.
-    detector : {"gaussian", "svm"}
-        The detector of every part (default ``"gaussian"``, :mod:`cdmpm.detectors`).
-    false_alarm_rate : float or None
-        Target rate of alarms per part on normal windows (default 0.01); None (SVM only) keeps the SVM's own
-        decision uncalibrated, as in the paper.
-    shrinkage : float
-        Weight of the identity in the Gaussian model's correlation matrix, in (0, 1] (default 0.3).
-    n_folds : int
-        Blocks of the cross-validation that calibrates the thresholds (default 5).
-    n_average : int
-        Windows whose mean features are scored (default 1: each window alone; Gaussian detector only).
-    na, nb, p, n_iter, tol, init_spatial, regularization, valid_bins, detrend, backend
-        Passed to :func:`cdmpm.identify` (a :class:`cdmpm.Regularization` fixes the priors for every window).
+        Window length and the scans between window ends (paper: 400 and 100, 80 and 20 min at 12 s).
+    identifier : WindowIdentifier, optional
+        Identification settings of every window (default ``WindowIdentifier()``).
+    features : dict of str to feature map, optional
+        Feature maps that replace the defaults of their parts (``TemporalFeatures()``, ``SpatialFeatures()``,
+        ``NoiseFeatures()``); a registered part (:func:`cdmpm.features.register_part`) is added this way.
+    detector : PartDetector or dict of str to PartDetector, optional
+        The detector of every part, or per part (default ``PartDetector()``: the calibrated Gaussian model at a
+        false-alarm rate of 0.01).
+    votes : VoteRule, optional
+        The vote over recent windows (default ``VoteRule()``: 3 of the last 5).
+    **deprecated
+        The first release's flat keyword arguments (``na``, ``n_recent``, ``alpha``, ...), mapped to the parts
+        with a DeprecationWarning (:data:`DEPRECATED`).
 
     Attributes
     ----------
-    models_ : dict of str to GaussianModel or OneClassModel
-        One detector per part.
+    identifier_ : WindowIdentifier
+        Fitted on the training period (its operating point and priors).
+    detectors_ : dict of str to PartDetector
+        Fitted per part (``detectors_[part].model_``, ``.calibration_``).
     calibration_ : dict of str to Calibration or None
-        How each part's alarm threshold was set (None: the SVM's own decision, ``false_alarm_rate=None``).
+        How each part's alarm threshold was set (None: the SVM's own decision).
     variance_train_ : float
         ``J_train``: mean over training windows of the mean output variance over bins.
-    regularization_ : Regularization or None
-        The fixed priors (``priors="training"`` or a ``Regularization`` given), else None.
     n_train_windows_ : int
         Identifiable training windows.
+    n_bins_ : int
     training_report_ : MonitorReport
         The training windows scored by the fitted monitor.
+    state_ : StreamState
+        The stream (:meth:`update`); saved with the monitor.
     """
 
-    def __init__(self, *, centres, bin_width, delay=2, window=400, step=100, n_recent=5, threshold=0.6,
-                 alpha=(3.0, 1.5, 3.0), alpha_temporal=None, alpha_spatial=None, alpha_noise=None,
-                 n_resample=500, n_temporal=50, n_temporal_nonparametric=10, n_noise=5, nu=0.02, gamma="scale",
-                 resampling="covariance", variance_kept=0.95, variance_floor=0.1, noise_holdoff=None,
-                 temporal_features="summary", spatial_features="summary", priors="window",
-                 operating_point="training", seed=0, detector="gaussian", false_alarm_rate=0.01, shrinkage=0.3,
-                 n_folds=5, n_average=1,
-                 na=20, nb=50, p=30, n_iter=5,
-                 tol=1e-6, init_spatial=None, regularization="kernel", valid_bins=None, detrend=True,
-                 backend="rust"):
+    _PARAMS = ("centres", "bin_width", "delay", "window", "step", "identifier", "features", "detector", "votes")
+    # The parts that get_params(deep=True) and set_params reach, and what None stands for.
+    _PARTS = {
+        "identifier": lambda v: WindowIdentifier() if v is None else v,
+        "features": lambda v: _features_of(v),
+        "detector": lambda v: PartDetector() if v is None else v,
+        "votes": lambda v: VoteRule() if v is None else v,
+    }
+
+    def __init__(self, *, centres, bin_width, delay=2, window=400, step=100, identifier=None, features=None,
+                 detector=None, votes=None, **deprecated):
         self.centres = centres
         self.bin_width = bin_width
         self.delay = delay
         self.window = window
         self.step = step
-        self.n_recent = n_recent
-        self.threshold = threshold
-        self.alpha = alpha
-        self.alpha_temporal = alpha_temporal
-        self.alpha_spatial = alpha_spatial
-        self.alpha_noise = alpha_noise
-        self.n_resample = n_resample
-        self.n_temporal = n_temporal
-        self.n_temporal_nonparametric = n_temporal_nonparametric
-        self.resampling = resampling
-        self.variance_kept = variance_kept
-        self.variance_floor = variance_floor
-        self.n_noise = n_noise
-        self.nu = nu
-        self.gamma = gamma
-        self.noise_holdoff = noise_holdoff
-        self.temporal_features = temporal_features
-        self.spatial_features = spatial_features
-        self.priors = priors
-        self.operating_point = operating_point
-        self.seed = seed
+        self.identifier = identifier
+        self.features = features
         self.detector = detector
-        self.false_alarm_rate = false_alarm_rate
-        self.shrinkage = shrinkage
-        self.n_folds = n_folds
-        self.n_average = n_average
-        self.na = na
-        self.nb = nb
-        self.p = p
-        self.n_iter = n_iter
-        self.tol = tol
-        self.init_spatial = init_spatial
-        self.regularization = regularization
-        self.valid_bins = valid_bins
-        self.detrend = detrend
-        self.backend = backend
-
-    _PARAMS = ("centres", "bin_width", "delay", "window", "step", "n_recent", "threshold", "alpha", "alpha_temporal",
-               "alpha_spatial", "alpha_noise", "n_resample", "n_temporal", "n_temporal_nonparametric", "n_noise",
-               "nu", "resampling", "variance_kept", "variance_floor", "gamma", "noise_holdoff", "temporal_features",
-               "spatial_features", "priors", "operating_point", "seed", "detector", "false_alarm_rate",
-               "shrinkage", "n_folds", "n_average", "na", "nb", "p", "n_iter", "tol",
-               "init_spatial", "regularization", "valid_bins", "detrend", "backend")
+        self.votes = votes
+        if isinstance(detector, str):  # the first release's detector="gaussian" | "svm"
+            self.detector = None
+            deprecated = {**deprecated, "detector": detector}
+        if deprecated:
+            _apply_deprecated(self, deprecated)
 
     # -- checks -------------------------------------------------------------------------------------------------------
 
-    def _checked(self) -> dict:
-        """Validated copies of the parameters (raises errors that name the parameter)."""
-        c = {}
-        c["centres"] = as_float_vector(self.centres, "centres")
-        c["bin_width"] = check_positive(self.bin_width, "bin_width")
-        spacing = float(np.median(np.abs(np.diff(c["centres"])))) if c["centres"].size > 1 else 1.0
-        # The local gain of spatial_features="summary" sums the knots within about two zones of the centre.
-        c["n_local"] = max(2, int(round(2.0 * spacing)))
-        c["delay"] = check_int(self.delay, "delay", minimum=1)
-        c["window"] = check_int(self.window, "window", minimum=2)
-        c["step"] = check_int(self.step, "step", minimum=1)
-        c["n_recent"] = check_int(self.n_recent, "n_recent", minimum=1)
-        thr = self.threshold
-        if isinstance(thr, bool) or not isinstance(thr, (int, float, np.floating)) or not 0 < thr <= 1:
-            raise ParameterError(f"threshold must be in (0, 1], got {thr!r}")
-        c["threshold"] = float(thr)
-        try:
-            alpha = [float(a) for a in self.alpha]
-        except (TypeError, ValueError):
-            raise ParameterError(
-                f"alpha must be three numbers (temporal, spatial, noise), got {self.alpha!r}"
-            ) from None
-        if len(alpha) != 3:
-            raise ParameterError(f"alpha must be three numbers (temporal, spatial, noise), got {self.alpha!r}")
-        for i, name in enumerate(("alpha_temporal", "alpha_spatial", "alpha_noise")):
-            if getattr(self, name) is not None:
-                alpha[i] = check_positive(getattr(self, name), name)
-            elif not (np.isfinite(alpha[i]) and alpha[i] > 0):
-                raise ParameterError(f"alpha entries must be finite and > 0, got {self.alpha!r}")
-        c["alpha"] = dict(zip(PARTS, alpha))
-        c["n_resample"] = check_int(self.n_resample, "n_resample", minimum=10)
-        c["n_temporal"] = check_int(self.n_temporal, "n_temporal", minimum=c["delay"] + 1)
-        c["n_temporal_nonparametric"] = check_int(self.n_temporal_nonparametric, "n_temporal_nonparametric",
-                                                  minimum=c["delay"] + 1)
-        c["n_noise"] = check_int(self.n_noise, "n_noise", minimum=1)
-        if self.resampling not in RESAMPLING_KINDS:
-            raise ParameterError(f"resampling must be one of {RESAMPLING_KINDS}, got {self.resampling!r}")
-        kept = self.variance_kept
-        if isinstance(kept, bool) or not isinstance(kept, (int, float, np.floating)) or not 0 < kept <= 1:
-            raise ParameterError(f"variance_kept must be in (0, 1], got {kept!r}")
-        c["variance_kept"] = float(kept)
-        c["variance_floor"] = check_positive(self.variance_floor, "variance_floor")
-        nu = self.nu
-        if isinstance(nu, bool) or not isinstance(nu, (int, float, np.floating)) or not 0 < nu <= 1:
-            raise ParameterError(f"nu must be in (0, 1], got {nu!r}")
-        c["nu"] = float(nu)
-        if not (self.gamma == "scale" or (isinstance(self.gamma, (int, float, np.floating))
-                                          and not isinstance(self.gamma, bool) and np.isfinite(self.gamma)
-                                          and self.gamma > 0)):
-            raise ParameterError(f"gamma must be 'scale' or a number > 0, got {self.gamma!r}")
-        if self.noise_holdoff is None:
-            # The windows that straddle the change and its ramp, and the averages that still hold one of them.
-            n_average = check_int(self.n_average, "n_average", minimum=1)
-            c["noise_holdoff"] = -(-c["window"] // c["step"]) + 2 + n_average - 1
-        else:
-            c["noise_holdoff"] = check_int(self.noise_holdoff, "noise_holdoff", minimum=0)
-        if self.temporal_features not in _features.TEMPORAL_KINDS:
-            raise ParameterError(f"temporal_features must be one of {_features.TEMPORAL_KINDS}, "
-                                 f"got {self.temporal_features!r}")
-        if self.spatial_features not in _features.SPATIAL_KINDS:
-            raise ParameterError(f"spatial_features must be one of {_features.SPATIAL_KINDS}, "
-                                 f"got {self.spatial_features!r}")
-        if self.priors not in ("window", "training"):
-            raise ParameterError(f"priors must be 'window' or 'training', got {self.priors!r}")
-        if self.operating_point not in ("training", "window"):
-            raise ParameterError(f"operating_point must be 'training' or 'window', got {self.operating_point!r}")
-        c["seed"] = check_int(self.seed, "seed", minimum=0)
-        if self.detector not in DETECTORS:
-            raise ParameterError(f"detector must be one of {DETECTORS}, got {self.detector!r}")
-        rate = self.false_alarm_rate
-        if rate is None:
-            if self.detector != "svm":
-                raise ParameterError("false_alarm_rate=None (the paper's uncalibrated decision) needs detector='svm'")
-        elif isinstance(rate, bool) or not isinstance(rate, (int, float, np.floating)) or not 0 < rate < 0.5:
-            raise ParameterError(f"false_alarm_rate must be in (0, 0.5) or None, got {rate!r}")
-        c["false_alarm_rate"] = None if rate is None else float(rate)
-        sh = self.shrinkage
-        if isinstance(sh, bool) or not isinstance(sh, (int, float, np.floating)) or not 0 < sh <= 1:
-            raise ParameterError(f"shrinkage must be in (0, 1], got {sh!r}")
-        c["shrinkage"] = float(sh)
-        c["n_folds"] = check_int(self.n_folds, "n_folds", minimum=2)
-        c["n_average"] = check_int(self.n_average, "n_average", minimum=1)
-        if c["n_average"] > 1 and self.detector != "gaussian":
-            raise ParameterError("n_average > 1 needs detector='gaussian' (the SVM's decision has no known "
-                                 "distribution for a mean of windows)")
-        if self.init_spatial is not None and not isinstance(self.init_spatial, SpatialParams):
-            raise ParameterError(f"init_spatial must be a SpatialParams or None, got {self.init_spatial!r}")
-        if self.valid_bins is not None:
-            vb = self.valid_bins if isinstance(self.valid_bins, (str, bytes)) else np.asarray(self.valid_bins)
-            if isinstance(vb, np.ndarray) and vb.ndim != 1:
-                raise DimensionError(f"valid_bins must be one-dimensional (n_bins,), got shape {vb.shape}")
-            c["valid_bins"] = as_bool_mask(vb, "valid_bins", getattr(vb, "size", 0))
-        else:
-            c["valid_bins"] = None
-        tol = check_real(self.tol, "tol")
-        if tol < 0:
-            raise ParameterError(f"tol must be >= 0, got {self.tol!r}")
-        return c
+    def _setup(self) -> _Setup:
+        return _Setup(self)
 
-    def _arrays(self, y, u, c, y_name: str, u_name: str):
+    def _arrays(self, y, u, setup: _Setup, y_name: str, u_name: str):
         y = as_float_matrix(y, y_name, allow_nan=True)
         u = as_float_matrix(u, u_name, allow_nan=True)
         if y.shape[0] != u.shape[0]:
             raise DimensionError(f"{y_name} and {u_name} must have the same number of scans, "
                                  f"got {y.shape[0]} and {u.shape[0]}")
-        if u.shape[1] != c["centres"].size:
-            raise DimensionError(f"{u_name} has {u.shape[1]} actuator columns but centres has "
-                                 f"{c['centres'].size} entries")
+        self._check_widths(y, u, setup, y_name, u_name)
+        if y.shape[0] < setup.window:
+            raise DataError(f"{y_name} has {y.shape[0]} scans, fewer than one window of {setup.window}")
+        return y, u
+
+    def _check_widths(self, y, u, setup: _Setup, y_name: str, u_name: str) -> None:
+        n_act = setup.nominal.centres.size
+        if u.shape[1] != n_act:
+            raise DimensionError(f"{u_name} has {u.shape[1]} actuator columns but centres has {n_act} entries")
         n_bins = getattr(self, "n_bins_", None)
         if n_bins is not None and y.shape[1] != n_bins:
             raise DimensionError(f"{y_name} has {y.shape[1]} bins but the monitor was fitted on {n_bins}")
-        if c["valid_bins"] is not None and c["valid_bins"].shape != (y.shape[1],):
-            raise DimensionError(f"valid_bins must have shape ({y.shape[1]},), got {c['valid_bins'].shape}")
-        if y.shape[0] < c["window"]:
-            raise DataError(f"{y_name} has {y.shape[0]} scans, fewer than one window of {c['window']}")
-        return y, u
+        vb = setup.identifier.valid_mask()
+        if vb is not None and vb.shape != (y.shape[1],):
+            raise DimensionError(f"valid_bins must have shape ({y.shape[1]},), got {vb.shape}")
 
     def _check_fitted(self) -> None:
-        if not hasattr(self, "models_"):
+        if not hasattr(self, "detectors_"):
             raise ParameterError("this MismatchMonitor is not fitted yet: call fit(y_train, u_train) or load()")
 
-    # -- one window ---------------------------------------------------------------------------------------------------
+    # -- windows ------------------------------------------------------------------------------------------------------
 
-    def _identify(self, yw, uw, c, regularization):
-        try:
-            res = identify(yw, uw, centres=c["centres"], bin_width=c["bin_width"], delay=c["delay"], na=self.na,
-                           nb=self.nb, p=self.p, n_iter=self.n_iter, tol=self.tol, init_spatial=self.init_spatial,
-                           regularization=regularization, valid_bins=c["valid_bins"], detrend=self._offsets(),
-                           backend=self.backend)
-        except NotIdentifiableError:
-            return None
-        return res if res.diagnostics.identifiable else None
+    def _row(self, yw, uw, identifier: WindowIdentifier, setup: _Setup) -> dict:
+        """One identified window: its estimate and output variance."""
+        vb = identifier.valid_mask()
+        return {"estimate": identifier.estimate(yw, uw, setup.nominal), "variance": _output_variance(yw, vb)}
 
-    def _offsets(self):
-        """What identify removes from each window: the training operating point, or ``detrend`` as given."""
-        point = getattr(self, "operating_point_", None)
-        return self.detrend if point is None else point
+    def _rows(self, y, u, ends, identifier, setup, *, progress=False, desc="windows") -> list:
+        W = setup.window
+        return [self._row(y[e - W:e], u[e - W:e], identifier, setup) for e in _progress(ends, progress, desc)]
 
-    def _window_row(self, yw, uw, c, regularization, *, keep_result: bool = False) -> dict:
-        """Identify one window: its output variance and :class:`~cdmpm.features.WindowEstimate` (and the whole
-        result if ``keep_result``: it holds the residuals, about a window of data)."""
-        res = self._identify(yw, uw, c, regularization)
-        est = (_features.WindowEstimate.missing(int(self.na), int(self.nb), int(self.p), c["delay"]) if res is None
-               else _features.WindowEstimate.from_result(res))
-        row = {"variance": _features.output_variance(yw, c["valid_bins"]), "identifiable": res is not None,
-               "estimate": est}
-        if res is not None and keep_result:
-            row["result"] = res
-        return row
-
-    def _feature_sizes(self, c) -> dict:
-        n_t = {"summary": 2, "pole": 1, "parametric": c["n_temporal"], "nonparametric": c["n_temporal"],
-               "combined": c["n_temporal"] + c["n_temporal_nonparametric"]}[self.temporal_features]
-        n_s = 2 if self.spatial_features == "summary" else int(self.p)
-        return {"temporal": n_t, "spatial": n_s, "noise": c["n_noise"]}
-
-    def _features(self, est, c) -> dict:
+    def _features(self, est: WindowEstimate, setup: _Setup) -> dict:
         """The feature vector of each part of one window (NaN for a window that is not identifiable)."""
         if not est.identifiable:
-            nan = float("nan")
-            n = self._feature_sizes(c)
-            return {part: np.full(n[part], nan) for part in PARTS}
-        return {
-            "temporal": _features.temporal_features(est, c["n_temporal"], self.temporal_features,
-                                                    n_nonparametric=c["n_temporal_nonparametric"]),
-            "spatial": _features.spatial_features(est, self.spatial_features, n_local=c["n_local"]),
-            "noise": _features.noise_features(est, c["n_noise"]),
-        }
-
-    def _regularization_for_windows(self):
-        if isinstance(self.regularization, Regularization):
-            return self.regularization
-        if self.regularization == "none":
-            return "none"
-        return self.regularization_ if self.regularization_ is not None else "kernel"
+            return {part: np.full(n, np.nan) for part, n in setup.sizes().items()}
+        return {part: f(est, setup.nominal) for part, f in setup.features.items()}
 
     # -- fit ----------------------------------------------------------------------------------------------------------
 
     def fit(self, y_train, u_train, *, progress: bool = False) -> MismatchMonitor:
-        """Train on normal operation: identify every window, resample, fit one one-class SVM per part.
+        """Train on normal operation: identify every window, fit and calibrate one detector per part.
 
         Parameters
         ----------
@@ -474,105 +248,62 @@ class MismatchMonitor(ParamsMixin):
         -------
         self
         """
-        ends, rows = self._training_rows(y_train, u_train, progress=progress)
-        return self._fit_rows(ends, rows)
-
-    def _training_rows(self, y_train, u_train, *, progress: bool = False) -> tuple:
-        """Checks, the operating point and the priors of the training period, and its identified windows."""
-        c = self._checked()
+        setup = self._setup()
         self.n_bins_ = None  # a refit may change the number of bins
-        y, u = self._arrays(y_train, u_train, c, "y_train", "u_train")
-        ends = _window_ends(y.shape[0], c["window"], c["step"])
-        self.operating_point_ = None
-        if self.operating_point == "training" and self.detrend is True:
-            self.operating_point_ = (_column_means(y), _column_means(u))
-        self.regularization_ = None
-        reg = self.regularization
-        rows = []
-        for end in _progress(ends, progress, "training windows"):
-            row = self._window_row(y[end - c["window"]:end], u[end - c["window"]:end], c, reg,
-                                   keep_result=self.priors == "training")
-            if (self.priors == "training" and reg == "kernel" and row["identifiable"]
-                    and self.regularization_ is None):
-                # Hold the priors of the first identifiable window fixed; identify that one again under them.
-                self.regularization_ = row["result"].regularization
-                reg = self.regularization_
-                row = self._window_row(y[end - c["window"]:end], u[end - c["window"]:end], c, reg)
-            rows.append(row)
+        y, u = self._arrays(y_train, u_train, setup, "y_train", "u_train")
+        identifier = copy.deepcopy(setup.identifier).fit(y, u, setup.nominal, window=setup.window, step=setup.step)
+        ends = window_ends(y.shape[0], setup.window, setup.step)
+        rows = self._rows(y, u, ends, identifier, setup, progress=progress, desc="training windows")
         self.n_bins_ = int(y.shape[1])
-        return ends, rows
+        return self._fit_rows(ends, rows, identifier, setup)
 
-    def _fit_rows(self, ends, rows) -> MismatchMonitor:
+    def _fit_rows(self, ends, rows, identifier: WindowIdentifier, setup: _Setup | None = None) -> MismatchMonitor:
         """Fit the detectors of every part on identified training windows."""
-        c = self._checked()
-        ok = [r for r in rows if r["identifiable"]]
+        setup = self._setup() if setup is None else setup
+        ok = [r for r in rows if r["estimate"].identifiable]
         if len(ok) < _MIN_TRAINING_WINDOWS:
             raise DataError(f"y_train gave {len(ok)} identifiable windows of {len(rows)}; the monitor needs at "
                             f"least {_MIN_TRAINING_WINDOWS} (more training data, or data with more excitation)")
-        feats = [self._features(r["estimate"], c) for r in ok]
-        k = c["n_average"]
-        self.models_, self.calibration_ = {}, {}
-        fraction = min(1.0, c["step"] / c["window"])
-        if c["false_alarm_rate"] is not None:
-            # The target is the rate of alarms (a vote over n_recent windows); each window may exceed more often.
-            rate = window_rate(c["false_alarm_rate"], n_recent=c["n_recent"], window_fraction=fraction,
-                               votes=int(np.ceil(c["threshold"] * c["n_recent"] - 1e-9)), n_average=k)
-        for i, part in enumerate(PARTS):
+        feats = [self._features(r["estimate"], setup) for r in ok]
+        rule = setup.votes
+        # The target is the rate of alarms (a vote over n_recent windows); each window may exceed more often.
+        rates = {}
+        for det in setup.detectors.values():
+            if det.false_alarm_rate is not None and det.false_alarm_rate not in rates:
+                rates[det.false_alarm_rate] = window_rate(
+                    float(det.false_alarm_rate), n_recent=int(rule.n_recent), window_fraction=setup.fraction,
+                    votes=rule.votes_needed, n_average=int(rule.n_average))
+        self.detectors_ = {}
+        for i, part in enumerate(setup.parts):
+            det = setup.detectors[part]
             X = np.array([f[part] for f in feats])
-            fit = self._detector_fit(part, i, c)
-            if c["false_alarm_rate"] is None:
-                self.models_[part], self.calibration_[part] = fit(X), None
-                continue
             # Windows within ceil(window / step) - 1 of a held-out block share scans with it.
-            self.models_[part], self.calibration_[part] = calibrate(
-                X, fit, rate=rate, guard=-(-c["window"] // c["step"]) - 1, n_folds=c["n_folds"],
-                window_fraction=fraction, alarm_rate=c["false_alarm_rate"])
+            self.detectors_[part] = det.clone().fit(
+                X, part=part, index=i, window_rate=rates.get(det.false_alarm_rate, 0.0),
+                guard=-(-setup.window // setup.step) - 1, window_fraction=setup.fraction)
         variances = np.array([r["variance"] for r in rows])
         if not np.isfinite(variances).any():
             raise DataError("y_train has no bin with readings in any window")
+        self.identifier_ = identifier
         self.variance_train_ = float(np.nanmean(variances))
         self.n_train_windows_ = len(ok)
-        self.training_report_ = self._report(ends, rows, c, self._votes(c))
-        self._stream = None
+        self.training_report_, _ = self._report(ends, np.full(len(ends), np.nan), rows, rule.start(setup.parts),
+                                                setup)
+        self.reset()
         return self
 
-    def _detector_fit(self, part: str, index: int, c: dict):
-        """``fit(X) -> detector`` of one part (the same for the final fit and every cross-validation fold)."""
-        if self.detector == "gaussian":
-            return lambda X: GaussianModel.fit(X, shrinkage=c["shrinkage"])
-        # One random stream per part, so that one part's feature length does not change another's draws.
-        return lambda X: OneClassModel.fit(X, c["alpha"][part], n_resample=c["n_resample"], nu=c["nu"],
-                                           gamma=self.gamma, rng=np.random.default_rng([c["seed"], index]),
-                                           resampling=self.resampling, variance_kept=c["variance_kept"],
-                                           variance_floor=c["variance_floor"])
-
-    def _decision(self, part: str, X, c) -> np.ndarray:
-        """Decision values ``p`` of one part (> 0 inside) of features averaged over ``n_average`` windows:
-        calibrated, or the SVM's own without calibration.
-
-        The detector and its threshold are those of one window; the mean of ``n_average`` overlapping windows has
-        ``kappa`` times the covariance of one (:func:`cdmpm.detectors.window_correlation`), so its Gaussian
-        statistic is divided by ``kappa`` and keeps the calibrated distribution.
-        """
-        model, cal = self.models_[part], self.calibration_.get(part)
-        if cal is None:
-            return model.decision(X)
-        stat = model.statistic(X)
-        if c["n_average"] > 1:
-            stat = stat / _averaging_factor(c)
-        return cal.threshold - model.transform(stat)
-
-    def _votes(self, c=None) -> _Votes:
-        c = self._checked() if c is None else c
-        return _Votes(c["n_recent"], c["noise_holdoff"], c["n_average"])
+    @property
+    def calibration_(self) -> dict:
+        self._check_fitted()
+        return {part: d.calibration_ for part, d in self.detectors_.items()}
 
     # -- score --------------------------------------------------------------------------------------------------------
 
-    def score(self, y, u, *, t0: int = 0, progress: bool = False) -> MonitorReport:
+    def score(self, y, u, *, t0: int = 0, ts=None, progress: bool = False) -> MonitorReport:
         """Score every complete window of ``(y, u)``: one report row per window.
 
-        Windows end at ``t0 + window, t0 + window + step, ...`` (``end`` counts scans from ``t0``); the score of
-        the first windows uses the windows of this call only.
+        Windows end at ``t0 + window, t0 + window + step, ...`` (``end`` counts scans from ``t0``); the votes start
+        fresh (the stream state ``state_`` is neither used nor changed: :meth:`update` continues a stream).
 
         Parameters
         ----------
@@ -580,6 +311,8 @@ class MismatchMonitor(ParamsMixin):
         u : array_like of shape (n_scans, n_actuators)
         t0 : int
             Sample index of the first scan (to label ``end`` in the record's own time).
+        ts : array_like of shape (n_scans,), optional
+            Timestamps of the scans (the report's ``ts`` is that of each window's last scan).
         progress : bool
             Show a progress bar.
 
@@ -588,255 +321,209 @@ class MismatchMonitor(ParamsMixin):
         MonitorReport
         """
         self._check_fitted()
-        c = self._checked()
+        setup = self._setup()
         t0 = check_int(t0, "t0", minimum=0)
-        y, u = self._arrays(y, u, c, "y", "u")
-        ends = _window_ends(y.shape[0], c["window"], c["step"])
-        reg = self._regularization_for_windows()
-        rows = [self._window_row(y[e - c["window"]:e], u[e - c["window"]:e], c, reg)
-                for e in _progress(ends, progress, "windows")]
-        return self._report(ends + t0, rows, c, self._votes(c))
+        y, u = self._arrays(y, u, setup, "y", "u")
+        ts = timestamps(ts, y.shape[0])
+        ends = window_ends(y.shape[0], setup.window, setup.step)
+        rows = self._rows(y, u, ends, self.identifier_, setup, progress=progress)
+        rep, _ = self._report(ends + t0, ts[ends - 1] if ends.size else ts[:0], rows,
+                              setup.votes.start(setup.parts), setup)
+        return rep
 
-    def _report(self, ends, rows, c, votes: _Votes) -> MonitorReport:
+    def _decision(self, part: str, x, setup: _Setup) -> float:
+        return float(self.detectors_[part].decision(x[None], variance_factor=setup.variance_factor)[0])
+
+    def _report(self, ends, ts, rows, state: VoteState, setup: _Setup) -> tuple:
+        """The report of identified windows in time order, and the vote state after them."""
         n = len(rows)
-        cols = {k: np.zeros(n) for k in ("p_temporal", "p_spatial", "p_noise", "s_temporal", "s_spatial", "s_noise",
-                                         "baseline_index", "output_variance", "gain", "width", "divergence",
-                                         "attenuation", "pole", "excitation")}
-        alarms = {part: np.zeros(n, bool) for part in PARTS}
-        ident = np.array([r["identifiable"] for r in rows], bool)
-        per_window = [self._features(r["estimate"], c) for r in rows]
-        feats = {part: np.array([f[part] for f in per_window]).reshape(n, -1) for part in PARTS}
-        p = {part: np.full(n, np.nan) for part in PARTS}
-        verdicts = []
+        parts = setup.parts
+        per_window = [self._features(r["estimate"], setup) for r in rows]
+        sizes = setup.sizes()
+        feats = {part: np.array([f[part] for f in per_window]).reshape(n, sizes[part]) for part in parts}
+        p = {part: np.full(n, np.nan) for part in parts}
+        s = {part: np.zeros(n) for part in parts}
+        alarm = {part: np.zeros(n, bool) for part in parts}
+        est_cols = {k: np.zeros(n) for k in ("gain", "width", "divergence", "attenuation", "f", "excitation",
+                                             "baseline_index", "output_variance")}
+        ident = np.array([r["estimate"].identifiable for r in rows], bool)
         held = np.zeros(n, bool)
+        verdicts = []
+        threshold = float(setup.votes.threshold)
         for i, r in enumerate(rows):
-            for part in PARTS:
-                if ident[i]:
-                    votes.history[part].append(feats[part][i])
-                    # Scored once n_average windows are in (before that the window does not vote).
-                    if len(votes.history[part]) == votes.history[part].maxlen:
-                        p[part][i] = self._decision(part, np.mean(votes.history[part], axis=0)[None], c)[0]
-            s, held[i] = votes.push({part: p[part][i] for part in PARTS})
-            for part in PARTS:
-                cols[f"p_{part}"][i] = p[part][i]
-                cols[f"s_{part}"][i] = s[part]
-                alarms[part][i] = bool(ident[i] and s[part] >= c["threshold"])
+            if ident[i]:
+                state, means = setup.votes.remember(state, {part: feats[part][i] for part in parts})
+                for part, x in means.items():
+                    if x is not None:  # scored once n_average windows are in
+                        p[part][i] = self._decision(part, x, setup)
+            state, s_i, held[i] = setup.votes.push(state, {part: p[part][i] for part in parts},
+                                                   window=setup.window, step=setup.step, holds=setup.process_parts)
+            for part in parts:
+                s[part][i] = s_i[part]
+                alarm[part][i] = bool(ident[i] and s_i[part] >= threshold)
             J = r["variance"]
-            cols["baseline_index"][i] = min(1.0, self.variance_train_ / J) if J > 0 else (1.0 if J == 0 else np.nan)
-            cols["output_variance"][i] = J
+            est_cols["baseline_index"][i] = (min(1.0, self.variance_train_ / J) if J > 0
+                                             else (1.0 if J == 0 else np.nan))
+            est_cols["output_variance"][i] = J
             est = r["estimate"]
             for k, v in zip(("gain", "width", "divergence", "attenuation"), est.spatial):
-                cols[k][i] = v
-            cols["pole"][i] = est.f
-            cols["excitation"][i] = est.excitation
-            verdicts.append(verdict_of(bool(ident[i]), alarms["temporal"][i], alarms["spatial"][i],
-                                       alarms["noise"][i]))
-        return MonitorReport(
-            end=np.asarray(ends, dtype=np.int64), **{k: v for k, v in cols.items()},
-            alarm_temporal=alarms["temporal"], alarm_spatial=alarms["spatial"], alarm_noise=alarms["noise"],
-            verdict=np.array(verdicts, dtype=object).astype(str) if n else np.array([], dtype=str),
-            identifiable=ident, noise_hold=held, features=feats, window=c["window"],
-            calibration={part: None if cal is None else cal.to_dict()
-                         for part, cal in getattr(self, "calibration_", {}).items()},
+                est_cols[k][i] = v
+            est_cols["f"][i] = est.f
+            est_cols["excitation"][i] = est.excitation
+            verdicts.append(verdict_of(bool(ident[i]), {part: alarm[part][i] for part in parts}))
+        rep = MonitorReport(
+            end=np.asarray(ends, dtype=np.int64), ts=np.asarray(ts, dtype=float), p=p, s=s, alarm=alarm,
+            verdict=np.array(verdicts, dtype=str) if n else np.array([], dtype=str), identifiable=ident,
+            noise_hold=held, features=feats, window=setup.window,
+            calibration={part: None if d.calibration_ is None else d.calibration_.to_dict()
+                         for part, d in getattr(self, "detectors_", {}).items()},
+            **est_cols,
         )
+        return rep, state
 
     # -- streaming ----------------------------------------------------------------------------------------------------
 
     def reset(self, *, t0: int = 0) -> MismatchMonitor:
-        """Forget the streamed scans; the next :meth:`update` is scan ``t0``."""
+        """Start a new stream: the next scan :meth:`update` accepts is scan ``t0``."""
         self._check_fitted()
-        self._stream = None
-        self._stream_t0 = check_int(t0, "t0", minimum=0)
+        setup = self._setup()
+        n_act = setup.nominal.centres.size
+        self.state_ = StreamState(t0=check_int(t0, "t0", minimum=0), count=0, y=np.zeros((0, self.n_bins_)),
+                                  u=np.zeros((0, n_act)), ts=np.zeros(0), votes=setup.votes.start(setup.parts))
         return self
 
-    def update(self, y_t, u_t) -> MonitorReport | None:
-        """Add one scan; return a one-row report when it completes a window, else None.
+    def update(self, y, u, *, ts=None) -> MonitorReport:
+        """Add one scan or a block of scans; return the report of the windows they complete (possibly empty).
 
         Windows end every ``step`` scans once ``window`` scans have been seen, exactly as in :meth:`score` of the
-        same scans (and with the same scores). Memory stays flat: a ring buffer of ``window`` scans.
+        whole stream: feeding a record in chunks of any sizes gives the rows of ``score`` on the record, and the
+        votes continue across calls. A scan of NaN is a missing scan, as in batch. A rejected call (wrong shape
+        or type) raises and leaves the stream as it was.
 
         Parameters
         ----------
-        y_t : array_like of shape (n_bins,)
-        u_t : array_like of shape (n_actuators,)
+        y : array_like of shape (n_bins,) or (k, n_bins)
+        u : array_like of shape (n_actuators,) or (k, n_actuators)
+        ts : float or array_like of shape (k,), optional
+            Timestamps of the scans.
+
+        Returns
+        -------
+        MonitorReport
         """
         self._check_fitted()
-        c = self._checked()
-        y_t = as_float_vector(y_t, "y_t", allow_nan=True)
-        u_t = as_float_vector(u_t, "u_t", allow_nan=True)
-        if u_t.size != c["centres"].size:
-            raise DimensionError(f"u_t has {u_t.size} entries but centres has {c['centres'].size}")
-        st = getattr(self, "_stream", None)
-        if st is None:
-            st = self._stream = _Stream(c["window"], y_t.size, u_t.size, getattr(self, "_stream_t0", 0),
-                                        c["n_recent"], c["noise_holdoff"], c["n_average"])
-        n_bins = getattr(self, "n_bins_", None)
-        if n_bins is not None and y_t.size != n_bins:
-            raise DimensionError(f"y_t has {y_t.size} entries but the monitor was fitted on {n_bins} bins")
-        if y_t.size != st.y.shape[1]:
-            raise DimensionError(f"y_t has {y_t.size} entries but earlier scans had {st.y.shape[1]}")
-        W = c["window"]
-        st.y[st.count % W] = y_t
-        st.u[st.count % W] = u_t
-        st.count += 1
-        if st.count < W or (st.count - W) % c["step"]:
-            return None
-        order = (np.arange(W) + st.count) % W  # oldest first
-        row = self._window_row(st.y[order], st.u[order], c, self._regularization_for_windows())
-        return self._report(np.array([st.t0 + st.count]), [row], c, st.votes)
+        setup = self._setup()
+        y, u = as_block(y, "y"), as_block(u, "u")
+        if y.shape[0] != u.shape[0]:
+            raise DimensionError(f"y and u must hold the same number of scans, got {y.shape[0]} and {u.shape[0]}")
+        self._check_widths(y, u, setup, "y", "u")
+        ts = timestamps(ts, y.shape[0])
+        st = self.state_
+        k, W = y.shape[0], setup.window
+        ys, us, tss = (np.concatenate([st.y, y]), np.concatenate([st.u, u]), np.concatenate([st.ts, ts]))
+        base = st.count - st.y.shape[0]  # stream index of ys[0]
+        first = max(W, st.count + 1)
+        first += (-(first - W)) % setup.step
+        ends = np.arange(first, st.count + k + 1, setup.step, dtype=np.int64)
+        rows = self._rows(ys, us, ends - base, self.identifier_, setup)
+        rep, votes = self._report(ends + st.t0, tss[ends - base - 1], rows, st.votes, setup)
+        keep = W - 1
+        self.state_ = StreamState(t0=st.t0, count=st.count + k, y=ys[-keep:].copy() if keep else ys[:0],
+                                  u=us[-keep:].copy() if keep else us[:0], ts=tss[-keep:].copy() if keep else tss[:0],
+                                  votes=votes)
+        return rep
 
-    # -- save / load ------------------------------------------------------------------------------------------------
+    # -- save / load --------------------------------------------------------------------------------------------------
 
     def save(self, path, *, overwrite: bool = False) -> tuple:
-        """Write the fitted monitor as ``<path>.json`` (settings) and ``<path>.npz`` (arrays). No pickle.
+        """Write the fitted monitor and its stream state as ``<path>.json`` and ``<path>.npz``. No pickle.
 
-        ``path`` may end in ``.json`` or have no suffix. Existing files are kept unless ``overwrite``.
-        Returns the two paths. The streaming buffer and the training report are not saved.
+        ``path`` may end in ``.json`` or have no suffix. Existing files are kept unless ``overwrite``. The write is
+        atomic: a crash at any moment leaves the previous files or the new ones, never a mix. Returns the two
+        paths.
         """
-        self._check_fitted()
-        c = self._checked()
-        js, nz = _paths(path)
-        for f in (js, nz):
-            refuse_overwrite(f, overwrite)
-        params = {k: getattr(self, k) for k in self._PARAMS if k not in ("centres", "valid_bins")}
-        params["alpha"] = [float(a) for a in params["alpha"]]
-        for k in ("bin_width", "threshold", "nu", "tol", "variance_kept", "variance_floor", "shrinkage"):
-            params[k] = float(params[k])
-        if params["false_alarm_rate"] is not None:
-            params["false_alarm_rate"] = float(params["false_alarm_rate"])
-        if isinstance(params["gamma"], (int, float, np.floating)):
-            params["gamma"] = float(params["gamma"])
-        if isinstance(self.init_spatial, SpatialParams):
-            s = self.init_spatial
-            params["init_spatial"] = {"gain": s.gain, "width": s.width, "divergence": s.divergence,
-                                      "attenuation": s.attenuation}
-        if isinstance(self.regularization, Regularization):
-            params["regularization"] = {"priors": self.regularization.to_dict()}
-        doc = {
-            "format": _FORMAT,
-            "version": _FORMAT_VERSION,
-            "params": params,
-            "fitted": {
-                "variance_train": self.variance_train_,
-                "n_train_windows": self.n_train_windows_,
-                "n_bins": getattr(self, "n_bins_", None),
-                "regularization": None if self.regularization_ is None else self.regularization_.to_dict(),
-                "calibration": {part: None if cal is None else cal.to_dict()
-                                for part, cal in self.calibration_.items()},
-            },
-        }
-        arrays = {"centres": c["centres"]}
-        if c["valid_bins"] is not None:
-            arrays["valid_bins"] = c["valid_bins"]
-        if getattr(self, "operating_point_", None) is not None:
-            arrays["operating_point_y"], arrays["operating_point_u"] = self.operating_point_
-        for part in PARTS:
-            arrays.update(self.models_[part].arrays(part))
-        js.write_text(json.dumps(doc, indent=2) + "\n", encoding="utf-8")
-        with open(nz, "wb") as fh:
-            np.savez(fh, **arrays)
-        return js, nz
+        return persist.save(self, path, overwrite=overwrite)
 
     @classmethod
     def load(cls, path) -> MismatchMonitor:
-        """Read a monitor written by :meth:`save` (JSON and NPZ, read without pickle)."""
-        js, nz = _paths(path)
-        for f in (js, nz):
-            if not f.exists():
-                raise FileNotFoundError(f"no saved monitor file at {f}")
-        try:
-            doc = json.loads(js.read_text(encoding="utf-8"))
-        except json.JSONDecodeError as exc:
-            raise DataError(f"{js} is not valid JSON: {exc}") from None
-        if not isinstance(doc, dict) or doc.get("format") != _FORMAT:
-            raise DataError(f"{js} is not a saved MismatchMonitor")
-        if doc.get("version") != _FORMAT_VERSION:
-            raise DataError(f"{js} has format version {doc.get('version')!r}; this cdmpm reads {_FORMAT_VERSION}")
-        # Everything below reads outside data: any malformed entry becomes a DataError naming the file.
-        try:
-            params = dict(doc["params"])
-            unknown = set(params) - set(cls._PARAMS)
-            if unknown:
-                raise DataError(f"unknown parameters {sorted(unknown)}")
-            if isinstance(params.get("init_spatial"), dict):
-                params["init_spatial"] = SpatialParams(**params["init_spatial"])
-            if isinstance(params.get("regularization"), dict):
-                params["regularization"] = Regularization.from_dict(params["regularization"]["priors"])
-            params["alpha"] = tuple(params["alpha"])
-            fitted = doc["fitted"]
-            variance_train = check_positive(fitted["variance_train"], "fitted.variance_train")
-            n_train = check_int(fitted["n_train_windows"], "fitted.n_train_windows", minimum=1)
-            n_bins = fitted.get("n_bins")
-            n_bins = None if n_bins is None else check_int(n_bins, "fitted.n_bins", minimum=1)
-            reg = fitted.get("regularization")
-            regularization_ = None if reg is None else Regularization.from_dict(reg)
-            calibration = {part: None if fitted["calibration"][part] is None
-                           else Calibration.from_dict(fitted["calibration"][part]) for part in PARTS}
-        except (KeyError, TypeError, ValueError, AttributeError) as exc:
-            raise DataError(f"{js} is not a valid saved MismatchMonitor: {type(exc).__name__}: {exc}") from None
-        try:
-            with open(nz, "rb") as fh:  # opened here so that it is closed even when numpy fails to read it
-                npz = np.load(fh, allow_pickle=False)
-                if not isinstance(npz, np.lib.npyio.NpzFile):
-                    raise DataError(f"{nz} is a single array, not a saved MismatchMonitor's array file")
-                params["centres"] = npz["centres"]
-                params["valid_bins"] = npz["valid_bins"] if "valid_bins" in npz.files else None
-                point = None
-                if "operating_point_y" in npz.files:
-                    point = (as_float_vector(npz["operating_point_y"], "operating_point_y"),
-                             as_float_vector(npz["operating_point_u"], "operating_point_u"))
-                kind = GaussianModel if params.get("detector", "gaussian") == "gaussian" else OneClassModel
-                models = {part: kind.from_arrays(npz, part) for part in PARTS}
-        except (ValueError, KeyError, OSError, EOFError, zipfile.BadZipFile) as exc:
-            raise DataError(f"{nz} is not a saved MismatchMonitor's array file: {exc}") from None
-        mon = cls(**params)
-        mon.models_ = models
-        mon.calibration_ = calibration
-        mon.variance_train_ = variance_train
-        mon.n_train_windows_ = n_train
-        mon.n_bins_ = n_bins
-        mon.regularization_ = regularization_
-        if point is not None and ((n_bins is not None and point[0].size != n_bins)
-                                  or point[1].size != np.asarray(params["centres"]).size):
-            raise DataError(f"{nz}: the operating point has {point[0].size} bins and {point[1].size} actuators, "
-                            f"which do not match the monitor")
-        mon.operating_point_ = point
-        mon._stream = None
-        try:
-            c = mon._checked()
-        except (TypeError, ValueError) as exc:
-            raise DataError(f"{js} holds invalid monitor settings: {exc}") from None
-        n_feat = mon._feature_sizes(c)
-        for part in PARTS:
-            if models[part].mean.size != n_feat[part]:
-                raise DataError(f"{nz}: the {part} model has {models[part].mean.size} features but the settings "
-                                f"in {js} give {n_feat[part]}")
-        return mon
+        """Read a monitor written by :meth:`save` (JSON and NPZ, read without pickle), with its stream state.
+
+        Monitors saved by cdmpm 0.1 (format 1) load too, with a fresh stream.
+        """
+        return persist.load(cls, path)
 
 
-def _paths(path) -> tuple:
-    path = pathlib.Path(path)
-    base = path.with_suffix("") if path.suffix in (".json", ".npz") else path
-    return base.with_name(base.name + ".json"), base.with_name(base.name + ".npz")
+# -- the first release's flat arguments ----------------------------------------------------------------------------
+
+#: Flat keyword arguments of the first release: old name -> (part, new name). ``alpha*`` set the SVM's inflation
+#: per part; ``regularization`` and ``detrend`` map to the identifier's ``priors`` and ``operating_point``.
+DEPRECATED = {
+    **{k: ("identifier", k) for k in ("na", "nb", "p", "n_iter", "tol", "init_spatial", "priors",
+                                      "operating_point", "valid_bins", "backend")},
+    "regularization": ("identifier", "priors"), "detrend": ("identifier", "operating_point"),
+    "temporal_features": ("temporal", "kind"), "n_temporal": ("temporal", "n_lags"),
+    "n_temporal_nonparametric": ("temporal", "n_nonparametric"), "spatial_features": ("spatial", "kind"),
+    "n_noise": ("noise", "n_lags"),
+    **{k: ("detector", k) for k in ("false_alarm_rate", "shrinkage", "n_folds", "n_resample", "nu", "resampling",
+                                    "variance_kept", "variance_floor", "seed")},
+    "detector": ("detector", "kind"), "gamma": ("detector", "rbf_gamma"), "alpha": ("detector", "inflation"),
+    "alpha_temporal": ("detector", "inflation"), "alpha_spatial": ("detector", "inflation"),
+    "alpha_noise": ("detector", "inflation"),
+    **{k: ("votes", k) for k in ("n_recent", "threshold", "noise_holdoff", "n_average")},
+}
 
 
-def _column_means(x: np.ndarray) -> np.ndarray:
-    """Per-column mean over the finite entries (0 for a column without any), without NaN warnings."""
-    finite = np.isfinite(x)
-    count = finite.sum(axis=0)
-    total = np.where(finite, x, 0.0).sum(axis=0)
-    return np.where(count > 0, total / np.maximum(count, 1), 0.0)
+def _apply_deprecated(mon: MismatchMonitor, kw: dict) -> None:
+    unknown = sorted(set(kw) - set(DEPRECATED))
+    if unknown:
+        raise TypeError(f"MismatchMonitor() got unexpected keyword arguments {unknown}")
+    warnings.warn(f"MismatchMonitor({', '.join(sorted(kw))}=...) is deprecated: set them on the parts "
+                  f"(identifier=WindowIdentifier(...), features=..., detector=PartDetector(...), votes=VoteRule(...)); "
+                  f"see cdmpm.monitor.DEPRECATED", DeprecationWarning, stacklevel=3)
+    ident = copy.deepcopy(mon.identifier) if mon.identifier is not None else WindowIdentifier()
+    rule = copy.deepcopy(mon.votes) if mon.votes is not None else VoteRule()
+    feats = _features_of(mon.features)
+    feats = {k: copy.deepcopy(v) for k, v in feats.items()}
+    base = mon.detector if isinstance(mon.detector, PartDetector) else PartDetector()
+    det_kw: dict = {}
+    inflation: dict = {}
+    for old, value in kw.items():
+        part, new = DEPRECATED[old]
+        if old == "regularization" and value == "kernel":
+            continue  # "none" or a Regularization are values of priors as they are
+        if old == "detrend":
+            if value is True:
+                continue
+            value = "none" if value is False else tuple(value)
+        if part == "identifier":
+            setattr(ident, new, value)
+        elif part == "votes":
+            setattr(rule, new, value)
+        elif part in FEATURE_PARTS:
+            setattr(feats[part], new, value)
+        elif old == "alpha":
+            try:
+                values = [float(a) for a in value]
+            except (TypeError, ValueError):
+                raise ParameterError(f"alpha must be three numbers (temporal, spatial, noise), got {value!r}") from None
+            if len(values) != 3:
+                raise ParameterError(f"alpha must be three numbers (temporal, spatial, noise), got {value!r}")
+            for name, a in zip(("temporal", "spatial", "noise"), values):
+                inflation.setdefault(name, a)
+        elif old.startswith("alpha_"):
+            if value is not None:
+                inflation[old[len("alpha_"):]] = value
+        else:
+            det_kw[new] = value
+    mon.identifier, mon.votes, mon.features = ident, rule, feats
+    params = {**base.get_params(), **det_kw}
+    if inflation:
+        mon.detector = {part: PartDetector(**{**params, "inflation": inflation.get(part)}) for part in feats}
+    else:
+        mon.detector = PartDetector(**params)
 
 
-def _averaging_factor(c) -> float:
-    """Variance of the mean of ``n_average`` consecutive windows relative to one window."""
-    k = c["n_average"]
-    lags = np.arange(k)[:, None] - np.arange(k)[None, :]
-    return float(window_correlation(lags, min(1.0, c["step"] / c["window"])).mean())
-
-
-def _window_ends(n_scans: int, window: int, step: int) -> np.ndarray:
-    return np.arange(window, n_scans + 1, step, dtype=np.int64)
+# -- helpers --------------------------------------------------------------------------------------------------------
 
 
 def _progress(items, show: bool, desc: str):

@@ -233,7 +233,7 @@ class CDMPC:
         self.valid_bins = valid.copy()
         self.n_bins, self.n_actuators = m, n
         self.f = float(process.pole)
-        self.h = float(process.gain)
+        self.h = float(process.h)
         self.delay = int(process.delay)
         Hp, Hu = config.horizon, config.control_horizon
         self.horizon, self.control_horizon = Hp, Hu

@@ -96,7 +96,7 @@ def plot_detection(report, path, *, truth=None, training=None, events=(), overwr
     reports = [r for r in (training, report) if r is not None]
     end = np.concatenate([r.end for r in reports])
     params = (("gain", "gain"), ("width", "width [mm]"), ("divergence", "divergence"),
-              ("attenuation", "attenuation"), ("pole", "pole f"))
+              ("attenuation", "attenuation"), ("f", "pole f"))
     for i, (name, label) in enumerate(params):
         a = ax[i, 0]
         a.plot(end, np.concatenate([getattr(r, name) for r in reports]), "b-", lw=1, label="estimate per window")

@@ -10,51 +10,60 @@ from __future__ import annotations
 
 import csv
 import pathlib
+import warnings
 from dataclasses import dataclass, field, fields
 
 import numpy as np
 
 from ._validate import refuse_overwrite
 
-__all__ = ["MonitorReport", "VERDICTS", "NOT_IDENTIFIABLE", "verdict_of"]
+__all__ = ["MonitorReport", "NOISE_PART", "NOT_IDENTIFIABLE", "PARTS", "VERDICTS", "verdict_of"]
 
 NOT_IDENTIFIABLE = "not identifiable"
-#: Every verdict a report can hold.
+#: Every verdict a report of the built-in parts can hold (a registered part adds its own name).
 VERDICTS = ("normal", "noise", "spatial", "temporal", "spatial+temporal", NOT_IDENTIFIABLE)
+#: The built-in model parts, in report order.
 PARTS = ("temporal", "spatial", "noise")
+#: The part whose alarm alone is a noise-model change, not a process mismatch.
+NOISE_PART = "noise"
+# Process parts in the order a verdict names them.
+_VERDICT_ORDER = ("spatial", "temporal")
 
-# CSV columns, in order: SPEC section 6 first, then what helps to read them.
-_COLUMNS = (
-    "end", "p_temporal", "p_spatial", "p_noise", "s_temporal", "s_spatial", "s_noise",
-    "alarm_temporal", "alarm_spatial", "alarm_noise", "baseline_index", "verdict",
-    "identifiable", "noise_hold", "output_variance", "gain", "width", "divergence", "attenuation", "pole", "excitation",
-)
+# The per-window columns besides the per-part ones, in CSV order.
+_ESTIMATES = ("output_variance", "gain", "width", "divergence", "attenuation", "f", "excitation")
 
 
-def verdict_of(identifiable: bool, alarm_temporal: bool, alarm_spatial: bool, alarm_noise: bool) -> str:
-    """The verdict of one window from its alarms (process mismatch first, then a noise change)."""
+def verdict_of(identifiable: bool, alarms: dict) -> str:
+    """The verdict of one window from its alarms per part (process mismatch first, then a noise change)."""
     if not identifiable:
         return NOT_IDENTIFIABLE
-    process = [name for name, on in (("spatial", alarm_spatial), ("temporal", alarm_temporal)) if on]
+    process = [p for p in _VERDICT_ORDER if alarms.get(p)]
+    process += sorted(p for p, on in alarms.items() if on and p != NOISE_PART and p not in _VERDICT_ORDER)
     if process:
         return "+".join(process)
-    return "noise" if alarm_noise else "normal"
+    return "noise" if alarms.get(NOISE_PART) else "normal"
 
 
 @dataclass(frozen=True)
 class MonitorReport:
     """Scores of consecutive windows (arrays of shape (n_windows,), feature arrays (n_windows, k)).
 
+    Per-part columns are ``p_<part>``, ``s_<part>`` and ``alarm_<part>`` for every part of the monitor
+    (``temporal``, ``spatial``, ``noise`` and any registered part), also as the dicts :attr:`p`, :attr:`s` and
+    :attr:`alarm` keyed by part.
+
     Attributes
     ----------
     end : ndarray of int
         Index of the scan after each window's last one: the window holds scans ``end - window .. end - 1``
-        (indices count from the first scan passed to ``score``, plus its ``t0``).
-    p_temporal, p_spatial, p_noise : ndarray of float
-        One-class SVM decision values (paper eq. 28): > 0 inside the normal cluster. NaN if not identifiable.
-    s_temporal, s_spatial, s_noise : ndarray of float
+        (indices count from the first scan passed to ``score``, plus its ``t0``, or from the stream's start).
+    ts : ndarray of float
+        Timestamp of each window's last scan (NaN when no timestamps were given).
+    p : dict of str to ndarray of float
+        Decision values per part (paper eq. 28): > 0 inside the normal cluster. NaN if not identifiable.
+    s : dict of str to ndarray of float
         Fraction of the last ``n_recent`` windows with ``p < 0`` (paper eq. 31).
-    alarm_temporal, alarm_spatial, alarm_noise : ndarray of bool
+    alarm : dict of str to ndarray of bool
         ``s >= threshold`` (always False in a window that is not identifiable).
     baseline_index : ndarray of float
         Variance-based index ``min(1, J_train / J)`` (1 = as good as in training).
@@ -65,11 +74,11 @@ class MonitorReport:
         The process votes of this window were held after the start of a noise-model change.
     output_variance : ndarray of float
         ``J``: mean over bins of the output variance in the window.
-    gain, width, divergence, attenuation, pole, excitation : ndarray of float
-        The window's identified ``theta_S`` (width in mm), ``f``, and the excitation diagnostic.
+    gain, width, divergence, attenuation, f, excitation : ndarray of float
+        The window's identified ``theta_S`` (spatial gain, width in mm, divergence, attenuation), the temporal
+        pole ``f``, and the excitation diagnostic.
     features : dict of str to ndarray
-        ``"temporal"``, ``"spatial"``, ``"noise"`` feature vectors per window (NaN rows if not identifiable);
-        not written to CSV.
+        Feature vectors per part and window (NaN rows if not identifiable); not written to CSV.
     window : int
         Window length in scans.
     calibration : dict of str to dict or None
@@ -78,15 +87,10 @@ class MonitorReport:
     """
 
     end: np.ndarray
-    p_temporal: np.ndarray
-    p_spatial: np.ndarray
-    p_noise: np.ndarray
-    s_temporal: np.ndarray
-    s_spatial: np.ndarray
-    s_noise: np.ndarray
-    alarm_temporal: np.ndarray
-    alarm_spatial: np.ndarray
-    alarm_noise: np.ndarray
+    ts: np.ndarray
+    p: dict
+    s: dict
+    alarm: dict
     baseline_index: np.ndarray
     verdict: np.ndarray
     identifiable: np.ndarray
@@ -96,33 +100,65 @@ class MonitorReport:
     width: np.ndarray
     divergence: np.ndarray
     attenuation: np.ndarray
-    pole: np.ndarray
+    f: np.ndarray
     excitation: np.ndarray
     features: dict = field(default_factory=dict, repr=False)
     window: int = 0
     calibration: dict = field(default_factory=dict, repr=False)
 
+    def __getattr__(self, name: str):
+        # p_<part>, s_<part>, alarm_<part> (only called when normal lookup fails).
+        for prefix in ("p_", "s_", "alarm_"):
+            if name.startswith(prefix):
+                table = object.__getattribute__(self, prefix[:-1])
+                part = name[len(prefix):]
+                if part in table:
+                    return table[part]
+        if name == "pole":
+            warnings.warn("MonitorReport.pole is deprecated; use MonitorReport.f (the temporal pole)",
+                          DeprecationWarning, stacklevel=2)
+            return object.__getattribute__(self, "f")
+        raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
+
+    # The built-in parts' columns, visible to tools that read the class (SPEC section 6 names).
+    p_temporal = property(lambda self: self.p["temporal"])
+    p_spatial = property(lambda self: self.p["spatial"])
+    p_noise = property(lambda self: self.p["noise"])
+    s_temporal = property(lambda self: self.s["temporal"])
+    s_spatial = property(lambda self: self.s["spatial"])
+    s_noise = property(lambda self: self.s["noise"])
+    alarm_temporal = property(lambda self: self.alarm["temporal"])
+    alarm_spatial = property(lambda self: self.alarm["spatial"])
+    alarm_noise = property(lambda self: self.alarm["noise"])
+
     def __len__(self) -> int:
         return int(self.end.size)
 
     @property
+    def parts(self) -> tuple:
+        """The model parts of the report, in column order."""
+        return tuple(self.p)
+
+    @property
     def columns(self) -> tuple:
-        """Names of the per-window columns (the CSV header)."""
-        return _COLUMNS
+        """Names of the per-window columns (the CSV header): SPEC section 6 first, then what helps to read them."""
+        parts = self.parts
+        return ("end", *(f"p_{q}" for q in parts), *(f"s_{q}" for q in parts), *(f"alarm_{q}" for q in parts),
+                "baseline_index", "verdict", "ts", "identifiable", "noise_hold", *_ESTIMATES)
 
     def row(self, i: int) -> dict:
         """Window ``i`` as a dict of plain Python values."""
         out = {}
-        for name in _COLUMNS:
+        for name in self.columns:
             v = getattr(self, name)[i]
             out[name] = v.item() if isinstance(v, np.generic) else v
         return out
 
     def first_alarm(self, part: str, *, after: int | None = None) -> int | None:
         """``end`` of the first window (ending after ``after``, if given) with an alarm on ``part``, or None."""
-        if part not in PARTS:
-            raise ValueError(f"part must be one of {PARTS}, got {part!r}")
-        on = getattr(self, f"alarm_{part}").copy()
+        if part not in self.alarm:
+            raise ValueError(f"part must be one of {self.parts}, got {part!r}")
+        on = self.alarm[part].copy()
         if after is not None:
             on &= self.end > after
         idx = np.flatnonzero(on)
@@ -141,13 +177,13 @@ class MonitorReport:
 
     def summary(self) -> dict:
         """First alarm per part, the verdict timeline and counts (JSON-ready)."""
-        counts = {v: int(np.sum(self.verdict == v)) for v in VERDICTS}
+        seen = sorted(set(self.verdict.tolist()) - set(VERDICTS))
+        counts = {v: int(np.sum(self.verdict == v)) for v in (*VERDICTS, *seen)}
         return {
             "windows": len(self),
             "window": int(self.window),
-            "first_alarm": {part: self.first_alarm(part) for part in PARTS},
-            "alarm_fraction": {part: float(np.mean(getattr(self, f"alarm_{part}"))) if len(self) else 0.0
-                               for part in PARTS},
+            "first_alarm": {part: self.first_alarm(part) for part in self.parts},
+            "alarm_fraction": {part: float(np.mean(self.alarm[part])) if len(self) else 0.0 for part in self.parts},
             "verdict_counts": counts,
             "verdict_timeline": self.verdict_timeline(),
             "calibration": self.calibration,
@@ -159,23 +195,35 @@ class MonitorReport:
         refuse_overwrite(path, overwrite)
         with open(path, "w", newline="", encoding="utf-8") as fh:
             w = csv.writer(fh)
-            w.writerow(_COLUMNS)
+            w.writerow(self.columns)
             for i in range(len(self)):
                 w.writerow([_fmt(v) for v in self.row(i).values()])
         return path
 
     @classmethod
+    def empty(cls, parts, *, window: int = 0, calibration=None, feature_sizes=None) -> MonitorReport:
+        """A report of no windows (what :meth:`cdmpm.MismatchMonitor.update` returns before a window completes)."""
+        sizes = feature_sizes or {}
+        f = lambda dtype=float: np.zeros(0, dtype)  # noqa: E731
+        return cls(end=f(np.int64), ts=f(), p={q: f() for q in parts}, s={q: f() for q in parts},
+                   alarm={q: f(bool) for q in parts}, baseline_index=f(), verdict=np.array([], dtype=str),
+                   identifiable=f(bool), noise_hold=f(bool), **{k: f() for k in _ESTIMATES},
+                   features={q: np.zeros((0, sizes.get(q, 0))) for q in parts}, window=window,
+                   calibration=dict(calibration or {}))
+
+    @classmethod
     def concat(cls, reports) -> MonitorReport:
-        """Join reports (e.g. the rows :meth:`cdmpm.MismatchMonitor.update` emits) in order."""
+        """Join reports (e.g. those :meth:`cdmpm.MismatchMonitor.update` returns) in order."""
         reports = list(reports)
         if not reports:
             raise ValueError("concat needs at least one report")
         kw = {}
         for f in fields(cls):
-            if f.name == "features":
-                kw["features"] = {k: np.concatenate([r.features[k] for r in reports]) for k in reports[0].features}
-            elif f.name in ("window", "calibration"):
-                kw[f.name] = getattr(reports[0], f.name)
+            first = getattr(reports[0], f.name)
+            if f.name in ("window", "calibration"):
+                kw[f.name] = first
+            elif isinstance(first, dict):
+                kw[f.name] = {k: np.concatenate([getattr(r, f.name)[k] for r in reports]) for k in first}
             else:
                 kw[f.name] = np.concatenate([getattr(r, f.name) for r in reports])
         return cls(**kw)

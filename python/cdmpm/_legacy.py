@@ -1,0 +1,57 @@
+"""Monitors saved by the first release (format version 1: flat parameters, no stream state), upgraded to the
+document and arrays of format 2 so that one loader reads both."""
+
+from __future__ import annotations
+
+import copy
+import warnings
+
+import numpy as np
+
+from .errors import DataError
+from .identify import Regularization
+from .model import SpatialParams
+
+
+def upgrade_v1(cls, doc: dict, arrays: dict) -> tuple:
+    """``(doc, arrays)`` of format 2 for a format-1 monitor (``cls`` is :class:`cdmpm.MismatchMonitor`)."""
+    params = dict(doc["params"])
+    if isinstance(params.get("init_spatial"), dict):
+        params["init_spatial"] = SpatialParams(**params["init_spatial"])
+    if isinstance(params.get("regularization"), dict):
+        params["regularization"] = Regularization.from_dict(params["regularization"]["priors"])
+    params["alpha"] = tuple(params["alpha"])
+    params["centres"] = arrays["centres"]
+    params["valid_bins"] = arrays.get("valid_bins")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        setup = cls(**params)._setup()
+    fitted = dict(doc["fitted"])
+    ident = copy.deepcopy(setup.identifier)
+    reg = fitted.get("regularization")
+    ident.regularization_ = None if reg is None else Regularization.from_dict(reg)
+    ident.offsets_ = None
+    if "operating_point_y" in arrays:
+        ident.offsets_ = (np.asarray(arrays["operating_point_y"], float),
+                          np.asarray(arrays["operating_point_u"], float))
+    n_bins = fitted.get("n_bins")
+    if n_bins is None:
+        if ident.offsets_ is None:
+            raise DataError("the saved monitor does not record its number of bins")
+        n_bins = ident.offsets_[0].size
+    ident_doc, ident_arrays = ident.to_dict()
+    new_doc = {
+        "params": {"bin_width": params["bin_width"], "delay": params["delay"], "window": params["window"],
+                   "step": params["step"], "features": [f.to_dict() for f in setup.features.values()],
+                   "detector": {part: d.get_params() for part, d in setup.detectors.items()},
+                   "votes": setup.votes.get_params()},
+        "identifier": ident_doc,
+        "fitted": {"variance_train": fitted["variance_train"], "n_train_windows": fitted["n_train_windows"],
+                   "n_bins": n_bins, "calibration": fitted["calibration"]},
+        "state": {"t0": 0, "count": 0, "votes": setup.votes.start(setup.parts).to_dict()},
+    }
+    new_arrays = {k: v for k, v in arrays.items() if not k.startswith("operating_point_") and k != "valid_bins"}
+    new_arrays.update({f"identifier_{k}": v for k, v in ident_arrays.items()})
+    new_arrays.update(state_y=np.zeros((0, int(n_bins))), state_u=np.zeros((0, setup.nominal.centres.size)),
+                      state_ts=np.zeros(0))
+    return new_doc, new_arrays

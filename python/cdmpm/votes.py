@@ -1,0 +1,161 @@
+"""The vote over recent windows (paper eq. 31) with the noise-onset hold-off, and its state as a value.
+
+:class:`VoteRule` holds the settings; :class:`VoteState` is everything the rule remembers between windows (the
+last ``n_recent`` decisions per part, the features of the last ``n_average`` windows, the hold-off counter). A state
+is never changed in place: :meth:`VoteRule.push` returns the next one, so a monitor's stream can be saved, copied
+and resumed exactly.
+
+Noise-onset hold-off: a window that straddles a change of the noise model holds two noise models, which one
+``A(q)`` cannot fit; in closed loop the coloured residual then biases the process estimates for as long as the
+window overlaps the change. So when the noise part turns negative after a window inside, the votes of the process
+parts in that window and the next ``noise_holdoff - 1`` are counted as not negative (the report's ``noise_hold``);
+if the noise part returns inside during the hold, the held votes count again.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ._params import ParamsMixin
+from ._validate import check_int
+from .errors import DataError, ParameterError
+from .report import NOISE_PART
+
+__all__ = ["VoteRule", "VoteState"]
+
+
+@dataclass(frozen=True)
+class VoteState:
+    """What the vote remembers after a window (treat as immutable; :meth:`VoteRule.push` makes the next one).
+
+    Attributes
+    ----------
+    votes : dict of str to tuple of (bool, bool)
+        Per part, ``(negative, held)`` of the last ``n_recent`` windows, oldest first.
+    history : dict of str to tuple of ndarray
+        Per part, the feature vectors of the last ``n_average`` identifiable windows, oldest first.
+    hold : int
+        Windows of the hold-off still to come.
+    noise_was_negative : bool
+        The noise part's decision in the last window.
+    """
+
+    votes: dict = field(default_factory=dict)
+    history: dict = field(default_factory=dict)
+    hold: int = 0
+    noise_was_negative: bool = False
+
+    def to_dict(self) -> dict:
+        """JSON-ready (floats are written by ``repr``, so a round trip is exact)."""
+        return {
+            "votes": {k: [[bool(n), bool(h)] for n, h in v] for k, v in self.votes.items()},
+            "history": {k: [np.asarray(x, float).tolist() for x in v] for k, v in self.history.items()},
+            "hold": int(self.hold),
+            "noise_was_negative": bool(self.noise_was_negative),
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict) -> VoteState:
+        try:
+            return cls(
+                votes={str(k): tuple((bool(n), bool(h)) for n, h in v) for k, v in d["votes"].items()},
+                history={str(k): tuple(np.asarray(x, dtype=float) for x in v) for k, v in d["history"].items()},
+                hold=check_int(d["hold"], "votes.hold", minimum=0),
+                noise_was_negative=bool(d["noise_was_negative"]),
+            )
+        except (KeyError, TypeError, ValueError, AttributeError) as exc:
+            raise DataError(f"not a saved vote state: {type(exc).__name__}: {exc}") from None
+
+
+class VoteRule(ParamsMixin):
+    """Score ``s`` = fraction of the last ``n_recent`` windows with ``p < 0``; alarm when ``s >= threshold``.
+
+    Parameters
+    ----------
+    n_recent : int
+        Windows in the score (paper ``n_T``, default 5). Windows before the first and windows that are not
+        identifiable count as not negative; the divisor is always ``n_recent``.
+    threshold : float
+        Alarm when ``s >= threshold``, in (0, 1] (default 0.6: 3 of the last 5 windows outside).
+    noise_holdoff : int, optional
+        Windows whose process votes are held after a noise-model change starts (module docstring); default
+        ``ceil(window / step) + 2 + n_average - 1``, the windows that straddle a change and its ramp and the means
+        that still hold one of them; 0 disables.
+    n_average : int
+        Windows whose mean features are scored (default 1: each window alone). Windows before ``n_average``
+        identifiable ones are in do not vote.
+    """
+
+    _PARAMS = ("n_recent", "threshold", "noise_holdoff", "n_average")
+
+    def __init__(self, n_recent=5, threshold=0.6, noise_holdoff=None, n_average=1):
+        self.n_recent = n_recent
+        self.threshold = threshold
+        self.noise_holdoff = noise_holdoff
+        self.n_average = n_average
+
+    def check(self) -> None:
+        """Raise :class:`~cdmpm.errors.ParameterError` naming the first bad parameter."""
+        check_int(self.n_recent, "n_recent", minimum=1)
+        thr = self.threshold
+        if isinstance(thr, bool) or not isinstance(thr, (int, float, np.floating)) or not 0 < thr <= 1:
+            raise ParameterError(f"threshold must be in (0, 1], got {thr!r}")
+        if self.noise_holdoff is not None:
+            check_int(self.noise_holdoff, "noise_holdoff", minimum=0)
+        check_int(self.n_average, "n_average", minimum=1)
+
+    @property
+    def votes_needed(self) -> int:
+        """Negative windows among the last ``n_recent`` that raise an alarm."""
+        return int(np.ceil(float(self.threshold) * int(self.n_recent) - 1e-9))
+
+    def holdoff(self, window: int, step: int) -> int:
+        if self.noise_holdoff is not None:
+            return int(self.noise_holdoff)
+        return -(-int(window) // int(step)) + 2 + int(self.n_average) - 1
+
+    def start(self, parts) -> VoteState:
+        """The state before the first window."""
+        return VoteState(votes={p: () for p in parts}, history={p: () for p in parts})
+
+    def remember(self, state: VoteState, features: dict) -> tuple:
+        """Add an identifiable window's features; returns ``(state, means)``, ``means[part]`` None until
+        ``n_average`` windows are in."""
+        k = int(self.n_average)
+        history, means = {}, {}
+        for part, x in features.items():
+            h = (*state.history.get(part, ()), np.asarray(x, dtype=float))[-k:]
+            history[part] = h
+            means[part] = (h[0] if k == 1 else np.mean(h, axis=0)) if len(h) == k else None
+        return VoteState(votes=state.votes, history=history, hold=state.hold,
+                         noise_was_negative=state.noise_was_negative), means
+
+    def push(self, state: VoteState, p: dict, *, window: int, step: int, holds=None) -> tuple:
+        """One window's decision values (``p[part]``, NaN = does not vote): returns ``(state, s, held)``.
+
+        ``holds``: the parts whose votes the noise-onset hold-off holds (default every part but the noise part).
+        """
+        holds = tuple(q for q in p if q != NOISE_PART) if holds is None else tuple(holds)
+        noise_neg = bool(p.get(NOISE_PART, np.nan) < 0)
+        votes = {part: list(v) for part, v in state.votes.items()}
+        hold = state.hold
+        if hold and not noise_neg:
+            # The noise part is back inside: the onset was a blip, not a change. Count the held votes again.
+            hold = 0
+            votes = {part: [(n, False) for n, _ in v] for part, v in votes.items()}
+        elif noise_neg and not state.noise_was_negative:
+            hold = self.holdoff(window, step)
+        held = hold > 0
+        hold = max(hold - 1, 0)
+        n = int(self.n_recent)
+        s = {}
+        for part, value in p.items():
+            negative = bool(value < 0)  # NaN (not identifiable) is not negative
+            v = (*votes.get(part, ()), (negative, held and part in holds))[-n:]
+            votes[part] = v
+            s[part] = sum(neg and not h for neg, h in v) / n
+        new = VoteState(votes={k: tuple(v) for k, v in votes.items()}, history=state.history, hold=hold,
+                        noise_was_negative=noise_neg)
+        return new, s, held

@@ -1,0 +1,226 @@
+"""The monitor's identifier: moving windows of closed-loop data -> per-window estimates.
+
+:class:`WindowIdentifier` holds the identification settings of a monitor (those of :func:`cdmpm.identify` that do
+not describe the process) and what it learns from the training period: the operating point that every window has
+removed and, with ``priors="training"``, the kernel priors held fixed. :meth:`WindowIdentifier.estimate` identifies
+one window and keeps a :class:`cdmpm.features.WindowEstimate` (a window that cannot be identified gives a
+``missing`` estimate; it is never scored as a mismatch).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ._params import ParamsMixin
+from ._validate import as_bool_mask, as_float_vector, check_int, check_real
+from .errors import DataError, DimensionError, NotIdentifiableError, ParameterError
+from .features import Nominal, WindowEstimate
+from .identify import Regularization, identify
+from .model import SpatialParams
+
+__all__ = ["WindowIdentifier", "window_ends"]
+
+PRIORS = ("window", "training", "none")
+OPERATING_POINTS = ("training", "window", "none")
+
+
+def window_ends(n_scans: int, window: int, step: int) -> np.ndarray:
+    """Ends (exclusive) of the complete windows of ``n_scans`` scans: ``window, window + step, ...``."""
+    return np.arange(window, n_scans + 1, step, dtype=np.int64)
+
+
+def column_means(x: np.ndarray) -> np.ndarray:
+    """Per-column mean over the finite entries (0 for a column without any), without NaN warnings."""
+    finite = np.isfinite(x)
+    count = finite.sum(axis=0)
+    total = np.where(finite, x, 0.0).sum(axis=0)
+    return np.where(count > 0, total / np.maximum(count, 1), 0.0)
+
+
+class WindowIdentifier(ParamsMixin):
+    """Identify the monitor's windows (:func:`cdmpm.identify` with fixed settings).
+
+    Parameters
+    ----------
+    na, nb, p, n_iter, tol, init_spatial, backend
+        As in :func:`cdmpm.identify` (defaults 20, 50, 30, 5, 1e-6, None, ``"rust"``).
+    priors : {"window", "training", "none"} or Regularization
+        Kernel priors tuned by marginal likelihood in every window (default); tuned once on the first
+        identifiable training window and then held (about 30 % faster, but not invariant to a change of the
+        noise model: docs/monitoring.md); no regularisation; or these priors, fixed.
+    operating_point : {"training", "window", "none"} or (y_offset, u_offset)
+        What every window has removed before it is identified: the per-bin and per-actuator means of the whole
+        training period (default), each window's own means (SPEC's convention: use it when the operating point
+        drifts between training and scoring, at a cost in detection), nothing (deviation variables), or these
+        offsets. In closed loop a window's means correlate with the noise through the feedback and take the
+        low-frequency content that carries the steady-state gain: measured on the grid, gain x1.5 is found in
+        0.62 of the settled windows with window means against 0.81 with the training means
+        (docs/monitoring.md).
+    valid_bins : array_like of bool, shape (n_bins,), optional
+        Bins to use (default every bin that is not all NaN in a window).
+
+    Attributes
+    ----------
+    offsets_ : (ndarray, ndarray) or None
+        The ``(y_offset, u_offset)`` removed from every window (None: each window's own means, or nothing).
+    regularization_ : Regularization or None
+        The fixed priors (``priors="training"`` or a Regularization given), else None.
+    """
+
+    _PARAMS = ("na", "nb", "p", "n_iter", "tol", "init_spatial", "priors", "operating_point", "valid_bins",
+               "backend")
+
+    def __init__(self, na=20, nb=50, p=30, n_iter=5, tol=1e-6, init_spatial=None, priors="window",
+                 operating_point="training", valid_bins=None, backend="rust"):
+        self.na = na
+        self.nb = nb
+        self.p = p
+        self.n_iter = n_iter
+        self.tol = tol
+        self.init_spatial = init_spatial
+        self.priors = priors
+        self.operating_point = operating_point
+        self.valid_bins = valid_bins
+        self.backend = backend
+
+    # -- checks ---------------------------------------------------------------------------------------------------
+
+    def check(self) -> None:
+        """Raise :class:`~cdmpm.errors.ParameterError` (or DimensionError) naming the first bad parameter."""
+        check_int(self.na, "na", minimum=0)
+        check_int(self.nb, "nb", minimum=0)
+        check_int(self.p, "p", minimum=2)
+        check_int(self.n_iter, "n_iter", minimum=1)
+        if check_real(self.tol, "tol") < 0:
+            raise ParameterError(f"tol must be >= 0, got {self.tol!r}")
+        if self.init_spatial is not None and not isinstance(self.init_spatial, SpatialParams):
+            raise ParameterError(f"init_spatial must be a SpatialParams or None, got {self.init_spatial!r}")
+        if not (isinstance(self.priors, Regularization) or self.priors in PRIORS):
+            raise ParameterError(f"priors must be one of {PRIORS} or a Regularization, got {self.priors!r}")
+        if not (self._given_offsets() or self.operating_point in OPERATING_POINTS):
+            raise ParameterError(f"operating_point must be one of {OPERATING_POINTS} or a pair (y_offset, "
+                                 f"u_offset), got {self.operating_point!r}")
+        if self.valid_bins is not None:
+            vb = self.valid_bins if isinstance(self.valid_bins, (str, bytes)) else np.asarray(self.valid_bins)
+            if isinstance(vb, np.ndarray) and vb.ndim != 1:
+                raise DimensionError(f"valid_bins must be one-dimensional (n_bins,), got shape {vb.shape}")
+            as_bool_mask(vb, "valid_bins", getattr(vb, "size", 0))
+        if self.backend not in ("rust", "numpy"):
+            raise ParameterError(f"backend must be 'rust' or 'numpy', got {self.backend!r}")
+
+    def _given_offsets(self) -> bool:
+        return isinstance(self.operating_point, (tuple, list))
+
+    def valid_mask(self):
+        return None if self.valid_bins is None else as_bool_mask(np.asarray(self.valid_bins), "valid_bins",
+                                                                 np.asarray(self.valid_bins).size)
+
+    # -- fit ------------------------------------------------------------------------------------------------------
+
+    def fit(self, y, u, nominal: Nominal, *, window: int, step: int) -> WindowIdentifier:
+        """Learn the training period's operating point and (``priors="training"``) its priors.
+
+        ``y``, ``u``: the checked training arrays (scans in rows).
+        """
+        self.offsets_ = None
+        if self._given_offsets():
+            if len(self.operating_point) != 2:
+                raise ParameterError("operating_point must be a pair (y_offset, u_offset)")
+            self.offsets_ = (as_float_vector(self.operating_point[0], "operating_point[0] (y_offset)",
+                                             allow_nan=True),
+                             as_float_vector(self.operating_point[1], "operating_point[1] (u_offset)"))
+        elif self.operating_point == "training":
+            self.offsets_ = (column_means(y), column_means(u))
+        self.regularization_ = self.priors if isinstance(self.priors, Regularization) else None
+        if self.priors == "training":
+            for end in window_ends(y.shape[0], window, step):
+                res = self._identify(y[end - window:end], u[end - window:end], nominal, "kernel")
+                if res is not None:
+                    self.regularization_ = res.regularization
+                    break
+        return self
+
+    def _regularization(self):
+        if self.regularization_ is not None:
+            return self.regularization_
+        return "none" if self.priors == "none" else "kernel"
+
+    def _detrend(self):
+        if self.offsets_ is not None:
+            return self.offsets_
+        return self.operating_point != "none"
+
+    # -- one window -----------------------------------------------------------------------------------------------
+
+    def _identify(self, yw, uw, nominal: Nominal, regularization):
+        try:
+            res = identify(yw, uw, centres=nominal.centres, bin_width=nominal.bin_width, delay=nominal.delay,
+                           na=self.na, nb=self.nb, p=self.p, n_iter=self.n_iter, tol=self.tol,
+                           init_spatial=self.init_spatial, regularization=regularization,
+                           valid_bins=self.valid_mask(), detrend=self._detrend(), backend=self.backend)
+        except NotIdentifiableError:
+            return None
+        return res if res.diagnostics.identifiable else None
+
+    def identify(self, yw, uw, nominal: Nominal):
+        """The full :class:`cdmpm.IdentificationResult` of one window, or None if it is not identifiable."""
+        return self._identify(yw, uw, nominal, self._regularization())
+
+    def estimate(self, yw, uw, nominal: Nominal) -> WindowEstimate:
+        """What the monitor keeps of one window (``WindowEstimate.missing`` if it is not identifiable)."""
+        res = self.identify(yw, uw, nominal)
+        if res is None:
+            return WindowEstimate.missing(int(self.na), int(self.nb), int(self.p), nominal.delay)
+        return WindowEstimate.from_result(res)
+
+    # -- persistence ----------------------------------------------------------------------------------------------
+
+    def to_dict(self) -> tuple:
+        """``(settings, arrays)``: JSON-ready settings and the arrays (offsets, valid bins) for an NPZ file."""
+        params = self.get_params()
+        arrays = {}
+        params["tol"] = float(params["tol"])
+        if isinstance(self.init_spatial, SpatialParams):
+            s = self.init_spatial
+            params["init_spatial"] = {"gain": s.gain, "width": s.width, "divergence": s.divergence,
+                                      "attenuation": s.attenuation}
+        if isinstance(self.priors, Regularization):
+            params["priors"] = {"regularization": self.priors.to_dict()}
+        if self._given_offsets():
+            arrays["operating_point_given_y"] = np.asarray(self.operating_point[0], float)
+            arrays["operating_point_given_u"] = np.asarray(self.operating_point[1], float)
+            params["operating_point"] = "given"
+        if self.valid_bins is not None:
+            arrays["valid_bins"] = np.asarray(self.valid_mask())
+            params["valid_bins"] = "array"
+        fitted = {"regularization": None if getattr(self, "regularization_", None) is None
+                  else self.regularization_.to_dict()}
+        if getattr(self, "offsets_", None) is not None:
+            arrays["operating_point_y"], arrays["operating_point_u"] = self.offsets_
+        return {"params": params, "fitted": fitted}, arrays
+
+    @classmethod
+    def from_dict(cls, d: dict, arrays) -> WindowIdentifier:
+        """The inverse of :meth:`to_dict` (``arrays`` a mapping such as an open NPZ file)."""
+        try:
+            params = dict(d["params"])
+            if isinstance(params.get("init_spatial"), dict):
+                params["init_spatial"] = SpatialParams(**params["init_spatial"])
+            if isinstance(params.get("priors"), dict):
+                params["priors"] = Regularization.from_dict(params["priors"]["regularization"])
+            if params.get("operating_point") == "given":
+                params["operating_point"] = (np.asarray(arrays["operating_point_given_y"]),
+                                             np.asarray(arrays["operating_point_given_u"]))
+            if params.get("valid_bins") == "array":
+                params["valid_bins"] = np.asarray(arrays["valid_bins"])
+            ident = cls(**params)
+            reg = d["fitted"]["regularization"]
+            ident.regularization_ = None if reg is None else Regularization.from_dict(reg)
+            ident.offsets_ = None
+            files = getattr(arrays, "files", arrays)
+            if "operating_point_y" in files:
+                ident.offsets_ = (as_float_vector(arrays["operating_point_y"], "operating_point_y", allow_nan=True),
+                                  as_float_vector(arrays["operating_point_u"], "operating_point_u"))
+        except (KeyError, TypeError, ValueError, AttributeError) as exc:
+            raise DataError(f"not a saved WindowIdentifier: {type(exc).__name__}: {exc}") from None
+        return ident
