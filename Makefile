@@ -32,10 +32,13 @@ test: test-rust test-python  ## everything: Rust and Python tests
 slow: install  ## the long studies (marked slow)
 	$(BIN)/python -m pytest -q -m slow
 
-lint:  ## clippy, rustfmt and ruff must be clean
+lint: install  ## clippy, rustfmt, ruff, mypy and the stub check of the Rust extension must be clean
 	cargo clippy --all-targets -- -D warnings
 	cargo fmt --check
-	$(BIN)/pip install --quiet ruff && $(BIN)/ruff check python tests benches
+	$(BIN)/pip install --quiet ruff mypy
+	$(BIN)/ruff check python tests benches
+	$(BIN)/mypy python/cdmpm
+	$(BIN)/python -m mypy.stubtest cdmpm._core
 
 bench: install  ## Python benchmarks: Rust core against the NumPy baseline, in one run
 	$(BIN)/python benches/bench_identify.py

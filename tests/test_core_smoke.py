@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 _core = pytest.importorskip("cdmpm._core")
-from cdmpm import errors  # noqa: E402
+from cdmpm import errors, reference  # noqa: E402
 from cdmpm.model import knots_to_matrix  # noqa: E402
 
 
@@ -86,17 +86,22 @@ def test_errors_are_cdmpm_exceptions():
 
 def test_solve_fit_spatial_lfilter():
     g = np.array([[4.0, 1.0], [1.0, 3.0]])
-    x, cond = _core.solve_regularised(g, np.array([1.0, 2.0]), np.zeros((2, 2)))
+    x, cond, fallback = _core.solve_regularised(g, np.array([1.0, 2.0]), np.zeros((2, 2)))
+    assert not fallback
     np.testing.assert_allclose(x, np.linalg.solve(g, [1.0, 2.0]))
     ev = np.linalg.eigvalsh(g)
     assert cond == pytest.approx(ev[-1] / ev[0])
-    x2, cond2 = _core.solve_regularised(g, np.array([1.0, 2.0]), np.zeros((2, 2)), condition=False)
+    x2, cond2, _ = _core.solve_regularised(g, np.array([1.0, 2.0]), np.zeros((2, 2)), condition=False)
     np.testing.assert_array_equal(x2, x)
     assert np.isnan(cond2)
     # A singular system still falls back to the pseudo-inverse (and reports its condition number).
-    x3, cond3 = _core.solve_regularised(np.ones((2, 2)), np.array([2.0, 2.0]), np.zeros((2, 2)), condition=False)
+    x3, cond3, fallback3 = _core.solve_regularised(np.ones((2, 2)), np.array([2.0, 2.0]), np.zeros((2, 2)),
+                                                   condition=False)
     np.testing.assert_allclose(x3, [1.0, 1.0])
-    assert not np.isnan(cond3)
+    assert not np.isnan(cond3) and fallback3
+    x4, _, fallback4 = reference.solve_regularised(np.ones((2, 2)), np.array([2.0, 2.0]), np.zeros((2, 2)))
+    np.testing.assert_allclose(x4, [1.0, 1.0])
+    assert fallback4
     from scipy import signal
 
     xs = np.random.default_rng(3).standard_normal((50, 3))

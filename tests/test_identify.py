@@ -96,6 +96,15 @@ def test_loss_history_is_non_increasing_for_fixed_and_tuned_priors(proc, closed_
     assert np.all(np.diff(again.loss_history) <= 1e-12 * again.loss_history[0])
 
 
+def test_diagnostics_report_the_tuning_and_the_solver(proc, closed_loop):
+    tuned = run(proc, closed_loop[1])
+    assert tuned.diagnostics.tuning_success is True and "a, b:" in tuned.diagnostics.tuning_message
+    assert tuned.diagnostics.solver_fallbacks == 0
+    fixed = run(proc, closed_loop[2], regularization=tuned.regularization)
+    assert fixed.diagnostics.tuning_success is None and fixed.diagnostics.tuning_message == ""
+    # (A singular system and its fall-back are checked on the solver itself in test_core_smoke.py.)
+
+
 def test_rust_and_numpy_backends_agree(proc, closed_loop):
     data = closed_loop[3]
     kw = dict(n_iter=3, tol=0.0)

@@ -727,7 +727,7 @@ def _check_core(c):
     assert G3.shape == (p, p) and np.all(np.isfinite(G3))
     assert np.isfinite(win.loss(a, b, cc))
     assert win.residuals(a, b, cc).shape == (len(win.usable_times), int(c["vb"].sum()))
-    x, _ = _core.solve_regularised(G1, r1, np.eye(na + nb + 1) * 1e-9)
+    x, _, _ = _core.solve_regularised(G1, r1, np.eye(na + nb + 1) * 1e-9)
     assert np.all(np.isfinite(x))
     try:
         h, f, sse = win.temporal_fit(a, cc, c["f"][0], c["f"][1])

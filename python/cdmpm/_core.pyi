@@ -6,11 +6,16 @@ Conventions: arrays are float64 and time-major (``y`` of shape ``(N, m)``: N sca
 data, unsolvable systems); all subclass ``ValueError``. The GIL is released while the core works.
 """
 
+from typing import Self, final
+
 import numpy as np
 from numpy.typing import NDArray
 
+__all__ = ["Basis", "Window", "solve_regularised", "fit_spatial", "lfilter"]
+
 _F = NDArray[np.float64]
 
+@final
 class Basis:
     """Sparse spatial basis ``G(c) = sum_k c_k E_k`` of one mapping.
 
@@ -28,7 +33,7 @@ class Basis:
         Number of knots, >= 1.
     """
 
-    def __init__(self, n_bins: int, centres: _F, p: int) -> None: ...
+    def __new__(cls, n_bins: int, centres: _F, p: int) -> Self: ...
     @property
     def n_bins(self) -> int:
         """Number of bins m."""
@@ -45,6 +50,7 @@ class Basis:
     def apply_transpose(self, c: _F, y: _F) -> _F:
         """``G(c)^T y(t)`` for each row: ``y`` of shape (T, m) gives shape (T, n)."""
 
+@final
 class Window:
     """One identification window: the data prepared once and queried by the alternating least squares.
 
@@ -68,8 +74,8 @@ class Window:
     valid_scans : bool ndarray of shape (N,)
     """
 
-    def __init__(
-        self,
+    def __new__(
+        cls,
         y: _F,
         u: _F,
         basis: Basis,
@@ -78,7 +84,7 @@ class Window:
         nb: int,
         valid_bins: NDArray[np.bool_],
         valid_scans: NDArray[np.bool_],
-    ) -> None: ...
+    ) -> Self: ...
     @property
     def n_rows(self) -> int:
         """Pooled regression rows: (number of valid bins) * (number of usable times)."""
@@ -115,8 +121,9 @@ class Window:
         by Brent's bounded method (xatol 1e-10) on the best grid bracket. ``sse`` is recomputed from the residuals.
         """
 
-def solve_regularised(gram: _F, rhs: _F, penalty: _F, condition: bool = True) -> tuple[_F, float]:
-    """``x = (gram + penalty)^-1 rhs`` (shapes (L, L), (L,), (L, L)) and the condition number.
+def solve_regularised(gram: _F, rhs: _F, penalty: _F, condition: bool = True) -> tuple[_F, float, bool]:
+    """``x = (gram + penalty)^-1 rhs`` (shapes (L, L), (L,), (L, L)), the condition number, and whether the
+    pseudo-inverse fall-back was used.
 
     With ``condition=False`` the eigendecomposition is skipped when Cholesky succeeds and the condition number
     returned is NaN (the fall-back below still computes it).

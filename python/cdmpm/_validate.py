@@ -58,17 +58,17 @@ def _check_finite(arr: np.ndarray, name: str, allow_nan: bool) -> None:
 def check_positive(value, name: str) -> float:
     if isinstance(value, bool) or not isinstance(value, numbers.Real):
         raise TypeError(f"{name} must be a real number, got {type(value).__name__}")
-    if not (np.isfinite(value) and value > 0):
+    v = float(value)
+    if not (np.isfinite(v) and v > 0):
         raise ParameterError(f"{name} must be finite and > 0, got {value!r}")
-    return float(value)
+    return v
 
 
 def check_int(value, name: str, *, minimum: int | None = None, maximum: int | None = None) -> int:
     if isinstance(value, bool) or not isinstance(value, numbers.Integral):
-        if isinstance(value, numbers.Real) and float(value).is_integer():
-            value = int(value)
-        else:
+        if not (isinstance(value, numbers.Real) and float(value).is_integer()):
             raise TypeError(f"{name} must be an integer, got {value!r}")
+        value = float(value)
     value = int(value)
     if minimum is not None and value < minimum:
         raise ParameterError(f"{name} must be >= {minimum}, got {value}")

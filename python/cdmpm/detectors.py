@@ -153,6 +153,9 @@ class OneClassModel:
     gamma : float
     """
 
+    #: The resampled set the SVM was fitted on (set by :meth:`fit`; not saved).
+    resampled_: np.ndarray
+
     def __init__(self, mean, scale, support_vectors, dual_coef, intercept, gamma):
         self.mean = np.asarray(mean, dtype=float)
         self.scale = np.asarray(scale, dtype=float)

@@ -107,10 +107,10 @@ class WindowEstimate:
     def unstack(arrays) -> list:
         """The inverse of :meth:`stack`."""
         n = len(arrays["f"])
-        return [WindowEstimate(*(np.asarray(arrays[k][i], float) for k in ("a", "b", "c", "c_als")),
-                               float(arrays["f"][i]), float(arrays["h"][i]), int(arrays["delay"][i]),
-                               np.asarray(arrays["spatial"][i], float), float(arrays["excitation"][i]),
-                               bool(arrays["identifiable"][i])) for i in range(n)]
+        row = lambda k, i: np.asarray(arrays[k][i], float)  # noqa: E731
+        return [WindowEstimate(row("a", i), row("b", i), row("c", i), row("c_als", i), float(arrays["f"][i]),
+                               float(arrays["h"][i]), int(arrays["delay"][i]), row("spatial", i),
+                               float(arrays["excitation"][i]), bool(arrays["identifiable"][i])) for i in range(n)]
 
 
 #: The temporal feature vectors :func:`temporal_features` can build.
@@ -257,7 +257,7 @@ class FeatureMap(ParamsMixin):
     def __eq__(self, other) -> bool:
         return type(self) is type(other) and self.get_params() == other.get_params()
 
-    __hash__ = None  # mutable, as scikit-learn's estimators
+    __hash__ = None  # type: ignore[assignment]  # mutable, as scikit-learn's estimators
 
 
 class TemporalFeatures(FeatureMap):

@@ -183,7 +183,7 @@ def summarise(results) -> dict:
 
 def _measures(rs) -> dict:
     """False process / noise alarms before the change, detection of the changed part, wrong-part alarms after it."""
-    out = {"seeds": len(rs)}
+    out: dict = {"seeds": len(rs)}
     pre_proc = [max(r["parts"]["spatial"]["alarm_pre"], r["parts"]["temporal"]["alarm_pre"]) for r in rs]
     out["false_process"] = float(np.mean(pre_proc))
     out["false_noise"] = float(np.mean([r["parts"]["noise"]["alarm_pre"] for r in rs]))

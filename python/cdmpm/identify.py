@@ -92,6 +92,13 @@ class Diagnostics:
         Residual variance per pooled row (the ``s2`` of the priors).
     temporal_sse, spatial_fit_cost : float
         Residual sums of squares of steps 5 and 7.
+    solver_fallbacks : int
+        Solves of steps 1 and 3 whose normal matrix was numerically singular, so that the pseudo-inverse was
+        used (0 in a well-posed window).
+    tuning_success : bool or None
+        Whether every marginal-likelihood tuning of the priors converged (None: the priors were not tuned).
+    tuning_message : str
+        The optimiser's message of each tuning (``"a, b: ..."; "c: ..."``).
     """
 
     n_iter: int
@@ -106,6 +113,9 @@ class Diagnostics:
     noise_variance: float
     temporal_sse: float
     spatial_fit_cost: float
+    solver_fallbacks: int = 0
+    tuning_success: bool | None = None
+    tuning_message: str = ""
 
 
 @dataclass(frozen=True)
@@ -414,6 +424,9 @@ def identify(
         noise_variance=als["s2"] * power,
         temporal_sse=float(temporal_sse) * power,
         spatial_fit_cost=float(spatial_cost),
+        solver_fallbacks=int(als["solver_fallbacks"]),
+        tuning_success=als["tuning_success"],
+        tuning_message=als["tuning_message"],
     )
     return IdentificationResult(
         spatial=spatial, f=float(f), h=float(h), delay=delay, a=a, b=b, c=c, c_als=c_als, residuals=residuals,
@@ -501,6 +514,8 @@ def _alternate(win, solve, c0, na, nb, p, n_iter, tol, regularization):
     s2 = None
     losses, fits = [], []
     converged = False
+    fallbacks = 0
+    tuning = []  # (success, message) of each marginal-likelihood tuning
     a = np.zeros(na)
     b = np.zeros(nb + 1)
     for _ in range(n_iter):
@@ -514,6 +529,7 @@ def _alternate(win, solve, c0, na, nb, p, n_iter, tol, regularization):
         if tune and prec_b is None:
             blocks = ([("tc", na)] if na else []) + [("tc", nb + 1)]
             tuned = tune_priors(G1, r1, yy1, win.n_rows, blocks, s2=s2)
+            tuning.append((tuned.success, f"a, b: {tuned.message}"))
             prior_a = tuned.priors[0] if na else None
             pb = tuned.priors[-1]
             # Store b's prior for |c| = 1 (module docstring) so the penalty follows the scale of c.
@@ -534,7 +550,8 @@ def _alternate(win, solve, c0, na, nb, p, n_iter, tol, regularization):
             P1[na:, na:] = cc * prec_b
             if prec_c is not None:
                 P1[na:, na:] += float(c @ prec_c @ c) * np.eye(nb + 1)
-        theta, _ = solve(G1, r1, P1, condition=False)
+        theta, _, fell_back = solve(G1, r1, P1, condition=False)
+        fallbacks += bool(fell_back)
         theta = np.asarray(theta, dtype=float)
         a, b = theta[:na].copy(), theta[na:].copy()
 
@@ -547,12 +564,14 @@ def _alternate(win, solve, c0, na, nb, p, n_iter, tol, regularization):
         G3, r3, yy3 = win.step3(a, b)
         if tune and prec_c is None:
             tuned_c = tune_priors(G3, r3, yy3, win.n_rows, [("dc", p)], s2=s2)
+            tuning.append((tuned_c.success, f"c: {tuned_c.message}"))
             prior_c = tuned_c.priors[0]  # |b| = 1 here, so its scale is already the scale-free one
             prec_c = s2 * prior_c.precision()
         P3 = np.zeros((p, p))
         if not plain:
             P3 = float(b @ b) * prec_c + float(b @ prec_b @ b) * np.eye(p)
-        c, _ = solve(G3, r3, P3, condition=False)
+        c, _, fell_back = solve(G3, r3, P3, condition=False)
+        fallbacks += bool(fell_back)
         c = np.asarray(c, dtype=float)
 
         fit = float(yy3 - 2.0 * c @ r3 + c @ G3 @ c)
@@ -574,7 +593,9 @@ def _alternate(win, solve, c0, na, nb, p, n_iter, tol, regularization):
     return {
         "a": a, "b": b, "c": c, "loss": losses, "fit": fits, "n_iter": len(losses), "converged": converged,
         "cond1": float(cond1), "cond3": float(cond3), "s2": s2, "excitation": excitation,
-        "regularization": regularization_used,
+        "regularization": regularization_used, "solver_fallbacks": fallbacks,
+        "tuning_success": None if not tuning else all(ok for ok, _ in tuning),
+        "tuning_message": "; ".join(msg for _, msg in tuning),
     }
 
 

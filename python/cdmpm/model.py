@@ -150,10 +150,12 @@ def _interp_weights(n_bins: int, centres: np.ndarray, p: int):
         k0 = np.floor(d).astype(int)
         frac = d - k0
         for i, k, fr in zip(inside, k0, frac):
-            if fr < 1.0:
-                rows.append(i), cols.append(j), knots.append(k), weights.append(1.0 - fr)
-            if fr > 0.0 and k + 1 < p:
-                rows.append(i), cols.append(j), knots.append(k + 1), weights.append(fr)
+            for knot, weight, use in ((k, 1.0 - fr, fr < 1.0), (k + 1, fr, fr > 0.0 and k + 1 < p)):
+                if use:
+                    rows.append(i)
+                    cols.append(j)
+                    knots.append(knot)
+                    weights.append(weight)
     return (
         np.asarray(rows, dtype=np.intp),
         np.asarray(cols, dtype=np.intp),

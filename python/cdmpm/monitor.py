@@ -387,8 +387,8 @@ class MismatchMonitor(ParamsMixin):
         """Start a new stream: the next scan :meth:`update` accepts is scan ``t0``."""
         self._check_fitted()
         setup = self._setup()
-        n_act = setup.nominal.centres.size
-        self.state_ = StreamState(t0=check_int(t0, "t0", minimum=0), count=0, y=np.zeros((0, self.n_bins_)),
+        n_act, n_bins = setup.nominal.centres.size, int(self.n_bins_ or 0)
+        self.state_ = StreamState(t0=check_int(t0, "t0", minimum=0), count=0, y=np.zeros((0, n_bins)),
                                   u=np.zeros((0, n_act)), ts=np.zeros(0), votes=setup.votes.start(setup.parts))
         return self
 

@@ -106,7 +106,7 @@ class MPCConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, numbers.Real):
                 raise TypeError(f"MPCConfig.{name} must be a real number, got {value!r}")
-            if not np.isfinite(value):
+            if not np.isfinite(float(value)):
                 raise ParameterError(f"MPCConfig.{name} must be finite, got {value!r}")
             object.__setattr__(self, name, float(value))
         for name in ("q1", "q2", "q3", "q4"):
@@ -312,7 +312,7 @@ class CDMPC:
         self._A_csr = self._A.tocsr()  # row slices for the active-set solves
         # H^-1 A^T once: every active-set solve then needs only a column selection and a small (k, k) system.
         self._HiAT = scipy.linalg.cho_solve(self._chol, self._A.toarray().T, check_finite=False)
-        self._warm_active = None
+        self._warm_active: np.ndarray | None = None
         nb = (Hu * (n - 2))
         self._b0 = np.concatenate(
             [

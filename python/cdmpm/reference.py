@@ -173,14 +173,17 @@ def _runs(valid_scans: np.ndarray) -> list[tuple[int, int]]:
 
 
 def solve_regularised(gram, rhs, penalty, condition: bool = True):
-    """``(gram + penalty)^-1 rhs`` and the condition number of ``gram + penalty`` (ratio of extreme eigenvalues;
-    NaN with ``condition=False``)."""
+    """``(gram + penalty)^-1 rhs``, the condition number of ``gram + penalty`` (ratio of extreme eigenvalues; NaN
+    with ``condition=False``) and whether the pseudo-inverse fall-back was used (the matrix is singular)."""
     M = np.asarray(gram) + np.asarray(penalty)
-    x = np.linalg.solve(M, rhs)
+    try:
+        x, fallback = np.linalg.solve(M, rhs), False
+    except np.linalg.LinAlgError:
+        x, fallback = np.linalg.pinv(0.5 * (M + M.T), hermitian=True) @ rhs, True
     if not condition:
-        return x, float("nan")
+        return x, float("nan"), fallback
     ev = np.linalg.eigvalsh(M)
-    return x, float(ev[-1] / ev[0]) if ev[0] > 0 else float("inf")
+    return x, float(ev[-1] / ev[0]) if ev[0] > 0 else float("inf"), fallback
 
 
 def fit_spatial(knots, bin_width, starts, lower, upper):

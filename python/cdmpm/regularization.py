@@ -73,7 +73,7 @@ class KernelPrior:
 
 
 @functools.lru_cache(maxsize=64)
-def _indices(size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _indices(size: int) -> tuple[np.ndarray, ...]:
     """Index grids of a kernel of this size (1-based): ``max(i, j)``, ``i + j`` and ``|i - j|`` (integers, for
     table lookups) and the same as floats (for products), cached: the tuning asks for them at every step."""
     i = np.arange(1, size + 1)
@@ -195,7 +195,7 @@ def _nlml(gram, rhs, yty, n_rows, s2, priors, *, gradient: bool):
     theta = np.concatenate([Lb @ w[blk] for blk, Lb in blocks]) / s2
     g = (rhs - gram @ theta) / s2
     X, _ = lapack.dtrtrs(ch, LtG, lower=1)  # ch^-1 L' G
-    grad = []
+    grad: list = []
     for p, (blk, _) in zip(priors, blocks):
         Xb = X[:, blk]
         Wb = gram[blk, blk] / s2 - Xb.T @ Xb / (s2 * s2)  # diagonal block of W = Phi' Sigma^-1 Phi

@@ -169,7 +169,7 @@ class Scenario:
 
     def run(self, seed: int = 0, *, progress: bool = False, **overrides) -> SimulationResult:
         """Simulate the scenario; ``overrides`` go to :func:`cdmpm.simulate` (e.g. ``n_samples=...``)."""
-        kwargs = {
+        kwargs: dict = {
             "controller": self.controller,
             "changes": self.changes,
             "realism": self.realism,
@@ -461,7 +461,7 @@ def condition_grid() -> dict:
     ref = _with(EXAMPLE_2_NOISE, rho=MATRIX_RHO)
     ex1 = CDProcess.paper_example().noise
     detuned = MPCConfig(q2=4 * MPCConfig().q2)
-    settings = {
+    settings: dict[str, dict] = {
         "reference": {},
         "rho=0": {"noise": _with(ref, rho=0.0)},
         "rho=0.6": {"noise": _with(ref, rho=0.6)},

@@ -48,7 +48,7 @@ CHANGE_PARAMETERS = SPATIAL_PARAMETERS + TEMPORAL_PARAMETERS + ("noise",)
 def _real(value, name: str) -> float:
     if isinstance(value, bool) or not isinstance(value, numbers.Real):
         raise TypeError(f"{name} must be a real number, got {value!r}")
-    if not np.isfinite(value):
+    if not np.isfinite(float(value)):
         raise ParameterError(f"{name} must be finite, got {value!r}")
     return float(value)
 
@@ -133,6 +133,7 @@ class PlantChange:
         out: dict = {"parameter": self.parameter, "start": self.start, "ramp": self.ramp}
         if self.parameter == "noise":
             nm = self.value
+            assert isinstance(nm, NoiseModel)  # checked in __post_init__
             out.update(num=list(nm.num), den=list(nm.den), variance=nm.variance, rho=nm.rho)
         else:
             for k in ("value", "factor", "offset"):
@@ -725,7 +726,8 @@ def simulate(
     n_failed = 0
     x = np.zeros(m)  # plant state g_t(q^-1) [G u(t-d)] in bin space
     G_cache: dict = {}
-    key_prev, G = None, None
+    key_prev: tuple | None = None
+    G = np.zeros((m, n))  # set at t = 0 (the key always differs from None)
     zeros_n = np.zeros(n)
     applied_prev = np.zeros(n)
     nan_cols = ~valid
@@ -739,11 +741,12 @@ def simulate(
     for t in range(T):
         key = (hist["gain"][t], hist["width"][t], hist["divergence"][t], hist["attenuation"][t])
         if key != key_prev:
-            G = G_cache.get(key)
-            if G is None:
-                G = response_matrix(SpatialParams(*key), m, process.centres, process.bin_width, process.p)
+            cached = G_cache.get(key)
+            if cached is None:
+                cached = response_matrix(SpatialParams(*key), m, process.centres, process.bin_width, process.p)
                 if len(G_cache) < 4096:
-                    G_cache[key] = G
+                    G_cache[key] = cached
+            G = cached
             key_prev = key
         d = delay[t]
         ud = u_app[t - d] if t - d >= 0 else zeros_n
@@ -840,7 +843,9 @@ def _apply_change(vals: np.ndarray, ch: PlantChange, offset: int, *, to_lin=None
     lin = to_lin or (lambda x: x)
     inv = from_lin or (lambda x: x)
     v0 = lin(vals[s])
-    v1 = float(ch.value) if ch.value is not None else (v0 * ch.factor if ch.factor is not None else v0 + ch.offset)
+    # (a number for every parameter but the noise, which has its own timeline)
+    v1 = (float(ch.value) if ch.value is not None  # type: ignore[arg-type]
+          else (v0 * ch.factor if ch.factor is not None else v0 + ch.offset))
     k = np.arange(T - s, dtype=float)
     frac = np.ones_like(k) if ch.ramp == 0 else np.clip(k / ch.ramp, 0.0, 1.0)
     # (1 - frac) v0 + frac v1 lands exactly on v1 once the ramp is over.

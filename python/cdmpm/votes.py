@@ -139,12 +139,12 @@ class VoteRule(ParamsMixin):
         """
         holds = tuple(q for q in p if q != NOISE_PART) if holds is None else tuple(holds)
         noise_neg = bool(p.get(NOISE_PART, np.nan) < 0)
-        votes = {part: list(v) for part, v in state.votes.items()}
+        votes: dict = dict(state.votes)
         hold = state.hold
         if hold and not noise_neg:
             # The noise part is back inside: the onset was a blip, not a change. Count the held votes again.
             hold = 0
-            votes = {part: [(n, False) for n, _ in v] for part, v in votes.items()}
+            votes = {part: tuple((n, False) for n, _ in v) for part, v in votes.items()}
         elif noise_neg and not state.noise_was_negative:
             hold = self.holdoff(window, step)
         held = hold > 0

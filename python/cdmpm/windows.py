@@ -193,10 +193,11 @@ class WindowIdentifier(ParamsMixin):
         if self.valid_bins is not None:
             arrays["valid_bins"] = np.asarray(self.valid_mask())
             params["valid_bins"] = "array"
-        fitted = {"regularization": None if getattr(self, "regularization_", None) is None
-                  else self.regularization_.to_dict()}
-        if getattr(self, "offsets_", None) is not None:
-            arrays["operating_point_y"], arrays["operating_point_u"] = self.offsets_
+        reg = getattr(self, "regularization_", None)
+        fitted = {"regularization": None if reg is None else reg.to_dict()}
+        offsets = getattr(self, "offsets_", None)
+        if offsets is not None:
+            arrays["operating_point_y"], arrays["operating_point_u"] = offsets
         return {"params": params, "fitted": fitted}, arrays
 
     @classmethod

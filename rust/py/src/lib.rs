@@ -383,7 +383,7 @@ fn solve_regularised<'py>(
     rhs: PyReadonlyArray1<'py, f64>,
     penalty: PyReadonlyArray2<'py, f64>,
     condition: bool,
-) -> CoreResult<(Bound<'py, PyArray1<f64>>, f64)> {
+) -> CoreResult<(Bound<'py, PyArray1<f64>>, f64, bool)> {
     let (g, gr, gc) = slice2(&gram);
     let (p, pr, pc) = slice2(&penalty);
     let r = slice1(&rhs);
@@ -403,7 +403,7 @@ fn solve_regularised<'py>(
         ));
     }
     let sol = py.detach(|| core::solve_regularised_with(&g, &r, &p, condition))?;
-    Ok((sol.x.into_pyarray(py), sol.condition))
+    Ok((sol.x.into_pyarray(py), sol.condition, sol.used_fallback))
 }
 
 #[pyfunction]
