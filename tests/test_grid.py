@@ -117,3 +117,13 @@ def test_grid_detection(full_grid):
     det = _rates(full_grid, "detected", _PROCESS + ("noise_change",))
     worst = _rates(full_grid, "detected_min", _PROCESS + ("noise_change",))
     assert np.mean(list(det.values())) >= 0.95 and min(worst.values()) >= 0.8, (det, worst)
+
+
+def test_identification_options_get_their_own_fingerprint(tmp_path):
+    opts = {"operating_point": "window"}
+    results = grid.run_grid(["reference"], ["no_change"], [0], cache_dir=tmp_path, identify_options=opts)
+    assert len(results) == 1
+    path = grid.cache_path(tmp_path, "reference", "no_change", 0)
+    assert grid.load_record(path, identify_options=opts)["identifier"].offsets_ is None
+    with pytest.raises(ValueError, match="other settings"):
+        grid.load_record(path)  # the defaults identify otherwise: never mixed up

@@ -166,18 +166,24 @@ def _study_grid(args) -> int:
 
     from . import grid
 
-    options = {}
-    for text in args.option:
-        name, sep, value = text.partition("=")
-        if not sep:
-            raise ValueError(f"--option takes name=value, got {text!r}")
-        try:
-            options[name] = ast.literal_eval(value)
-        except (ValueError, SyntaxError):
-            options[name] = value
+    def parse(texts, flag):
+        out = {}
+        for text in texts:
+            name, sep, value = text.partition("=")
+            if not sep:
+                raise CdmpmError(f"{flag} takes name=value, got {text!r}")
+            try:
+                out[name] = ast.literal_eval(value)
+            except (ValueError, SyntaxError):
+                out[name] = value
+        return out
+
+    options = parse(args.option, "--option")
+    identify_options = parse(args.identify_option, "--identify-option")
     seeds = range(args.n_seeds) if args.n_seeds is not None else args.seeds
     results = grid.run_grid(args.conditions, args.scenarios, seeds, cache_dir=args.cache, jobs=args.jobs,
-                            options=options, progress=not args.quiet, identify=not args.cached_only)
+                            options=options, identify_options=identify_options, progress=not args.quiet,
+                            identify=not args.cached_only)
     print(grid.format_summary(grid.summarise(results)))
     if args.csv:
         grid.write_csv(args.csv, results)
@@ -280,6 +286,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--jobs", type=int, default=1, help="--grid: processes for the identification")
     p.add_argument("--option", action="append", default=[], help="--grid: a detection option as set_params takes it, "
                    "name=value (detector__false_alarm_rate=0.03, votes__n_recent=3, features__temporal__kind=pole)")
+    p.add_argument("--identify-option", action="append", default=[],
+                   help="--grid: a WindowIdentifier parameter of the identification, name=value "
+                        "(operating_point=window); use a separate --cache per setting")
     p.add_argument("--cached-only", action="store_true", help="--grid: score only the runs already in the cache")
     p.add_argument("--csv", help="--grid: write one row per run to this CSV file")
     p.add_argument("--overwrite", action="store_true")

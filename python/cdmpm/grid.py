@@ -39,15 +39,19 @@ from .windows import WindowIdentifier, window_ends
 __all__ = ["cache_path", "format_summary", "identify_case", "load_record", "run_grid",
            "save_record", "score_case", "summarise", "write_csv"]
 
+def _fingerprint(identify_options=None) -> str:
+    """The identification settings and version a cached run is valid for."""
+    return _fingerprint_of(tuple(sorted((identify_options or {}).items())))
+
+
 @functools.cache
-def _fingerprint() -> str:
-    """The identification settings and version a cached run is valid for (the monitor's defaults)."""
+def _fingerprint_of(options: tuple) -> str:
     import json
 
     from . import __version__
 
     mon = MismatchMonitor(centres=[0.0], bin_width=1.0)
-    settings = {"window": mon.window, "step": mon.step, **WindowIdentifier().get_params()}
+    settings = {"window": mon.window, "step": mon.step, **WindowIdentifier(**dict(options)).get_params()}
     return json.dumps({"version": __version__, **{k: repr(v) for k, v in settings.items()}}, sort_keys=True)
 
 
@@ -63,22 +67,24 @@ def _monitor(scenario) -> MismatchMonitor:
     return mon
 
 
-def identify_case(condition: str, case: str, seed: int, cache_dir, *, reuse=None) -> dict:
+def identify_case(condition: str, case: str, seed: int, cache_dir, *, reuse=None, identify_options=None) -> dict:
     """Simulate one run, identify all its windows (training and scoring), and cache the estimates.
 
     ``reuse``: the cached record of ``no_change`` for the same condition and seed; its windows that end at or
-    before the change are taken from it. A run already in the cache is read, not redone. Returns the record
-    (also written to ``cache_path``).
+    before the change are taken from it. ``identify_options``: :class:`cdmpm.WindowIdentifier` parameters other
+    than the defaults (keep one cache folder per setting). A run already in the cache is read, not redone.
+    Returns the record (also written to ``cache_path``).
     """
     scen = _scenarios.condition_grid()[condition][case]
     path = cache_path(cache_dir, condition, case, seed)
     if path.exists():
         try:
-            return load_record(path)
+            return load_record(path, identify_options=identify_options)
         except ValueError:  # made with other settings: identify again
             pass
     sim = scen.run(seed)
     mon = _monitor(scen)
+    mon.identifier = WindowIdentifier(**(identify_options or {}))
     setup = mon._setup()
     W, S = setup.window, setup.step
     a, b = scen.training
@@ -99,7 +105,7 @@ def identify_case(condition: str, case: str, seed: int, cache_dir, *, reuse=None
             rows.append(mon._row(sim.y[e - W:e], sim.u[e - W:e], ident, setup))
     record = {"train_end": np.asarray(ends_train), "train_rows": rows_train, "score_end": ends, "score_rows": rows,
               "identifier": ident}
-    save_record(path, record)
+    save_record(path, record, identify_options=identify_options)
     return record
 
 
@@ -117,10 +123,11 @@ def _rows_from(npz, prefix: str) -> list:
     return [{"estimate": e, "variance": float(v)} for e, v in zip(ests, var)]
 
 
-def save_record(path, record) -> None:
+def save_record(path, record, *, identify_options=None) -> None:
     path = pathlib.Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    arrays = {"train_end": record["train_end"], "score_end": record["score_end"], "fingerprint": _fingerprint()}
+    arrays = {"train_end": record["train_end"], "score_end": record["score_end"],
+              "fingerprint": _fingerprint(identify_options)}
     arrays.update(_rows_arrays(record["train_rows"], "train"))
     arrays.update(_rows_arrays(record["score_rows"], "score"))
     if record["identifier"].offsets_ is not None:
@@ -131,10 +138,10 @@ def save_record(path, record) -> None:
     tmp.replace(path)
 
 
-def load_record(path) -> dict:
+def load_record(path, *, identify_options=None) -> dict:
     """A cached run; ValueError if it was made with other identification settings or another cdmpm version."""
     with np.load(path, allow_pickle=False) as npz:
-        if "fingerprint" not in npz.files or str(npz["fingerprint"]) != _fingerprint():
+        if "fingerprint" not in npz.files or str(npz["fingerprint"]) != _fingerprint(identify_options):
             raise ValueError(f"{path} was identified with other settings or another cdmpm version")
         ident = WindowIdentifier()
         ident.offsets_ = (npz["op_y"], npz["op_u"]) if "op_y" in npz.files else None
@@ -241,16 +248,16 @@ def format_summary(table: dict) -> str:
 
 
 def _identify_seed(job) -> tuple:
-    condition, seed, cache_dir, cases = job
-    base = identify_case(condition, "no_change", seed, cache_dir)
+    condition, seed, cache_dir, cases, opts = job
+    base = identify_case(condition, "no_change", seed, cache_dir, identify_options=opts)
     for case in cases:
         if case != "no_change":
-            identify_case(condition, case, seed, cache_dir, reuse=base)
+            identify_case(condition, case, seed, cache_dir, reuse=base, identify_options=opts)
     return condition, seed
 
 
 def run_grid(conditions=None, cases=None, seeds=range(20), *, cache_dir=".cache/grid", jobs: int = 1,
-             options=None, progress: bool = False, identify: bool = True) -> list:
+             options=None, identify_options=None, progress: bool = False, identify: bool = True) -> list:
     """Run the condition grid: identify what the cache lacks (``jobs`` processes), then score every run.
 
     Parameters
@@ -263,7 +270,10 @@ def run_grid(conditions=None, cases=None, seeds=range(20), *, cache_dir=".cache/
     jobs : int
         Processes for the identification stage.
     options : dict, optional
-        Monitor options of the detection stage (identification options are the monitor's defaults).
+        Monitor options of the detection stage, as :meth:`cdmpm.MismatchMonitor.set_params` takes them.
+    identify_options : dict, optional
+        :class:`cdmpm.WindowIdentifier` parameters of the identification stage (default its defaults); runs
+        cached with other settings are identified again, so keep one ``cache_dir`` per setting.
     identify : bool
         False scores only the runs already in the cache.
 
@@ -281,7 +291,8 @@ def run_grid(conditions=None, cases=None, seeds=range(20), *, cache_dir=".cache/
                          f"cases {list(_scenarios.scenario_matrix())}")
     seeds = [int(s) for s in seeds]
     if identify:
-        todo = [(c, s, cache_dir, cases) for s in seeds for c in conditions]  # seed-major: early seeds first
+        # seed-major: early seeds first
+        todo = [(c, s, cache_dir, cases, identify_options) for s in seeds for c in conditions]
         t = time.perf_counter()
         if jobs > 1:
             with mp.get_context("spawn").Pool(jobs) as pool:
@@ -296,7 +307,7 @@ def run_grid(conditions=None, cases=None, seeds=range(20), *, cache_dir=".cache/
                 path = cache_path(cache_dir, c, case, s)
                 if not identify and not path.exists():
                     continue
-                r = score_case(c, case, load_record(path), options=options)
+                r = score_case(c, case, load_record(path, identify_options=identify_options), options=options)
                 r["seed"] = s
                 results.append(r)
     return results
