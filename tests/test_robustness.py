@@ -182,6 +182,8 @@ def test_identify_is_unit_free(data, kw):
         np.testing.assert_allclose(res.c, ref.c * factor, rtol=1e-8)
         assert res.f == pytest.approx(ref.f, rel=1e-10)
         np.testing.assert_allclose(res.a, ref.a, rtol=1e-8, atol=1e-12)
+        np.testing.assert_allclose(res.c_se, ref.c_se * factor, rtol=1e-6)
+        assert res.f_se == pytest.approx(ref.f_se, rel=1e-6)
 
 
 def test_identify_tiny_scale(data, kw):

@@ -23,6 +23,7 @@ from .mpc import CDMPC, MPCConfig
 from .report import MonitorReport
 from .simulate import PlantChange, PlantHistory, Realism, SimulationResult, SolverStats, simulate
 from .stream import StreamState
+from .validation import compare, resid
 from .votes import VoteRule, VoteState
 from .windows import WindowIdentifier
 
@@ -78,6 +79,8 @@ __all__ = [
     "VoteRule",
     "VoteState",
     "WindowIdentifier",
+    "compare",
+    "resid",
     "features",
     "register_part",
     "votes",

@@ -38,6 +38,13 @@ def _estimates(res) -> dict:
         "identifiable": res.diagnostics.identifiable,
         "excitation": res.diagnostics.excitation,
         "noise_variance": res.diagnostics.noise_variance,
+        "f_se": res.f_se,
+        "f_ci95": list(res.f_ci(0.95)),
+        "knots_se": res.c_se.tolist(),
+        "spatial_se": dict(zip(("gain", "width_mm", "divergence", "attenuation"), res.spatial_se.as_array().tolist())),
+        "spatial_ci95": dict(zip(("gain", "width_mm", "divergence", "attenuation"),
+                                 zip(*(p.as_array().tolist() for p in res.spatial_ci(0.95))))),
+        "undetermined": list(res.diagnostics.undetermined),
     }
 
 
@@ -233,7 +240,11 @@ def cmd_identify(args) -> int:
                    delay=args.delay, na=args.na, nb=args.nb, p=args.p, n_iter=args.n_iter,
                    valid_bins=data.valid_bins)
     est = _estimates(res)
-    for key in ("gain", "width_mm", "divergence", "attenuation", "f", "delay", "iterations", "identifiable"):
+    for key in ("gain", "width_mm", "divergence", "attenuation"):
+        lo, hi = est["spatial_ci95"][key]
+        print(f"{key:14s} {est[key]:.6g}  (95 % interval {lo:.4g} .. {hi:.4g})")
+    print(f"{'f':14s} {est['f']:.6g}  (95 % interval {est['f_ci95'][0]:.4g} .. {est['f_ci95'][1]:.4g})")
+    for key in ("delay", "iterations", "identifiable", "undetermined"):
         print(f"{key:14s} {est[key]}")
     if args.json:
         _write_json(pathlib.Path(args.json), est, args.overwrite)

@@ -18,7 +18,7 @@ the output variance in a window (paper Fig. 5, after Lu et al. 2017a).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -57,6 +57,10 @@ class WindowEstimate:
     excitation : float
     identifiable : bool
         False for a window that could not be identified (every other field is then NaN).
+    f_se : float
+        Standard error of ``f`` (NaN if unknown).
+    spatial_se : ndarray of shape (4,)
+        Delta-method standard errors of ``theta_S`` (NaN if unknown).
     """
 
     a: np.ndarray
@@ -69,16 +73,19 @@ class WindowEstimate:
     spatial: np.ndarray
     excitation: float
     identifiable: bool
+    f_se: float = float("nan")
+    spatial_se: np.ndarray = field(default_factory=lambda: np.full(4, np.nan))
 
-    _ARRAYS = ("a", "b", "c", "c_als", "spatial")
-    _SCALARS = ("f", "h", "delay", "excitation", "identifiable")
+    _ARRAYS = ("a", "b", "c", "c_als", "spatial", "spatial_se")
+    _SCALARS = ("f", "h", "delay", "excitation", "identifiable", "f_se")
 
     @classmethod
     def from_result(cls, res) -> WindowEstimate:
         s = res.spatial
         return cls(np.asarray(res.a, float), np.asarray(res.b, float), np.asarray(res.c, float),
                    np.asarray(res.c_als, float), float(res.f), float(res.h), int(res.delay),
-                   np.array([s.gain, s.width, s.divergence, s.attenuation]), float(res.diagnostics.excitation), True)
+                   np.array([s.gain, s.width, s.divergence, s.attenuation]), float(res.diagnostics.excitation), True,
+                   float(res.f_se), res.spatial_se.as_array() if res.covariance else np.full(4, np.nan))
 
     @classmethod
     def missing(cls, na: int, nb: int, p: int, delay: int) -> WindowEstimate:
@@ -108,9 +115,13 @@ class WindowEstimate:
         """The inverse of :meth:`stack`."""
         n = len(arrays["f"])
         row = lambda k, i: np.asarray(arrays[k][i], float)  # noqa: E731
+        # (records written before the standard errors were kept have none: NaN)
+        f_se = arrays["f_se"] if "f_se" in arrays else np.full(n, np.nan)
+        spatial_se = arrays["spatial_se"] if "spatial_se" in arrays else np.full((n, 4), np.nan)
         return [WindowEstimate(row("a", i), row("b", i), row("c", i), row("c_als", i), float(arrays["f"][i]),
                                float(arrays["h"][i]), int(arrays["delay"][i]), row("spatial", i),
-                               float(arrays["excitation"][i]), bool(arrays["identifiable"][i])) for i in range(n)]
+                               float(arrays["excitation"][i]), bool(arrays["identifiable"][i]), float(f_se[i]),
+                               np.asarray(spatial_se[i], float)) for i in range(n)]
 
 
 #: The temporal feature vectors :func:`temporal_features` can build.

@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import signal
 
-from . import reference
+from . import reference, uncertainty
 from ._params import ParamsMixin
 from ._threads import blas_limited, single_threaded_blas
 from ._validate import as_bool_mask, as_float_matrix, as_float_vector, check_int, check_positive, check_real
@@ -99,6 +99,10 @@ class Diagnostics:
         Whether every marginal-likelihood tuning of the priors converged (None: the priors were not tuned).
     tuning_message : str
         The optimiser's message of each tuning (``"a, b: ..."; "c: ..."``).
+    undetermined : tuple of str
+        The ``theta_S`` parameters the window does not determine: at a bound of the fit, or with a standard error
+        above a quarter of the value (of 0.25 for the divergence). Their values are one point of a valley; use
+        :meth:`IdentificationResult.spatial_ci`.
     """
 
     n_iter: int
@@ -116,6 +120,7 @@ class Diagnostics:
     solver_fallbacks: int = 0
     tuning_success: bool | None = None
     tuning_message: str = ""
+    undetermined: tuple = ()
 
 
 @dataclass(frozen=True)
@@ -150,6 +155,13 @@ class IdentificationResult:
     regularization : Regularization or None
         The priors used (None for ``regularization="none"``).
     diagnostics : Diagnostics
+    covariance : dict of str to ndarray
+        Posterior covariances (``"a"``, ``"b"``, ``"c_als"``, ``"c"``, ``"h_f"`` of step 5, ``"spatial"``) behind
+        the standard errors ``a_se`` ... and intervals ``f_ci``, ``spatial_ci`` (:mod:`cdmpm.uncertainty`), in
+        the result's units (inf where data in extreme units make a variance unrepresentable); also the
+        standard errors and the window-normalised copies the intervals are computed from.
+    centres : ndarray of shape (n_actuators,)
+        The mapping the model was identified with (what :func:`cdmpm.resid` and :func:`cdmpm.compare` use).
     """
 
     spatial: SpatialParams
@@ -166,6 +178,65 @@ class IdentificationResult:
     regularization: Regularization | None
     diagnostics: Diagnostics
     bin_width: float = field(default=1.0, repr=False)
+    covariance: dict = field(default_factory=dict, repr=False)
+    centres: np.ndarray | None = field(default=None, repr=False)
+
+    # -- standard errors and intervals (cdmpm.uncertainty) ------------------------------------------------------
+
+    def _se(self, key: str) -> np.ndarray:
+        cov = self.covariance.get(key)
+        if cov is None:
+            raise ValueError("this result carries no covariances (it was not made by cdmpm.identify)")
+        return np.sqrt(np.maximum(np.diag(cov), 0.0))
+
+    @property
+    def a_se(self) -> np.ndarray:
+        """Standard errors of ``a`` (posterior of step 1, given the knots)."""
+        return self._se("a")
+
+    @property
+    def b_se(self) -> np.ndarray:
+        """Standard errors of the normalised ``b``."""
+        return self._se("b")
+
+    @property
+    def c_se(self) -> np.ndarray:
+        """Standard errors of the knots ``c`` after step 6 (their shape and the steady-state gain)."""
+        self._se("c")
+        return self.covariance["c_se"].copy()
+
+    @property
+    def f_se(self) -> float:
+        """Standard error of the pole ``f`` (NaN when ``f`` is at its bounds)."""
+        return float(np.sqrt(self.covariance["h_f"][1, 1])) if "h_f" in self.covariance else float("nan")
+
+    @property
+    def spatial_se(self) -> SpatialParams:
+        """Standard errors of ``theta_S``; a parameter the knots do not determine has a large one (see
+        ``diagnostics.undetermined``)."""
+        self._se("spatial")
+        se = self.covariance["spatial_se"]
+        return SpatialParams(float(se[0]), float(max(se[1], 1e-300)), float(se[2]), float(se[3]))
+
+    def f_ci(self, level: float = 0.95) -> tuple:
+        """``(lower, upper)`` of a ``level`` interval for ``f``, on the logit scale (it stays in (0, 1))."""
+        return uncertainty.interval(self.f, self.f_se, level, "logit", (0.0, 1.0))
+
+    def spatial_ci(self, level: float = 0.95) -> tuple:
+        """``(lower, upper)`` ``SpatialParams`` of ``level`` intervals, from the profile over divergence
+        (:func:`cdmpm.uncertainty.spatial_profile`): gain, width and divergence trade along a valley that the
+        delta method's curvature misses, so the interval holds every fit the knots cannot tell apart. About
+        0.1 s (computed on each call)."""
+        if "c" not in self.covariance:
+            raise ValueError("this result carries no covariances (it was not made by cdmpm.identify)")
+        if not 0 < level < 1:
+            raise ValueError(f"level must be in (0, 1), got {level!r}")
+        g = self.covariance["gain_units"]  # the profile runs in the window's normalised units
+        start = self.spatial.replace(gain=self.spatial.gain / g)
+        lo, hi = uncertainty.spatial_profile(self.c / g, self.covariance["c_normalised"], self.bin_width, start,
+                                             level)
+        lo[0], hi[0] = lo[0] * g, hi[0] * g
+        return SpatialParams(*lo), SpatialParams(*hi)
 
     @property
     def noise_cov(self) -> np.ndarray:
@@ -403,9 +474,17 @@ def identify(
 
     h, f, temporal_sse = win.temporal_fit(a, c_als, _F_MIN, _F_MAX)
     gain_units = y_scale / u_scale
+    covariance = _covariances(win, als, a, c_als, h, f, temporal_sse, gain_units)
     c = c_als * (h / (1.0 - f) * gain_units)
     h = 1.0 - f
     spatial, spatial_cost = _fit_spatial(backend, c, bin_width, init)
+    # theta_S in the window's normalised units (the gain divided by gain_units), then scaled back: the variances
+    # of data in extreme units may not be representable, their standard errors are.
+    th_norm = spatial.replace(gain=spatial.gain / gain_units)
+    cov_th = uncertainty.spatial_covariance(th_norm, covariance["c_normalised"], bin_width)
+    scale = np.array([gain_units, 1.0, 1.0, 1.0])
+    covariance["spatial"] = _scaled(cov_th, scale)
+    covariance["spatial_se"] = np.sqrt(np.maximum(np.diag(cov_th), 0.0)) * scale
 
     residuals = np.asarray(win.residuals(a, b, c_als)) * y_scale
     c_als = c_als * gain_units
@@ -427,12 +506,61 @@ def identify(
         solver_fallbacks=int(als["solver_fallbacks"]),
         tuning_success=als["tuning_success"],
         tuning_message=als["tuning_message"],
+        undetermined=_undetermined(spatial, covariance["spatial_se"]),
     )
     return IdentificationResult(
         spatial=spatial, f=float(f), h=float(h), delay=delay, a=a, b=b, c=c, c_als=c_als, residuals=residuals,
         loss_history=np.asarray(als["loss"]) * power, fit_history=np.asarray(als["fit"]) * power,
-        regularization=als["regularization"], diagnostics=diagnostics, bin_width=bin_width,
+        regularization=als["regularization"], diagnostics=diagnostics, bin_width=bin_width, covariance=covariance,
+        centres=centres,
     )
+
+
+def _undetermined(theta: SpatialParams, se: np.ndarray) -> tuple:
+    """The rule of ``Diagnostics.undetermined`` (``se``: the standard errors of theta_S)."""
+    v = theta.as_array()
+    out = []
+    for i, name in enumerate(("gain", "width", "divergence", "attenuation")):
+        at_bound = (name == "divergence" and not 1e-9 < v[i] < 1 - 1e-9) or (name == "attenuation" and v[i] <= 0)
+        loose = se[i] > (0.25 if name == "divergence" else 0.25 * abs(v[i]))
+        if at_bound or loose or not np.isfinite(se[i]):
+            out.append(name)
+    return tuple(out)
+
+
+def _covariances(win, als, a, c_als, h, f, sse, gain_units) -> dict:
+    """Posterior covariances of a, b, c_als and c, and of (h, f) of step 5 (cdmpm.uncertainty), in the units of
+    the result (``c_als`` and ``c`` times ``gain_units``)."""
+    na = a.size
+    s2 = als["s2"]
+    cov_ab = uncertainty.posterior_covariance(als["G1"], als["P1"], s2)
+    cov_c_als = uncertainty.posterior_covariance(als["G3"], als["P3"], s2)
+
+    def sse_at(pole):
+        h_k, _, sse_k = win.temporal_fit(a, c_als, pole, pole)
+        return h_k, sse_k
+
+    cov_hf = uncertainty.temporal_covariance(sse_at, f, h, sse, als["yy3"], int(win.n_rows), (_F_MIN, _F_MAX))
+    g = h / (1.0 - f)
+    var_g = uncertainty.steady_state_gain_variance(cov_hf, h, f)
+    cov_c = g * g * cov_c_als + np.outer(c_als, c_als) * var_g
+    return {
+        "a": cov_ab[:na, :na],
+        "b": uncertainty.normalised_covariance(cov_ab[na:, na:], als["b_raw"]),
+        "c_als": _scaled(cov_c_als, gain_units),
+        "c": _scaled(cov_c, gain_units),
+        "c_normalised": cov_c,
+        "c_se": np.sqrt(np.maximum(np.diag(cov_c), 0.0)) * gain_units,
+        "gain_units": gain_units,
+        "h_f": cov_hf,
+    }
+
+
+def _scaled(cov: np.ndarray, scale) -> np.ndarray:
+    """``D cov D`` with ``D = diag(scale)`` (inf where the product is not representable)."""
+    s = np.broadcast_to(np.asarray(scale, dtype=float), cov.shape[:1])
+    with np.errstate(over="ignore"):
+        return (cov * s[:, None]) * s[None, :]
 
 
 def _valid_part(x: np.ndarray, scans: np.ndarray, columns) -> np.ndarray:
@@ -559,6 +687,7 @@ def _alternate(win, solve, c0, na, nb, p, n_iter, tol, regularization):
         if not np.isfinite(norm) or norm == 0.0:
             raise NotIdentifiableError("step 1 gave B = 0: the input holds no usable excitation in this window")
         sign = np.sign(b[0]) if b[0] != 0 else (np.sign(np.sum(b)) or 1.0)
+        b_raw = b.copy()
         b *= sign / norm
 
         G3, r3, yy3 = win.step3(a, b)
@@ -594,6 +723,8 @@ def _alternate(win, solve, c0, na, nb, p, n_iter, tol, regularization):
         "a": a, "b": b, "c": c, "loss": losses, "fit": fits, "n_iter": len(losses), "converged": converged,
         "cond1": float(cond1), "cond3": float(cond3), "s2": s2, "excitation": excitation,
         "regularization": regularization_used, "solver_fallbacks": fallbacks,
+        # The last iteration's normal equations, for the posterior covariances (cdmpm.uncertainty).
+        "G1": G1, "P1": P1, "G3": G3, "P3": P3, "yy3": float(yy3), "b_raw": b_raw,
         "tuning_success": None if not tuning else all(ok for ok, _ in tuning),
         "tuning_message": "; ".join(msg for _, msg in tuning),
     }

@@ -345,7 +345,8 @@ class MismatchMonitor(ParamsMixin):
         s = {part: np.zeros(n) for part in parts}
         alarm = {part: np.zeros(n, bool) for part in parts}
         est_cols = {k: np.zeros(n) for k in ("gain", "width", "divergence", "attenuation", "f", "excitation",
-                                             "baseline_index", "output_variance")}
+                                             "baseline_index", "output_variance", "f_se", "gain_se", "width_se",
+                                             "divergence_se", "attenuation_se")}
         ident = np.array([r["estimate"].identifiable for r in rows], bool)
         held = np.zeros(n, bool)
         verdicts = []
@@ -368,7 +369,10 @@ class MismatchMonitor(ParamsMixin):
             est = r["estimate"]
             for k, v in zip(("gain", "width", "divergence", "attenuation"), est.spatial):
                 est_cols[k][i] = v
+            for k, v in zip(("gain_se", "width_se", "divergence_se", "attenuation_se"), est.spatial_se):
+                est_cols[k][i] = v
             est_cols["f"][i] = est.f
+            est_cols["f_se"][i] = est.f_se
             est_cols["excitation"][i] = est.excitation
             verdicts.append(verdict_of(bool(ident[i]), {part: alarm[part][i] for part in parts}))
         rep = MonitorReport(

@@ -30,7 +30,8 @@ NOISE_PART = "noise"
 _VERDICT_ORDER = ("spatial", "temporal")
 
 # The per-window columns besides the per-part ones, in CSV order.
-_ESTIMATES = ("output_variance", "gain", "width", "divergence", "attenuation", "f", "excitation")
+_ESTIMATES = ("output_variance", "gain", "width", "divergence", "attenuation", "f", "excitation", "f_se",
+              "gain_se", "width_se", "divergence_se", "attenuation_se")
 
 
 def verdict_of(identifiable: bool, alarms: dict) -> str:
@@ -77,6 +78,8 @@ class MonitorReport:
     gain, width, divergence, attenuation, f, excitation : ndarray of float
         The window's identified ``theta_S`` (spatial gain, width in mm, divergence, attenuation), the temporal
         pole ``f``, and the excitation diagnostic.
+    f_se, gain_se, width_se, divergence_se, attenuation_se : ndarray of float
+        Their standard errors (delta method, :mod:`cdmpm.uncertainty`; NaN where unknown).
     features : dict of str to ndarray
         Feature vectors per part and window (NaN rows if not identifiable); not written to CSV.
     window : int
@@ -102,6 +105,11 @@ class MonitorReport:
     attenuation: np.ndarray
     f: np.ndarray
     excitation: np.ndarray
+    f_se: np.ndarray
+    gain_se: np.ndarray
+    width_se: np.ndarray
+    divergence_se: np.ndarray
+    attenuation_se: np.ndarray
     features: dict = field(default_factory=dict, repr=False)
     window: int = 0
     calibration: dict = field(default_factory=dict, repr=False)

@@ -1,0 +1,178 @@
+"""Standard errors of the identified model (the empirical-Bayes posterior, propagated by the delta method).
+
+What :func:`cdmpm.identify` computes, in the window's RMS-normalised units (``identify`` scales them back):
+
+- ``(a, B)`` given the knots of the last iteration: the posterior covariance of the regularised least squares,
+  ``s2 (G1 + P1)^-1`` (``G1`` the normal matrix of step 1, ``P1 = s2 K^-1`` its penalty), mapped through the
+  normalisation ``b = sign B / |B|``;
+- ``c_als`` given ``(a, b)``: ``s2 (G3 + P3)^-1`` of step 3;
+- ``(h, f)`` of the first-order fit (step 5): ``2 sigma2 H^-1`` with ``H`` the Hessian of its sum of squares in
+  ``(h, f)``, from the sums of squares at ``f`` and ``f +- delta`` (the core's fit at a fixed pole) and
+  ``sigma2 = sse / n_rows``;
+- ``c = c_als * g`` with the steady-state gain ``g = h / (1 - f)`` (step 6): ``g^2 Cov(c_als) + c_als c_als' Var(g)``;
+- ``theta_S`` (step 7, unweighted least squares to the knots): ``J^+ Cov(c) J^+'`` with ``J`` the Jacobian of
+  the knots in ``theta_S`` (central differences) and ``J^+`` its pseudo-inverse, so that a direction the knots do
+  not determine gets a large standard error rather than an error.
+
+Each block is conditional on the others' estimates (the alternating fit's blocks), and rows are taken as
+independent: spatially correlated noise or a noise model that does not whiten the residuals make the standard
+errors too small. ``docs/uncertainty.md`` has the coverage measured over seeds.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy import stats
+
+from .model import SpatialParams, spatial_knots
+
+__all__ = ["posterior_covariance", "normalised_covariance", "temporal_covariance", "spatial_covariance",
+           "interval"]
+
+
+def posterior_covariance(gram: np.ndarray, penalty: np.ndarray, s2: float) -> np.ndarray:
+    """``s2 (gram + penalty)^-1`` (pseudo-inverse if singular), symmetrised."""
+    M = 0.5 * ((gram + penalty) + (gram + penalty).T)
+    try:
+        inv = np.linalg.inv(M)
+        if not np.all(np.isfinite(inv)):
+            raise np.linalg.LinAlgError
+    except np.linalg.LinAlgError:
+        inv = np.linalg.pinv(M, hermitian=True)
+    cov = s2 * inv
+    return 0.5 * (cov + cov.T)
+
+
+def normalised_covariance(cov: np.ndarray, raw: np.ndarray) -> np.ndarray:
+    """Covariance of ``sign * raw / |raw|`` from that of ``raw`` (the sign drops out of a covariance)."""
+    norm = float(np.linalg.norm(raw))
+    unit = raw / norm
+    J = (np.eye(raw.size) - np.outer(unit, unit)) / norm
+    return J @ cov @ J.T
+
+
+def temporal_covariance(sse_at, f: float, h: float, sse: float, yy: float, n_rows: int,
+                        f_bounds: tuple, delta: float = 1e-3) -> np.ndarray:
+    """Covariance of ``(h, f)`` of the first-order fit (module docstring).
+
+    ``sse_at(f) -> (h_opt, sse)`` at a fixed pole; ``yy`` is the sum of squares of the fit's target (``A y``), so
+    that ``xx(f) = (yy - sse(f)) / h(f)^2`` and ``xy(f) = h(f) xx(f)`` give the whole sum of squares
+    ``yy - 2 h xy(f) + h^2 xx(f)``. Returns NaN entries when the pole lies within ``delta`` of its bounds.
+    """
+    lo, hi = f_bounds
+    if not (lo + delta < f < hi - delta) or h == 0:
+        return np.full((2, 2), np.nan)
+    pts = {}
+    for k in (-1, 0, 1):
+        hk, sk = (h, sse) if k == 0 else sse_at(f + k * delta)
+        xx = (yy - sk) / (hk * hk)
+        pts[k] = (xx, hk * xx)
+    xx0, xy0 = pts[0]
+    dxx = (pts[1][0] - pts[-1][0]) / (2 * delta)
+    dxy = (pts[1][1] - pts[-1][1]) / (2 * delta)
+    ddxx = (pts[1][0] - 2 * xx0 + pts[-1][0]) / delta**2
+    ddxy = (pts[1][1] - 2 * xy0 + pts[-1][1]) / delta**2
+    H = np.array([[2 * xx0, -2 * dxy + 2 * h * dxx], [0.0, -2 * h * ddxy + h * h * ddxx]])
+    H[1, 0] = H[0, 1]
+    sigma2 = sse / max(n_rows - 2, 1)
+    try:
+        cov = 2.0 * sigma2 * np.linalg.inv(H)
+    except np.linalg.LinAlgError:
+        return np.full((2, 2), np.nan)
+    if not (cov[0, 0] > 0 and cov[1, 1] > 0):
+        return np.full((2, 2), np.nan)  # not a minimum in (h, f) at this resolution
+    return cov
+
+
+def steady_state_gain_variance(cov_hf: np.ndarray, h: float, f: float) -> float:
+    """Variance of ``g = h / (1 - f)`` from that of ``(h, f)``."""
+    grad = np.array([1.0 / (1.0 - f), h / (1.0 - f) ** 2])
+    return float(grad @ cov_hf @ grad)
+
+
+def spatial_covariance(theta: SpatialParams, c_cov: np.ndarray, bin_width: float) -> np.ndarray:
+    """Covariance of ``theta_S`` (gain, width, divergence, attenuation) fitted to knots of covariance ``c_cov``."""
+    x = theta.as_array()
+    p = c_cov.shape[0]
+    steps = np.maximum(np.abs(x) * 1e-5, [1e-8, 1e-6 * bin_width, 1e-7, 1e-7])
+    J = np.zeros((p, 4))
+    for j in range(4):
+        up, down = x.copy(), x.copy()
+        up[j] += steps[j]
+        down[j] = max(down[j] - steps[j], 1e-12) if j in (1, 3) else down[j] - steps[j]
+        J[:, j] = (spatial_knots(SpatialParams(*up), bin_width, p)
+                   - spatial_knots(SpatialParams(*down), bin_width, p)) / (up[j] - down[j])
+    Jp = np.linalg.pinv(J)
+    cov = Jp @ c_cov @ Jp.T
+    return 0.5 * (cov + cov.T)
+
+
+def interval(value: float, se: float, level: float, kind: str = "linear", bounds=(-np.inf, np.inf)) -> tuple:
+    """A two-sided ``level`` interval: ``value +- z se`` on the linear, log (positive parameters) or logit
+    (parameters in (0, 1)) scale, then clipped to ``bounds``."""
+    if not 0 < level < 1:
+        raise ValueError(f"level must be in (0, 1), got {level!r}")
+    if not (np.isfinite(se) and np.isfinite(value)):
+        return (float("nan"), float("nan"))
+    z = float(stats.norm.ppf(0.5 + level / 2))
+    if kind == "log" and value > 0:
+        w = z * se / value
+        lo, hi = value * np.exp(-w), value * np.exp(w)
+    elif kind == "logit" and 0 < value < 1:
+        w = z * se / (value * (1 - value))
+        lg = np.log(value / (1 - value))
+        lo, hi = 1 / (1 + np.exp(-(lg - w))), 1 / (1 + np.exp(-(lg + w)))
+    else:
+        lo, hi = value - z * se, value + z * se
+    return (float(np.clip(lo, *bounds)), float(np.clip(hi, *bounds)))
+
+
+def spatial_profile(c: np.ndarray, c_cov: np.ndarray, bin_width: float, start: SpatialParams,
+                    level: float = 0.95, n_grid: int = 41) -> tuple:
+    """``level`` intervals of ``theta_S`` from the profile over divergence (the direction the knots barely see).
+
+    The knots are whitened by their covariance; for each divergence on a grid over [0, 1] the other three
+    parameters are fitted by least squares (continuing from the neighbour's fit). Divergences whose whitened sum
+    of squares lies within ``chi2_1(level)`` of the best are accepted; each parameter's interval is the hull of
+    its conditional ``level`` intervals (delta method, divergence held) over the accepted divergences.
+    Returns ``(lower, upper)`` as arrays (gain, width, divergence, attenuation).
+    """
+    from scipy import optimize
+
+    p = c.size
+    w, V = np.linalg.eigh(0.5 * (c_cov + c_cov.T))
+    floor = max(float(w.max()), 1e-300) * 1e-10
+    W = (V / np.sqrt(np.maximum(w, floor))).T  # whitening: W c_cov W' = I on the kept directions
+    thr = float(stats.chi2.ppf(level, 1))
+    peak = float(np.max(np.abs(c))) or 1.0
+    lower = np.array([-100.0 * peak, 0.5 * bin_width, 0.0])
+    upper = np.array([100.0 * peak, 2.0 * p * bin_width, 50.0])
+
+    def resid(x, beta):
+        return W @ (spatial_knots(SpatialParams(x[0], x[1], beta, x[2]), bin_width, p) - c)
+
+    x = np.clip([start.gain, start.width, start.attenuation], lower + 1e-9, upper - 1e-9)
+    rows = []
+    for beta in np.linspace(0.0, 1.0, n_grid):
+        r = optimize.least_squares(resid, x, args=(beta,), bounds=(lower, upper), method="trf")
+        x = r.x
+        J = r.jac
+        try:
+            cov = np.linalg.inv(J.T @ J)
+        except np.linalg.LinAlgError:
+            cov = np.linalg.pinv(J.T @ J)
+        se = np.sqrt(np.maximum(np.diag(cov), 0.0))
+        rows.append((beta, float(2.0 * r.cost), x.copy(), se))
+    best = min(chi for _, chi, _, _ in rows)
+    ok = [row for row in rows if row[1] - best <= thr]
+    vals = np.array([row[2] for row in ok])
+    ses = np.array([row[3] for row in ok])
+    # Profile of a parameter: min over divergence of (its excess there) + ((value - fit) / se)^2, quadratic in
+    # the value given the divergence; the interval is where it stays within the threshold.
+    half = np.sqrt(np.maximum(thr - (np.array([row[1] for row in ok]) - best), 0.0))[:, None] * ses
+    lo3, hi3 = (vals - half).min(axis=0), (vals + half).max(axis=0)
+    betas = [row[0] for row in ok]
+    step = 1.0 / (n_grid - 1)
+    lo = np.array([lo3[0], max(lo3[1], 1e-300), max(min(betas) - step, 0.0), max(lo3[2], 0.0)])
+    hi = np.array([hi3[0], hi3[1], min(max(betas) + step, 1.0), hi3[2]])
+    return lo, hi

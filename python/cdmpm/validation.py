@@ -1,0 +1,199 @@
+"""Model validation on data: residual analysis (:func:`resid`, after MATLAB's ``resid``) and the fit of predictions
+and simulations (:func:`compare`, the NRMSE fit percent).
+
+Both run the identified ARX-Hammerstein model ``A(q) y(t) = B(q) G(c_als) u(t - d) + e(t)`` on ``(y, u)``, with
+the window's own means removed (``detrend=True``, as :func:`cdmpm.identify`), or offsets given, or nothing.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import signal, stats
+
+from ._validate import as_float_matrix, check_int, check_real
+from .errors import DataError, DimensionError, ParameterError
+from .model import knots_to_matrix
+
+__all__ = ["CompareResult", "ResidResult", "compare", "resid"]
+
+
+@dataclass(frozen=True)
+class ResidResult:
+    """Residual analysis of a model on data (:func:`resid`).
+
+    Attributes
+    ----------
+    lags : ndarray of int
+        ``1 .. max_lag`` for the autocorrelation.
+    autocorrelation : ndarray
+        Autocorrelation of the residuals at ``lags``, pooled over bins.
+    spatial_autocorrelation : ndarray
+        Correlation of residuals ``s = 1 .. max_lag`` bins apart in the same scan (the spatial noise; not tested).
+    cross_lags : ndarray of int
+        ``-max_lag .. max_lag``: lag ``k`` correlates ``e(t)`` with the mapped input ``G(c_als) u(t - k)``.
+        Positive lags are past inputs, which a right model leaves uncorrelated with ``e``; negative lags show
+        feedback (the input responds to past residuals) and are not tested.
+    cross_correlation : ndarray
+        At ``cross_lags``, pooled over bins.
+    bound, cross_bound : float
+        Half-widths of the ``level`` band under the null (white residuals; residuals independent of past inputs),
+        for ``T`` scans and bins that correlate as the residuals do.
+    white : bool
+        Every autocorrelation within ``bound``.
+    independent : bool
+        Every cross-correlation at lags ``1 .. max_lag`` within ``cross_bound``.
+    level : float
+    """
+
+    lags: np.ndarray
+    autocorrelation: np.ndarray
+    spatial_autocorrelation: np.ndarray
+    cross_lags: np.ndarray
+    cross_correlation: np.ndarray
+    bound: float
+    cross_bound: float
+    white: bool
+    independent: bool
+    level: float
+
+
+@dataclass(frozen=True)
+class CompareResult:
+    """Fit of a model's predictions to data (:func:`compare`).
+
+    Attributes
+    ----------
+    fit : ndarray of shape (n_bins,)
+        ``100 (1 - |y_i - yhat_i| / |y_i - mean(y_i)|)`` per bin (NaN for unused bins).
+    fit_pooled : float
+        The same over every used bin.
+    prediction : ndarray of shape (n_scans, n_bins)
+        ``yhat`` (NaN where the model cannot predict: the first scans, unused bins), in the data's units with the
+        removed means added back.
+    horizon : int or None
+        Prediction steps ahead (None: simulation from the inputs alone).
+    """
+
+    fit: np.ndarray
+    fit_pooled: float
+    prediction: np.ndarray
+    horizon: int | None
+
+
+def _model_arrays(res, y, u, detrend):
+    if getattr(res, "centres", None) is None:
+        raise ParameterError("res must be an IdentificationResult of cdmpm.identify (it carries the mapping)")
+    y = as_float_matrix(y, "y", allow_nan=True)
+    u = as_float_matrix(u, "u", allow_nan=True)
+    if y.shape[0] != u.shape[0]:
+        raise DimensionError(f"y and u must have the same number of scans, got {y.shape[0]} and {u.shape[0]}")
+    if u.shape[1] != res.centres.size:
+        raise DimensionError(f"u has {u.shape[1]} actuator columns but the model has {res.centres.size}")
+    bins = np.asarray(res.diagnostics.valid_bins, bool)
+    if bins.shape != (y.shape[1],):
+        raise DimensionError(f"y has {y.shape[1]} bins but the model was identified on {bins.size}")
+    if np.isnan(y[:, bins]).any() or np.isnan(u).any():
+        raise DataError("y (in the bins the model uses) and u must not hold NaN: give a stretch of complete scans")
+    lag = max(res.a.size, res.delay + res.b.size - 1)
+    if y.shape[0] <= lag + 2:
+        raise DataError(f"{y.shape[0]} scans are too few for the model's {lag} lags")
+    if detrend is True:
+        y_off, u_off = y.mean(axis=0), u.mean(axis=0)
+    elif detrend is False:
+        y_off, u_off = np.zeros(y.shape[1]), np.zeros(u.shape[1])
+    else:
+        y_off, u_off = (np.asarray(detrend[0], float), np.asarray(detrend[1], float))
+    y, u = y - y_off, u - u_off
+    G = knots_to_matrix(res.c_als, y.shape[1], res.centres)
+    z = signal.lfilter(res.b, [1.0], u, axis=0)  # B(q) u
+    w = np.zeros_like(y)
+    w[res.delay:] = z[:-res.delay] @ G.T  # G(c_als) B(q) u(t - d)
+    return y, u, w, bins, lag, y_off, G
+
+
+def resid(res, y, u, *, max_lag: int = 25, level: float = 0.99, detrend=True) -> ResidResult:
+    """Residual analysis of an identified model on data ``(y, u)`` (the window it was identified on, or other).
+
+    Parameters
+    ----------
+    res : IdentificationResult
+    y : array_like of shape (n_scans, n_bins)
+    u : array_like of shape (n_scans, n_actuators)
+    max_lag : int
+        Largest lag of the correlations (default 25).
+    level : float
+        Level of the bands (default 0.99).
+    detrend : bool or (y_offset, u_offset)
+        As in :func:`cdmpm.identify`.
+
+    Returns
+    -------
+    ResidResult
+    """
+    max_lag = check_int(max_lag, "max_lag", minimum=1)
+    level = check_real(level, "level")
+    if not 0 < level < 1:
+        raise ParameterError(f"level must be in (0, 1), got {level!r}")
+    y, u, w, bins, lag, _, G = _model_arrays(res, y, u, detrend)
+    A = np.concatenate([[1.0], res.a])
+    e = (signal.lfilter(A, [1.0], y[:, bins], axis=0) - w[:, bins])[lag:]
+    v = (u @ G.T)[:, bins][lag:]  # the input mapped to the bins, G(c_als) u(t)
+    T, m = e.shape
+    if T <= max_lag + 1:
+        raise DataError(f"{T} usable scans are too few for max_lag={max_lag}")
+    ee = float(np.sum(e * e))
+    auto = np.array([np.sum(e[k:] * e[:-k]) for k in range(1, max_lag + 1)]) / ee
+    spatial = np.array([np.sum(e[:, s:] * e[:, :-s]) if s < m else np.nan
+                        for s in range(1, max_lag + 1)]) / ee
+    vv = float(np.sum(v * v))
+    cross_lags = np.arange(-max_lag, max_lag + 1)
+    cross = np.array([np.sum(e[k:] * v[:-k]) if k > 0 else (np.sum(e * v) if k == 0 else np.sum(e[:k] * v[-k:]))
+                      for k in cross_lags]) / np.sqrt(ee * vv) if vv > 0 else np.full(cross_lags.size, np.nan)
+    # Bins correlate within a scan: under the null the pooled sums have the variance of sum_ij C_ij^2 (and of
+    # sum_ij Ce_ij Cv_ij for the cross terms), so the bands use that effective number of independent bins.
+    Ce = e.T @ e / T
+    Cv = v.T @ v / T
+    z = float(stats.norm.ppf(0.5 + level / 2))
+    bound = z * np.sqrt(np.sum(Ce * Ce)) / (np.trace(Ce) * np.sqrt(T))
+    cross_bound = z * np.sqrt(abs(np.sum(Ce * Cv))) / (np.sqrt(np.trace(Ce) * np.trace(Cv)) * np.sqrt(T))
+    white = bool(np.all(np.abs(auto) < bound))
+    independent = bool(np.all(np.abs(cross[cross_lags > 0]) < cross_bound))
+    return ResidResult(np.arange(1, max_lag + 1), auto, spatial, cross_lags, cross, float(bound),
+                       float(cross_bound), white, independent, float(level))
+
+
+def compare(res, y, u, *, horizon: int | None = 1, detrend=True) -> CompareResult:
+    """Fit percent (NRMSE) of the model's ``horizon``-step predictions of ``y``, per bin and pooled.
+
+    ``horizon=None`` simulates the model from the inputs alone (``A(q) y_sim = B(q) G u(t - d)``); in closed loop
+    that is the process response without the noise the controller reacted to, so its fit is lower.
+    """
+    if horizon is not None:
+        horizon = check_int(horizon, "horizon", minimum=1)
+    y, _, w, bins, lag, y_off, _ = _model_arrays(res, y, u, detrend)
+    a = res.a
+    na = a.size
+    if horizon is None:
+        pred = signal.lfilter([1.0], np.concatenate([[1.0], a]), w, axis=0)
+    else:
+        # P_h(t) = -sum_{l < h} a_l P_{h-l}(t - l) - sum_{l >= h} a_l y(t - l) + w(t)
+        preds: dict = {}
+        for h in range(1, horizon + 1):
+            p = w.copy()
+            for lag_l in range(1, na + 1):
+                src = preds[h - lag_l] if lag_l < h else y
+                p[lag_l:] -= a[lag_l - 1] * src[:-lag_l]
+            preds[h] = p
+        pred = preds[horizon]
+    first = lag + (horizon or 0)
+    out = np.full_like(y, np.nan)
+    out[first:, bins] = pred[first:, bins]
+    resid_ = y[first:, bins] - pred[first:, bins]
+    dev = y[first:, bins] - y[first:, bins].mean(axis=0)
+    fit = np.full(y.shape[1], np.nan)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        fit[bins] = 100.0 * (1.0 - np.linalg.norm(resid_, axis=0) / np.linalg.norm(dev, axis=0))
+        pooled = float(100.0 * (1.0 - np.linalg.norm(resid_) / np.linalg.norm(dev)))
+    return CompareResult(fit, pooled, out + y_off, horizon)

@@ -1,0 +1,133 @@
+"""Standard errors and intervals of the identification (cdmpm.uncertainty), and model validation on data
+(cdmpm.resid, cdmpm.compare)."""
+
+import cdmpm
+import numpy as np
+import pytest
+from cdmpm import CDProcess, identify
+from scipy import stats
+
+
+@pytest.fixture(scope="module")
+def proc():
+    return CDProcess.paper_example()
+
+
+def _open_loop(proc, seeds, **kw):
+    out = []
+    for seed in seeds:
+        sim = cdmpm.simulate(proc, 400, controller=None, input_std=0.3, seed=seed)
+        out.append((sim, identify(sim.y, sim.u, centres=proc.centres, bin_width=proc.bin_width, delay=proc.delay,
+                                  **kw)))
+    return out
+
+
+@pytest.fixture(scope="module")
+def open_loop(proc):
+    return _open_loop(proc, range(12))
+
+
+def _knot_coverage(proc, runs, n_knots=10, level=0.95):
+    z = stats.norm.ppf(0.5 + level / 2)
+    return np.array([[abs(r.c[k] - proc.knots[k]) <= z * r.c_se[k] for k in range(n_knots)] for _, r in runs])
+
+
+def test_standard_errors_have_the_shapes_of_the_estimates(open_loop):
+    _, res = open_loop[0]
+    assert res.a_se.shape == res.a.shape and res.b_se.shape == res.b.shape and res.c_se.shape == res.c.shape
+    assert np.all(res.a_se > 0) and np.all(res.c_se > 0) and 0 < res.f_se < 0.05
+    lo, hi = res.f_ci(0.95)
+    assert 0 < lo < res.f < hi < 1
+    lo90, hi90 = res.f_ci(0.90)
+    assert lo < lo90 < hi90 < hi
+    se = res.spatial_se
+    assert isinstance(se, cdmpm.SpatialParams) and se.gain > 0
+    with pytest.raises(ValueError, match="level"):
+        res.f_ci(1.5)
+
+
+def test_knot_and_pole_intervals_cover_the_truth_in_open_loop(proc, open_loop):
+    cover = _knot_coverage(proc, open_loop)
+    assert 0.85 <= cover.mean() <= 1.0
+    f_cover = np.mean([lo <= proc.pole <= hi for lo, hi in (r.f_ci(0.95) for _, r in open_loop)])
+    assert f_cover >= 0.75  # 12 seeds: a 95 % interval misses 2 or more with probability 0.12
+
+
+def test_spatial_interval_holds_the_valley_the_knots_cannot_resolve(proc, open_loop):
+    for _, res in open_loop[:4]:
+        lo, hi = res.spatial_ci(0.95)
+        v, a, b = res.spatial.as_array(), lo.as_array(), hi.as_array()
+        assert np.all(a <= v + 1e-12) and np.all(v - 1e-12 <= b)
+        # Divergence is not determined by one open-loop window: the interval spans its valley, and the spatial
+        # gain's interval holds the truth that the point fit (divergence 0 at the bound) misses.
+        assert a[0] <= proc.spatial.gain <= b[0] and a[1] <= proc.spatial.width <= b[1]
+        assert "divergence" in res.diagnostics.undetermined
+
+
+@pytest.mark.slow
+def test_open_loop_acceptance_over_40_seeds(proc):
+    runs = _open_loop(proc, range(40))
+    gain_err = np.median([abs(r.spatial.gain / proc.spatial.gain - 1) for _, r in runs])
+    width_err = np.median([abs(r.spatial.width / proc.spatial.width - 1) for _, r in runs])
+    assert gain_err <= 0.10 and width_err <= 0.10
+    assert np.all(0.85 <= _knot_coverage(proc, runs).mean(axis=0))
+    assert 0.85 <= np.mean([lo <= proc.pole <= hi for lo, hi in (r.f_ci() for _, r in runs)])
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="measured: the 95 % interval of f covers the truth in 0.72 of 40 closed-loop "
+                                       "seeds; the window means bias f by +1.6 standard errors (0.95 without them)")
+def test_closed_loop_pole_interval_covers_the_truth(proc):
+    cover = []
+    for seed in range(40):
+        sim = cdmpm.simulate(proc, 400, warmup=200, seed=seed)
+        res = identify(sim.y, sim.u, centres=proc.centres, bin_width=proc.bin_width, delay=proc.delay)
+        lo, hi = res.f_ci()
+        cover.append(lo <= proc.pole <= hi)
+    assert np.mean(cover) >= 0.85
+
+
+def test_resid_passes_the_true_structure_and_fails_wrong_ones(proc):
+    kw = dict(centres=proc.centres, bin_width=proc.bin_width)
+    passed = {"true": [], "delay + 1": [], "na = 1": []}
+    for seed in range(8):
+        sim = cdmpm.simulate(proc, 400, controller=None, input_std=0.3, seed=100 + seed)
+        for name, extra in (("true", {}), ("delay + 1", {"delay": proc.delay + 1}), ("na = 1", {"na": 1})):
+            res = identify(sim.y, sim.u, **{"delay": proc.delay, **kw, **extra})
+            r = cdmpm.resid(res, sim.y, sim.u)
+            passed[name].append(r.white and r.independent)
+    assert np.mean(passed["true"]) >= 0.95
+    assert np.mean(passed["delay + 1"]) <= 0.1 and np.mean(passed["na = 1"]) <= 0.1
+
+
+def test_resid_shows_the_feedback_in_closed_loop(proc):
+    sim = cdmpm.simulate(proc, 400, warmup=200, seed=3)
+    res = identify(sim.y, sim.u, centres=proc.centres, bin_width=proc.bin_width, delay=proc.delay)
+    r = cdmpm.resid(res, sim.y, sim.u, max_lag=10)
+    assert r.white and r.independent
+    assert np.abs(r.cross_correlation[r.cross_lags < 0]).max() > 3 * r.cross_bound
+    assert r.lags.tolist() == list(range(1, 11)) and r.cross_lags.size == 21
+
+
+def test_compare_one_step_is_the_identification_residual(proc, open_loop):
+    sim, res = open_loop[1]
+    cmp = cdmpm.compare(res, sim.y, sim.u, horizon=1)
+    lag = max(res.a.size, res.delay + res.b.size - 1)
+    err = (sim.y - cmp.prediction)[lag + 1:, res.diagnostics.valid_bins]
+    np.testing.assert_allclose(err, res.residuals[1:], rtol=1e-7, atol=1e-9 * np.abs(res.residuals).max())
+    assert cmp.fit.shape == (sim.y.shape[1],) and np.isfinite(cmp.fit_pooled)
+    k_step = cdmpm.compare(res, sim.y, sim.u, horizon=5).fit_pooled
+    simulation = cdmpm.compare(res, sim.y, sim.u, horizon=None).fit_pooled
+    assert cmp.fit_pooled >= k_step - 1e-9 and k_step >= simulation - 5.0
+
+
+def test_validation_refuses_bad_input(proc, open_loop):
+    sim, res = open_loop[0]
+    with pytest.raises(cdmpm.DimensionError, match="u"):
+        cdmpm.resid(res, sim.y, sim.u[:, :3])
+    with pytest.raises(cdmpm.ParameterError, match="max_lag"):
+        cdmpm.resid(res, sim.y, sim.u, max_lag=0)
+    with pytest.raises(cdmpm.ParameterError, match="horizon"):
+        cdmpm.compare(res, sim.y, sim.u, horizon=0)
+    with pytest.raises(cdmpm.DataError, match="too few"):
+        cdmpm.compare(res, sim.y[:30], sim.u[:30])
