@@ -121,6 +121,10 @@ def test_rust_and_numpy_backends_agree(proc, closed_loop):
     np.testing.assert_allclose(knots[0], knots[1], rtol=0, atol=1e-4 * np.abs(knots[1]).max())
     assert rust.diagnostics.spatial_fit_cost <= 1.01 * ref.diagnostics.spatial_fit_cost + 1e-12
     np.testing.assert_allclose(rust.noise_cov, ref.noise_cov, rtol=1e-8, atol=1e-14)
+    # The standard errors come from the same normal equations and sums of squares in both.
+    np.testing.assert_allclose(rust.a_se, ref.a_se, rtol=1e-6)
+    np.testing.assert_allclose(rust.c_se, ref.c_se, rtol=1e-5)
+    assert rust.f_se == pytest.approx(ref.f_se, rel=1e-4)
 
 
 def test_results_are_bit_identical_on_identical_input(proc, closed_loop):

@@ -112,6 +112,10 @@ class Window:
         ``sum(e**2)`` and ``residual_covariance`` is ``e.T @ e / T``."""
     def residual_covariance(self, a: _F, b: _F, c: _F) -> _F:
         """``(1/T) sum_t e(t) e(t)^T`` over the usable times, valid bins only: shape (m_valid, m_valid)."""
+    def temporal_profile(self, a: _F, c: _F, fs: _F) -> tuple[_F, _F, float]:
+        """``(P, Q, syt)``: ``P(f) = sum x_f . A y`` and ``Q(f) = sum x_f . x_f`` at each pole of ``fs`` and
+        ``syt = sum (A y)^2`` over the rows of ``temporal_fit``, whose whole sum of squares at ``(h, f)`` is
+        ``syt - 2 h P(f) + h^2 Q(f)``."""
     def temporal_fit(self, a: _F, c: _F, f_min: float, f_max: float) -> tuple[float, float, float]:
         """Pooled first-order output-error fit of ``A y = h / (1 - f q^-1) A G(c) u(t - d)``; returns ``(h, f, sse)``.
 

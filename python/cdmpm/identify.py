@@ -536,11 +536,8 @@ def _covariances(win, als, a, c_als, h, f, sse, gain_units) -> dict:
     cov_ab = uncertainty.posterior_covariance(als["G1"], als["P1"], s2)
     cov_c_als = uncertainty.posterior_covariance(als["G3"], als["P3"], s2)
 
-    def sse_at(pole):
-        h_k, _, sse_k = win.temporal_fit(a, c_als, pole, pole)
-        return h_k, sse_k
-
-    cov_hf = uncertainty.temporal_covariance(sse_at, f, h, sse, als["yy3"], int(win.n_rows), (_F_MIN, _F_MAX))
+    cov_hf = uncertainty.temporal_covariance(lambda fs: win.temporal_profile(a, c_als, fs), f, h, sse,
+                                             int(win.n_rows), (_F_MIN, _F_MAX))
     g = h / (1.0 - f)
     var_g = uncertainty.steady_state_gain_variance(cov_hf, h, f)
     cov_c = g * g * cov_c_als + np.outer(c_als, c_als) * var_g
@@ -724,7 +721,7 @@ def _alternate(win, solve, c0, na, nb, p, n_iter, tol, regularization):
         "cond1": float(cond1), "cond3": float(cond3), "s2": s2, "excitation": excitation,
         "regularization": regularization_used, "solver_fallbacks": fallbacks,
         # The last iteration's normal equations, for the posterior covariances (cdmpm.uncertainty).
-        "G1": G1, "P1": P1, "G3": G3, "P3": P3, "yy3": float(yy3), "b_raw": b_raw,
+        "G1": G1, "P1": P1, "G3": G3, "P3": P3, "b_raw": b_raw,
         "tuning_success": None if not tuning else all(ok for ok, _ in tuning),
         "tuning_message": "; ".join(msg for _, msg in tuning),
     }

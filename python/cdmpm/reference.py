@@ -120,6 +120,34 @@ class NumpyWindow:
 
     def temporal_fit(self, a, c, f_min, f_max):
         """Fit ``(h, f)`` of ``A y = h/(1 - f q^-1) A G(c) u(t-d)`` by pooled output error (concentrated in h)."""
+        xf, ytt = self._temporal_parts(a, c)
+
+        def concentrated(f):
+            x = xf(f)
+            xx = float(np.sum(x * x))
+            xy = float(np.sum(x * ytt))
+            return float(np.sum(ytt * ytt)) - (xy * xy / xx if xx > 0 else 0.0), xy, xx
+
+        grid = np.linspace(f_min, f_max, 50)
+        vals = [concentrated(f)[0] for f in grid]
+        i = int(np.argmin(vals))
+        lo, hi = grid[max(i - 1, 0)], grid[min(i + 1, grid.size - 1)]
+        res = optimize.minimize_scalar(lambda f: concentrated(f)[0], bounds=(lo, hi), method="bounded",
+                                       options={"xatol": 1e-10})
+        f = float(res.x) if res.fun <= vals[i] else float(grid[i])
+        sse, xy, xx = concentrated(f)
+        h = xy / xx if xx > 0 else 0.0
+        return h, f, sse
+
+    def temporal_profile(self, a, c, fs):
+        """``(P(f), Q(f))`` = ``(sum x_f yt, sum x_f^2)`` at each pole of ``fs``, and ``sum yt^2``."""
+        xf, ytt = self._temporal_parts(a, c)
+        xs = [xf(float(f)) for f in np.atleast_1d(fs)]
+        return (np.array([float(np.sum(x * ytt)) for x in xs]), np.array([float(np.sum(x * x)) for x in xs]),
+                float(np.sum(ytt * ytt)))
+
+    def _temporal_parts(self, a, c):
+        """``x_f(f)`` at the usable times, and the target ``A y`` there."""
         a = np.asarray(a, dtype=float)
         A = np.concatenate([[1.0], a])
         yt = signal.lfilter(A, [1.0], self.y[:, self.valid_bins], axis=0)
@@ -138,24 +166,7 @@ class NumpyWindow:
                 x[lo:stop] = signal.lfilter([1.0], [1.0, -f], src, axis=0)
             return x[t]
 
-        ytt = yt[t]
-
-        def concentrated(f):
-            x = xf(f)
-            xx = float(np.sum(x * x))
-            xy = float(np.sum(x * ytt))
-            return float(np.sum(ytt * ytt)) - (xy * xy / xx if xx > 0 else 0.0), xy, xx
-
-        grid = np.linspace(f_min, f_max, 50)
-        vals = [concentrated(f)[0] for f in grid]
-        i = int(np.argmin(vals))
-        lo, hi = grid[max(i - 1, 0)], grid[min(i + 1, grid.size - 1)]
-        res = optimize.minimize_scalar(lambda f: concentrated(f)[0], bounds=(lo, hi), method="bounded",
-                                       options={"xatol": 1e-10})
-        f = float(res.x) if res.fun <= vals[i] else float(grid[i])
-        sse, xy, xx = concentrated(f)
-        h = xy / xx if xx > 0 else 0.0
-        return h, f, sse
+        return xf, yt[t]
 
 
 def _runs(valid_scans: np.ndarray) -> list[tuple[int, int]]:

@@ -7,8 +7,8 @@ What :func:`cdmpm.identify` computes, in the window's RMS-normalised units (``id
   normalisation ``b = sign B / |B|``;
 - ``c_als`` given ``(a, b)``: ``s2 (G3 + P3)^-1`` of step 3;
 - ``(h, f)`` of the first-order fit (step 5): ``2 sigma2 H^-1`` with ``H`` the Hessian of its sum of squares in
-  ``(h, f)``, from the sums of squares at ``f`` and ``f +- delta`` (the core's fit at a fixed pole) and
-  ``sigma2 = sse / n_rows``;
+  ``(h, f)``, from that sum's terms at ``f`` and ``f +- delta`` (the core's ``temporal_profile``) and
+  ``sigma2 = sse / (n_rows - 2)``;
 - ``c = c_als * g`` with the steady-state gain ``g = h / (1 - f)`` (step 6): ``g^2 Cov(c_als) + c_als c_als' Var(g)``;
 - ``theta_S`` (step 7, unweighted least squares to the knots): ``J^+ Cov(c) J^+'`` with ``J`` the Jacobian of
   the knots in ``theta_S`` (central differences) and ``J^+`` its pseudo-inverse, so that a direction the knots do
@@ -51,36 +51,28 @@ def normalised_covariance(cov: np.ndarray, raw: np.ndarray) -> np.ndarray:
     return J @ cov @ J.T
 
 
-def temporal_covariance(sse_at, f: float, h: float, sse: float, yy: float, n_rows: int,
-                        f_bounds: tuple, delta: float = 1e-3) -> np.ndarray:
+def temporal_covariance(profile, f: float, h: float, sse: float, n_rows: int, f_bounds: tuple,
+                        delta: float = 1e-3) -> np.ndarray:
     """Covariance of ``(h, f)`` of the first-order fit (module docstring).
 
-    ``sse_at(f) -> (h_opt, sse)`` at a fixed pole; ``yy`` is the sum of squares of the fit's target (``A y``), so
-    that ``xx(f) = (yy - sse(f)) / h(f)^2`` and ``xy(f) = h(f) xx(f)`` give the whole sum of squares
-    ``yy - 2 h xy(f) + h^2 xx(f)``. Returns NaN entries when the pole lies within ``delta`` of its bounds.
+    ``profile(fs) -> (P, Q, syt)`` gives the whole sum of squares ``syt - 2 h P(f) + h^2 Q(f)`` at the poles
+    ``fs`` (the core's ``Window.temporal_profile``). Returns NaN entries when the pole lies within ``delta`` of
+    its bounds, or the sum of squares is not a minimum at this resolution.
     """
     lo, hi = f_bounds
-    if not (lo + delta < f < hi - delta) or h == 0:
+    if not (lo + delta < f < hi - delta):
         return np.full((2, 2), np.nan)
-    pts = {}
-    for k in (-1, 0, 1):
-        hk, sk = (h, sse) if k == 0 else sse_at(f + k * delta)
-        xx = (yy - sk) / (hk * hk)
-        pts[k] = (xx, hk * xx)
-    xx0, xy0 = pts[0]
-    dxx = (pts[1][0] - pts[-1][0]) / (2 * delta)
-    dxy = (pts[1][1] - pts[-1][1]) / (2 * delta)
-    ddxx = (pts[1][0] - 2 * xx0 + pts[-1][0]) / delta**2
-    ddxy = (pts[1][1] - 2 * xy0 + pts[-1][1]) / delta**2
-    H = np.array([[2 * xx0, -2 * dxy + 2 * h * dxx], [0.0, -2 * h * ddxy + h * h * ddxx]])
-    H[1, 0] = H[0, 1]
+    P, Q, _ = profile(np.array([f - delta, f, f + delta]))
+    dP, dQ = (P[2] - P[0]) / (2 * delta), (Q[2] - Q[0]) / (2 * delta)
+    ddP, ddQ = (P[2] - 2 * P[1] + P[0]) / delta**2, (Q[2] - 2 * Q[1] + Q[0]) / delta**2
+    H = np.array([[2 * Q[1], -2 * dP + 2 * h * dQ], [-2 * dP + 2 * h * dQ, -2 * h * ddP + h * h * ddQ]])
     sigma2 = sse / max(n_rows - 2, 1)
     try:
         cov = 2.0 * sigma2 * np.linalg.inv(H)
     except np.linalg.LinAlgError:
         return np.full((2, 2), np.nan)
     if not (cov[0, 0] > 0 and cov[1, 1] > 0):
-        return np.full((2, 2), np.nan)  # not a minimum in (h, f) at this resolution
+        return np.full((2, 2), np.nan)
     return cov
 
 

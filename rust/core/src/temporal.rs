@@ -149,6 +149,30 @@ pub(crate) fn fit(w: &Window, a: &[f64], c: &[f64], f_min: f64, f_max: f64) -> R
     Ok(TemporalFit { h, f, sse })
 }
 
+/// `(P(f), Q(f))` at each pole of `fs` and `sum yt^2`: the whole sum of squares `syt - 2 h P(f) + h^2 Q(f)` of
+/// the first-order fit at any `(h, f)`, for its curvature (standard errors) without refitting.
+pub(crate) fn profile(
+    w: &Window,
+    a: &[f64],
+    c: &[f64],
+    fs: &[f64],
+) -> Result<(Vec<f64>, Vec<f64>, f64)> {
+    w.check_a_pub(a)?;
+    let g = w.basis().pair_values(c)?;
+    check_finite("fs", fs, fs.len().max(1))?;
+    let prep = prepare(w, a, &g);
+    let (mut p, mut q) = (Vec::with_capacity(fs.len()), Vec::with_capacity(fs.len()));
+    for chunk in fs.chunks(2) {
+        let mut lanes = [chunk[chunk.len() - 1]; 2];
+        lanes[..chunk.len()].copy_from_slice(chunk);
+        for &(pk, qk) in &prep.pq2(lanes)[..chunk.len()] {
+            p.push(pk);
+            q.push(qk);
+        }
+    }
+    Ok((p, q, prep.syt))
+}
+
 fn prepare(w: &Window, a: &[f64], g: &[f64]) -> Prepared {
     let o = w.orders();
     let parts = w.parts();
@@ -467,6 +491,20 @@ mod tests {
         assert!((fit.f - f0).abs() < 1e-6, "f {}", fit.f);
         assert!((fit.h - h0).abs() < 1e-6, "h {}", fit.h);
         assert!(fit.sse < 1e-10, "sse {}", fit.sse);
+        // The profile gives the same sum of squares at the fitted pole, and more away from it.
+        let a = [0.5, -0.1];
+        let (pp, qq, syt) = w
+            .temporal_profile(&a, &c, &[fit.f, fit.f + 0.05, 0.3])
+            .unwrap(); // ok: test
+        let sse = |k: usize| syt - 2.0 * fit.h * pp[k] + fit.h * fit.h * qq[k];
+        assert!(
+            (sse(0) - fit.sse).abs() < 1e-9 * syt.max(1.0),
+            "{} vs {}",
+            sse(0),
+            fit.sse
+        );
+        assert!(sse(1) > sse(0) && sse(2) > sse(1));
+        assert_eq!(pp.len(), 3);
     }
 
     #[test]

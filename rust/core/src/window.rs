@@ -576,6 +576,16 @@ impl Window {
         crate::temporal::fit(self, a, c, f_min, f_max)
     }
 
+    /// `(P(f), Q(f))` for each pole in `fs`, and `sum yt^2`, of the fit above (see [`crate::temporal`]).
+    pub fn temporal_profile(
+        &self,
+        a: &[f64],
+        c: &[f64],
+        fs: &[f64],
+    ) -> Result<(Vec<f64>, Vec<f64>, f64)> {
+        crate::temporal::profile(self, a, c, fs)
+    }
+
     // Accessors used by the temporal fit.
     pub(crate) fn parts(&self) -> WindowParts<'_> {
         WindowParts {

@@ -362,6 +362,18 @@ impl PyWindow {
         Ok((fit.h, fit.f, fit.sse))
     }
 
+    fn temporal_profile<'py>(
+        &self,
+        py: Python<'py>,
+        a: PyReadonlyArray1<'py, f64>,
+        c: PyReadonlyArray1<'py, f64>,
+        fs: PyReadonlyArray1<'py, f64>,
+    ) -> CoreResult<Profile<'py>> {
+        let (a, c, fs) = (slice1(&a), slice1(&c), slice1(&fs));
+        let (p, q, syt) = py.detach(|| self.inner.temporal_profile(&a, &c, &fs))?;
+        Ok((p.into_pyarray(py), q.into_pyarray(py), syt))
+    }
+
     fn __repr__(&self) -> String {
         let o = self.inner.orders();
         format!(
@@ -374,6 +386,9 @@ impl PyWindow {
         )
     }
 }
+
+/// `(P, Q, syt)` of [`PyWindow::temporal_profile`].
+type Profile<'py> = (Bound<'py, PyArray1<f64>>, Bound<'py, PyArray1<f64>>, f64);
 
 #[pyfunction]
 #[pyo3(signature = (gram, rhs, penalty, condition = true))]
