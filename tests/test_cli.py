@@ -67,3 +67,18 @@ def test_older_commands_still_work(tmp_path, capsys):
     assert main(["simulate", "paper_example_1", "-o", str(data), "--quiet"]) == 0
     assert main(["identify", str(data), "--window", "200:600"]) == 0
     assert "width_mm" in capsys.readouterr().out
+
+
+def test_identify_writes_figures_with_bands(tmp_path, capsys):
+    data = tmp_path / "ex1.npz"
+    assert main(["simulate", "paper_example_1", "-o", str(data), "--quiet"]) == 0
+    out = tmp_path / "fig"
+    js = tmp_path / "est.json"
+    assert main(["identify", str(data), "--window", "200:600", "--plot", str(out), "--json", str(js)]) == 0
+    for name in ("identification.png", "resid.png", "compare.png"):
+        assert (out / name).stat().st_size > 10_000
+    est = json.loads(js.read_text())
+    lo, hi = est["f_ci95"]
+    assert lo < est["f"] < hi and len(est["knots_se"]) == len(est["knots"])
+    assert main(["identify", str(data), "--window", "200:600", "--plot", str(out)]) == 2  # files kept
+    assert "overwrite" in capsys.readouterr().err

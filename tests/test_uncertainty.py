@@ -131,3 +131,17 @@ def test_validation_refuses_bad_input(proc, open_loop):
         cdmpm.compare(res, sim.y, sim.u, horizon=0)
     with pytest.raises(cdmpm.DataError, match="too few"):
         cdmpm.compare(res, sim.y[:30], sim.u[:30])
+
+
+def test_bands_drawn_in_the_figures_are_the_intervals(proc, open_loop):
+    from cdmpm.uncertainty import knot_band, temporal_band
+
+    _, res = open_loop[2]
+    lo, hi = knot_band(res, 0.95)
+    np.testing.assert_allclose(hi - lo, 2 * stats.norm.ppf(0.975) * res.c_se)
+    tlo, thi = temporal_band(res, 50, 0.95)
+    ir = res.temporal_impulse_response(50, parametric=True)
+    assert np.all(tlo <= ir + 1e-12) and np.all(ir <= thi + 1e-12)
+    f_lo, f_hi = res.f_ci(0.95)
+    d = res.delay
+    assert thi[d] == pytest.approx(1 - f_lo) and tlo[d] == pytest.approx(1 - f_hi)  # lag d: 1 - f

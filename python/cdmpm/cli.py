@@ -246,6 +246,21 @@ def cmd_identify(args) -> int:
     print(f"{'f':14s} {est['f']:.6g}  (95 % interval {est['f_ci95'][0]:.4g} .. {est['f_ci95'][1]:.4g})")
     for key in ("delay", "iterations", "identifiable", "undetermined"):
         print(f"{key:14s} {est[key]}")
+    if args.plot:
+        from . import plots
+        from .validation import compare, resid
+
+        out = pathlib.Path(args.plot)
+        names = ("identification.png", "resid.png", "compare.png")
+        for name in names:  # every file checked before any work
+            refuse_overwrite(out / name, args.overwrite, flag="--overwrite")
+        out.mkdir(parents=True, exist_ok=True)
+        yw, uw = data.y[start:stop], data.u[start:stop]
+        plots.plot_identification(res, None, out / names[0], overwrite=args.overwrite)
+        plots.plot_resid(resid(res, yw, uw), out / names[1], overwrite=args.overwrite)
+        plots.plot_compare([compare(res, yw, uw, horizon=h) for h in (1, 5, None)], out / names[2],
+                           overwrite=args.overwrite)
+        print(f"wrote {', '.join(names)} to {out}")
     if args.json:
         _write_json(pathlib.Path(args.json), est, args.overwrite)
         print(f"wrote {args.json}")
@@ -328,6 +343,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--p", type=int, default=30)
     p.add_argument("--n-iter", type=int, default=5)
     p.add_argument("--json", help="also write the estimates to this JSON file")
+    p.add_argument("--plot", metavar="DIR", help="write the estimates with their 95 %% bands, the residual "
+                   "analysis and the fit (identification.png, resid.png, compare.png)")
     p.add_argument("--overwrite", action="store_true")
     p.set_defaults(func=cmd_identify)
     return parser

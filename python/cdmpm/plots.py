@@ -4,6 +4,7 @@
 - :func:`plot_colormaps`: colormaps of ``y`` and ``u`` over time with the scheduled events marked.
 - :func:`plot_detection`: parameter estimates per window against the truth, and the three decision values and
   scores next to the variance-based baseline index.
+- :func:`plot_resid`, :func:`plot_compare`: residual correlations with their bands, and the fit per bin.
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ from scipy import signal
 
 from ._validate import refuse_overwrite
 
-__all__ = ["plot_identification", "plot_colormaps", "plot_detection"]
+__all__ = ["plot_compare", "plot_identification", "plot_colormaps", "plot_detection", "plot_resid"]
 
 
 def _pyplot():
@@ -37,28 +38,38 @@ def _save(fig, path, overwrite: bool) -> pathlib.Path:
     return path
 
 
-def plot_identification(res, process, path, *, n_noise: int = 30, n_temporal: int = 50,
+def plot_identification(res, process, path, *, n_noise: int = 30, n_temporal: int = 50, level: float = 0.95,
                         overwrite: bool = False) -> pathlib.Path:
-    """Fig. 3: true against estimated noise IR (``H`` against ``1/A``), temporal IR and spatial knots."""
+    """Fig. 3: estimated noise IR (``1/A``), temporal IR and spatial knots, the last two with their ``level``
+    bands (:func:`cdmpm.uncertainty.temporal_band`, :func:`~cdmpm.uncertainty.knot_band`), against the truth
+    when ``process`` (a :class:`cdmpm.CDProcess`) is given."""
+    from .uncertainty import knot_band, temporal_band
+
     plt = _pyplot()
     fig, ax = plt.subplots(1, 3, figsize=(13, 3.6))
-    imp = np.zeros(n_noise + 1)
-    imp[0] = 1.0
-    h_true = signal.lfilter(process.noise.num, process.noise.den, imp)[1:]
     k = np.arange(1, n_noise + 1)
-    ax[0].plot(k, h_true, "r-.", label="true H")
+    if process is not None:
+        imp = np.zeros(n_noise + 1)
+        imp[0] = 1.0
+        ax[0].plot(k, signal.lfilter(process.noise.num, process.noise.den, imp)[1:], "r-.", label="true H")
     ax[0].plot(k, res.noise_impulse_response(n_noise), "b-", label="estimated 1/A")
     ax[0].set(title="noise model", xlabel="lag [samples]")
     lags = np.arange(n_temporal)
-    g_true = np.zeros(n_temporal)
-    d = process.delay
-    g_true[d:] = (1 - process.pole) * process.pole ** np.arange(n_temporal - d)
-    ax[1].plot(lags, g_true, "r-.", label="true")
+    if process is not None:
+        g_true = np.zeros(n_temporal)
+        d = process.delay
+        g_true[d:] = (1 - process.pole) * process.pole ** np.arange(n_temporal - d)
+        ax[1].plot(lags, g_true, "r-.", label="true")
+    lo, hi = temporal_band(res, n_temporal, level)
+    ax[1].fill_between(lags, lo, hi, color="b", alpha=0.2, lw=0, label=f"{level:.0%} band")
     ax[1].plot(lags, res.temporal_impulse_response(n_temporal, parametric=True), "b-", label="estimated h/(1-fq^-1)")
     ax[1].plot(lags, res.temporal_impulse_response(n_temporal, parametric=False), "g:", label="estimated B/A")
     ax[1].set(title="temporal model (unit gain)", xlabel="lag [samples]")
     p = res.c.size
-    ax[2].plot(np.arange(p), process.knots[:p], "r-.", label="true")
+    if process is not None:
+        ax[2].plot(np.arange(p), process.knots[:p], "r-.", label="true")
+    lo, hi = knot_band(res, level)
+    ax[2].fill_between(np.arange(p), lo, hi, color="b", alpha=0.2, lw=0, label=f"{level:.0%} band")
     ax[2].plot(np.arange(p), res.c, "b-", label="estimated c")
     ax[2].set(title="spatial model", xlabel="distance from centre [bins]")
     for a in ax:
@@ -136,5 +147,42 @@ def plot_detection(report, path, *, truth=None, training=None, events=(), overwr
             a.axvspan(0, training.end[-1], color="g", alpha=0.06)
         for t, _ in events:
             a.axvline(t, color="r", lw=0.8, ls="--")
+    fig.tight_layout()
+    return _save(fig, path, overwrite)
+
+
+def plot_resid(r, path, *, overwrite: bool = False) -> pathlib.Path:
+    """The residual analysis of :func:`cdmpm.resid`: autocorrelation, correlation across bins and the
+    cross-correlation with the mapped input, with their bands."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(1, 3, figsize=(13, 3.6))
+    ax[0].bar(r.lags, r.autocorrelation, color="b", width=0.6)
+    ax[0].set(title=f"residual autocorrelation ({'white' if r.white else 'not white'})", xlabel="lag [scans]")
+    ax[1].bar(r.lags, r.spatial_autocorrelation, color="g", width=0.6)
+    ax[1].set(title="residual correlation across bins", xlabel="distance [bins]")
+    ax[2].bar(r.cross_lags, r.cross_correlation, color="b", width=0.6)
+    ax[2].axvspan(r.cross_lags[0] - 0.5, -0.5, color="orange", alpha=0.12, label="negative lags: feedback")
+    ax[2].set(title=f"residuals x input ({'independent' if r.independent else 'not independent'})",
+              xlabel="lag k of G u(t - k) [scans]")
+    for a, b in ((ax[0], r.bound), (ax[2], r.cross_bound)):
+        a.axhline(b, color="r", ls="--", lw=0.8, label=f"{r.level:.0%} band")
+        a.axhline(-b, color="r", ls="--", lw=0.8)
+        a.legend(fontsize=8)
+    for a in ax:
+        a.grid(alpha=0.3)
+    fig.tight_layout()
+    return _save(fig, path, overwrite)
+
+
+def plot_compare(results, path, *, overwrite: bool = False) -> pathlib.Path:
+    """Fit percent per bin of :func:`cdmpm.compare` results (one line per horizon)."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(9, 3.6))
+    for cmp in results:
+        name = "simulation" if cmp.horizon is None else f"{cmp.horizon}-step prediction"
+        ax.plot(np.arange(cmp.fit.size), cmp.fit, lw=1, label=f"{name}: {cmp.fit_pooled:.1f} % pooled")
+    ax.set(title="fit (NRMSE) per bin", xlabel="bin", ylabel="fit [%]")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
     fig.tight_layout()
     return _save(fig, path, overwrite)

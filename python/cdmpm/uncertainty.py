@@ -168,3 +168,21 @@ def spatial_profile(c: np.ndarray, c_cov: np.ndarray, bin_width: float, start: S
     lo = np.array([lo3[0], max(lo3[1], 1e-300), max(min(betas) - step, 0.0), max(lo3[2], 0.0)])
     hi = np.array([hi3[0], hi3[1], min(max(betas) + step, 1.0), hi3[2]])
     return lo, hi
+
+
+def knot_band(res, level: float = 0.95) -> tuple:
+    """Pointwise ``level`` band ``c +- z c_se`` of the knots."""
+    z = float(stats.norm.ppf(0.5 + level / 2))
+    return res.c - z * res.c_se, res.c + z * res.c_se
+
+
+def temporal_band(res, n: int = 50, level: float = 0.95) -> tuple:
+    """Pointwise band of the unit-gain temporal impulse response ``(1 - f) f^(k - d)`` over the ``level``
+    interval of ``f`` (the envelope over 21 poles spanning it)."""
+    lo, hi = res.f_ci(level)
+    if not (np.isfinite(lo) and np.isfinite(hi)):
+        nan = np.full(n, np.nan)
+        return nan, nan.copy()
+    k = np.arange(n) - int(res.delay)
+    irs = np.array([np.where(k >= 0, (1.0 - f) * f ** np.maximum(k, 0), 0.0) for f in np.linspace(lo, hi, 21)])
+    return irs.min(axis=0), irs.max(axis=0)
