@@ -3,7 +3,7 @@
     python benches/coverage.py [--seeds 40] [--level 0.95]
 
 Example 1 in open loop (white inputs of std 0.3, 400 scans) and in closed loop under the Table 2 MPC (600
-samples, the last 400 identified): for each seed, whether the interval of ``f``, of each of the first 10 knots
+samples, the last 400 identified), with the defaults and with ``pole_jackknife=True``: for each seed, whether the interval of ``f``, of each of the first 10 knots
 and of the spatial gain and width covers the truth, and the median errors. Prints one table per setting.
 """
 
@@ -16,7 +16,7 @@ import numpy as np
 from cdmpm import CDProcess, identify
 
 
-def study(closed: bool, seeds, level: float) -> dict:
+def study(closed: bool, seeds, level: float, **options) -> dict:
     proc = CDProcess.paper_example()
     z_rows = {"f": [], "gain": [], "width": [], **{f"c{k}": [] for k in range(10)}}
     errs = {"knots": [], "f": [], "gain": [], "width": []}
@@ -25,7 +25,7 @@ def study(closed: bool, seeds, level: float) -> dict:
             sim = cdmpm.simulate(proc, 400, warmup=200, seed=seed)
         else:
             sim = cdmpm.simulate(proc, 400, controller=None, input_std=0.3, seed=seed)
-        res = identify(sim.y, sim.u, centres=proc.centres, bin_width=proc.bin_width, delay=proc.delay)
+        res = identify(sim.y, sim.u, centres=proc.centres, bin_width=proc.bin_width, delay=proc.delay, **options)
         lo, hi = res.f_ci(level)
         z_rows["f"].append(lo <= proc.pole <= hi)
         slo, shi = res.spatial_ci(level)
@@ -49,10 +49,11 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", type=int, default=40)
     ap.add_argument("--level", type=float, default=0.95)
     args = ap.parse_args(argv)
-    for closed in (False, True):
-        out = study(closed, range(args.seeds), args.level)
+    for closed, options in ((False, {}), (True, {}), (False, {"pole_jackknife": True}),
+                            (True, {"pole_jackknife": True})):
+        out = study(closed, range(args.seeds), args.level, **options)
         print(f"{'closed loop (Table 2 MPC)' if closed else 'open loop (input std 0.3)'}, {args.seeds} seeds, "
-              f"{args.level:.0%} intervals")
+              f"{args.level:.0%} intervals" + (", pole_jackknife=True" if options else ""))
         print("  coverage: " + ", ".join(f"{k} {v:.2f}" for k, v in out["coverage"].items()))
         print("  median error: " + ", ".join(f"{k} {v:.4f}" for k, v in out["median_error"].items()))
     return 0

@@ -87,6 +87,32 @@ def test_closed_loop_pole_interval_covers_the_truth(proc):
     assert np.mean(cover) >= 0.85
 
 
+@pytest.mark.slow
+def test_jackknifed_pole_interval_covers_the_truth_in_closed_loop(proc):
+    cover, err = [], []
+    for seed in range(40):
+        sim = cdmpm.simulate(proc, 400, warmup=200, seed=seed)
+        res = identify(sim.y, sim.u, centres=proc.centres, bin_width=proc.bin_width, delay=proc.delay,
+                       pole_jackknife=True)
+        lo, hi = res.f_ci()
+        cover.append(lo <= proc.pole <= hi)
+        err.append(abs(res.f - proc.pole))
+        assert res.diagnostics.f_window != res.f
+    assert np.mean(cover) >= 0.85 and np.median(err) <= 0.0119  # the default's median error
+
+
+def test_pole_jackknife_corrects_the_window_pole(proc):
+    sim = cdmpm.simulate(proc, 400, warmup=200, seed=5)
+    kw = dict(centres=proc.centres, bin_width=proc.bin_width, delay=proc.delay)
+    plain = identify(sim.y, sim.u, **kw)
+    jack = identify(sim.y, sim.u, pole_jackknife=True, **kw)
+    halves = [identify(sim.y[s], sim.u[s], regularization=plain.regularization, **kw).f
+              for s in (slice(0, 200), slice(200, 400))]
+    assert plain.diagnostics.f_window == plain.f and jack.diagnostics.f_window == plain.f
+    assert jack.f == pytest.approx(2 * plain.f - 0.5 * sum(halves), abs=1e-12)
+    np.testing.assert_array_equal(jack.c, plain.c)  # the knots are those of the window
+
+
 def test_resid_passes_the_true_structure_and_fails_wrong_ones(proc):
     kw = dict(centres=proc.centres, bin_width=proc.bin_width)
     passed = {"true": [], "delay + 1": [], "na = 1": []}

@@ -99,6 +99,8 @@ class Diagnostics:
         Whether every marginal-likelihood tuning of the priors converged (None: the priors were not tuned).
     tuning_message : str
         The optimiser's message of each tuning (``"a, b: ..."; "c: ..."``).
+    f_window : float
+        The pole fitted to the whole window, before the jackknife (``pole_jackknife``); equal to ``f`` without.
     undetermined : tuple of str
         The ``theta_S`` parameters the window does not determine: at a bound of the fit, or with a standard error
         above a quarter of the value (of 0.25 for the divergence). Their values are one point of a valley; use
@@ -120,6 +122,7 @@ class Diagnostics:
     solver_fallbacks: int = 0
     tuning_success: bool | None = None
     tuning_message: str = ""
+    f_window: float = float("nan")
     undetermined: tuple = ()
 
 
@@ -367,6 +370,7 @@ def identify(
     valid_bins=None,
     detrend: bool | tuple = True,
     backend: str = "rust",
+    pole_jackknife: bool = False,
 ) -> IdentificationResult:
     """Identify the CD process from one window of (closed-loop) data.
 
@@ -406,6 +410,14 @@ def identify(
         ``False`` uses the data as they are (deviation variables).
     backend : {"rust", "numpy"}
         ``"numpy"`` runs the plain reference implementation (slow; the oracle for tests and benchmarks).
+    pole_jackknife : bool
+        Remove the O(1/N) bias that the window's own means put on ``f`` in closed loop by the split-half
+        jackknife, ``f = 2 f_window - (f_first_half + f_second_half) / 2`` (the halves identified under the
+        window's priors, each with its own means); ``diagnostics.f_window`` keeps the uncorrected pole. Measured
+        on Example 1, 40 seeds (docs/uncertainty.md): in closed loop the error of ``f`` goes from +1.58 to
+        +0.05 standard errors and the 95 % interval covers the truth in 0.85 of the seeds instead of 0.72; in
+        open loop, where that bias is absent, it over-corrects (+0.88 standard errors, coverage 0.80 instead of
+        0.90). Off by default; it costs two half-window identifications.
 
     Returns
     -------
@@ -440,6 +452,7 @@ def identify(
     if init_spatial is not None and not isinstance(init_spatial, SpatialParams):
         raise TypeError(f"init_spatial must be a cdmpm.SpatialParams, got {type(init_spatial).__name__}")
     init = _default_init(centres, bin_width, p) if init_spatial is None else init_spatial
+    y_in, u_in = y, u
     y, u, bins, scans = _prepare(y, u, centres, valid_bins, detrend)
     n_scans = y.shape[0]
     if not scans.any():
@@ -476,6 +489,12 @@ def identify(
     gain_units = y_scale / u_scale
     covariance = _covariances(win, als, a, c_als, h, f, temporal_sse, gain_units)
     c = c_als * (h / (1.0 - f) * gain_units)
+    f_window = f
+    if pole_jackknife:
+        f = _jackknife_pole(y_in, u_in, f, dict(
+            centres=centres, bin_width=bin_width, delay=delay, na=na, nb=nb, p=p, n_iter=n_iter, tol=tol,
+            init_spatial=init_spatial, valid_bins=valid_bins, detrend=detrend, backend=backend,
+            regularization=als["regularization"] if als["regularization"] is not None else "none"))
     h = 1.0 - f
     spatial, spatial_cost = _fit_spatial(backend, c, bin_width, init)
     # theta_S in the window's normalised units (the gain divided by gain_units), then scaled back: the variances
@@ -503,6 +522,7 @@ def identify(
         noise_variance=als["s2"] * power,
         temporal_sse=float(temporal_sse) * power,
         spatial_fit_cost=float(spatial_cost),
+        f_window=float(f_window),
         solver_fallbacks=int(als["solver_fallbacks"]),
         tuning_success=als["tuning_success"],
         tuning_message=als["tuning_message"],
@@ -514,6 +534,19 @@ def identify(
         regularization=als["regularization"], diagnostics=diagnostics, bin_width=bin_width, covariance=covariance,
         centres=centres,
     )
+
+
+def _jackknife_pole(y, u, f: float, kw: dict) -> float:
+    """``2 f - (f_1 + f_2) / 2`` over the two halves of the window (``f`` itself if a half cannot be
+    identified), within the bounds of the fit."""
+    n = np.asarray(y).shape[0] // 2
+    halves = []
+    for sl in (slice(0, n), slice(n, 2 * n)):
+        try:
+            halves.append(identify(np.asarray(y)[sl], np.asarray(u)[sl], pole_jackknife=False, **kw).f)
+        except (NotIdentifiableError, ParameterError):
+            return f
+    return float(np.clip(2.0 * f - 0.5 * (halves[0] + halves[1]), _F_MIN, _F_MAX))
 
 
 def _undetermined(theta: SpatialParams, se: np.ndarray) -> tuple:
