@@ -3,8 +3,9 @@
     python benches/coverage.py [--seeds 40] [--level 0.95]
 
 Example 1 in open loop (white inputs of std 0.3, 400 scans) and in closed loop under the Table 2 MPC (600
-samples, the last 400 identified), with the defaults and with ``pole_jackknife=True``: for each seed, whether the interval of ``f``, of each of the first 10 knots
-and of the spatial gain and width covers the truth, and the median errors. Prints one table per setting.
+samples, the last 400 identified), with the defaults and with ``pole_jackknife=True``: for each seed, whether
+the interval of ``f``, of each of the first 10 knots and of the spatial gain and width covers the truth, and the
+median errors. Prints one table per setting.
 """
 
 from __future__ import annotations
