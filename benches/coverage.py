@@ -3,7 +3,7 @@
     python benches/coverage.py [--seeds 40] [--level 0.95]
 
 Example 1 in open loop (white inputs of std 0.3, 400 scans) and in closed loop under the Table 2 MPC (600
-samples, the last 400 identified), with the defaults and with ``pole_jackknife=True``: for each seed, whether
+samples, the last 400 identified), with the defaults and with ``pole_jackknife`` forced: for each seed, whether
 the interval of ``f``, of each of the first 10 knots and of the spatial gain and width covers the truth, and the
 median errors. Prints one table per setting.
 """
@@ -51,10 +51,10 @@ def main(argv=None) -> int:
     ap.add_argument("--level", type=float, default=0.95)
     args = ap.parse_args(argv)
     for closed, options in ((False, {}), (True, {}), (False, {"pole_jackknife": True}),
-                            (True, {"pole_jackknife": True})):
+                            (True, {"pole_jackknife": False})):
         out = study(closed, range(args.seeds), args.level, **options)
         print(f"{'closed loop (Table 2 MPC)' if closed else 'open loop (input std 0.3)'}, {args.seeds} seeds, "
-              f"{args.level:.0%} intervals" + (", pole_jackknife=True" if options else ""))
+              f"{args.level:.0%} intervals" + "".join(f", {k}={v}" for k, v in options.items()))
         print("  coverage: " + ", ".join(f"{k} {v:.2f}" for k, v in out["coverage"].items()))
         print("  median error: " + ", ".join(f"{k} {v:.4f}" for k, v in out["median_error"].items()))
     return 0

@@ -75,40 +75,33 @@ def test_open_loop_acceptance_over_40_seeds(proc):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="measured: the 95 % interval of f covers the truth in 0.72 of 40 closed-loop "
-                                       "seeds; the window means bias f by +1.6 standard errors (0.95 without them)")
-def test_closed_loop_pole_interval_covers_the_truth(proc):
-    cover = []
+def test_closed_loop_acceptance_over_40_seeds(proc):
+    cover, err, knots = [], [], []
     for seed in range(40):
         sim = cdmpm.simulate(proc, 400, warmup=200, seed=seed)
         res = identify(sim.y, sim.u, centres=proc.centres, bin_width=proc.bin_width, delay=proc.delay)
-        lo, hi = res.f_ci()
-        cover.append(lo <= proc.pole <= hi)
-    assert np.mean(cover) >= 0.85
-
-
-@pytest.mark.slow
-def test_jackknifed_pole_interval_covers_the_truth_in_closed_loop(proc):
-    cover, err = [], []
-    for seed in range(40):
-        sim = cdmpm.simulate(proc, 400, warmup=200, seed=seed)
-        res = identify(sim.y, sim.u, centres=proc.centres, bin_width=proc.bin_width, delay=proc.delay,
-                       pole_jackknife=True)
+        assert res.diagnostics.feedback > 5 and res.diagnostics.f_window != res.f  # the jackknife is on
         lo, hi = res.f_ci()
         cover.append(lo <= proc.pole <= hi)
         err.append(abs(res.f - proc.pole))
-        assert res.diagnostics.f_window != res.f
-    assert np.mean(cover) >= 0.85 and np.median(err) <= 0.0119  # the default's median error
+        knots.append(_knot_coverage(proc, [(None, res)])[0])
+    assert np.mean(cover) >= 0.85 and np.all(np.mean(knots, axis=0) >= 0.85)
+    # No worse than before the jackknife (median |f - f0| 0.0119, knot error 0.222 on these seeds).
+    assert np.median(err) <= 0.0119
 
 
 def test_pole_jackknife_corrects_the_window_pole(proc):
     sim = cdmpm.simulate(proc, 400, warmup=200, seed=5)
     kw = dict(centres=proc.centres, bin_width=proc.bin_width, delay=proc.delay)
-    plain = identify(sim.y, sim.u, **kw)
-    jack = identify(sim.y, sim.u, pole_jackknife=True, **kw)
+    plain = identify(sim.y, sim.u, pole_jackknife=False, **kw)
+    jack = identify(sim.y, sim.u, **kw)  # closed loop: on by default
     halves = [identify(sim.y[s], sim.u[s], regularization=plain.regularization, **kw).f
               for s in (slice(0, 200), slice(200, 400))]
     assert plain.diagnostics.f_window == plain.f and jack.diagnostics.f_window == plain.f
+    assert jack.diagnostics.feedback > 5
+    open_loop = cdmpm.simulate(proc, 400, controller=None, input_std=0.3, seed=5)
+    res = identify(open_loop.y, open_loop.u, **kw)
+    assert res.diagnostics.feedback < 5 and res.diagnostics.f_window == res.f  # no feedback: no jackknife
     assert jack.f == pytest.approx(2 * plain.f - 0.5 * sum(halves), abs=1e-12)
     np.testing.assert_array_equal(jack.c, plain.c)  # the knots are those of the window
 

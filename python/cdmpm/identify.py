@@ -28,7 +28,7 @@ from ._params import ParamsMixin
 from ._threads import blas_limited, single_threaded_blas
 from ._validate import as_bool_mask, as_float_matrix, as_float_vector, check_int, check_positive, check_real
 from .errors import DimensionError, NotIdentifiableError, ParameterError
-from .model import SpatialParams, spatial_knots
+from .model import SpatialParams, knots_to_matrix, spatial_knots
 from .regularization import KernelPrior, tune_priors
 
 __all__ = ["identify", "IdentificationResult", "Diagnostics", "Regularization", "ClosedLoopIdentifier"]
@@ -101,6 +101,9 @@ class Diagnostics:
         The optimiser's message of each tuning (``"a, b: ..."; "c: ..."``).
     f_window : float
         The pole fitted to the whole window, before the jackknife (``pole_jackknife``); equal to ``f`` without.
+    feedback : float
+        The largest correlation of the residuals with the mapped input 1-5 scans later, in null standard
+        deviations (:func:`cdmpm.validation.feedback_strength`): about 1-3 in open loop, tens in closed loop.
     undetermined : tuple of str
         The ``theta_S`` parameters the window does not determine: at a bound of the fit, or with a standard error
         above a quarter of the value (of 0.25 for the divergence). Their values are one point of a valley; use
@@ -123,6 +126,7 @@ class Diagnostics:
     tuning_success: bool | None = None
     tuning_message: str = ""
     f_window: float = float("nan")
+    feedback: float = float("nan")
     undetermined: tuple = ()
 
 
@@ -370,7 +374,7 @@ def identify(
     valid_bins=None,
     detrend: bool | tuple = True,
     backend: str = "rust",
-    pole_jackknife: bool = False,
+    pole_jackknife: bool | None = None,
 ) -> IdentificationResult:
     """Identify the CD process from one window of (closed-loop) data.
 
@@ -410,14 +414,15 @@ def identify(
         ``False`` uses the data as they are (deviation variables).
     backend : {"rust", "numpy"}
         ``"numpy"`` runs the plain reference implementation (slow; the oracle for tests and benchmarks).
-    pole_jackknife : bool
-        Remove the O(1/N) bias that the window's own means put on ``f`` in closed loop by the split-half
+    pole_jackknife : bool, optional
+        Remove the O(1/N) bias that the window's own means put on ``f`` under feedback by the split-half
         jackknife, ``f = 2 f_window - (f_first_half + f_second_half) / 2`` (the halves identified under the
-        window's priors, each with its own means); ``diagnostics.f_window`` keeps the uncorrected pole. Measured
-        on Example 1, 40 seeds (docs/uncertainty.md): in closed loop the error of ``f`` goes from +1.58 to
-        +0.05 standard errors and the 95 % interval covers the truth in 0.85 of the seeds instead of 0.72; in
-        open loop, where that bias is absent, it over-corrects (+0.88 standard errors, coverage 0.80 instead of
-        0.90). Off by default; it costs two half-window identifications.
+        window's priors, each with its own means); ``diagnostics.f_window`` keeps the uncorrected pole. Default:
+        on when ``detrend=True`` and the window shows feedback (``diagnostics.feedback`` above 5), off
+        otherwise. Measured on Example 1, 40 seeds (docs/uncertainty.md): in closed loop the error of ``f`` goes
+        from +1.58 to +0.05 standard errors and the 95 % interval covers the truth in 0.85 of the seeds instead
+        of 0.72; forced on in open loop, where the bias is absent, it over-corrects (coverage 0.80 instead of
+        0.90). It costs two half-window identifications.
 
     Returns
     -------
@@ -490,6 +495,10 @@ def identify(
     covariance = _covariances(win, als, a, c_als, h, f, temporal_sse, gain_units)
     c = c_als * (h / (1.0 - f) * gain_units)
     f_window = f
+    feedback = _feedback(win, a, b, c_als, u, centres, bins)
+    if pole_jackknife is None:
+        # The window's own means bias f through the feedback (docs/uncertainty.md): correct it where both are.
+        pole_jackknife = detrend is True and bool(feedback > _FEEDBACK)
     if pole_jackknife:
         f = _jackknife_pole(y_in, u_in, f, dict(
             centres=centres, bin_width=bin_width, delay=delay, na=na, nb=nb, p=p, n_iter=n_iter, tol=tol,
@@ -523,6 +532,7 @@ def identify(
         temporal_sse=float(temporal_sse) * power,
         spatial_fit_cost=float(spatial_cost),
         f_window=float(f_window),
+        feedback=float(feedback),
         solver_fallbacks=int(als["solver_fallbacks"]),
         tuning_success=als["tuning_success"],
         tuning_message=als["tuning_message"],
@@ -534,6 +544,22 @@ def identify(
         regularization=als["regularization"], diagnostics=diagnostics, bin_width=bin_width, covariance=covariance,
         centres=centres,
     )
+
+
+# Feedback strength (null standard deviations) above which the window counts as closed loop.
+_FEEDBACK = 5.0
+
+
+def _feedback(win, a, b, c_als, u, centres, bins) -> float:
+    """``feedback_strength`` of the window's residuals against its mapped input (in the window's units)."""
+    from .validation import feedback_strength
+
+    times = np.asarray(win.usable_times)
+    G = knots_to_matrix(c_als, bins.size, centres)[bins]
+    v = np.nan_to_num(u) @ G.T
+    e = np.zeros_like(v)
+    e[times] = np.asarray(win.residuals(a, b, c_als))
+    return feedback_strength(e, v)
 
 
 def _jackknife_pole(y, u, f: float, kw: dict) -> float:

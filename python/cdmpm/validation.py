@@ -151,17 +151,42 @@ def resid(res, y, u, *, max_lag: int = 25, level: float = 0.99, detrend=True) ->
     cross_lags = np.arange(-max_lag, max_lag + 1)
     cross = np.array([np.sum(e[k:] * v[:-k]) if k > 0 else (np.sum(e * v) if k == 0 else np.sum(e[:k] * v[-k:]))
                       for k in cross_lags]) / np.sqrt(ee * vv) if vv > 0 else np.full(cross_lags.size, np.nan)
-    # Bins correlate within a scan: under the null the pooled sums have the variance of sum_ij C_ij^2 (and of
-    # sum_ij Ce_ij Cv_ij for the cross terms), so the bands use that effective number of independent bins.
-    Ce = e.T @ e / T
-    Cv = v.T @ v / T
     z = float(stats.norm.ppf(0.5 + level / 2))
-    bound = z * np.sqrt(np.sum(Ce * Ce)) / (np.trace(Ce) * np.sqrt(T))
-    cross_bound = z * np.sqrt(abs(np.sum(Ce * Cv))) / (np.sqrt(np.trace(Ce) * np.trace(Cv)) * np.sqrt(T))
+    bound, cross_bound = (z * s for s in null_sigmas(e, v))
     white = bool(np.all(np.abs(auto) < bound))
     independent = bool(np.all(np.abs(cross[cross_lags > 0]) < cross_bound))
     return ResidResult(np.arange(1, max_lag + 1), auto, spatial, cross_lags, cross, float(bound),
                        float(cross_bound), white, independent, float(level))
+
+
+def null_sigmas(e: np.ndarray, v: np.ndarray) -> tuple:
+    """Standard deviations of a pooled autocorrelation of ``e`` and of its pooled cross-correlation with ``v``
+    (both ``(T, m)``) under the null of white residuals independent of the input.
+
+    Bins correlate within a scan, so the pooled sums have the variance ``sum_ij Ce_ij^2`` (and
+    ``sum_ij Ce_ij Cv_ij`` for the cross terms) rather than ``m`` times one bin's.
+    """
+    T = e.shape[0]
+    Ce = e.T @ e / T
+    Cv = v.T @ v / T
+    auto = np.sqrt(np.sum(Ce * Ce)) / (np.trace(Ce) * np.sqrt(T))
+    cross = np.sqrt(abs(np.sum(Ce * Cv))) / (np.sqrt(np.trace(Ce) * np.trace(Cv)) * np.sqrt(T))
+    return float(auto), float(cross)
+
+
+def feedback_strength(e: np.ndarray, v: np.ndarray, max_lag: int = 5) -> float:
+    """Largest ``|corr(e(t), v(t + k))|``, ``k = 1 .. max_lag``, in null standard deviations: the input reacting
+    to past residuals. ``e`` and ``v`` are ``(T, m)`` at the same times. About 1-3 in open loop; tens under
+    feedback."""
+    T = e.shape[0]
+    if T <= max_lag + 1:
+        return float("nan")
+    _, sigma = null_sigmas(e, v)
+    ee, vv = float(np.sum(e * e)), float(np.sum(v * v))
+    if not (ee > 0 and vv > 0 and sigma > 0):
+        return float("nan")
+    r = [float(np.sum(e[:-k] * v[k:])) / np.sqrt(ee * vv) for k in range(1, max_lag + 1)]
+    return float(np.max(np.abs(r)) / sigma)
 
 
 def compare(res, y, u, *, horizon: int | None = 1, detrend=True) -> CompareResult:

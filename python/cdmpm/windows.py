@@ -157,7 +157,10 @@ class WindowIdentifier(ParamsMixin):
             res = identify(yw, uw, centres=nominal.centres, bin_width=nominal.bin_width, delay=nominal.delay,
                            na=self.na, nb=self.nb, p=self.p, n_iter=self.n_iter, tol=self.tol,
                            init_spatial=self.init_spatial, regularization=regularization,
-                           valid_bins=self.valid_mask(), detrend=self._detrend(), backend=self.backend)
+                           valid_bins=self.valid_mask(), detrend=self._detrend(), backend=self.backend,
+                           # The monitor compares windows with windows identified alike, so a bias common to
+                           # all cancels; the jackknife would only add variance and time.
+                           pole_jackknife=False)
         except NotIdentifiableError:
             return None
         return res if res.diagnostics.identifiable else None
