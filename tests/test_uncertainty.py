@@ -164,3 +164,26 @@ def test_bands_drawn_in_the_figures_are_the_intervals(proc, open_loop):
     f_lo, f_hi = res.f_ci(0.95)
     d = res.delay
     assert thi[d] == pytest.approx(1 - f_lo) and tlo[d] == pytest.approx(1 - f_hi)  # lag d: 1 - f
+
+
+def test_weighted_spatial_fit_lowers_the_whitened_cost_and_the_closed_loop_gain_error(proc):
+    import sys
+
+    from cdmpm.uncertainty import whitener
+
+    ident = sys.modules["cdmpm.identify"]
+    errs = []
+    for seed in range(10):
+        sim = cdmpm.simulate(proc, 400, warmup=200, seed=seed)
+        res = identify(sim.y, sim.u, centres=proc.centres, bin_width=proc.bin_width, delay=proc.delay)
+        start, _ = ident._fit_spatial("rust", res.c, proc.bin_width, ident._default_init(proc.centres,
+                                                                                           proc.bin_width, proc.p))
+        W = whitener(res.covariance["c_normalised"])
+        g = res.covariance["gain_units"]
+
+        def cost(th, W=W, c=res.c, g=g):
+            return float(np.sum((W @ (cdmpm.spatial_knots(th, proc.bin_width, proc.p) - c) / g) ** 2))
+
+        assert cost(res.spatial) <= cost(start) * (1 + 1e-9)
+        errs.append(abs(res.spatial.gain / proc.spatial.gain - 1))
+    assert np.median(errs) <= 0.10  # 0.139 unweighted on 40 seeds, 0.076 weighted (docs/uncertainty.md)

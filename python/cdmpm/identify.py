@@ -506,6 +506,7 @@ def identify(
             regularization=als["regularization"] if als["regularization"] is not None else "none"))
     h = 1.0 - f
     spatial, spatial_cost = _fit_spatial(backend, c, bin_width, init)
+    spatial, spatial_cost = _refit_spatial(spatial, c, covariance["c_normalised"], gain_units, bin_width)
     # theta_S in the window's normalised units (the gain divided by gain_units), then scaled back: the variances
     # of data in extreme units may not be representable, their standard errors are.
     th_norm = spatial.replace(gain=spatial.gain / gain_units)
@@ -679,6 +680,33 @@ def _fit_spatial(backend, c, bin_width, init: SpatialParams):
         theta, cost = _core.fit_spatial(c, bin_width, starts, lower, upper)
     theta = np.asarray(theta, dtype=float)
     return SpatialParams(float(theta[0]), float(theta[1]), float(theta[2]), float(theta[3])), float(cost)
+
+
+def _refit_spatial(start: SpatialParams, c, c_cov_normalised, gain_units: float, bin_width: float) -> tuple:
+    """Step 7, weighted: the knots whitened by their posterior covariance (generalised least squares), from the
+    unweighted fit, in the window's normalised units. Returns ``(theta_S, unweighted cost at it)``.
+
+    The knots' errors are strongly correlated (the steady-state gain moves them together), so the unweighted fit
+    lets that common error pick a point along the gain-width-divergence valley; measured on Example 1 in closed
+    loop (30 seeds), the weighted fit halves the median error of the spatial gain (11.6 % -> 5.2 %) and narrows
+    its spread over windows (sd 0.101 -> 0.071); in open loop it gives the same fit (docs/uncertainty.md).
+    """
+    c_n = c / gain_units
+    p = c.size
+    if not np.all(np.isfinite(c_cov_normalised)):
+        return start, float(np.sum((spatial_knots(start, bin_width, p) - c) ** 2))  # no weights: unweighted fit
+    peak = float(np.max(np.abs(c_n))) or 1.0
+    lower = np.array([-100.0 * peak, 0.5 * bin_width, 0.0, 0.0])
+    upper = np.array([100.0 * peak, 2.0 * p * bin_width, 1.0, 50.0])
+    try:
+        theta_n, _ = uncertainty.whitened_fit(c_n, c_cov_normalised, bin_width,
+                                              start.replace(gain=start.gain / gain_units), lower, upper)
+    except (np.linalg.LinAlgError, ParameterError):
+        return start, float(np.sum((spatial_knots(start, bin_width, p) - c) ** 2))
+    theta = theta_n.replace(gain=theta_n.gain * gain_units)
+    cost_n = float(np.sum((spatial_knots(theta_n, bin_width, p) - c_n) ** 2))
+    with np.errstate(over="ignore"):  # (inf for data in extreme units, as the variances)
+        return theta, float(np.float64(cost_n) * gain_units * gain_units)
 
 
 def _condition(M: np.ndarray) -> float:

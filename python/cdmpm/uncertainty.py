@@ -84,16 +84,7 @@ def steady_state_gain_variance(cov_hf: np.ndarray, h: float, f: float) -> float:
 
 def spatial_covariance(theta: SpatialParams, c_cov: np.ndarray, bin_width: float) -> np.ndarray:
     """Covariance of ``theta_S`` (gain, width, divergence, attenuation) fitted to knots of covariance ``c_cov``."""
-    x = theta.as_array()
-    p = c_cov.shape[0]
-    steps = np.maximum(np.abs(x) * 1e-5, [1e-8, 1e-6 * bin_width, 1e-7, 1e-7])
-    J = np.zeros((p, 4))
-    for j in range(4):
-        up, down = x.copy(), x.copy()
-        up[j] += steps[j]
-        down[j] = max(down[j] - steps[j], 1e-12) if j in (1, 3) else down[j] - steps[j]
-        J[:, j] = (spatial_knots(SpatialParams(*up), bin_width, p)
-                   - spatial_knots(SpatialParams(*down), bin_width, p)) / (up[j] - down[j])
+    _, J = knots_jacobian(theta.as_array(), bin_width, c_cov.shape[0])
     Jp = np.linalg.pinv(J)
     cov = Jp @ c_cov @ Jp.T
     return 0.5 * (cov + cov.T)
@@ -119,6 +110,75 @@ def interval(value: float, se: float, level: float, kind: str = "linear", bounds
     return (float(np.clip(lo, *bounds)), float(np.clip(hi, *bounds)))
 
 
+def whitener(cov: np.ndarray) -> np.ndarray:
+    """``W`` with ``W cov W' = I`` (eigenvalues floored at 1e-10 of the largest)."""
+    w, V = np.linalg.eigh(0.5 * (cov + cov.T))
+    floor = max(float(w.max()), 1e-300) * 1e-10
+    return (V / np.sqrt(np.maximum(w, floor))).T
+
+
+def knots_jacobian(x: np.ndarray, bin_width: float, p: int) -> tuple:
+    """The knots ``b(k * bin_width)``, ``k = 0 .. p-1``, of ``theta_S = x`` (gain, width, divergence,
+    attenuation) and their Jacobian ``(p, 4)``, analytically (:func:`cdmpm.spatial_response`)."""
+    gain, width, beta, alpha = (float(v) for v in x)
+    d = np.arange(p) * float(bin_width)
+    out_b = np.zeros(p)
+    J = np.zeros((p, 4))
+    for sgn in (1.0, -1.0):
+        r = d / width + sgn * beta
+        env = np.exp(-alpha * r * r)
+        cos, sin = np.cos(np.pi * r), np.sin(np.pi * r)
+        phi = gain * env * cos
+        dphi = gain * env * (-2.0 * alpha * r * cos - np.pi * sin)  # d phi / d r
+        out_b += 0.5 * phi
+        J[:, 0] += 0.5 * env * cos
+        J[:, 1] += 0.5 * dphi * (-d / width**2)
+        J[:, 2] += 0.5 * sgn * dphi
+        J[:, 3] += 0.5 * (-r * r) * phi
+    return out_b, J
+
+
+def whitened_fit(c: np.ndarray, c_cov: np.ndarray, bin_width: float, start: SpatialParams, lower, upper,
+                 max_iter: int = 100) -> tuple:
+    """``theta_S`` minimising ``|W (knots(theta_S) - c)|^2`` within bounds, from ``start`` (generalised least
+    squares: knots weighted by their posterior covariance), by Levenberg-Marquardt with the analytic Jacobian
+    and steps projected on the bounds. Returns ``(theta_S, whitened cost)``."""
+    W = whitener(c_cov)
+    p = c.size
+    lower, upper = np.asarray(lower, float), np.asarray(upper, float)
+    x = np.clip(start.as_array(), lower, upper)
+    x[1] = max(x[1], 1e-12)
+
+    def evaluate(x):
+        b, J = knots_jacobian(x, bin_width, p)
+        r = W @ (b - c)
+        return r, W @ J, float(r @ r)
+
+    r, Jw, cost = evaluate(x)
+    lam = 1e-3
+    for _ in range(max_iter):
+        A, g = Jw.T @ Jw, Jw.T @ r
+        improved = False
+        while lam < 1e10:
+            try:
+                step = np.linalg.solve(A + lam * np.diag(np.maximum(np.diag(A), 1e-300)), -g)
+            except np.linalg.LinAlgError:
+                lam *= 10.0
+                continue
+            xn = np.clip(x + step, lower, upper)
+            xn[1] = max(xn[1], 1e-12)
+            rn, Jn, cn = evaluate(xn)
+            if cn < cost:
+                done = cost - cn <= 1e-12 * max(cost, 1e-300)
+                x, r, Jw, cost, improved = xn, rn, Jn, cn, True
+                lam = max(lam / 3.0, 1e-12)
+                break
+            lam *= 4.0
+        if not improved or done:
+            break
+    return SpatialParams(*x), cost
+
+
 def spatial_profile(c: np.ndarray, c_cov: np.ndarray, bin_width: float, start: SpatialParams,
                     level: float = 0.95, n_grid: int = 41) -> tuple:
     """``level`` intervals of ``theta_S`` from the profile over divergence (the direction the knots barely see).
@@ -132,9 +192,7 @@ def spatial_profile(c: np.ndarray, c_cov: np.ndarray, bin_width: float, start: S
     from scipy import optimize
 
     p = c.size
-    w, V = np.linalg.eigh(0.5 * (c_cov + c_cov.T))
-    floor = max(float(w.max()), 1e-300) * 1e-10
-    W = (V / np.sqrt(np.maximum(w, floor))).T  # whitening: W c_cov W' = I on the kept directions
+    W = whitener(c_cov)
     thr = float(stats.chi2.ppf(level, 1))
     peak = float(np.max(np.abs(c))) or 1.0
     lower = np.array([-100.0 * peak, 0.5 * bin_width, 0.0])
