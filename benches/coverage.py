@@ -1,6 +1,6 @@
 """Coverage of the identification's 95 % intervals over seeds (the acceptance of the uncertainty issue).
 
-    python benches/coverage.py [--seeds 40] [--level 0.95]
+    python benches/coverage.py [--seeds 40] [--level 0.95] [--rho 0.3]
 
 Example 1 in open loop (white inputs of std 0.3, 400 scans) and in closed loop under the Table 2 MPC (600
 samples, the last 400 identified), with the defaults and with ``pole_jackknife`` forced: for each seed, whether
@@ -17,8 +17,10 @@ import numpy as np
 from cdmpm import CDProcess, identify
 
 
-def study(closed: bool, seeds, level: float, **options) -> dict:
-    proc = CDProcess.paper_example()
+def study(closed: bool, seeds, level: float, rho: float = 0.0, **options) -> dict:
+    base = CDProcess.paper_example()
+    proc = CDProcess(base.n_bins, base.centres, base.bin_width, base.spatial, base.pole, delay=base.delay,
+                     ts=base.ts, p=base.p, noise=base.noise.replace(rho=rho))
     z_rows = {"f": [], "gain": [], "width": [], **{f"c{k}": [] for k in range(10)}}
     errs = {"knots": [], "f": [], "gain": [], "width": []}
     for seed in seeds:
@@ -49,12 +51,13 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=40)
     ap.add_argument("--level", type=float, default=0.95)
+    ap.add_argument("--rho", type=float, default=0.0, help="spatial correlation of the noise (Example 1: 0)")
     args = ap.parse_args(argv)
     for closed, options in ((False, {}), (True, {}), (False, {"pole_jackknife": True}),
                             (True, {"pole_jackknife": False})):
-        out = study(closed, range(args.seeds), args.level, **options)
+        out = study(closed, range(args.seeds), args.level, rho=args.rho, **options)
         print(f"{'closed loop (Table 2 MPC)' if closed else 'open loop (input std 0.3)'}, {args.seeds} seeds, "
-              f"{args.level:.0%} intervals" + "".join(f", {k}={v}" for k, v in options.items()))
+              f"{args.level:.0%} intervals, rho {args.rho}" + "".join(f", {k}={v}" for k, v in options.items()))
         print("  coverage: " + ", ".join(f"{k} {v:.2f}" for k, v in out["coverage"].items()))
         print("  median error: " + ", ".join(f"{k} {v:.4f}" for k, v in out["median_error"].items()))
     return 0

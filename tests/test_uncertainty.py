@@ -187,3 +187,31 @@ def test_weighted_spatial_fit_lowers_the_whitened_cost_and_the_closed_loop_gain_
         assert cost(res.spatial) <= cost(start) * (1 + 1e-9)
         errs.append(abs(res.spatial.gain / proc.spatial.gain - 1))
     assert np.median(errs) <= 0.10  # 0.139 unweighted on 40 seeds, 0.076 weighted (docs/uncertainty.md)
+
+
+def test_row_correlation_factor_counts_correlated_bins():
+    from cdmpm.uncertainty import row_correlation_factor
+
+    rng = np.random.default_rng(0)
+    v = rng.standard_normal((400, 60)) @ np.triu(np.ones((60, 60)))[:, :60] / 8  # smooth across bins
+    white = rng.standard_normal((400, 60))
+    assert row_correlation_factor(white, v) == pytest.approx(1.0, abs=0.15)
+    ar = np.zeros_like(white)
+    ar[:, 0] = white[:, 0]
+    for i in range(1, 60):  # AR(1) across bins, rho 0.6
+        ar[:, i] = 0.6 * ar[:, i - 1] + np.sqrt(1 - 0.36) * white[:, i]
+    assert row_correlation_factor(ar, v) > 2.0
+
+
+@pytest.mark.slow
+def test_pole_interval_holds_with_spatially_correlated_noise(proc):
+    noisy = CDProcess(proc.n_bins, proc.centres, proc.bin_width, proc.spatial, proc.pole, delay=proc.delay,
+                      ts=proc.ts, p=proc.p, noise=proc.noise.replace(rho=0.6))
+    cover = []
+    for seed in range(30):
+        sim = cdmpm.simulate(noisy, 400, warmup=200, seed=seed)
+        res = identify(sim.y, sim.u, centres=noisy.centres, bin_width=noisy.bin_width, delay=noisy.delay)
+        lo, hi = res.f_ci()
+        cover.append(lo <= noisy.pole <= hi)
+        assert res.covariance["row_correlation"] > 2.0
+    assert np.mean(cover) >= 0.85  # 0.60 without the row-correlation factor

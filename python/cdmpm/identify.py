@@ -492,10 +492,16 @@ def identify(
 
     h, f, temporal_sse = win.temporal_fit(a, c_als, _F_MIN, _F_MAX)
     gain_units = y_scale / u_scale
+    # The residuals and the input mapped to the bins, once: for the feedback test and the rows' correlation.
+    e_full, v_full = _residuals_and_mapped_input(win, a, b, c_als, u, centres, bins)
     covariance = _covariances(win, als, a, c_als, h, f, temporal_sse, gain_units)
+    # Bins of one scan are not independent rows: inflate the pole's covariance by the effective count.
+    covariance["row_correlation"] = uncertainty.row_correlation_factor(e_full[win.usable_times],
+                                                                       v_full[win.usable_times])
+    covariance["h_f"] = covariance["h_f"] * covariance["row_correlation"]
     c = c_als * (h / (1.0 - f) * gain_units)
     f_window = f
-    feedback = _feedback(win, a, b, c_als, u, centres, bins)
+    feedback = _feedback(e_full, v_full)
     if pole_jackknife is None:
         # The window's own means bias f through the feedback (docs/uncertainty.md): correct it where both are.
         pole_jackknife = detrend is True and bool(feedback > _FEEDBACK)
@@ -551,15 +557,20 @@ def identify(
 _FEEDBACK = 5.0
 
 
-def _feedback(win, a, b, c_als, u, centres, bins) -> float:
-    """``feedback_strength`` of the window's residuals against its mapped input (in the window's units)."""
-    from .validation import feedback_strength
-
-    times = np.asarray(win.usable_times)
+def _residuals_and_mapped_input(win, a, b, c_als, u, centres, bins) -> tuple:
+    """``(e, v)`` of shape (n_scans, bins used): the residuals at the usable times (0 elsewhere) and the input
+    mapped to the bins, ``G(c_als) u(t)``, in the window's units."""
     G = knots_to_matrix(c_als, bins.size, centres)[bins]
     v = np.nan_to_num(u) @ G.T
     e = np.zeros_like(v)
-    e[times] = np.asarray(win.residuals(a, b, c_als))
+    e[np.asarray(win.usable_times)] = np.asarray(win.residuals(a, b, c_als))
+    return e, v
+
+
+def _feedback(e, v) -> float:
+    """``feedback_strength`` of the window's residuals against its mapped input."""
+    from .validation import feedback_strength
+
     return feedback_strength(e, v)
 
 

@@ -14,9 +14,9 @@ What :func:`cdmpm.identify` computes, in the window's RMS-normalised units (``id
   the knots in ``theta_S`` (central differences) and ``J^+`` its pseudo-inverse, so that a direction the knots do
   not determine gets a large standard error rather than an error.
 
-Each block is conditional on the others' estimates (the alternating fit's blocks), and rows are taken as
-independent: spatially correlated noise or a noise model that does not whiten the residuals make the standard
-errors too small. ``docs/uncertainty.md`` has the coverage measured over seeds.
+Each block is conditional on the others' estimates (the alternating fit's blocks). The pole's covariance is
+multiplied by :func:`row_correlation_factor` (bins of one scan are correlated rows); the other blocks take the
+rows as independent. ``docs/uncertainty.md`` has the coverage measured over seeds.
 """
 
 from __future__ import annotations
@@ -74,6 +74,27 @@ def temporal_covariance(profile, f: float, h: float, sse: float, n_rows: int, f_
     if not (cov[0, 0] > 0 and cov[1, 1] > 0):
         return np.full((2, 2), np.nan)
     return cov
+
+
+def row_correlation_factor(e: np.ndarray, v: np.ndarray, max_lag: int = 10) -> float:
+    """How much bins correlated within a scan inflate the variance of a pooled fit, against independent rows.
+
+    The score of a pooled least squares is ``sum_t sum_i e_i(t) g_i(t)``; with residuals correlated across bins
+    its variance is ``sum_t g(t)' Sigma_e g(t)`` instead of ``sum_t sum_i Sigma_e,ii g_i(t)^2``. The regressor
+    ``g`` of the temporal fit is the input mapped to the bins (``v``, the same spatial smoothing), so the factor
+    is ``1 + 2 sum_{l=1..max_lag} sum_i Se_l(i) Sv_l(i) / sum_i Se_0(i) Sv_0(i)`` over the bins' lag-``l``
+    products ``Se_l(i) = mean_t e_i(t) e_(i+l)(t)`` and ``Sv_l(i) = sum_t v_i(t) v_(i+l)(t)``. ``e`` and ``v``
+    are ``(T, m)``. At least 1e-3 (NaN input gives 1).
+    """
+    T, m = e.shape
+    if T == 0 or m == 0:
+        return 1.0
+    lags = range(0, min(max_lag, m - 1) + 1)
+    terms = [float(np.sum(np.mean(e[:, l:] * e[:, :m - l], axis=0) * np.sum(v[:, l:] * v[:, :m - l], axis=0)))
+             for l in lags]
+    if not (np.isfinite(terms).all() and terms[0] > 0):
+        return 1.0
+    return float(max(1.0 + 2.0 * sum(terms[1:]) / terms[0], 1e-3))
 
 
 def steady_state_gain_variance(cov_hf: np.ndarray, h: float, f: float) -> float:
