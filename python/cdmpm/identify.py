@@ -458,57 +458,30 @@ def identify(
         raise TypeError(f"init_spatial must be a cdmpm.SpatialParams, got {type(init_spatial).__name__}")
     init = _default_init(centres, bin_width, p) if init_spatial is None else init_spatial
     y_in, u_in = y, u
-    y, u, bins, scans = _prepare(y, u, centres, valid_bins, detrend)
-    n_scans = y.shape[0]
-    if not scans.any():
-        raise NotIdentifiableError("no complete scan: every scan has a NaN in a used bin or in u")
-    if delay + nb >= n_scans or na >= n_scans:
-        raise ParameterError(
-            f"delay + nb = {delay + nb} and na = {na} lags must be shorter than the window's {n_scans} scans"
-        )
-
-    if not _varies(u, scans, None):
-        raise NotIdentifiableError("u is constant over the window: no excitation to identify the process from")
-    if not _varies(y, scans, bins):
-        raise NotIdentifiableError("y is constant over the window: nothing to identify the process from")
-    # Work in RMS-normalised units: the priors, floors and tolerances then mean the same whatever the data's units
-    # (grams or tonnes, microns or percent), and the result is scaled back below.
-    y_scale, u_scale = _rms(y, scans, bins), _rms(u, scans, None)
-    y /= y_scale
-    u /= u_scale
-    win = _make_window(backend, y, u, centres, p, delay, na, nb, bins, scans)
-    n_times = len(win.usable_times)
-    if n_times <= na + nb + 1:
-        raise NotIdentifiableError(
-            f"only {n_times} usable scans (with all {max(na, delay + nb)} lags valid) for the {na + nb + 1} "
-            f"temporal parameters: the window is too short for delay + nb = {delay + nb} lags, or too many scans "
-            f"are missing; usable regression rows: {win.n_rows}"
-        )
-
-    solve = _solver(backend)
-    c0 = spatial_knots(init, bin_width, p)
-    als = _alternate(win, solve, c0, na, nb, p, n_iter, tol, regularization)
+    win, u, bins, y_scale, u_scale = _window_for(y, u, centres, p, delay, na, nb, valid_bins, detrend, backend)
+    als, h, f, temporal_sse = _fit_window(win, backend, spatial_knots(init, bin_width, p), na, nb, p, n_iter, tol,
+                                          regularization)
     a, b, c_als = als["a"], als["b"], als["c"]
-
-    h, f, temporal_sse = win.temporal_fit(a, c_als, _F_MIN, _F_MAX)
     gain_units = y_scale / u_scale
-    # The residuals and the input mapped to the bins, once: for the feedback test and the rows' correlation.
-    e_full, v_full = _residuals_and_mapped_input(win, a, b, c_als, u, centres, bins)
+    # The residuals and the input mapped to the bins, once: for the feedback test, the rows' correlation and the
+    # result.
+    e_full, v_full = _residuals_and_mapped_input(win, a, b, c_als, u, centres, bins, backend)
     covariance = _covariances(win, als, a, c_als, h, f, temporal_sse, gain_units)
-    # Bins of one scan are not independent rows: inflate the pole's covariance by the effective count.
-    covariance["row_correlation"] = uncertainty.row_correlation_factor(e_full[win.usable_times],
-                                                                       v_full[win.usable_times])
+    # Bins of one scan are not independent rows: inflate the pole's covariance by the effective count (the lag
+    # products serve the feedback test too).
+    products = uncertainty.lag_products(e_full, v_full)
+    covariance["row_correlation"] = uncertainty.row_correlation_factor(e_full, v_full, products=products)
     covariance["h_f"] = covariance["h_f"] * covariance["row_correlation"]
     c = c_als * (h / (1.0 - f) * gain_units)
     f_window = f
-    feedback = _feedback(e_full, v_full)
+    feedback = _feedback(e_full, v_full, products)
     if pole_jackknife is None:
         # The window's own means bias f through the feedback (docs/uncertainty.md): correct it where both are.
         pole_jackknife = detrend is True and bool(feedback > _FEEDBACK)
     if pole_jackknife:
         f = _jackknife_pole(y_in, u_in, f, dict(
-            centres=centres, bin_width=bin_width, delay=delay, na=na, nb=nb, p=p, n_iter=n_iter, tol=tol,
-            init_spatial=init_spatial, valid_bins=valid_bins, detrend=detrend, backend=backend,
+            centres=centres, delay=delay, na=na, nb=nb, p=p, n_iter=n_iter, tol=tol, valid_bins=valid_bins,
+            detrend=detrend, backend=backend, c0=spatial_knots(init, bin_width, p),
             regularization=als["regularization"] if als["regularization"] is not None else "none"))
     h = 1.0 - f
     spatial, spatial_cost = _fit_spatial(backend, c, bin_width, init)
@@ -521,7 +494,7 @@ def identify(
     covariance["spatial"] = _scaled(cov_th, scale)
     covariance["spatial_se"] = np.sqrt(np.maximum(np.diag(cov_th), 0.0)) * scale
 
-    residuals = np.asarray(win.residuals(a, b, c_als)) * y_scale
+    residuals = e_full[np.asarray(win.usable_times)] * y_scale
     c_als = c_als * gain_units
     power = y_scale * y_scale
 
@@ -557,33 +530,79 @@ def identify(
 _FEEDBACK = 5.0
 
 
-def _residuals_and_mapped_input(win, a, b, c_als, u, centres, bins) -> tuple:
+def _window_for(y, u, centres, p, delay, na, nb, valid_bins, detrend, backend) -> tuple:
+    """The prepared window in RMS-normalised units: ``(win, u, bins, y_scale, u_scale)`` (checks its data)."""
+    y, u, bins, scans = _prepare(y, u, centres, valid_bins, detrend)
+    n_scans = y.shape[0]
+    if not scans.any():
+        raise NotIdentifiableError("no complete scan: every scan has a NaN in a used bin or in u")
+    if delay + nb >= n_scans or na >= n_scans:
+        raise ParameterError(
+            f"delay + nb = {delay + nb} and na = {na} lags must be shorter than the window's {n_scans} scans"
+        )
+    if not _varies(u, scans, None):
+        raise NotIdentifiableError("u is constant over the window: no excitation to identify the process from")
+    if not _varies(y, scans, bins):
+        raise NotIdentifiableError("y is constant over the window: nothing to identify the process from")
+    # Work in RMS-normalised units: the priors, floors and tolerances then mean the same whatever the data's units
+    # (grams or tonnes, microns or percent), and the result is scaled back by the caller.
+    y_scale, u_scale = _rms(y, scans, bins), _rms(u, scans, None)
+    y /= y_scale
+    u /= u_scale
+    win = _make_window(backend, y, u, centres, p, delay, na, nb, bins, scans)
+    n_times = len(win.usable_times)
+    if n_times <= na + nb + 1:
+        raise NotIdentifiableError(
+            f"only {n_times} usable scans (with all {max(na, delay + nb)} lags valid) for the {na + nb + 1} "
+            f"temporal parameters: the window is too short for delay + nb = {delay + nb} lags, or too many scans "
+            f"are missing; usable regression rows: {win.n_rows}"
+        )
+    return win, u, bins, y_scale, u_scale
+
+
+def _fit_window(win, backend, c0, na, nb, p, n_iter, tol, regularization) -> tuple:
+    """Steps 1-5: ``(als, h, f, sse)`` of the alternating fit and the first-order temporal fit."""
+    als = _alternate(win, _solver(backend), c0, na, nb, p, n_iter, tol, regularization)
+    h, f, sse = win.temporal_fit(als["a"], als["c"], _F_MIN, _F_MAX)
+    return als, h, f, sse
+
+
+def _residuals_and_mapped_input(win, a, b, c_als, u, centres, bins, backend) -> tuple:
     """``(e, v)`` of shape (n_scans, bins used): the residuals at the usable times (0 elsewhere) and the input
-    mapped to the bins, ``G(c_als) u(t)``, in the window's units."""
-    G = knots_to_matrix(c_als, bins.size, centres)[bins]
-    v = np.nan_to_num(u) @ G.T
+    mapped to the bins, ``G(c_als) u(t)``, in the window's units (the sparse basis of the core)."""
+    uu = np.nan_to_num(u)
+    if backend == "rust":
+        from . import _core
+
+        v = np.asarray(_core.Basis(bins.size, centres, c_als.size).apply(c_als, uu))[:, bins]
+    else:
+        v = uu @ knots_to_matrix(c_als, bins.size, centres)[bins].T
     e = np.zeros_like(v)
     e[np.asarray(win.usable_times)] = np.asarray(win.residuals(a, b, c_als))
     return e, v
 
 
-def _feedback(e, v) -> float:
+def _feedback(e, v, products) -> float:
     """``feedback_strength`` of the window's residuals against its mapped input."""
     from .validation import feedback_strength
 
-    return feedback_strength(e, v)
+    return feedback_strength(e, v, products=products)
 
 
 def _jackknife_pole(y, u, f: float, kw: dict) -> float:
     """``2 f - (f_1 + f_2) / 2`` over the two halves of the window (``f`` itself if a half cannot be
-    identified), within the bounds of the fit."""
+    identified), within the bounds of the fit. The halves run steps 1-5 only."""
     n = np.asarray(y).shape[0] // 2
     halves = []
     for sl in (slice(0, n), slice(n, 2 * n)):
         try:
-            halves.append(identify(np.asarray(y)[sl], np.asarray(u)[sl], pole_jackknife=False, **kw).f)
+            win, *_ = _window_for(np.asarray(y)[sl], np.asarray(u)[sl], kw["centres"], kw["p"], kw["delay"],
+                                  kw["na"], kw["nb"], kw["valid_bins"], kw["detrend"], kw["backend"])
+            _, _, f_half, _ = _fit_window(win, kw["backend"], kw["c0"], kw["na"], kw["nb"], kw["p"], kw["n_iter"],
+                                          kw["tol"], kw["regularization"])
         except (NotIdentifiableError, ParameterError):
             return f
+        halves.append(f_half)
     return float(np.clip(2.0 * f - 0.5 * (halves[0] + halves[1]), _F_MIN, _F_MAX))
 
 

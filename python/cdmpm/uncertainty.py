@@ -76,7 +76,7 @@ def temporal_covariance(profile, f: float, h: float, sse: float, n_rows: int, f_
     return cov
 
 
-def row_correlation_factor(e: np.ndarray, v: np.ndarray, max_lag: int = 10) -> float:
+def row_correlation_factor(e: np.ndarray, v: np.ndarray, max_lag: int = 10, products=None) -> float:
     """How much bins correlated within a scan inflate the variance of a pooled fit, against independent rows.
 
     The score of a pooled least squares is ``sum_t sum_i e_i(t) g_i(t)``; with residuals correlated across bins
@@ -84,17 +84,23 @@ def row_correlation_factor(e: np.ndarray, v: np.ndarray, max_lag: int = 10) -> f
     ``g`` of the temporal fit is the input mapped to the bins (``v``, the same spatial smoothing), so the factor
     is ``1 + 2 sum_{l=1..max_lag} sum_i Se_l(i) Sv_l(i) / sum_i Se_0(i) Sv_0(i)`` over the bins' lag-``l``
     products ``Se_l(i) = mean_t e_i(t) e_(i+l)(t)`` and ``Sv_l(i) = sum_t v_i(t) v_(i+l)(t)``. ``e`` and ``v``
-    are ``(T, m)``. At least 1e-3 (NaN input gives 1).
+    are ``(T, m)``. At least 1e-3 (NaN input gives 1). ``products``: :func:`lag_products`, if already computed.
     """
+    terms = lag_products(e, v, max_lag) if products is None else np.asarray(products)
+    if terms.size == 0 or not (np.isfinite(terms).all() and terms[0] > 0):
+        return 1.0
+    return float(max(1.0 + 2.0 * terms[1:].sum() / terms[0], 1e-3))
+
+
+def lag_products(e: np.ndarray, v: np.ndarray, max_lag: int = 10) -> np.ndarray:
+    """``sum_i (sum_t e_i e_(i+l)) (sum_t v_i v_(i+l))`` for bin lags ``l = 0 .. max_lag`` (``e``, ``v``:
+    ``(T, m)``): the banded ``sum_ij Ce_ij Cv_ij`` that pooled sums over correlated bins need, in O(T m max_lag)."""
     T, m = e.shape
     if T == 0 or m == 0:
-        return 1.0
-    lags = range(0, min(max_lag, m - 1) + 1)
-    terms = [float(np.sum(np.mean(e[:, l:] * e[:, :m - l], axis=0) * np.sum(v[:, l:] * v[:, :m - l], axis=0)))
-             for l in lags]
-    if not (np.isfinite(terms).all() and terms[0] > 0):
-        return 1.0
-    return float(max(1.0 + 2.0 * sum(terms[1:]) / terms[0], 1e-3))
+        return np.zeros(0)
+    return np.array([float(np.einsum("ti,ti->i", e[:, s:], e[:, :m - s]) @ np.einsum("ti,ti->i", v[:, s:],
+                                                                                     v[:, :m - s]))
+                     for s in range(0, min(max_lag, m - 1) + 1)])
 
 
 def steady_state_gain_variance(cov_hf: np.ndarray, h: float, f: float) -> float:

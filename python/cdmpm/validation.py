@@ -174,14 +174,20 @@ def null_sigmas(e: np.ndarray, v: np.ndarray) -> tuple:
     return float(auto), float(cross)
 
 
-def feedback_strength(e: np.ndarray, v: np.ndarray, max_lag: int = 5) -> float:
+def feedback_strength(e: np.ndarray, v: np.ndarray, max_lag: int = 5, band: int = 10, products=None) -> float:
     """Largest ``|corr(e(t), v(t + k))|``, ``k = 1 .. max_lag``, in null standard deviations: the input reacting
     to past residuals. ``e`` and ``v`` are ``(T, m)`` at the same times. About 1-3 in open loop; tens under
-    feedback."""
-    T = e.shape[0]
+    feedback. The null's bin correlations are summed within ``band`` bins (O(T m band), not O(T m^2));
+    ``products``: their :func:`cdmpm.uncertainty.lag_products`, if already computed."""
+    from .uncertainty import lag_products
+
+    T, m = e.shape
     if T <= max_lag + 1:
         return float("nan")
-    _, sigma = null_sigmas(e, v)
+    prod = lag_products(e, v, band) if products is None else np.asarray(products)
+    cross = prod[0] + 2.0 * float(prod[1:].sum())
+    tr_e, tr_v = float(np.einsum("ti,ti->", e, e)), float(np.einsum("ti,ti->", v, v))
+    sigma = np.sqrt(abs(cross) / (tr_e * tr_v * T)) if tr_e > 0 and tr_v > 0 else float("nan")
     ee, vv = float(np.sum(e * e)), float(np.sum(v * v))
     if not (ee > 0 and vv > 0 and sigma > 0):
         return float("nan")
