@@ -3,8 +3,9 @@
     python benches/bench_identify.py [--quick]
 
 Prints, per problem size, the median wall time of ``cdmpm.identify`` on each backend and their ratio, for the
-default path (priors tuned by marginal likelihood in the window) and for fixed priors (how the monitor calls it,
-with the priors of its training data), plus the cost per m*N to show how it scales. Data are closed-loop
+default path (priors tuned by marginal likelihood in the window, the window's means removed, so on closed-loop
+data the pole jackknife runs) and for the monitor's path (priors fixed, the operating point given, no jackknife),
+plus the cost per m*N to show how it scales. Data are closed-loop
 simulations (the CD-MPC on); the large case is open loop (the MPC at that size is the simulator's business).
 """
 
@@ -15,6 +16,7 @@ import statistics
 import time
 
 import cdmpm
+import numpy as np
 
 
 def median_time(fn, repeat: int) -> float:
@@ -30,7 +32,9 @@ def median_time(fn, repeat: int) -> float:
 def case(name, proc, data, *, repeat_rust, repeat_numpy, numpy=True):
     kw = dict(centres=proc.centres, bin_width=proc.bin_width, delay=proc.delay, n_iter=5, tol=0.0)
     tuned = cdmpm.identify(data.y, data.u, **kw)
-    fixed = dict(kw, regularization=tuned.regularization)
+    # The monitor's path: priors held fixed and the training operating point removed, so no pole jackknife.
+    point = (np.nanmean(data.y, axis=0), np.nanmean(data.u, axis=0))
+    fixed = dict(kw, regularization=tuned.regularization, detrend=point)
     m, n = data.y.shape[1], data.u.shape[1]
     N = data.y.shape[0]
     print(f"\n{name}: m={m} bins, n={n} actuators, N={N} scans, na=20, nb=50, p={proc.p}, K=5")
