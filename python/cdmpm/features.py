@@ -18,6 +18,7 @@ the output variance in a window (paper Fig. 5, after Lu et al. 2017a).
 
 from __future__ import annotations
 
+import abc
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -239,7 +240,7 @@ class Nominal:
         return max(2, int(round(2.0 * spacing)))
 
 
-class FeatureMap(ParamsMixin):
+class FeatureMap(ParamsMixin, abc.ABC):
     """A model part's feature map: ``part(est, nominal)`` is the feature vector of one window.
 
     Subclasses set ``name`` (the part's name in reports) and ``process`` (True for a part of the process model,
@@ -249,14 +250,17 @@ class FeatureMap(ParamsMixin):
     name = ""
     process = True
 
-    def check(self, nominal) -> None:  # pragma: no cover - every registered part overrides it
-        raise NotImplementedError
+    @abc.abstractmethod
+    def check(self, nominal) -> None:
+        """Raise :class:`~cdmpm.errors.ParameterError` naming a bad parameter."""
 
-    def size(self, nominal) -> int:  # pragma: no cover
-        raise NotImplementedError
+    @abc.abstractmethod
+    def size(self, nominal) -> int:
+        """Length of the feature vector."""
 
-    def __call__(self, est: WindowEstimate, nominal) -> np.ndarray:  # pragma: no cover
-        raise NotImplementedError
+    @abc.abstractmethod
+    def __call__(self, est: WindowEstimate, nominal) -> np.ndarray:
+        """The feature vector of one identifiable window."""
 
     def to_dict(self) -> dict:
         return {"part": self.name, "params": self.get_params()}
