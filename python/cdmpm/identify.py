@@ -30,6 +30,7 @@ from ._validate import as_bool_mask, as_float_matrix, as_float_vector, check_int
 from .errors import DimensionError, NotIdentifiableError, ParameterError
 from .model import SpatialParams, knots_to_matrix, spatial_knots
 from .regularization import KernelPrior, tune_priors
+from .validation import feedback_strength
 
 __all__ = ["identify", "IdentificationResult", "Diagnostics", "Regularization", "ClosedLoopIdentifier"]
 
@@ -474,7 +475,7 @@ def identify(
     covariance["h_f"] = covariance["h_f"] * covariance["row_correlation"]
     c = c_als * (h / (1.0 - f) * gain_units)
     f_window = f
-    feedback = _feedback(e_full, v_full, products)
+    feedback = feedback_strength(e_full, v_full, products=products)
     if pole_jackknife is None:
         # The window's own means bias f through the feedback (docs/uncertainty.md): correct it where both are.
         pole_jackknife = detrend is True and bool(feedback > _FEEDBACK)
@@ -580,13 +581,6 @@ def _residuals_and_mapped_input(win, a, b, c_als, u, centres, bins, backend) -> 
     e = np.zeros_like(v)
     e[np.asarray(win.usable_times)] = np.asarray(win.residuals(a, b, c_als))
     return e, v
-
-
-def _feedback(e, v, products) -> float:
-    """``feedback_strength`` of the window's residuals against its mapped input."""
-    from .validation import feedback_strength
-
-    return feedback_strength(e, v, products=products)
 
 
 def _jackknife_pole(y, u, f: float, kw: dict) -> float:

@@ -15,6 +15,7 @@ from scipy import signal, stats
 from ._validate import as_float_matrix, check_int, check_real
 from .errors import DataError, DimensionError, ParameterError
 from .model import knots_to_matrix
+from .uncertainty import lag_products
 
 __all__ = ["CompareResult", "ResidResult", "compare", "resid"]
 
@@ -159,35 +160,33 @@ def resid(res, y, u, *, max_lag: int = 25, level: float = 0.99, detrend=True) ->
                        float(cross_bound), white, independent, float(level))
 
 
-def null_sigmas(e: np.ndarray, v: np.ndarray) -> tuple:
+def null_sigmas(e: np.ndarray, v: np.ndarray, *, band: int = 10, products=None) -> tuple:
     """Standard deviations of a pooled autocorrelation of ``e`` and of its pooled cross-correlation with ``v``
     (both ``(T, m)``) under the null of white residuals independent of the input.
 
     Bins correlate within a scan, so the pooled sums have the variance ``sum_ij Ce_ij^2`` (and
-    ``sum_ij Ce_ij Cv_ij`` for the cross terms) rather than ``m`` times one bin's.
+    ``sum_ij Ce_ij Cv_ij`` for the cross terms) rather than ``m`` times one bin's; the sums run over bins within
+    ``band`` of each other (:func:`cdmpm.uncertainty.lag_products`: O(T m band), not O(T m^2)). ``products``:
+    the cross terms' lag products, if already computed.
     """
     T = e.shape[0]
-    Ce = e.T @ e / T
-    Cv = v.T @ v / T
-    auto = np.sqrt(np.sum(Ce * Ce)) / (np.trace(Ce) * np.sqrt(T))
-    cross = np.sqrt(abs(np.sum(Ce * Cv))) / (np.sqrt(np.trace(Ce) * np.trace(Cv)) * np.sqrt(T))
-    return float(auto), float(cross)
+    tr_e, tr_v = float(np.einsum("ti,ti->", e, e)), float(np.einsum("ti,ti->", v, v))
+    if not (T > 0 and tr_e > 0 and tr_v > 0):
+        return float("nan"), float("nan")
+    pe = lag_products(e, e, band)
+    pv = lag_products(e, v, band) if products is None else np.asarray(products)
+    banded = lambda q: abs(float(q[0] + 2.0 * q[1:].sum()))  # noqa: E731
+    return float(np.sqrt(banded(pe) / T) / tr_e), float(np.sqrt(banded(pv) / (tr_e * tr_v * T)))
 
 
 def feedback_strength(e: np.ndarray, v: np.ndarray, max_lag: int = 5, band: int = 10, products=None) -> float:
     """Largest ``|corr(e(t), v(t + k))|``, ``k = 1 .. max_lag``, in null standard deviations: the input reacting
-    to past residuals. ``e`` and ``v`` are ``(T, m)`` at the same times. About 1-3 in open loop; tens under
-    feedback. The null's bin correlations are summed within ``band`` bins (O(T m band), not O(T m^2));
-    ``products``: their :func:`cdmpm.uncertainty.lag_products`, if already computed."""
-    from .uncertainty import lag_products
-
-    T, m = e.shape
+    to past residuals. ``e`` and ``v`` are ``(T, m)`` at the same times. About 1-2 in open loop; tens under
+    feedback. ``band`` and ``products`` as in :func:`null_sigmas`."""
+    T = e.shape[0]
     if T <= max_lag + 1:
         return float("nan")
-    prod = lag_products(e, v, band) if products is None else np.asarray(products)
-    cross = prod[0] + 2.0 * float(prod[1:].sum())
-    tr_e, tr_v = float(np.einsum("ti,ti->", e, e)), float(np.einsum("ti,ti->", v, v))
-    sigma = np.sqrt(abs(cross) / (tr_e * tr_v * T)) if tr_e > 0 and tr_v > 0 else float("nan")
+    _, sigma = null_sigmas(e, v, band=band, products=products)
     ee, vv = float(np.sum(e * e)), float(np.sum(v * v))
     if not (ee > 0 and vv > 0 and sigma > 0):
         return float("nan")
