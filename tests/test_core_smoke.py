@@ -118,3 +118,44 @@ def test_solve_fit_spatial_lfilter():
                                  np.array([1e-6, 1.0, 0.0, 0.0]), np.array([10.0, 5000.0, 1.0, 50.0]))
     np.testing.assert_allclose(th, truth, rtol=1e-6)
     assert cost < 1e-20
+
+
+def test_marginal_likelihood_matches_numpy_reference():
+    from cdmpm.regularization import KernelPrior, _nlml, tune_priors
+
+    rng = np.random.default_rng(3)
+    for trial in range(40):
+        na, nb = int(rng.integers(0, 12)), int(rng.integers(1, 30))
+        n = na + nb
+        X = rng.standard_normal((4 * n + 10, n))
+        yv = X @ rng.standard_normal(n) * 0.3 + rng.standard_normal(X.shape[0])
+        G, r, yy = X.T @ X, X.T @ yv, float(yv @ yv)
+        kind = "dc" if trial % 2 else "tc"
+        priors = ([KernelPrior("tc", na, float(rng.uniform(0.01, 2)), float(rng.uniform(0.3, 0.99)))] if na
+                  else []) + [KernelPrior(kind, nb, float(rng.uniform(0.01, 2)), float(rng.uniform(0.3, 0.99)),
+                                          float(rng.uniform(-0.9, 0.9)) if kind == "dc" else 0.0)]
+        value, grad = _core.neg_log_marginal_likelihood(
+            G, r, yy, X.shape[0], 0.9, [(p.kind, p.size, p.scale, p.decay, p.corr) for p in priors])
+        v0, g0 = _nlml(G, r, yy, X.shape[0], 0.9, priors, gradient=True)
+        assert value == pytest.approx(v0, rel=1e-9)
+        np.testing.assert_allclose(grad, g0, rtol=1e-7, atol=1e-9 * (1 + np.abs(g0).max()))
+    blocks = [("tc", na), (kind, nb)] if na else [(kind, nb)]
+    fast, ref = (tune_priors(G, r, yy, X.shape[0], blocks, backend=b) for b in ("rust", "numpy"))
+    assert fast.objective == pytest.approx(ref.objective, rel=1e-9)
+    for p, q in zip(fast.priors, ref.priors):
+        assert p.decay == pytest.approx(q.decay, rel=1e-3) and p.scale == pytest.approx(q.scale, rel=1e-2)
+
+
+def test_marginal_likelihood_errors_name_the_argument():
+    G, r = np.eye(3), np.ones(3)
+    with pytest.raises(errors.ParameterError, match="priors"):
+        _core.neg_log_marginal_likelihood(G, r, 3.0, 10, 1.0, [("tc", 2, 1.0, 0.5, 0.0)])
+    with pytest.raises(errors.ParameterError, match="priors"):
+        _core.neg_log_marginal_likelihood(G, r, 3.0, 10, 1.0, [("ss", 3, 1.0, 0.5, 0.0)])
+    with pytest.raises(errors.ParameterError, match="s2"):
+        _core.neg_log_marginal_likelihood(G, r, 3.0, 10, 0.0, [("tc", 3, 1.0, 0.5, 0.0)])
+    with pytest.raises(errors.DimensionError, match="gram"):
+        _core.neg_log_marginal_likelihood(np.eye(2), r, 3.0, 10, 1.0, [("tc", 3, 1.0, 0.5, 0.0)])
+    # not positive definite: +inf, the tuning steps back
+    value, grad = _core.neg_log_marginal_likelihood(-10 * np.eye(3), r, 3.0, 10, 1.0, [("tc", 3, 1.0, 0.5, 0.0)])
+    assert value == np.inf and grad is None

@@ -162,6 +162,18 @@ def _assert_same_rows(a, b):
             assert list(x) == list(y), name
 
 
+def test_threads_give_the_serial_report_bit_for_bit(example2):
+    scen, sim, serial, rep = example2
+    a, b = scen.training
+    threaded = make_monitor(scen.process, n_jobs=2).fit(sim.y[a:b], sim.u[a:b])
+    _assert_same_rows(serial.training_report_, threaded.training_report_)
+    _assert_same_rows(rep, threaded.score(sim.y[b:], sim.u[b:], t0=b))
+    # a block given to update is identified on the same threads
+    threaded.reset(t0=b)
+    _assert_same_rows(rep, cdmpm.MonitorReport.concat([threaded.update(sim.y[b:b + 3000], sim.u[b:b + 3000]),
+                                                       threaded.update(sim.y[b + 3000:], sim.u[b + 3000:])]))
+
+
 def test_streaming_equals_batch(example2):
     _, sim, mon, _ = example2
     y, u = sim.y[5800:7000], sim.u[5800:7000]
@@ -301,7 +313,13 @@ def test_a_monitor_saved_by_the_first_release_loads_and_scores_as_it_did(example
     rep = back.score(sim.y[7600:8800], sim.u[7600:8800])
     with np.load(here / "monitor_v1_expected.npz") as want:
         for name in want.files:
-            np.testing.assert_array_equal(getattr(rep, name), want[name], err_msg=name)
+            got = getattr(rep, name)
+            if got.dtype.kind == "f":
+                # The priors' tuning now runs its objective in the Rust core (0.3): the same optimum to the
+                # tuning's tolerance, not to the last bit.
+                np.testing.assert_allclose(got, want[name], rtol=1e-3, atol=1e-3, err_msg=name)
+            else:  # decisions: alarms, verdicts, identifiability, window ends
+                np.testing.assert_array_equal(got, want[name], err_msg=name)
 
 
 def test_files_are_not_overwritten(example2, tmp_path):
@@ -352,6 +370,8 @@ def test_not_identifiable_windows_are_never_mismatch(example2):
     ({"identifier": WindowIdentifier(priors="never")}, "priors"),
     ({"identifier": WindowIdentifier(operating_point="median")}, "operating_point"),
     ({"identifier": {"na": 3}}, "identifier"),
+    ({"n_jobs": 0}, "n_jobs"),
+    ({"n_jobs": 1.5}, "n_jobs"),
 ])
 def test_bad_parameters_name_the_argument(kw, match):
     proc = cdmpm.CDProcess.paper_example()

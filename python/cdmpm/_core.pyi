@@ -11,7 +11,7 @@ from typing import Self, final
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["Basis", "Window", "solve_regularised", "fit_spatial", "lfilter"]
+__all__ = ["Basis", "Window", "solve_regularised", "fit_spatial", "lfilter", "neg_log_marginal_likelihood"]
 
 _F = NDArray[np.float64]
 
@@ -151,3 +151,12 @@ def fit_spatial(knots: _F, bin_width: float, starts: _F, lower: _F, upper: _F) -
 def lfilter(num: _F, den: _F, x: _F) -> _F:
     """``scipy.signal.lfilter(num, den, x, axis=0)``: filter each column of ``x`` (T, k) along time, zero initial
     state, ``den`` normalised by ``den[0]`` (which must be non-zero). Returns shape (T, k)."""
+
+def neg_log_marginal_likelihood(gram: _F, rhs: _F, yty: float, n_rows: float, s2: float,
+                                priors: list[tuple[str, int, float, float, float]],
+                                gradient: bool = True) -> tuple[float, _F | None]:
+    """``-2 log p(Y)`` of the pooled regression (normal equations ``gram`` (L, L), ``rhs`` (L,), ``yty``,
+    ``n_rows``) under block-diagonal stable-spline priors ``(kind, size, scale, decay, corr)`` ("tc" or "dc"),
+    at noise variance ``s2``, and its gradient in ``(log scale, logit decay[, atanh corr])`` per block (None
+    unless ``gradient``). The value is ``inf`` (and the gradient None) when ``I + L' gram L / s2`` is not
+    numerically positive definite. ``cdmpm.regularization._nlml`` is the NumPy reference."""

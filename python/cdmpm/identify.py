@@ -563,7 +563,7 @@ def _window_for(y, u, centres, p, delay, na, nb, valid_bins, detrend, backend) -
 
 def _fit_window(win, backend, c0, na, nb, p, n_iter, tol, regularization) -> tuple:
     """Steps 1-5: ``(als, h, f, sse)`` of the alternating fit and the first-order temporal fit."""
-    als = _alternate(win, _solver(backend), c0, na, nb, p, n_iter, tol, regularization)
+    als = _alternate(win, _solver(backend), c0, na, nb, p, n_iter, tol, regularization, backend)
     h, f, sse = win.temporal_fit(als["a"], als["c"], _F_MIN, _F_MAX)
     return als, h, f, sse
 
@@ -739,7 +739,7 @@ def _condition(M: np.ndarray) -> float:
     return float(ev[-1] / ev[0]) if ev[0] > 0 else float("inf")
 
 
-def _alternate(win, solve, c0, na, nb, p, n_iter, tol, regularization):
+def _alternate(win, solve, c0, na, nb, p, n_iter, tol, regularization, backend="rust"):
     """Steps 1-3 of Table 1, K times, under the scale-invariant regularised criterion (module docstring)."""
     L = na + nb + 1
     c = np.array(c0, dtype=float)
@@ -764,7 +764,7 @@ def _alternate(win, solve, c0, na, nb, p, n_iter, tol, regularization):
         cc = float(c @ c)
         if tune and prec_b is None:
             blocks = ([("tc", na)] if na else []) + [("tc", nb + 1)]
-            tuned = tune_priors(G1, r1, yy1, win.n_rows, blocks, s2=s2)
+            tuned = tune_priors(G1, r1, yy1, win.n_rows, blocks, s2=s2, backend=backend)
             tuning.append((tuned.success, f"a, b: {tuned.message}"))
             prior_a = tuned.priors[0] if na else None
             pb = tuned.priors[-1]
@@ -800,7 +800,7 @@ def _alternate(win, solve, c0, na, nb, p, n_iter, tol, regularization):
 
         G3, r3, yy3 = win.step3(a, b)
         if tune and prec_c is None:
-            tuned_c = tune_priors(G3, r3, yy3, win.n_rows, [("dc", p)], s2=s2)
+            tuned_c = tune_priors(G3, r3, yy3, win.n_rows, [("dc", p)], s2=s2, backend=backend)
             tuning.append((tuned_c.success, f"c: {tuned_c.message}"))
             prior_c = tuned_c.priors[0]  # |b| = 1 here, so its scale is already the scale-free one
             prec_c = s2 * prior_c.precision()

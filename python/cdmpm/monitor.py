@@ -23,6 +23,7 @@ import warnings
 import numpy as np
 
 from . import persist
+from ._parallel import effective_n_jobs, map_ordered
 from ._params import ParamsMixin
 from ._validate import as_float_matrix, as_float_vector, check_int, check_positive
 from .detectors import PartDetector, window_correlation, window_rate
@@ -69,6 +70,8 @@ class _Setup:
         if int(self.votes.n_average) > 1 and any(d.kind != "gaussian" for d in self.detectors.values()):
             raise ParameterError("n_average > 1 needs the Gaussian detector (the SVM's decision has no known "
                                  "distribution for a mean of windows)")
+        self.n_jobs = mon.n_jobs
+        effective_n_jobs(self.n_jobs)  # checked here, so a bad value fails before any work
         self.fraction = min(1.0, self.step / self.window)
         k = int(self.votes.n_average)
         lags = np.arange(k)[:, None] - np.arange(k)[None, :]
@@ -135,6 +138,10 @@ class MismatchMonitor(ParamsMixin):
         false-alarm rate of 0.01).
     votes : VoteRule, optional
         The vote over recent windows (default ``VoteRule()``: 3 of the last 5).
+    n_jobs : int, optional
+        Threads that identify the windows of :meth:`fit` and :meth:`score` (and of a block given to
+        :meth:`update`): None or -1 for every core, 1 for serial, -2 for all but one. The windows are
+        independent and the rest runs in time order, so the report is the same bit for bit for any value.
     **deprecated
         The first release's flat keyword arguments (``na``, ``n_recent``, ``alpha``, ...), mapped to the parts
         with a DeprecationWarning (:data:`DEPRECATED`).
@@ -158,7 +165,8 @@ class MismatchMonitor(ParamsMixin):
         The stream (:meth:`update`); saved with the monitor.
     """
 
-    _PARAMS = ("centres", "bin_width", "delay", "window", "step", "identifier", "features", "detector", "votes")
+    _PARAMS = ("centres", "bin_width", "delay", "window", "step", "identifier", "features", "detector", "votes",
+               "n_jobs")
     # The parts that get_params(deep=True) and set_params reach, and what None stands for.
     _PARTS = {
         "identifier": lambda v: WindowIdentifier() if v is None else v,
@@ -168,7 +176,7 @@ class MismatchMonitor(ParamsMixin):
     }
 
     def __init__(self, *, centres, bin_width, delay=2, window=400, step=100, identifier=None, features=None,
-                 detector=None, votes=None, **deprecated):
+                 detector=None, votes=None, n_jobs=None, **deprecated):
         self.centres = centres
         self.bin_width = bin_width
         self.delay = delay
@@ -178,6 +186,7 @@ class MismatchMonitor(ParamsMixin):
         self.features = features
         self.detector = detector
         self.votes = votes
+        self.n_jobs = n_jobs
         if isinstance(detector, str):  # the first release's detector="gaussian" | "svm"
             self.detector = None
             deprecated = {**deprecated, "detector": detector}
@@ -223,8 +232,10 @@ class MismatchMonitor(ParamsMixin):
         return {"estimate": identifier.estimate(yw, uw, setup.nominal), "variance": _output_variance(yw, vb)}
 
     def _rows(self, y, u, ends, identifier, setup, *, progress=False, desc="windows") -> list:
+        """The identified windows ending at ``ends``, in order, on ``n_jobs`` threads."""
         W = setup.window
-        return [self._row(y[e - W:e], u[e - W:e], identifier, setup) for e in _progress(ends, progress, desc)]
+        return map_ordered(lambda e: self._row(y[e - W:e], u[e - W:e], identifier, setup), list(ends),
+                           setup.n_jobs, progress=_progress(progress, desc, len(ends)))
 
     def _features(self, est: WindowEstimate, setup: _Setup) -> dict:
         """The feature vector of each part of one window (NaN for a window that is not identifiable)."""
@@ -530,9 +541,10 @@ def _apply_deprecated(mon: MismatchMonitor, kw: dict) -> None:
 # -- helpers --------------------------------------------------------------------------------------------------------
 
 
-def _progress(items, show: bool, desc: str):
+def _progress(show: bool, desc: str, total: int):
+    """A wrapper that shows a progress bar over a stream of windows, or None."""
     if not show:
-        return items
+        return None
     from tqdm import tqdm
 
-    return tqdm(items, desc=desc, unit="window", leave=False)
+    return lambda items: tqdm(items, desc=desc, unit="window", leave=False, total=total)

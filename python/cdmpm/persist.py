@@ -44,6 +44,7 @@ def save(mon, path, *, overwrite: bool = False) -> tuple:
             "features": [f.to_dict() for f in setup.features.values()],
             "detector": {part: d.get_params() for part, d in setup.detectors.items()},
             "votes": setup.votes.get_params(),
+            "n_jobs": None if mon.n_jobs is None else int(mon.n_jobs),
         },
         "identifier": ident_doc,
         "fitted": {
@@ -97,7 +98,8 @@ def load(cls, path):
 
 def _load_v2(cls, doc, arrays, js, nz):
     params = doc["params"]
-    unknown = set(params) - {"bin_width", "delay", "window", "step", "features", "detector", "votes"}
+    unknown = set(params) - {"bin_width", "delay", "window", "step", "features", "detector", "votes",
+                           "n_jobs"}
     if unknown:
         raise DataError(f"unknown parameters {sorted(unknown)}")
     features = {}
@@ -112,7 +114,8 @@ def _load_v2(cls, doc, arrays, js, nz):
     identifier = WindowIdentifier.from_dict(doc["identifier"], ident_arrays)
     mon = cls(centres=arrays["centres"], bin_width=params["bin_width"], delay=params["delay"],
               window=params["window"], step=params["step"], identifier=copy.deepcopy(identifier),
-              features=features, detector=detector, votes=VoteRule(**params["votes"]))
+              features=features, detector=detector, votes=VoteRule(**params["votes"]),
+              n_jobs=params.get("n_jobs"))  # files of 0.2.0 have no n_jobs
     setup = mon._setup()
     fitted = doc["fitted"]
     mon.identifier_ = identifier

@@ -206,9 +206,28 @@ def _nlml(gram, rhs, yty, n_rows, s2, priors, *, gradient: bool):
     return value, np.asarray(grad)
 
 
-def neg_log_marginal_likelihood(gram, rhs, yty, n_rows, s2, priors: list[KernelPrior]) -> float:
-    """``-2 log p(Y)`` of the linear-Gaussian regression (see module docstring), from the normal equations."""
-    return _nlml(np.asarray(gram, float), np.asarray(rhs, float), float(yty), n_rows, s2, priors, gradient=False)
+def _nlml_rust(gram, rhs, yty, n_rows, s2, priors, *, gradient: bool):
+    """:func:`_nlml` in the Rust core (``cdmpm._core.neg_log_marginal_likelihood``), the GIL released."""
+    from . import _core
+
+    value, grad = _core.neg_log_marginal_likelihood(
+        gram, rhs, float(yty), float(n_rows), float(s2),
+        [(p.kind, p.size, p.scale, p.decay, p.corr) for p in priors], gradient)
+    if not gradient:
+        return value
+    return (value, grad) if np.isfinite(value) else (np.inf, None)
+
+
+_BACKENDS = {"rust": _nlml_rust, "numpy": _nlml}
+
+
+def neg_log_marginal_likelihood(gram, rhs, yty, n_rows, s2, priors: list[KernelPrior], *,
+                                backend: str = "rust") -> float:
+    """``-2 log p(Y)`` of the linear-Gaussian regression (see module docstring), from the normal equations.
+
+    ``backend="numpy"`` is the reference the Rust core is tested against."""
+    return _BACKENDS[backend](np.ascontiguousarray(gram, float), np.ascontiguousarray(rhs, float), float(yty),
+                              n_rows, s2, priors, gradient=False)
 
 
 def _pack(p: KernelPrior) -> list[float]:
@@ -246,7 +265,7 @@ class TuningResult:
 
 
 def tune_priors(gram, rhs, yty, n_rows, blocks: list[tuple[str, int]], *, s2: float | None = None,
-                initial: list[KernelPrior] | None = None) -> TuningResult:
+                initial: list[KernelPrior] | None = None, backend: str = "rust") -> TuningResult:
     """Maximise the marginal likelihood over the hyperparameters of block-diagonal kernel priors.
 
     Parameters
@@ -258,11 +277,17 @@ def tune_priors(gram, rhs, yty, n_rows, blocks: list[tuple[str, int]], *, s2: fl
         Noise variance; by default the residual variance of a barely regularised least-squares fit.
     initial : list of KernelPrior, optional
         Start point (default: scale from the least-squares coefficients, decay 0.8, corr 0.9).
+    backend : {"rust", "numpy"}
+        Where the objective and its gradient are computed: the Rust core (default, the GIL released) or the
+        NumPy reference.
 
     Quasi-Newton (L-BFGS-B) with the analytic gradient, within bounds that keep the penalty usable.
     """
-    gram = np.asarray(gram, dtype=float)
-    rhs = np.asarray(rhs, dtype=float)
+    if backend not in _BACKENDS:
+        raise ValueError(f"backend must be 'rust' or 'numpy', got {backend!r}")
+    nlml = _BACKENDS[backend]
+    gram = np.ascontiguousarray(gram, dtype=float)
+    rhs = np.ascontiguousarray(rhs, dtype=float)
     n = gram.shape[0]
     if sum(size for _, size in blocks) != n:
         raise ValueError("block sizes do not add up to the number of regression columns")
@@ -293,7 +318,7 @@ def tune_priors(gram, rhs, yty, n_rows, blocks: list[tuple[str, int]], *, s2: fl
 
     def objective(x):
         count[0] += 1
-        val, grad = _nlml(gram, rhs, yty, n_rows, s2, priors_of(x), gradient=True)
+        val, grad = nlml(gram, rhs, yty, n_rows, s2, priors_of(x), gradient=True)
         if not np.isfinite(val):
             return 1e300, np.zeros_like(x)
         return val, grad

@@ -457,6 +457,58 @@ fn lfilter<'py>(
     matrix(py, y, t, k)
 }
 
+/// `(value, gradient or None)` of [`core::neg_log_marginal_likelihood`].
+type Marginal<'py> = (f64, Option<Bound<'py, PyArray1<f64>>>);
+
+#[pyfunction]
+#[pyo3(signature = (gram, rhs, yty, n_rows, s2, priors, gradient = true))]
+#[allow(clippy::too_many_arguments)]
+fn neg_log_marginal_likelihood<'py>(
+    py: Python<'py>,
+    gram: PyReadonlyArray2<'py, f64>,
+    rhs: PyReadonlyArray1<'py, f64>,
+    yty: f64,
+    n_rows: f64,
+    s2: f64,
+    priors: Vec<(String, usize, f64, f64, f64)>,
+    gradient: bool,
+) -> CoreResult<Marginal<'py>> {
+    let (g, gr, gc) = slice2(&gram);
+    let r = slice1(&rhs);
+    let l = r.len();
+    if gr != l || gc != l {
+        return Err(dim_err(
+            "gram",
+            format!("({l}, {l})"),
+            format!("({gr}, {gc})"),
+        ));
+    }
+    let mut blocks = Vec::with_capacity(priors.len());
+    for (kind, size, scale, decay, corr) in priors {
+        let kind = match kind.as_str() {
+            "tc" => core::KernelKind::Tc,
+            "dc" => core::KernelKind::Dc,
+            _ => {
+                return Err(CoreErr(CoreError::InvalidArgument {
+                    name: "priors",
+                    value: format!("{kind:?}"),
+                    reason: "the kernel kind must be 'tc' or 'dc'".into(),
+                }))
+            }
+        };
+        blocks.push(core::KernelPrior {
+            kind,
+            size,
+            scale,
+            decay,
+            corr,
+        });
+    }
+    let out = py
+        .detach(|| core::neg_log_marginal_likelihood(&g, &r, yty, n_rows, s2, &blocks, gradient))?;
+    Ok((out.value, out.gradient.map(|v| v.into_pyarray(py))))
+}
+
 #[pymodule]
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<PyBasis>()?;
@@ -464,5 +516,6 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(solve_regularised, m)?)?;
     m.add_function(wrap_pyfunction!(fit_spatial, m)?)?;
     m.add_function(wrap_pyfunction!(lfilter, m)?)?;
+    m.add_function(wrap_pyfunction!(neg_log_marginal_likelihood, m)?)?;
     Ok(())
 }

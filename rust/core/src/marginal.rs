@@ -1,0 +1,393 @@
+//! The marginal likelihood of kernel-regularised FIR blocks, and its gradient: the objective of the
+//! empirical-Bayes tuning of steps 1 and 3 (Chen, Ohlsson and Ljung 2012).
+//!
+//! Each block gets a Gaussian prior `N(0, scale K)` with a stable-spline kernel (indices from 1):
+//! TC `K_ij = decay^max(i, j)`, DC `K_ij = decay^((i + j) / 2) corr^|i - j|`. With the block-diagonal prior
+//! `P = L L'` (closed-form square roots) and `S = I + L' G L / s2`, from the normal equations alone:
+//!
+//! `-2 log p(Y) = (y'y - r' theta) / s2 + log det S + n_rows log s2`.
+//!
+//! The gradient is in the tuning's packed coordinates per block: `log scale`, `logit decay` and (DC)
+//! `atanh corr`. Along a change `dP` of the prior it is `tr(W dP) - g' dP g`, with `W = Phi' Sigma^-1 Phi` and
+//! `g = Phi' Sigma^-1 y` formed from the Gram matrix. The NumPy reference is `cdmpm.regularization._nlml`.
+
+use crate::error::{CoreError, Result};
+use faer::linalg::triangular_solve::{
+    solve_lower_triangular_in_place, solve_upper_triangular_in_place,
+};
+use faer::{Mat, Par, Side};
+
+/// The two stable-spline kernels.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum KernelKind {
+    /// Tuned/correlated: `decay^max(i, j)`.
+    Tc,
+    /// Diagonal/correlated: `decay^((i + j) / 2) corr^|i - j|`.
+    Dc,
+}
+
+/// The prior `N(0, scale K(decay, corr))` of one block of `size` coefficients.
+#[derive(Clone, Copy, Debug)]
+pub struct KernelPrior {
+    pub kind: KernelKind,
+    pub size: usize,
+    pub scale: f64,
+    pub decay: f64,
+    pub corr: f64,
+}
+
+/// `-2 log p(Y)` and, when asked, its gradient (one entry per packed hyperparameter, blocks in order).
+#[derive(Clone, Debug)]
+pub struct MarginalLikelihood {
+    /// `+inf` when `S` is not numerically positive definite (the tuning then steps back).
+    pub value: f64,
+    pub gradient: Option<Vec<f64>>,
+}
+
+impl KernelPrior {
+    /// Number of packed hyperparameters (2 for TC, 3 for DC).
+    pub fn n_params(&self) -> usize {
+        match self.kind {
+            KernelKind::Tc => 2,
+            KernelKind::Dc => 3,
+        }
+    }
+
+    /// The unit-scale kernel, row-major `(size, size)`.
+    fn kernel(&self) -> Vec<f64> {
+        let n = self.size;
+        let mut k = vec![0.0; n * n];
+        for i in 0..n {
+            for j in 0..n {
+                k[i * n + j] = match self.kind {
+                    KernelKind::Tc => self.decay.powi((i.max(j) + 1) as i32),
+                    KernelKind::Dc => {
+                        self.decay.sqrt().powi((i + j + 2) as i32)
+                            * self.corr.powi(i.abs_diff(j) as i32)
+                    }
+                };
+            }
+        }
+        k
+    }
+
+    /// A square root `L` with `L L' = K` (unit scale), row-major: TC is a Brownian motion run backwards
+    /// through the times `decay^i` (upper triangular), DC an AR(1) scaled by `decay^(i/2)` (lower triangular).
+    fn sqrt_unit(&self) -> Vec<f64> {
+        let n = self.size;
+        let mut l = vec![0.0; n * n];
+        match self.kind {
+            KernelKind::Tc => {
+                let s = |k: usize| {
+                    if k < n {
+                        self.decay.powi(k as i32 + 1)
+                    } else {
+                        0.0
+                    }
+                };
+                for j in 0..n {
+                    let step = (s(j) - s(j + 1)).max(0.0).sqrt();
+                    for i in 0..=j {
+                        l[i * n + j] = step;
+                    }
+                }
+            }
+            KernelKind::Dc => {
+                let c = self.corr;
+                let root = (1.0 - c * c).max(0.0).sqrt();
+                for i in 0..n {
+                    let row = self.decay.powf((i as f64 + 1.0) / 2.0);
+                    l[i * n] = c.powi(i as i32) * row;
+                    for j in 1..=i {
+                        l[i * n + j] = c.powi((i - j) as i32) * root * row;
+                    }
+                }
+            }
+        }
+        l
+    }
+
+    /// Derivatives of the unit-scale kernel in `logit decay` [and `atanh corr`].
+    fn dkernel(&self) -> Vec<Vec<f64>> {
+        let n = self.size;
+        let k = self.kernel();
+        let d = self.decay;
+        match self.kind {
+            KernelKind::Tc => {
+                let mut dd = vec![0.0; n * n];
+                for i in 0..n {
+                    for j in 0..n {
+                        dd[i * n + j] = k[i * n + j] * (i.max(j) + 1) as f64 * (1.0 - d);
+                    }
+                }
+                vec![dd]
+            }
+            KernelKind::Dc => {
+                let c = self.corr;
+                let (mut dd, mut dc) = (vec![0.0; n * n], vec![0.0; n * n]);
+                for i in 0..n {
+                    for j in 0..n {
+                        let at = i * n + j;
+                        dd[at] = k[at] * (i + j + 2) as f64 * 0.5 * (1.0 - d);
+                        // d corr^l / d atanh(corr) = l corr^(l-1) (1 - corr^2), written without dividing by corr.
+                        let lag = i.abs_diff(j);
+                        if lag > 0 {
+                            dc[at] = d.sqrt().powi((i + j + 2) as i32)
+                                * lag as f64
+                                * c.powi(lag as i32 - 1)
+                                * (1.0 - c * c);
+                        }
+                    }
+                }
+                vec![dd, dc]
+            }
+        }
+    }
+}
+
+fn invalid(name: &'static str, value: String, reason: &str) -> CoreError {
+    CoreError::InvalidArgument {
+        name,
+        value,
+        reason: reason.into(),
+    }
+}
+
+/// `-2 log p(Y)` of the pooled regression with block-diagonal kernel priors (see the module docs), from its
+/// normal equations `gram` (row-major `(n, n)`), `rhs`, `yty` and `n_rows`, at noise variance `s2`.
+pub fn neg_log_marginal_likelihood(
+    gram: &[f64],
+    rhs: &[f64],
+    yty: f64,
+    n_rows: f64,
+    s2: f64,
+    priors: &[KernelPrior],
+    gradient: bool,
+) -> Result<MarginalLikelihood> {
+    let n = rhs.len();
+    if gram.len() != n * n {
+        return Err(CoreError::Dimension {
+            name: "gram",
+            expected: format!("({n}, {n})"),
+            got: format!("{} values", gram.len()),
+        });
+    }
+    let total: usize = priors.iter().map(|p| p.size).sum();
+    if total != n {
+        return Err(invalid(
+            "priors",
+            format!("blocks of {total} coefficients"),
+            &format!("the regression has {n} columns"),
+        ));
+    }
+    if !(s2 > 0.0 && s2.is_finite()) {
+        return Err(invalid("s2", s2.to_string(), "must be positive and finite"));
+    }
+    for p in priors {
+        if !(p.scale > 0.0 && p.decay > 0.0 && p.decay < 1.0 && p.corr.abs() < 1.0) {
+            return Err(invalid(
+                "priors",
+                format!("(scale {}, decay {}, corr {})", p.scale, p.decay, p.corr),
+                "need scale > 0, 0 < decay < 1 and |corr| < 1",
+            ));
+        }
+    }
+    // The block-diagonal square root of the prior, scaled.
+    let mut l = Mat::<f64>::zeros(n, n);
+    let mut starts = Vec::with_capacity(priors.len());
+    let mut at = 0;
+    for p in priors {
+        starts.push(at);
+        let (m, r) = (p.size, p.scale.sqrt());
+        let root = p.sqrt_unit();
+        for i in 0..m {
+            for j in 0..m {
+                l[(at + i, at + j)] = r * root[i * m + j];
+            }
+        }
+        at += p.size;
+    }
+    let g = Mat::from_fn(n, n, |i, j| gram[i * n + j]);
+    let r = Mat::from_fn(n, 1, |i, _| rhs[i]);
+    let ltg = l.transpose() * &g; // L' G
+    let lgl = &ltg * &l;
+    let s = Mat::from_fn(n, n, |i, j| {
+        lgl[(i, j)] / s2 + if i == j { 1.0 } else { 0.0 }
+    });
+    let Ok(llt) = s.llt(Side::Lower) else {
+        return Ok(MarginalLikelihood {
+            value: f64::INFINITY,
+            gradient: None,
+        });
+    };
+    let ch = llt.L();
+    let mut v = l.transpose() * &r; // L' r, then ch^-1 L' r
+    solve_lower_triangular_in_place(ch, v.as_mut(), Par::Seq);
+    let vv: f64 = (0..n).map(|i| v[(i, 0)] * v[(i, 0)]).sum();
+    let logdet: f64 = (0..n).map(|i| ch[(i, i)].ln()).sum();
+    let value = (yty - vv / s2) / s2 + 2.0 * logdet + n_rows * s2.ln();
+    if !value.is_finite() || !gradient {
+        return Ok(MarginalLikelihood {
+            value: if value.is_nan() { f64::INFINITY } else { value },
+            gradient: None,
+        });
+    }
+    // theta = L ch^-T v / s2 and g = (r - G theta) / s2.
+    let mut w = v;
+    solve_upper_triangular_in_place(ch.transpose(), w.as_mut(), Par::Seq);
+    let theta = &l * &w;
+    let gt = &g * &theta;
+    let gvec: Vec<f64> = (0..n).map(|i| (rhs[i] - gt[(i, 0)] / s2) / s2).collect();
+    // X = ch^-1 L' G; the diagonal blocks of W = Phi' Sigma^-1 Phi are G_bb / s2 - X_b' X_b / s2^2.
+    let mut x = ltg;
+    solve_lower_triangular_in_place(ch, x.as_mut(), Par::Seq);
+    let mut grad = Vec::with_capacity(priors.iter().map(KernelPrior::n_params).sum());
+    for (p, &s0) in priors.iter().zip(&starts) {
+        let m = p.size;
+        let xb = x.as_ref().subcols(s0, m);
+        let xx = xb.transpose() * xb;
+        let gb = &gvec[s0..s0 + m];
+        let mut dps = vec![p.kernel()];
+        dps.extend(p.dkernel());
+        for dp in &dps {
+            let (mut tr, mut quad) = (0.0, 0.0);
+            for i in 0..m {
+                for j in 0..m {
+                    let wij = gram[(s0 + i) * n + s0 + j] / s2 - xx[(i, j)] / (s2 * s2);
+                    tr += wij * dp[i * m + j];
+                    quad += gb[i] * dp[i * m + j] * gb[j];
+                }
+            }
+            grad.push(p.scale * (tr - quad));
+        }
+    }
+    Ok(MarginalLikelihood {
+        value,
+        gradient: Some(grad),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn prior(kind: KernelKind, size: usize, decay: f64, corr: f64) -> KernelPrior {
+        KernelPrior {
+            kind,
+            size,
+            scale: 0.7,
+            decay,
+            corr,
+        }
+    }
+
+    #[test]
+    fn square_roots_reproduce_the_kernels() {
+        for p in [
+            prior(KernelKind::Tc, 6, 0.8, 0.0),
+            prior(KernelKind::Dc, 6, 0.7, 0.6),
+            prior(KernelKind::Dc, 5, 0.9, -0.4),
+            prior(KernelKind::Dc, 4, 0.9, 0.0),
+        ] {
+            let (n, l, k) = (p.size, p.sqrt_unit(), p.kernel());
+            for i in 0..n {
+                for j in 0..n {
+                    let llt: f64 = (0..n).map(|q| l[i * n + q] * l[j * n + q]).sum();
+                    assert!((llt - k[i * n + j]).abs() < 1e-12, "{p:?} ({i}, {j})");
+                }
+            }
+        }
+    }
+
+    /// A small well-posed regression: gram = X'X + I, rhs = X'y.
+    fn problem(n: usize) -> (Vec<f64>, Vec<f64>, f64) {
+        let x: Vec<f64> = (0..3 * n * n)
+            .map(|i| (i * 7919 % 101) as f64 / 50.0 - 1.0)
+            .collect();
+        let rows = 3 * n;
+        let y: Vec<f64> = (0..rows)
+            .map(|i| (i * 31 % 17) as f64 / 8.0 - 1.0)
+            .collect();
+        let mut gram = vec![0.0; n * n];
+        let mut rhs = vec![0.0; n];
+        for r in 0..rows {
+            for i in 0..n {
+                rhs[i] += x[r * n + i] * y[r];
+                for j in 0..n {
+                    gram[i * n + j] += x[r * n + i] * x[r * n + j];
+                }
+            }
+        }
+        (gram, rhs, y.iter().map(|v| v * v).sum())
+    }
+
+    fn pack(ps: &[KernelPrior]) -> Vec<f64> {
+        ps.iter()
+            .flat_map(|p| {
+                let mut v = vec![p.scale.ln(), (p.decay / (1.0 - p.decay)).ln()];
+                if p.kind == KernelKind::Dc {
+                    v.push(p.corr.atanh());
+                }
+                v
+            })
+            .collect()
+    }
+
+    fn unpack(template: &[KernelPrior], x: &[f64]) -> Vec<KernelPrior> {
+        let mut i = 0;
+        template
+            .iter()
+            .map(|p| {
+                let mut q = *p;
+                q.scale = x[i].exp();
+                q.decay = 1.0 / (1.0 + (-x[i + 1]).exp());
+                if p.kind == KernelKind::Dc {
+                    q.corr = x[i + 2].tanh();
+                }
+                i += p.n_params();
+                q
+            })
+            .collect()
+    }
+
+    #[test]
+    fn gradient_matches_central_differences() {
+        let (gram, rhs, yty) = problem(9);
+        let priors = [
+            prior(KernelKind::Tc, 4, 0.6, 0.0),
+            prior(KernelKind::Dc, 5, 0.75, 0.5),
+        ];
+        let at = |x: &[f64]| {
+            neg_log_marginal_likelihood(&gram, &rhs, yty, 27.0, 0.3, &unpack(&priors, x), false)
+                .unwrap()
+                .value
+        };
+        let x0 = pack(&priors);
+        let got = neg_log_marginal_likelihood(&gram, &rhs, yty, 27.0, 0.3, &priors, true).unwrap();
+        let grad = got.gradient.unwrap();
+        assert_eq!(grad.len(), 5);
+        for (i, g) in grad.iter().enumerate() {
+            let h = 1e-5;
+            let (mut up, mut dn) = (x0.clone(), x0.clone());
+            up[i] += h;
+            dn[i] -= h;
+            let num = (at(&up) - at(&dn)) / (2.0 * h);
+            assert!(
+                (num - g).abs() < 1e-5 * (1.0 + g.abs()),
+                "{i}: {num} vs {g}"
+            );
+        }
+    }
+
+    #[test]
+    fn rejects_bad_arguments() {
+        let (gram, rhs, yty) = problem(4);
+        let p = [prior(KernelKind::Tc, 3, 0.5, 0.0)];
+        assert!(neg_log_marginal_likelihood(&gram, &rhs, yty, 12.0, 0.3, &p, false).is_err());
+        let p = [prior(KernelKind::Tc, 4, 1.5, 0.0)];
+        assert!(neg_log_marginal_likelihood(&gram, &rhs, yty, 12.0, 0.3, &p, false).is_err());
+        let p = [prior(KernelKind::Tc, 4, 0.5, 0.0)];
+        assert!(neg_log_marginal_likelihood(&gram, &rhs, yty, 12.0, -1.0, &p, false).is_err());
+        assert!(neg_log_marginal_likelihood(&gram[..15], &rhs, yty, 12.0, 0.3, &p, false).is_err());
+    }
+}
