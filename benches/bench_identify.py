@@ -5,8 +5,9 @@
 Prints, per problem size, the median wall time of ``cdmpm.identify`` on each backend and their ratio, for the
 default path (priors tuned by marginal likelihood in the window, the window's means removed, so on closed-loop
 data the pole jackknife runs) and for the monitor's path (priors fixed, the operating point given, no jackknife),
-plus the cost per m*N to show how it scales. Data are closed-loop
-simulations (the CD-MPC on); the large case is open loop (the MPC at that size is the simulator's business).
+plus the cost per m*N to show how it scales, and ``MismatchMonitor.score`` on 1 and 2 threads (``n_jobs``).
+Data are closed-loop simulations (the CD-MPC on); the large case is open loop (the MPC at that size is the
+simulator's business).
 """
 
 from __future__ import annotations
@@ -48,6 +49,30 @@ def case(name, proc, data, *, repeat_rust, repeat_numpy, numpy=True):
         print(line)
 
 
+def threads(quick: bool) -> None:
+    """``MismatchMonitor.score`` of Example 2 on 1 and 2 threads (``n_jobs``): times, ratio, and whether the
+    reports are the same bit for bit."""
+    scen = cdmpm.scenarios.paper_example_2()
+    sim = scen.run(0)
+    a, b = scen.training
+    end = b + (3000 if quick else sim.y.shape[0] - b)
+    proc = scen.process
+    out = {}
+    for n_jobs in (1, 2):
+        mon = cdmpm.MismatchMonitor(centres=proc.centres, bin_width=proc.bin_width, delay=proc.delay,
+                                    n_jobs=n_jobs).fit(sim.y[a:b], sim.u[a:b])
+        reports = []
+        t = median_time(lambda mon=mon, reports=reports: reports.append(mon.score(sim.y[b:end], sim.u[b:end])),
+                        1 if quick else 3)
+        out[n_jobs] = (t, reports[-1])
+    rep1, rep2 = out[1][1], out[2][1]
+    same = all(np.array_equal(np.asarray(getattr(rep1, k)), np.asarray(getattr(rep2, k)), equal_nan=True)
+               for k in ("end", "verdict", "f", "gain", "width", "f_se", "output_variance")) and all(
+        np.array_equal(rep1.p[q], rep2.p[q], equal_nan=True) for q in rep1.p)
+    print(f"\nMismatchMonitor.score, Example 2 ({len(rep1)} windows): 1 thread {out[1][0]:.2f} s, "
+          f"2 threads {out[2][0]:.2f} s, ratio {out[1][0] / out[2][0]:.2f}x, same report bit for bit: {same}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="fewer repeats")
@@ -67,6 +92,7 @@ def main() -> None:
                           pole=0.9, delay=2, p=30, noise=proc.noise)
     big_data = cdmpm.simulate(big, 400, controller=None, input_std=0.3, seed=3)
     case("large array (open loop)", big, big_data, repeat_rust=max(rr // 3, 3), repeat_numpy=1)
+    threads(args.quick)
 
 
 if __name__ == "__main__":

@@ -1,6 +1,6 @@
 """Coverage of the identification's 95 % intervals over seeds (the acceptance of the uncertainty issue).
 
-    python benches/coverage.py [--seeds 40] [--level 0.95] [--rho 0.3]
+    python benches/coverage.py [--seeds 40] [--start 0] [--level 0.95] [--rho 0.3] [--only open]
 
 Example 1 in open loop (white inputs of std 0.3, 400 scans) and in closed loop under the Table 2 MPC (600
 samples, the last 400 identified), with the defaults and with ``pole_jackknife`` forced: for each seed, whether
@@ -49,14 +49,19 @@ def study(closed: bool, seeds, level: float, rho: float = 0.0, **options) -> dic
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seeds", type=int, default=40)
+    ap.add_argument("--seeds", type=int, default=40, help="number of seeds")
+    ap.add_argument("--start", type=int, default=0, help="first seed (40: seeds no choice was made on)")
     ap.add_argument("--level", type=float, default=0.95)
     ap.add_argument("--rho", type=float, default=0.0, help="spatial correlation of the noise (Example 1: 0)")
+    ap.add_argument("--only", choices=("open", "closed", "defaults", "all"), default="all",
+                    help="settings: open or closed loop with the defaults, both, or also the forced jackknife ones")
     args = ap.parse_args(argv)
-    for closed, options in ((False, {}), (True, {}), (False, {"pole_jackknife": True}),
-                            (True, {"pole_jackknife": False})):
-        out = study(closed, range(args.seeds), args.level, rho=args.rho, **options)
-        print(f"{'closed loop (Table 2 MPC)' if closed else 'open loop (input std 0.3)'}, {args.seeds} seeds, "
+    settings = [(False, {}), (True, {}), (False, {"pole_jackknife": True}), (True, {"pole_jackknife": False})]
+    settings = {"open": settings[:1], "closed": settings[1:2], "defaults": settings[:2], "all": settings}[args.only]
+    for closed, options in settings:
+        out = study(closed, range(args.start, args.start + args.seeds), args.level, rho=args.rho, **options)
+        print(f"{'closed loop (Table 2 MPC)' if closed else 'open loop (input std 0.3)'}, seeds {args.start}-"
+              f"{args.start + args.seeds - 1}, "
               f"{args.level:.0%} intervals, rho {args.rho}" + "".join(f", {k}={v}" for k, v in options.items()))
         print("  coverage: " + ", ".join(f"{k} {v:.2f}" for k, v in out["coverage"].items()))
         print("  median error: " + ", ".join(f"{k} {v:.4f}" for k, v in out["median_error"].items()))

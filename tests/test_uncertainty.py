@@ -75,9 +75,10 @@ def test_open_loop_acceptance_over_40_seeds(proc):
 
 
 @pytest.mark.slow
-def test_closed_loop_acceptance_over_40_seeds(proc):
+def test_closed_loop_acceptance_over_seeds_no_choice_was_made_on(proc):
+    # Seeds 40-99: the jackknife and its variance were chosen on seeds 0-39 (docs/uncertainty.md).
     cover, err, knots = [], [], []
-    for seed in range(40):
+    for seed in range(40, 100):
         sim = cdmpm.simulate(proc, 400, warmup=200, seed=seed)
         res = identify(sim.y, sim.u, centres=proc.centres, bin_width=proc.bin_width, delay=proc.delay)
         assert res.diagnostics.feedback > 5 and res.diagnostics.f_window != res.f  # the jackknife is on
@@ -86,7 +87,7 @@ def test_closed_loop_acceptance_over_40_seeds(proc):
         err.append(abs(res.f - proc.pole))
         knots.append(_knot_coverage(proc, [(None, res)])[0])
     assert np.mean(cover) >= 0.85 and np.all(np.mean(knots, axis=0) >= 0.85)
-    # No worse than before the jackknife (median |f - f0| 0.0119, knot error 0.222 on these seeds).
+    # No worse than before the jackknife (median |f - f0| 0.0119 on seeds 0-39).
     assert np.median(err) <= 0.0119
 
 
@@ -103,6 +104,8 @@ def test_pole_jackknife_corrects_the_window_pole(proc):
     res = identify(open_loop.y, open_loop.u, **kw)
     assert res.diagnostics.feedback < 5 and res.diagnostics.f_window == res.f  # no feedback: no jackknife
     assert jack.f == pytest.approx(2 * plain.f - 0.5 * sum(halves), abs=1e-12)
+    # the correction's own noise is in the interval: the halves' jackknife variance is added
+    assert jack.f_se**2 == pytest.approx(plain.f_se**2 + 0.25 * (halves[0] - halves[1]) ** 2, rel=1e-9)
     np.testing.assert_array_equal(jack.c, plain.c)  # the knots are those of the window
 
 

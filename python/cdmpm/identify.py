@@ -420,10 +420,11 @@ def identify(
         jackknife, ``f = 2 f_window - (f_first_half + f_second_half) / 2`` (the halves identified under the
         window's priors, each with its own means); ``diagnostics.f_window`` keeps the uncorrected pole. Default:
         on when ``detrend=True`` and the window shows feedback (``diagnostics.feedback`` above 5), off
-        otherwise. Measured on Example 1, 40 seeds (docs/uncertainty.md): in closed loop the error of ``f`` goes
-        from +1.58 to +0.05 standard errors and the 95 % interval covers the truth in 0.85 of the seeds instead
-        of 0.72; forced on in open loop, where the bias is absent, it over-corrects (coverage 0.80 instead of
-        0.90). It costs two half-window identifications.
+        otherwise. The variance of ``f`` then includes the halves' jackknife variance ``((f_1 - f_2) / 2)^2``.
+        Measured on Example 1, 120 seeds (docs/uncertainty.md): in closed loop the error of ``f`` goes from +1.5
+        to 0.0 standard errors of the window, and the 95 % interval covers the truth in 0.91 of the seeds (0.79
+        with the window's variance alone; 0.72 without the jackknife on seeds 0-39); forced on in open loop,
+        where the bias is absent, it over-corrects. It costs two half-window identifications.
 
     Returns
     -------
@@ -480,10 +481,15 @@ def identify(
         # The window's own means bias f through the feedback (docs/uncertainty.md): correct it where both are.
         pole_jackknife = detrend is True and bool(feedback > _FEEDBACK)
     if pole_jackknife:
-        f = _jackknife_pole(y_in, u_in, f, dict(
+        f, spread = _jackknife_pole(y_in, u_in, f, dict(
             centres=centres, delay=delay, na=na, nb=nb, p=p, n_iter=n_iter, tol=tol, valid_bins=valid_bins,
             detrend=detrend, backend=backend, c0=spatial_knots(init, bin_width, p),
             regularization=als["regularization"] if als["regularization"] is not None else "none"))
+        # The correction adds the halves' noise: the delete-a-half jackknife's variance ((f1 - f2) / 2)^2 is
+        # added to the pole's (docs/uncertainty.md: coverage 0.79 -> 0.91 over 120 closed-loop seeds).
+        covariance["h_f"] = covariance["h_f"].copy()
+        covariance["h_f"][1, 1] += spread
+        covariance["jackknife_variance"] = spread
     h = 1.0 - f
     spatial, spatial_cost = _fit_spatial(backend, c, bin_width, init)
     spatial, spatial_cost = _refit_spatial(spatial, c, covariance["c_normalised"], gain_units, bin_width)
@@ -583,9 +589,9 @@ def _residuals_and_mapped_input(win, a, b, c_als, u, centres, bins, backend) -> 
     return e, v
 
 
-def _jackknife_pole(y, u, f: float, kw: dict) -> float:
-    """``2 f - (f_1 + f_2) / 2`` over the two halves of the window (``f`` itself if a half cannot be
-    identified), within the bounds of the fit. The halves run steps 1-5 only."""
+def _jackknife_pole(y, u, f: float, kw: dict) -> tuple:
+    """``(2 f - (f_1 + f_2) / 2, ((f_1 - f_2) / 2)^2)`` over the two halves of the window (``(f, 0)`` if a half
+    cannot be identified), the pole within the bounds of the fit. The halves run steps 1-5 only."""
     n = np.asarray(y).shape[0] // 2
     halves = []
     for sl in (slice(0, n), slice(n, 2 * n)):
@@ -595,9 +601,10 @@ def _jackknife_pole(y, u, f: float, kw: dict) -> float:
             _, _, f_half, _ = _fit_window(win, kw["backend"], kw["c0"], kw["na"], kw["nb"], kw["p"], kw["n_iter"],
                                           kw["tol"], kw["regularization"])
         except (NotIdentifiableError, ParameterError):
-            return f
+            return f, 0.0
         halves.append(f_half)
-    return float(np.clip(2.0 * f - 0.5 * (halves[0] + halves[1]), _F_MIN, _F_MAX))
+    return (float(np.clip(2.0 * f - 0.5 * (halves[0] + halves[1]), _F_MIN, _F_MAX)),
+            float(0.25 * (halves[0] - halves[1]) ** 2))
 
 
 def _undetermined(theta: SpatialParams, se: np.ndarray) -> tuple:
