@@ -121,7 +121,7 @@ def test_solve_fit_spatial_lfilter():
 
 
 def test_marginal_likelihood_matches_numpy_reference():
-    from cdmpm.regularization import KernelPrior, _nlml, tune_priors
+    from cdmpm.regularization import KernelPrior, _nlml
 
     rng = np.random.default_rng(3)
     for trial in range(40):
@@ -139,11 +139,37 @@ def test_marginal_likelihood_matches_numpy_reference():
         v0, g0 = _nlml(G, r, yy, X.shape[0], 0.9, priors, gradient=True)
         assert value == pytest.approx(v0, rel=1e-9)
         np.testing.assert_allclose(grad, g0, rtol=1e-7, atol=1e-9 * (1 + np.abs(g0).max()))
-    blocks = [("tc", na), (kind, nb)] if na else [(kind, nb)]
-    fast, ref = (tune_priors(G, r, yy, X.shape[0], blocks, backend=b) for b in ("rust", "numpy"))
-    assert fast.objective == pytest.approx(ref.objective, rel=1e-9)
-    for p, q in zip(fast.priors, ref.priors):
-        assert p.decay == pytest.approx(q.decay, rel=1e-3) and p.scale == pytest.approx(q.scale, rel=1e-2)
+
+
+def test_tuning_in_the_core_reaches_the_reference_optimum_on_windows(monkeypatch):
+    import sys
+
+    import cdmpm
+    from cdmpm import regularization
+
+    problems = []
+    real = regularization.tune_priors
+
+    def spy(*args, **kw):
+        problems.append((args, {k: v for k, v in kw.items() if k != "backend"}))
+        return real(*args, **kw)
+
+    monkeypatch.setattr(sys.modules["cdmpm.identify"], "tune_priors", spy)
+    proc = cdmpm.CDProcess.paper_example()
+    for seed in range(4):
+        sim = (cdmpm.simulate(proc, 400, warmup=200, seed=seed) if seed % 2 else
+               cdmpm.simulate(proc, 400, controller=None, input_std=0.3, seed=seed))
+        cdmpm.identify(sim.y, sim.u, centres=proc.centres, bin_width=proc.bin_width, delay=proc.delay,
+                       pole_jackknife=False)
+    assert len(problems) == 8  # (a, b) and c of each window
+    for args, kw in problems:
+        fast, ref = (real(*args, backend=b, **kw) for b in ("rust", "numpy"))
+        assert fast.success and ref.success
+        # the same optimum to the tuning's tolerance (ftol 1e-9 on the objective)
+        assert fast.objective == pytest.approx(ref.objective, rel=1e-7)
+        for p, q in zip(fast.priors, ref.priors):
+            assert p.decay == pytest.approx(q.decay, abs=2e-3) and p.scale == pytest.approx(q.scale, rel=2e-2)
+            assert p.corr == pytest.approx(q.corr, abs=2e-3)
 
 
 def test_marginal_likelihood_errors_name_the_argument():

@@ -108,6 +108,15 @@ def test_diagnostics_report_the_tuning_and_the_solver(proc, closed_loop):
 def test_rust_and_numpy_backends_agree(proc, closed_loop):
     data = closed_loop[3]
     kw = dict(n_iter=3, tol=0.0)
+    tuned = run(proc, data, backend="rust", **kw)
+    tuned_ref = run(proc, data, backend="numpy", **kw)
+    # The priors' tuning is a different optimiser in each backend (the core's quasi-Newton method, scipy's
+    # L-BFGS-B): the same optimum to the tuning's tolerance ...
+    np.testing.assert_allclose(tuned.loss_history, tuned_ref.loss_history, rtol=1e-5)
+    np.testing.assert_allclose(tuned.c, tuned_ref.c, rtol=1e-3, atol=1e-3 * np.abs(tuned_ref.c).max())
+    assert tuned.f == pytest.approx(tuned_ref.f, abs=1e-4)
+    # ... and under the same priors, everything else to rounding.
+    kw["regularization"] = tuned.regularization
     rust = run(proc, data, backend="rust", **kw)
     ref = run(proc, data, backend="numpy", **kw)
     np.testing.assert_allclose(rust.loss_history, ref.loss_history, rtol=1e-9)

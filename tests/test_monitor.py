@@ -314,11 +314,12 @@ def test_a_monitor_saved_by_the_first_release_loads_and_scores_as_it_did(example
     with np.load(here / "monitor_v1_expected.npz") as want:
         for name in want.files:
             got = getattr(rep, name)
-            if got.dtype.kind == "f":
-                # The priors' tuning now runs its objective in the Rust core (0.3): the same optimum to the
-                # tuning's tolerance, not to the last bit.
-                np.testing.assert_allclose(got, want[name], rtol=1e-3, atol=1e-3, err_msg=name)
-            else:  # decisions: alarms, verdicts, identifiability, window ends
+            if name.startswith("p_"):
+                # Since 0.3 the priors' tuning runs in the Rust core with its own optimiser. In one of these
+                # windows scipy's L-BFGS-B had stopped near its start (-2 log p(Y) -6116.5 against -6229.7), so
+                # that window's decisions move (by at most 0.033); elsewhere they agree to about 1e-4.
+                np.testing.assert_allclose(got, want[name], rtol=0, atol=0.05, err_msg=name)
+            else:  # the votes and every other column as 0.1 wrote them
                 np.testing.assert_array_equal(got, want[name], err_msg=name)
 
 

@@ -11,7 +11,8 @@ from typing import Self, final
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["Basis", "Window", "solve_regularised", "fit_spatial", "lfilter", "neg_log_marginal_likelihood"]
+__all__ = ["Basis", "Window", "solve_regularised", "fit_spatial", "lfilter", "neg_log_marginal_likelihood",
+           "tune_kernel_priors"]
 
 _F = NDArray[np.float64]
 
@@ -160,3 +161,13 @@ def neg_log_marginal_likelihood(gram: _F, rhs: _F, yty: float, n_rows: float, s2
     at noise variance ``s2``, and its gradient in ``(log scale, logit decay[, atanh corr])`` per block (None
     unless ``gradient``). The value is ``inf`` (and the gradient None) when ``I + L' gram L / s2`` is not
     numerically positive definite. ``cdmpm.regularization._nlml`` is the NumPy reference."""
+
+def tune_kernel_priors(gram: _F, rhs: _F, yty: float, n_rows: float, s2: float, blocks: list[tuple[str, int]],
+                       x0: _F, lower: _F, upper: _F, max_iter: int = 200, ftol: float = 1e-9,
+                       gtol: float = 1e-4) -> tuple[_F, float, int, int, bool, str]:
+    """Minimise :func:`neg_log_marginal_likelihood` over the packed hyperparameters of ``blocks`` (``(kind,
+    size)``; per block ``log scale``, ``logit decay`` and for "dc" ``atanh corr``) within ``[lower, upper]``
+    from ``x0``: a projected quasi-Newton method that stops when an iteration lowers the objective by less than
+    ``ftol * max(|f|, |f_new|, 1)`` or the projected gradient is at most ``gtol``. Returns ``(x, value,
+    iterations, evaluations, success, message)``; ``success`` is False at the iteration limit, when the line
+    search finds no decrease, or when the objective is not finite at ``x0``."""

@@ -29,6 +29,8 @@ __all__ = ["KernelPrior", "kernel_matrix", "tune_priors", "neg_log_marginal_like
 # Hyperparameters are kept where the penalty s2 * K^-1 stays numerically usable (K^-1 grows like decay^-n).
 _MIN_DECAY_POWER = 1e-10
 _MAX_DECAY = 0.995
+# Stopping rules of the tuning (both backends).
+_MAX_ITER, _FTOL, _GTOL = 200, 1e-9, 1e-4
 
 
 @dataclass(frozen=True)
@@ -278,10 +280,11 @@ def tune_priors(gram, rhs, yty, n_rows, blocks: list[tuple[str, int]], *, s2: fl
     initial : list of KernelPrior, optional
         Start point (default: scale from the least-squares coefficients, decay 0.8, corr 0.9).
     backend : {"rust", "numpy"}
-        Where the objective and its gradient are computed: the Rust core (default, the GIL released) or the
-        NumPy reference.
+        ``"rust"`` (default): the objective, its gradient and the search all in the core, the GIL released
+        (a projected quasi-Newton method); ``"numpy"``: scipy's L-BFGS-B on the NumPy objective, the reference.
+        Both stop on the same rules and reach the same optimum to the tuning's tolerance.
 
-    Quasi-Newton (L-BFGS-B) with the analytic gradient, within bounds that keep the penalty usable.
+    Quasi-Newton with the analytic gradient, within bounds that keep the penalty usable.
     """
     if backend not in _BACKENDS:
         raise ValueError(f"backend must be 'rust' or 'numpy', got {backend!r}")
@@ -314,6 +317,17 @@ def tune_priors(gram, rhs, yty, n_rows, blocks: list[tuple[str, int]], *, s2: fl
             i += used
         return out
 
+    lower, upper = np.array([b[0] for b in bounds]), np.array([b[1] for b in bounds])
+    if backend == "rust":
+        # The whole search in the core, the GIL released: a projected quasi-Newton method on the stopping
+        # rules of the L-BFGS-B call below (the same optimum to the tuning's tolerance, not bit for bit).
+        from . import _core
+
+        x, fun, _, evaluations, success, message = _core.tune_kernel_priors(
+            gram, rhs, float(yty), float(n_rows), float(s2), [(k, int(n)) for k, n in blocks], x0, lower, upper,
+            max_iter=_MAX_ITER, ftol=_FTOL, gtol=_GTOL)
+        return TuningResult(priors_of(x), float(s2), float(fun), int(evaluations), bool(success), str(message))
+
     count = [0]
 
     def objective(x):
@@ -323,6 +337,6 @@ def tune_priors(gram, rhs, yty, n_rows, blocks: list[tuple[str, int]], *, s2: fl
             return 1e300, np.zeros_like(x)
         return val, grad
 
-    res = optimize.minimize(objective, x0, jac=True, method="L-BFGS-B", bounds=bounds,
-                            options={"maxiter": 200, "ftol": 1e-9, "gtol": 1e-4})
+    res = optimize.minimize(objective, x0, jac=True, method="L-BFGS-B", bounds=list(zip(lower, upper)),
+                            options={"maxiter": _MAX_ITER, "ftol": _FTOL, "gtol": _GTOL})
     return TuningResult(priors_of(res.x), float(s2), float(res.fun), count[0], bool(res.success), str(res.message))

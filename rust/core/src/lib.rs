@@ -30,7 +30,10 @@ pub mod window;
 pub use basis::Basis;
 pub use error::{CoreError, Result};
 pub use filter::lfilter;
-pub use marginal::{neg_log_marginal_likelihood, KernelKind, KernelPrior, MarginalLikelihood};
+pub use marginal::{
+    neg_log_marginal_likelihood, tune, KernelKind, KernelPrior, MarginalLikelihood, TuneOptions,
+    Tuned,
+};
 pub use solve::{solve_regularised, solve_regularised_with, Solution};
 pub use spatial::fit_spatial;
 pub use window::{Normal, Orders, TemporalFit, Window};

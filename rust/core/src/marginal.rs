@@ -267,6 +267,283 @@ pub fn neg_log_marginal_likelihood(
     })
 }
 
+/// Stopping rules of [`tune`], those of scipy's L-BFGS-B as `tune_priors` calls it.
+#[derive(Clone, Copy, Debug)]
+pub struct TuneOptions {
+    /// Iterations at most.
+    pub max_iter: usize,
+    /// Stop when an iteration lowers the objective by less than `ftol * max(|f|, |f_new|, 1)`.
+    pub ftol: f64,
+    /// Stop when the projected gradient's largest entry is at most `gtol`.
+    pub gtol: f64,
+}
+
+impl Default for TuneOptions {
+    fn default() -> Self {
+        TuneOptions {
+            max_iter: 200,
+            ftol: 1e-9,
+            gtol: 1e-4,
+        }
+    }
+}
+
+/// The optimum [`tune`] found, in the packed coordinates.
+#[derive(Clone, Debug)]
+pub struct Tuned {
+    pub x: Vec<f64>,
+    pub value: f64,
+    pub iterations: usize,
+    pub evaluations: usize,
+    pub success: bool,
+    pub message: String,
+}
+
+/// The priors at the packed point `x` (per block `log scale`, `logit decay`[, `atanh corr`]).
+pub fn unpack(blocks: &[(KernelKind, usize)], x: &[f64]) -> Vec<KernelPrior> {
+    let mut i = 0;
+    blocks
+        .iter()
+        .map(|&(kind, size)| {
+            let corr = if kind == KernelKind::Dc {
+                x[i + 2].tanh()
+            } else {
+                0.0
+            };
+            let p = KernelPrior {
+                kind,
+                size,
+                scale: x[i].exp(),
+                decay: 1.0 / (1.0 + (-x[i + 1]).exp()),
+                corr,
+            };
+            i += p.n_params();
+            p
+        })
+        .collect()
+}
+
+fn project(x: &mut [f64], lower: &[f64], upper: &[f64]) {
+    for ((v, lo), hi) in x.iter_mut().zip(lower).zip(upper) {
+        *v = v.clamp(*lo, *hi);
+    }
+}
+
+fn dot(a: &[f64], b: &[f64]) -> f64 {
+    a.iter().zip(b).map(|(x, y)| x * y).sum()
+}
+
+/// Minimise `-2 log p(Y)` over the packed hyperparameters of `blocks` within `[lower, upper]`, from `x0`.
+///
+/// A projected quasi-Newton method for the few (at most a handful) hyperparameters: the variables held at a
+/// bound by the gradient are fixed, the others move along the BFGS direction (inverse-Hessian update, reset
+/// to steepest descent when it is not a descent direction), with a projected backtracking (Armijo) search.
+/// It stops on the rules of scipy's L-BFGS-B (`TuneOptions`), which `cdmpm.regularization.tune_priors` uses as
+/// the NumPy reference: the optimum agrees to the tuning's tolerance, not bit for bit.
+#[allow(clippy::too_many_arguments)]
+pub fn tune(
+    gram: &[f64],
+    rhs: &[f64],
+    yty: f64,
+    n_rows: f64,
+    s2: f64,
+    blocks: &[(KernelKind, usize)],
+    x0: &[f64],
+    lower: &[f64],
+    upper: &[f64],
+    options: TuneOptions,
+) -> Result<Tuned> {
+    let k: usize = blocks
+        .iter()
+        .map(|&(kind, _)| if kind == KernelKind::Dc { 3 } else { 2 })
+        .sum();
+    for (name, v) in [("x0", x0), ("lower", lower), ("upper", upper)] {
+        if v.len() != k {
+            return Err(CoreError::Dimension {
+                name,
+                expected: format!("({k},)"),
+                got: format!("({},)", v.len()),
+            });
+        }
+    }
+    if lower.iter().zip(upper).any(|(lo, hi)| !(lo <= hi)) || x0.iter().any(|v| !v.is_finite()) {
+        return Err(invalid(
+            "bounds",
+            format!("{lower:?} .. {upper:?}, x0 {x0:?}"),
+            "need finite x0 and lower <= upper",
+        ));
+    }
+    let mut evaluations = 0;
+    let mut evaluate = |x: &[f64]| -> Result<(f64, Vec<f64>)> {
+        evaluations += 1;
+        let out =
+            neg_log_marginal_likelihood(gram, rhs, yty, n_rows, s2, &unpack(blocks, x), true)?;
+        Ok(match out.gradient {
+            Some(g) if out.value.is_finite() && g.iter().all(|v| v.is_finite()) => (out.value, g),
+            _ => (f64::INFINITY, vec![0.0; x.len()]),
+        })
+    };
+    let mut x = x0.to_vec();
+    project(&mut x, lower, upper);
+    let (mut f, mut g) = evaluate(&x)?;
+    let done = |x: Vec<f64>, f, it, ev, ok: bool, msg: &str| Tuned {
+        x,
+        value: f,
+        iterations: it,
+        evaluations: ev,
+        success: ok,
+        message: msg.into(),
+    };
+    if !f.is_finite() {
+        return Ok(done(
+            x,
+            f,
+            0,
+            evaluations,
+            false,
+            "objective not finite at the start",
+        ));
+    }
+    let eye = |n: usize| {
+        let mut h = vec![0.0; n * n];
+        (0..n).for_each(|i| h[i * n + i] = 1.0);
+        h
+    };
+    let mut h = eye(k); // inverse-Hessian approximation
+    let mut first = true;
+    let mut stalled = false;
+    for it in 0..options.max_iter {
+        // Projected gradient: the step to the box of a unit steepest-descent move.
+        let pg = (0..k)
+            .map(|i| ((x[i] - g[i]).clamp(lower[i], upper[i]) - x[i]).abs())
+            .fold(0.0f64, f64::max);
+        if pg <= options.gtol {
+            return Ok(done(
+                x,
+                f,
+                it,
+                evaluations,
+                true,
+                "projected gradient <= gtol",
+            ));
+        }
+        let free: Vec<bool> = (0..k)
+            .map(|i| !((x[i] <= lower[i] && g[i] > 0.0) || (x[i] >= upper[i] && g[i] < 0.0)))
+            .collect();
+        let direction = |h: &[f64]| -> Vec<f64> {
+            (0..k)
+                .map(|i| {
+                    if !free[i] {
+                        return 0.0;
+                    }
+                    -(0..k)
+                        .filter(|&j| free[j])
+                        .map(|j| h[i * k + j] * g[j])
+                        .sum::<f64>()
+                })
+                .collect()
+        };
+        // The quasi-Newton direction, and steepest descent if that one finds no decrease (a poor curvature
+        // model, or a projection onto the bounds that bends it away from descent).
+        let mut accepted = None;
+        let mut full_step = true;
+        for attempt in 0..2 {
+            if attempt == 1 {
+                h = eye(k);
+                first = true;
+            }
+            let mut d = direction(&h);
+            if dot(&d, &g) >= 0.0 {
+                h = eye(k);
+                first = true;
+                d = direction(&h);
+            }
+            let dn = dot(&d, &d).sqrt();
+            let mut alpha = if first { (1.0 / dn).min(1.0) } else { 1.0 };
+            full_step = true;
+            for _ in 0..50 {
+                let mut xn: Vec<f64> = x.iter().zip(&d).map(|(a, b)| a + alpha * b).collect();
+                project(&mut xn, lower, upper);
+                let step: Vec<f64> = xn.iter().zip(&x).map(|(a, b)| a - b).collect();
+                let decrease = dot(&g, &step);
+                if decrease < 0.0 {
+                    let (fnew, gnew) = evaluate(&xn)?;
+                    if fnew.is_finite() && fnew <= f + 1e-4 * decrease {
+                        accepted = Some((xn, fnew, gnew, step));
+                        break;
+                    }
+                }
+                alpha *= 0.5;
+                full_step = false;
+            }
+            if accepted.is_some() {
+                break;
+            }
+        }
+        let Some((xn, fnew, gnew, s)) = accepted else {
+            return Ok(done(
+                x,
+                f,
+                it,
+                evaluations,
+                false,
+                "line search found no decrease",
+            ));
+        };
+        let yv: Vec<f64> = gnew.iter().zip(&g).map(|(a, b)| a - b).collect();
+        let sy = dot(&s, &yv);
+        if sy > 1e-10 * dot(&s, &s).sqrt() * dot(&yv, &yv).sqrt() {
+            if first {
+                let scale = sy / dot(&yv, &yv);
+                h.iter_mut().for_each(|v| *v *= scale);
+            }
+            // H <- (I - rho s y') H (I - rho y s') + rho s s'
+            let rho = 1.0 / sy;
+            let hy: Vec<f64> = (0..k).map(|i| dot(&h[i * k..(i + 1) * k], &yv)).collect();
+            let yhy = dot(&yv, &hy);
+            for i in 0..k {
+                for j in 0..k {
+                    h[i * k + j] += -rho * (hy[i] * s[j] + s[i] * hy[j])
+                        + (rho * rho * yhy + rho) * s[i] * s[j];
+                }
+            }
+            first = false;
+        }
+        let reduction = f - fnew;
+        let rel = f.abs().max(fnew.abs()).max(1.0);
+        x = xn;
+        f = fnew;
+        g = gnew;
+        if reduction <= options.ftol * rel {
+            if full_step || stalled {
+                return Ok(done(
+                    x,
+                    f,
+                    it + 1,
+                    evaluations,
+                    true,
+                    "relative reduction of f <= ftol",
+                ));
+            }
+            // A backtracked step that barely helps says more about the direction than about the optimum:
+            // restart from steepest descent once before stopping.
+            stalled = true;
+            h = eye(k);
+            first = true;
+        } else {
+            stalled = false;
+        }
+    }
+    Ok(done(
+        x,
+        f,
+        options.max_iter,
+        evaluations,
+        false,
+        "iteration limit reached",
+    ))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -377,6 +654,61 @@ mod tests {
                 "{i}: {num} vs {g}"
             );
         }
+    }
+
+    #[test]
+    fn tuning_reaches_a_stationary_point_within_the_bounds() {
+        let (gram, rhs, yty) = problem(9);
+        let blocks = [(KernelKind::Tc, 4), (KernelKind::Dc, 5)];
+        let x0 = [0.0, 1.4, 0.0, 1.4, 1.5];
+        let lower = [-60.0, -5.0, -60.0, -5.0, -3.0];
+        let upper = [60.0, 5.3, 60.0, 5.3, 3.0];
+        let t = tune(
+            &gram,
+            &rhs,
+            yty,
+            27.0,
+            0.3,
+            &blocks,
+            &x0,
+            &lower,
+            &upper,
+            TuneOptions::default(),
+        )
+        .unwrap();
+        assert!(t.success, "{}", t.message);
+        let at = |x: &[f64]| {
+            neg_log_marginal_likelihood(
+                &gram,
+                &rhs,
+                yty,
+                27.0,
+                0.3,
+                &super::unpack(&blocks, x),
+                true,
+            )
+            .unwrap()
+        };
+        assert!(t.value <= at(&x0).value);
+        let g = at(&t.x).gradient.unwrap();
+        for i in 0..5 {
+            assert!(lower[i] <= t.x[i] && t.x[i] <= upper[i]);
+            let pg = (t.x[i] - g[i]).clamp(lower[i], upper[i]) - t.x[i];
+            assert!(pg.abs() < 1e-2, "{i}: projected gradient {pg}");
+        }
+        let bad = tune(
+            &gram,
+            &rhs,
+            yty,
+            27.0,
+            0.3,
+            &blocks,
+            &x0[..4],
+            &lower,
+            &upper,
+            TuneOptions::default(),
+        );
+        assert!(bad.is_err());
     }
 
     #[test]

@@ -457,6 +457,70 @@ fn lfilter<'py>(
     matrix(py, y, t, k)
 }
 
+fn kernel_kind(name: &'static str, kind: &str) -> CoreResult<core::KernelKind> {
+    match kind {
+        "tc" => Ok(core::KernelKind::Tc),
+        "dc" => Ok(core::KernelKind::Dc),
+        _ => Err(CoreErr(CoreError::InvalidArgument {
+            name,
+            value: format!("{kind:?}"),
+            reason: "the kernel kind must be 'tc' or 'dc'".into(),
+        })),
+    }
+}
+
+/// `(x, value, iterations, evaluations, success, message)` of [`core::tune`].
+type TunedTuple<'py> = (Bound<'py, PyArray1<f64>>, f64, usize, usize, bool, String);
+
+#[pyfunction]
+#[pyo3(signature = (gram, rhs, yty, n_rows, s2, blocks, x0, lower, upper, max_iter = 200, ftol = 1e-9, gtol = 1e-4))]
+#[allow(clippy::too_many_arguments)]
+fn tune_kernel_priors<'py>(
+    py: Python<'py>,
+    gram: PyReadonlyArray2<'py, f64>,
+    rhs: PyReadonlyArray1<'py, f64>,
+    yty: f64,
+    n_rows: f64,
+    s2: f64,
+    blocks: Vec<(String, usize)>,
+    x0: PyReadonlyArray1<'py, f64>,
+    lower: PyReadonlyArray1<'py, f64>,
+    upper: PyReadonlyArray1<'py, f64>,
+    max_iter: usize,
+    ftol: f64,
+    gtol: f64,
+) -> CoreResult<TunedTuple<'py>> {
+    let (g, gr, gc) = slice2(&gram);
+    let r = slice1(&rhs);
+    let l = r.len();
+    if gr != l || gc != l {
+        return Err(dim_err(
+            "gram",
+            format!("({l}, {l})"),
+            format!("({gr}, {gc})"),
+        ));
+    }
+    let mut kinds = Vec::with_capacity(blocks.len());
+    for (kind, size) in blocks {
+        kinds.push((kernel_kind("blocks", &kind)?, size));
+    }
+    let (x0, lo, hi) = (slice1(&x0), slice1(&lower), slice1(&upper));
+    let options = core::TuneOptions {
+        max_iter,
+        ftol,
+        gtol,
+    };
+    let t = py.detach(|| core::tune(&g, &r, yty, n_rows, s2, &kinds, &x0, &lo, &hi, options))?;
+    Ok((
+        t.x.into_pyarray(py),
+        t.value,
+        t.iterations,
+        t.evaluations,
+        t.success,
+        t.message,
+    ))
+}
+
 /// `(value, gradient or None)` of [`core::neg_log_marginal_likelihood`].
 type Marginal<'py> = (f64, Option<Bound<'py, PyArray1<f64>>>);
 
@@ -485,17 +549,7 @@ fn neg_log_marginal_likelihood<'py>(
     }
     let mut blocks = Vec::with_capacity(priors.len());
     for (kind, size, scale, decay, corr) in priors {
-        let kind = match kind.as_str() {
-            "tc" => core::KernelKind::Tc,
-            "dc" => core::KernelKind::Dc,
-            _ => {
-                return Err(CoreErr(CoreError::InvalidArgument {
-                    name: "priors",
-                    value: format!("{kind:?}"),
-                    reason: "the kernel kind must be 'tc' or 'dc'".into(),
-                }))
-            }
-        };
+        let kind = kernel_kind("priors", &kind)?;
         blocks.push(core::KernelPrior {
             kind,
             size,
@@ -517,5 +571,6 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(fit_spatial, m)?)?;
     m.add_function(wrap_pyfunction!(lfilter, m)?)?;
     m.add_function(wrap_pyfunction!(neg_log_marginal_likelihood, m)?)?;
+    m.add_function(wrap_pyfunction!(tune_kernel_priors, m)?)?;
     Ok(())
 }
