@@ -1,4 +1,4 @@
-"""The ``cdmpm`` command line: ``demo``, ``monitor``, ``study``, ``simulate``, ``identify``, ``scenarios``.
+"""The ``cdmpm`` command line: ``demo``, ``monitor``, ``study``, ``simulate``, ``identify``, ``scenarios``, ``serve``.
 
 Every command that writes files refuses to overwrite existing ones unless given ``--overwrite``.
 """
@@ -267,6 +267,37 @@ def cmd_identify(args) -> int:
     return 0
 
 
+def cmd_serve(args) -> int:
+    """Run the live monitor over OPC UA (``docs/live.md``), or print the status line of a state directory."""
+    import logging
+
+    if args.status:
+        if args.config:
+            raise CdmpmError("give either SERVICE.toml or --status STATE_DIR, not both")
+        from .statedir import status_line
+
+        print(status_line(args.status))
+        return 0
+    if not args.config:
+        raise CdmpmError("serve needs SERVICE.toml (or --status STATE_DIR)")
+    from .live import serve
+    from .liveconfig import read_config
+
+    config = read_config(args.config)  # checked before logging is set up: a bad file is one error line
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter("%(asctime)s level=%(levelname)s logger=%(name)s %(message)s"))
+    root = logging.getLogger()
+    root.addHandler(handler)
+    root.setLevel(getattr(logging, args.log_level))
+    # asyncua reports every reconnection attempt with a traceback; the service logs its own line for each.
+    logging.getLogger("asyncua").setLevel(max(logging.ERROR, root.level))
+    try:
+        serve(config, once=args.once)
+    finally:
+        root.removeHandler(handler)
+    return 0
+
+
 class _Parser(argparse.ArgumentParser):
     """An argument parser whose errors are one line on stderr and exit code 2 (argparse's code, without the
     usage block: the line names the bad argument and points to ``--help``)."""
@@ -347,6 +378,14 @@ def build_parser() -> argparse.ArgumentParser:
                    "analysis and the fit (identification.png, resid.png, compare.png)")
     p.add_argument("--overwrite", action="store_true")
     p.set_defaults(func=cmd_identify)
+
+    p = sub.add_parser("serve", help="the live monitor: scans in and outputs out over OPC UA (docs/live.md)")
+    p.add_argument("config", nargs="?", help="SERVICE.toml: [source], [monitor] and [sink]")
+    p.add_argument("--once", action="store_true", help="recover, take the source's current scan, checkpoint and "
+                   "exit (no sink; an unreachable source is an error)")
+    p.add_argument("--status", metavar="STATE_DIR", help="print the status line of a state directory and exit")
+    p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    p.set_defaults(func=cmd_serve)
     return parser
 
 
@@ -354,7 +393,7 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except (CdmpmError, FileExistsError, FileNotFoundError, ValueError, TypeError) as exc:
+    except (CdmpmError, FileExistsError, FileNotFoundError, ImportError, ValueError, TypeError) as exc:
         print(f"cdmpm {args.command}: error: {exc}", file=sys.stderr)
         return 2
 

@@ -204,9 +204,12 @@ class MonitorReport:
         with open(path, "w", newline="", encoding="utf-8") as fh:
             w = csv.writer(fh)
             w.writerow(self.columns)
-            for i in range(len(self)):
-                w.writerow([_fmt(v) for v in self.row(i).values()])
+            w.writerows(self.csv_rows())
         return path
+
+    def csv_rows(self) -> list:
+        """The rows :meth:`to_csv` writes after its header (lists of formatted values), to append to a file."""
+        return [[_fmt(v) for v in self.row(i).values()] for i in range(len(self))]
 
     @classmethod
     def empty(cls, parts, *, window: int = 0, calibration=None, feature_sizes=None) -> MonitorReport:
