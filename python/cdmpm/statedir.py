@@ -272,7 +272,7 @@ def status(folder) -> dict:
                  "last_scan": -1, "rejected": 0, "windows": 0, "verdict": "", "end": None}
     lock = folder / LOCK
     if lock.exists():
-        with open(lock, "r+b") as fh:
+        with open(lock, "rb") as fh:
             try:
                 fcntl.flock(fh, fcntl.LOCK_SH | fcntl.LOCK_NB)
                 fcntl.flock(fh, fcntl.LOCK_UN)
