@@ -28,7 +28,11 @@ import numpy as np
 import pytest
 from asyncua import Client, Server, ua
 from cdmpm import MismatchMonitor, scenarios
-from cdmpm.statedir import status
+from cdmpm.errors import DataError, ParameterError
+from cdmpm.liveconfig import ServiceConfig, read_config
+from cdmpm.scangate import ScanGate, Snapshot
+from cdmpm.scanlog import HEADER, MAGIC, SCAN, LogRecord, ScanLog
+from cdmpm.statedir import StateDir, status
 
 FIRST, LAST = 1200, 1600  # the scans streamed: after the training period 0..1199
 WINDOW, STEP = 200, 50
@@ -100,9 +104,17 @@ class Bus:
         return asyncio.run_coroutine_threadsafe(coro, self.loop).result(timeout)
 
     def close(self) -> None:
+        self.call(self._cancel_tasks())  # asyncua's background tasks end here, not in a later test's GC
         self.loop.call_soon_threadsafe(self.loop.stop)
         self.thread.join(WAIT)
         self.loop.close()
+
+    @staticmethod
+    async def _cancel_tasks() -> None:
+        tasks = [t for t in asyncio.all_tasks() if t is not asyncio.current_task()]
+        for t in tasks:
+            t.cancel()
+        await asyncio.gather(*tasks, return_exceptions=True)
 
 
 class ControlSystem:
@@ -475,3 +487,216 @@ def test_once_takes_the_current_scan_and_exits(live, plant):
     live.source.stop()
     run = _run("serve", str(live.config), "--once")
     assert run.returncode == 2 and "cannot connect" in run.stderr
+
+
+# -- the scan log ---------------------------------------------------------------------------------------------------
+
+
+def _scan(count, rng, rejected=0):
+    return LogRecord(SCAN, count, T0 + count, rejected, rng.normal(size=7), rng.normal(size=3))
+
+
+def test_the_scan_log_keeps_complete_records_and_cuts_a_torn_last_one(tmp_path):
+    rng = np.random.default_rng(0)
+    path = tmp_path / "scans.log"
+    records = [_scan(k, rng) for k in range(5)] + [LogRecord(b"R", 9, rejected=1, reason="stale")]
+    log, got = ScanLog.open(path)
+    assert [r.kind for r in got] == [HEADER]
+    for r in records:
+        log.append(r)
+    log.close()
+    whole = path.read_bytes()
+    last = len(records[-1].encode())
+    for cut in sorted({1, 4, 8, 9, last // 2, last - 1}):  # inside the frame, the CRC, the payload
+        path.write_bytes(whole[:-cut])
+        log, got = ScanLog.open(path)
+        assert log.dropped_bytes == last - cut
+        assert len(got) == len(records)  # the header and every record but the torn one
+        for a, b in zip(got[1:], records[:-1]):
+            assert (a.kind, a.count, a.ts) == (b.kind, b.count, b.ts)
+            np.testing.assert_array_equal(a.y, b.y)
+            np.testing.assert_array_equal(a.u, b.u)
+        log.append(records[-1])  # appending continues after the last complete record
+        log.close()
+        assert path.read_bytes() == whole
+    # a flipped bit in the last payload fails its CRC: the record is dropped, the others kept
+    path.write_bytes(whole[:-3] + bytes([whole[-3] ^ 0x10]) + whole[-2:])
+    log, got = ScanLog.open(path)
+    assert len(got) == len(records) and log.dropped_bytes == last
+    log.close()
+    path.write_bytes(b"not a scan log at all")
+    with pytest.raises(DataError, match="not a cdmpm scan log"):
+        ScanLog.open(path)
+    assert MAGIC not in path.read_bytes()  # a file that is not ours is left as it was
+
+
+def test_restarting_the_log_keeps_one_complete_file(tmp_path):
+    rng = np.random.default_rng(1)
+    log, _ = ScanLog.open(tmp_path / "scans.log")
+    log.append(_scan(3, rng))
+    log.restart(LogRecord(HEADER, 3, rejected=2))
+    log.append(_scan(4, rng, rejected=2))
+    log.close()
+    again, got = ScanLog.open(tmp_path / "scans.log")
+    again.close()
+    assert [(r.kind, r.count, r.rejected) for r in got] == [(HEADER, 3, 2), (SCAN, 4, 2)]
+    assert not (tmp_path / "scans.log.partial").exists()
+
+
+# -- the scan gate --------------------------------------------------------------------------------------------------
+
+
+def test_the_gate_accepts_gaps_as_missing_and_rejects_bad_data():
+    rng = np.random.default_rng(2)
+    y0, u0, y1, u1 = rng.normal(size=5), rng.normal(size=2), rng.normal(size=5), rng.normal(size=2)
+    gate = ScanGate(5, 2, max_gap=100)
+    first = gate.admit(Snapshot(10, y0, u0))
+    assert (first.action, first.missing) == ("accept", 0)
+    gate.accepted(10, y0, u0)
+
+    def judged(count, y, u):
+        adm = gate.admit(Snapshot(count, y, u))
+        return adm.reason or adm.action
+
+    assert judged(10, y0, u0) == "duplicate"  # read again (a reconnection, a second notification)
+    assert judged(10, y1, u1) == "counter_repeated"
+    assert judged(9, y1, u1) == "counter_backwards"
+    assert judged(111, y1, u1) != "counter_jump" and judged(112, y1, u1) == "counter_jump"  # 101 missing
+    assert judged(11, y1[:4], u1) == judged(11, y1, np.ones(3)) == "wrong_length"
+    assert judged(11, np.full(5, np.nan), u1) == "nan_scan"
+    assert judged(11, np.r_[y1[:4], np.inf], u1) == judged(11, y1, [np.nan, 1.0]) == "non_finite"
+    assert judged(12, y0, u1) == "stale"  # the profile did not change although the counter moved
+    assert judged(-1, y1, u1) == judged(11.5, y1, u1) == judged(True, y1, u1) == judged(None, y1, u1) == "bad_counter"
+    assert judged(11, None, u1) == judged(11, "scan", u1) == "unreadable"
+    part = y1.copy()
+    part[:2] = np.nan  # dead bins are not a missing scan
+    adm = gate.admit(Snapshot(14.0, part, u1))  # an integral Double counter is a count
+    assert (adm.action, adm.count, adm.missing) == ("accept", 14, 3)
+    assert gate.last_count == 10  # admit() judges; only accepted() moves the gate
+
+
+# -- the state directory on its own: a crash between the rows and the checkpoint -----------------------------------
+
+
+class _Killed(BaseException):
+    """Stands for SIGKILL inside the service (BaseException: nothing on the way catches it)."""
+
+
+def _feed_dir(plant, folder, counts, *, kill_at_save=None, monkeypatch=None):
+    state = StateDir.open(folder, plant["path"])
+    saves = 0
+    if kill_at_save is not None:
+        real = MismatchMonitor.save
+
+        def save(self, *a, **kw):
+            nonlocal saves
+            saves += 1
+            if saves == kill_at_save:
+                raise _Killed  # the rows of this window are in the CSV, the checkpoint is not written
+            return real(self, *a, **kw)
+
+        monkeypatch.setattr(MismatchMonitor, "save", save)
+    try:
+        for k in counts:
+            state.take(Snapshot(k, plant["y"][k], plant["u"][k], plant["ts"][k]))
+    except _Killed:
+        monkeypatch.undo()
+        state.close(checkpoint=False)
+        return False
+    state.close()
+    return True
+
+
+def test_a_crash_after_the_rows_and_before_the_checkpoint_writes_each_row_once(plant, tmp_path, monkeypatch):
+    counts = range(FIRST, FIRST + 330)
+    assert _feed_dir(plant, tmp_path / "whole", counts)
+    assert not _feed_dir(plant, tmp_path / "cut", counts, kill_at_save=2, monkeypatch=monkeypatch)
+    cut = tmp_path / "cut"
+    rows = (cut / "report.csv").read_bytes().count(b"\r\n") - 1
+    assert rows == 2 and status(cut)["checkpoint_scan"] == FIRST + WINDOW - 1  # one row ahead of the checkpoint
+    with open(cut / "report.csv", "ab") as fh:
+        fh.write(b"1500,0.3,0.1")  # and a torn row after it
+    with open(cut / "scans.log", "ab") as fh:
+        fh.write(_scan(FIRST + 251, np.random.default_rng(3)).encode()[:-5])  # and a torn record
+    state = StateDir.open(cut, plant["path"])
+    assert state.replayed == STEP and state.dropped_bytes > 0 and state.position == FIRST + WINDOW + STEP - 1
+    state.close()
+    assert _feed_dir(plant, cut, range(FIRST + WINDOW + STEP, FIRST + 330))
+    assert (cut / "report.csv").read_bytes() == (tmp_path / "whole" / "report.csv").read_bytes()
+    assert (tmp_path / "whole" / "report.csv").read_bytes() == csv_text(reference(plant, counts), tmp_path)
+
+
+def test_the_state_directory_is_locked_and_never_writes_the_saved_monitor(plant, tmp_path):
+    before = {p.name: p.read_bytes() for p in plant["path"].parent.iterdir()}
+    state = StateDir.open(tmp_path / "state", plant["path"])
+    with pytest.raises(ParameterError, match="in use by another cdmpm serve"):
+        StateDir.open(tmp_path / "state", plant["path"])
+    assert status(tmp_path / "state")["running"] and status(tmp_path / "state")["pid"] == os.getpid()
+    for k in range(FIRST, FIRST + WINDOW):
+        state.take(Snapshot(k, plant["y"][k], plant["u"][k], plant["ts"][k]))
+    state.close()
+    assert {p.name: p.read_bytes() for p in plant["path"].parent.iterdir()} == before
+    with pytest.raises(ParameterError, match="only read"):
+        StateDir.open(plant["path"].parent, plant["path"].parent / "checkpoint")
+
+
+# -- configuration ----------------------------------------------------------------------------------------------------
+
+
+def _doc(**changes):
+    doc = {"source": {"endpoint": "opc.tcp://127.0.0.1:4840/", "y": "ns=2;s=CD.Moisture.Profile",
+                      "u": "ns=2;s=CD.SteamBox.Setpoints", "scan_counter": "ns=2;s=CD.Moisture.ScanCount"},
+           "monitor": {"path": "monitor", "state_dir": "state"},
+           "sink": {"namespace": "urn:cdmpm", "endpoint": "opc.tcp://127.0.0.1:4841/"}}
+    for key, value in changes.items():
+        table, _, name = key.partition("__")
+        if value is None:
+            del doc[table][name]
+        else:
+            doc[table][name] = value
+    return doc
+
+
+@pytest.mark.parametrize("changes, match", [
+    ({"source__endpoint": None}, r"\[source\] endpoint is missing"),
+    ({"source__endpoint": "http://127.0.0.1:4840/"}, r"\[source\] endpoint must be an opc.tcp"),
+    ({"source__endpoint": "opc.tcp://127.0.0.1/"}, r"\[source\] endpoint must name a port"),
+    ({"source__y": "CD.Moisture.Profile"}, r"\[source\] y must be an OPC UA NodeId"),
+    ({"source__scan_counter": 7}, r"\[source\] scan_counter must be a non-empty string"),
+    ({"source__timeout": 0}, r"\[source\] timeout must be a number of seconds > 0"),
+    ({"source__max_gap": 1.5}, r"\[source\] max_gap must be an integer"),
+    ({"source__reconnect_max": 0.1}, r"\[source\] reconnect_max .* must be >= reconnect_initial"),
+    ({"source__poll": 1}, r"unknown key\(s\) \['poll'\] in \[source\]"),
+    ({"monitor__state_dir": None}, r"\[monitor\] state_dir is missing"),
+    ({"sink__endpoint": "opc.tcp://127.0.0.1:4840/"}, r"\[sink\] endpoint .* is the source's address"),
+])
+def test_configuration_errors_name_the_key(changes, match):
+    with pytest.raises(ParameterError, match=match):
+        ServiceConfig.from_dict(_doc(**changes))
+
+
+def test_a_configuration_file_reads_with_paths_beside_it(tmp_path):
+    doc = _doc()
+    doc["source"]["publishing_interval"] = 0.25
+    text = "\n".join(f"[{t}]\n" + "\n".join(f"{k} = {v!r}".replace("'", '"') for k, v in tab.items())
+                     for t, tab in doc.items())
+    (tmp_path / "service.toml").write_text(text)
+    cfg = read_config(tmp_path / "service.toml")
+    assert cfg.monitor.path == tmp_path / "monitor" and cfg.monitor.state_dir == tmp_path / "state"
+    assert cfg.source.publishing_interval == 0.25 and cfg.source.max_gap == 100_000
+    assert cfg.sink is not None and cfg.sink.namespace == "urn:cdmpm"
+    (tmp_path / "bad.toml").write_text("[source\nendpoint = 1")
+    with pytest.raises(ParameterError, match="not valid TOML"):
+        read_config(tmp_path / "bad.toml")
+    no_sink = _doc()
+    del no_sink["sink"]
+    assert ServiceConfig.from_dict(no_sink).sink is None
+
+
+def test_the_command_line_reports_a_bad_configuration_in_one_line(tmp_path):
+    (tmp_path / "service.toml").write_text('[source]\nendpoint = "opc.tcp://127.0.0.1:4840/"\n')
+    run = _run("serve", str(tmp_path / "service.toml"))
+    assert run.returncode == 2 and run.stderr.strip().count("\n") == 0
+    assert "cdmpm serve: error: [source] y is missing" in run.stderr
+    run = _run("serve")
+    assert run.returncode == 2 and "serve needs SERVICE.toml" in run.stderr
