@@ -700,3 +700,35 @@ def test_the_command_line_reports_a_bad_configuration_in_one_line(tmp_path):
     assert "cdmpm serve: error: [source] y is missing" in run.stderr
     run = _run("serve")
     assert run.returncode == 2 and "serve needs SERVICE.toml" in run.stderr
+
+
+def test_the_sink_publishes_every_part_the_monitor_has(tmp_path):
+    from cdmpm.liveconfig import SinkConfig
+    from cdmpm.opcua import Sink, output_name
+
+    parts = ("temporal", "spatial", "noise", "valve_stiction")  # a registered part next to the built-in three
+    assert output_name("Score", "valve_stiction") == "ScoreValveStiction"
+    endpoint = f"opc.tcp://127.0.0.1:{free_port()}/cdmpm/"
+    row = {"end": 1450, "verdict": "valve_stiction", "baseline_index": 0.75,
+           "s": {p: 0.2 * i for i, p in enumerate(parts)}, "alarm": {p: p == "valve_stiction" for p in parts}}
+
+    async def publish_and_read():
+        sink = Sink(SinkConfig(endpoint), parts)
+        await sink.start()
+        try:
+            await sink.publish_row(row)
+            await sink.publish({"LastScan": 1460, "RejectedScans": 3})
+            async with Client(endpoint, timeout=2) as client:
+                idx = await client.get_namespace_index("urn:cdmpm")
+                names = ["Verdict", "BaselineIndex", "WindowEnd", "LastScan", "RejectedScans"]
+                names += [output_name(k, p) for k in ("Score", "Alarm") for p in parts]
+                values = await client.read_values([client.get_node(f"ns={idx};s={n}") for n in names])
+                return dict(zip(names, values))
+        finally:
+            await sink.stop()
+
+    out = asyncio.run(asyncio.wait_for(publish_and_read(), WAIT))
+    assert out["Verdict"] == "valve_stiction" and out["WindowEnd"] == 1450 and out["BaselineIndex"] == 0.75
+    assert out["LastScan"] == 1460 and out["RejectedScans"] == 3
+    for p in parts:
+        assert out[output_name("Score", p)] == row["s"][p] and out[output_name("Alarm", p)] == row["alarm"][p]
