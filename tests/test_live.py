@@ -382,7 +382,11 @@ def test_rows_equal_batch_scoring_and_the_outputs_match_the_last_row(live, plant
 
 def test_sigkill_three_times_and_restarts_lose_nothing(live, plant, tmp_path):
     rng = random.Random(13)
-    kills = sorted(rng.sample(range(FIRST + 20, LAST - 20), 3))
+    # Three random scans, one of them a scan that completes a window, killed 0-60 ms after it is published: before,
+    # while or after it is logged, used, its rows written and the monitor checkpointed (about 40 ms in all).
+    window_scans = list(range(FIRST + WINDOW - 1, LAST - 20, STEP))
+    kills = sorted({*rng.sample(range(FIRST + 20, LAST - 20), 2), rng.choice(window_scans[1:])})
+    assert len(kills) == 3
     live.source.publish(FIRST, plant["y"][FIRST], plant["u"][FIRST], plant["ts"][FIRST])
     live.start_service()
     restarts = []
@@ -391,7 +395,7 @@ def test_sigkill_three_times_and_restarts_lose_nothing(live, plant, tmp_path):
             # publish, then kill after a random delay: before, while or after the scan is logged and used
             p = plant
             live.source.publish(k, p["y"][k], p["u"][k], p["ts"][k])
-            time.sleep(rng.uniform(0.0, 0.03))
+            time.sleep(rng.uniform(0.0, 0.06))
             live.kill_service()
             t = time.perf_counter()
             live.start_service()

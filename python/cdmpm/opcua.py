@@ -145,15 +145,17 @@ class Sink:
         # The control network's own security applies; certificates are not configured (docs/live.md).
         server.set_security_policy([ua.SecurityPolicyType.NoSecurity])
         idx = await server.register_namespace(self.config.namespace)
-        folder = await server.nodes.objects.add_object(ua.NodeId(ua.String("cdmpm"), ua.Int16(idx)), ua.QualifiedName("cdmpm", idx))
+        node_id = lambda name: ua.NodeId(ua.String(name), ua.Int16(idx))  # noqa: E731
+        folder = await server.nodes.objects.add_object(node_id("cdmpm"), ua.QualifiedName("cdmpm", idx))
         types = dict(SINK_OUTPUTS)
         for part in self.parts:
             types[output_name("Score", part)] = "Double"
             types[output_name("Alarm", part)] = "Boolean"
         for name, kind in types.items():
             vtype = getattr(ua.VariantType, kind)
-            self._nodes[name] = (await folder.add_variable(ua.NodeId(ua.String(name), ua.Int16(idx)), ua.QualifiedName(name, idx),
-                                                           ua.Variant(_initial(kind), vtype)), vtype)
+            initial = ua.Variant(_initial(kind), vtype)
+            node = await folder.add_variable(node_id(name), ua.QualifiedName(name, idx), initial)
+            self._nodes[name] = (node, vtype)
         try:
             await server.start()
         except OSError as exc:
