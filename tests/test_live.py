@@ -432,7 +432,11 @@ def test_a_stopped_source_is_reconnected_and_its_missed_scans_are_missing(live, 
     assert (live.state_dir / "report.csv").read_bytes() == csv_text(ref, tmp_path)
     assert csv_text(ref, tmp_path) != csv_text(reference(plant, range(FIRST, LAST)), tmp_path)  # the gap shows
     log = live.log_text()
-    assert "event=source_unavailable" in log and log.count("event=source_connected") >= 2
+    assert log.count("event=source_connected") == 2
+    # the waits between attempts double from reconnect_initial and stop growing at reconnect_max
+    waits = [float(line.split("retry_in=")[1].split()[0]) for line in log.splitlines() if "retry_in=" in line]
+    assert len(waits) >= 3 and waits[0] == 0.05
+    assert all(b == min(2 * a, 0.4) for a, b in zip(waits, waits[1:])), waits
     assert f"event=scans_missing first={down} last={down + 29} missing=30" in log
 
 
@@ -736,3 +740,15 @@ def test_the_sink_publishes_every_part_the_monitor_has(tmp_path):
     assert out["LastScan"] == 1460 and out["RejectedScans"] == 3
     for p in parts:
         assert out[output_name("Score", p)] == row["s"][p] and out[output_name("Alarm", p)] == row["alarm"][p]
+
+
+def test_an_older_checkpoint_under_a_later_log_is_refused(plant, tmp_path):
+    folder = tmp_path / "state"
+    assert _feed_dir(plant, folder, range(FIRST, FIRST + WINDOW))
+    old = {p: (folder / p).read_bytes() for p in ("checkpoint.json", "checkpoint.npz")}
+    assert _feed_dir(plant, folder, range(FIRST + WINDOW, FIRST + WINDOW + STEP + 5))
+    for name, data in old.items():  # someone puts back the first checkpoint: 55 scans would be lost
+        (folder / name).write_bytes(data)
+    with pytest.raises(DataError, match="was replaced or removed"):
+        StateDir.open(folder, plant["path"])
+    assert not status(folder)["running"]  # the failed start let go of the lock

@@ -119,6 +119,7 @@ class StateDir:
             raise ParameterError(f"[monitor] path {monitor_path} is the state directory's checkpoint; the saved "
                                  f"monitor is only read, so it must be another file")
         lock_fh = _lock(folder / LOCK)
+        state = None
         try:
             if _json_of(ckpt).exists():
                 mon, started = MismatchMonitor.load(ckpt), True
@@ -127,7 +128,10 @@ class StateDir:
             state = cls(folder, mon, started, lock_fh, max_gap)
             state._recover()
         except BaseException:
-            lock_fh.close()
+            if state is not None:
+                state.close(checkpoint=False)
+            else:
+                lock_fh.close()
             raise
         return state
 
