@@ -752,3 +752,34 @@ def test_an_older_checkpoint_under_a_later_log_is_refused(plant, tmp_path):
     with pytest.raises(DataError, match="was replaced or removed"):
         StateDir.open(folder, plant["path"])
     assert not status(folder)["running"]  # the failed start let go of the lock
+
+
+def test_a_service_embedded_in_a_thread_stops_on_request(live, plant):
+    from cdmpm.live import Service
+
+    p = plant
+    live.source.publish(FIRST, p["y"][FIRST], p["u"][FIRST], p["ts"][FIRST])
+    service = Service(read_config(live.config))
+    errors: list = []
+
+    def run():
+        try:
+            asyncio.run(service.run())
+        except BaseException as exc:  # reported to the test below
+            errors.append(exc)
+
+    thread = threading.Thread(target=run)
+    thread.start()
+    try:
+        for k in range(FIRST, FIRST + WINDOW + 5):
+            live.feed(k)
+        out = live.sink.read("WindowEnd", "LastScan")
+        assert out == {"WindowEnd": FIRST + WINDOW, "LastScan": FIRST + WINDOW + 4}
+    finally:
+        service.stop()
+        thread.join(WAIT)
+    assert not thread.is_alive() and not errors, errors
+    st = status(live.state_dir)
+    assert st["checkpoint_scan"] == FIRST + WINDOW + 4 and st["logged_scans"] == 0 and not st["running"]
+    with pytest.raises(TypeError, match="ServiceConfig"):
+        Service({"source": {}})

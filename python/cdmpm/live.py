@@ -174,7 +174,9 @@ class Service:
             await self._take(state, sink, await link.read())
 
     async def _take(self, state: StateDir, sink, snap) -> None:
+        t0 = time.perf_counter()
         taken: Taken = await asyncio.to_thread(state.take, snap)
+        seconds = time.perf_counter() - t0
         adm = taken.admission
         if adm.action == "reject":
             log_event(logging.WARNING, "scan_rejected", count=adm.count, reason=adm.reason, detail=adm.detail,
@@ -188,7 +190,7 @@ class Service:
         if adm.missing:
             log_event(logging.WARNING, "scans_missing", first=adm.count - adm.missing, last=adm.count - 1,
                       missing=adm.missing)
-        log_event(logging.DEBUG, "scan", count=adm.count)
+        log_event(logging.DEBUG, "scan", count=adm.count, seconds=seconds)
         rep = taken.report
         if rep is not None:
             for i in range(len(rep)):
