@@ -27,7 +27,7 @@ import cdmpm
 import numpy as np
 import pytest
 from asyncua import Client, Server, ua
-from cdmpm import MismatchMonitor, scenarios
+from cdmpm import MismatchMonitor, cli, scenarios
 from cdmpm.errors import DataError, ParameterError
 from cdmpm.liveconfig import ServiceConfig, read_config
 from cdmpm.scangate import ScanGate, Snapshot
@@ -347,7 +347,7 @@ def live(plant, tmp_path):
 # -- end to end -----------------------------------------------------------------------------------------------------
 
 
-def test_rows_equal_batch_scoring_and_the_outputs_match_the_last_row(live, plant, tmp_path):
+def test_rows_equal_batch_scoring_and_the_outputs_match_the_last_row(live, plant, tmp_path, capsys):
     live.source.publish(FIRST, plant["y"][FIRST], plant["u"][FIRST], plant["ts"][FIRST])
     live.start_service()
     t0 = time.perf_counter()
@@ -373,7 +373,9 @@ def test_rows_equal_batch_scoring_and_the_outputs_match_the_last_row(live, plant
     st = status(live.state_dir)
     assert st["checkpoint_scan"] == LAST - 1 and st["logged_scans"] == 0 and not st["running"]
     assert st["windows"] == len(ref) and st["verdict"] == last["verdict"]
-    line = _run("serve", "--status", str(live.state_dir)).stdout
+    capsys.readouterr()
+    assert cli.main(["serve", "--status", str(live.state_dir)]) == 0
+    line = capsys.readouterr().out
     assert f"checkpoint_scan={LAST - 1}" in line and f"windows={len(ref)}" in line and "running=no" in line
     log = live.log_text()
     assert log.count("event=window ") == len(ref) and "event=stopped" in log
@@ -453,25 +455,27 @@ def test_bad_values_are_rejected_counted_and_change_nothing(live, plant, tmp_pat
         live.sink.wait_for("RejectedScans", rejected)
 
     injected = {}
-    for k in range(FIRST, LAST):
-        if k == FIRST + 100:
+    end = FIRST + WINDOW + STEP + 10  # two windows; the bad values go into the first
+    for k in range(FIRST, end):
+        if k == FIRST + 60:
             bad(k, p["y"][k][:-1], p["u"][k], "wrong_length")
             bad(k, p["y"][k], p["u"][k][:-2], "wrong_length")
             injected[k] = 2
-        if k == FIRST + 250:
+        if k == FIRST + 120:
             bad(k, np.full(p["y"].shape[1], np.nan), p["u"][k], "nan_scan")
             injected[k] = 1
-        if k == FIRST + 350:
+        if k == FIRST + 180:
             bad(k, p["y"][k - 1], p["u"][k], "stale")
             injected[k] = 1
         live.feed(k)
-        if k == FIRST + 300:
+        if k == FIRST + 150:
             bad(k, p["y"][k] + 1.0, p["u"][k], "counter_repeated")
             bad(k - 7, p["y"][k - 7], p["u"][k - 7], "counter_backwards")
             injected[k] = 2
     assert live.sink.read("RejectedScans") == {"RejectedScans": rejected}
     assert live.stop_service() == 0
-    ref = reference(plant, range(FIRST, LAST))
+    ref = reference(plant, range(FIRST, end))
+    assert len(ref) == 2
     assert (live.state_dir / "report.csv").read_bytes() == csv_text(ref, tmp_path)
     log = live.log_text()
     assert log.count("event=scan_rejected") == rejected
@@ -701,13 +705,14 @@ def test_a_configuration_file_reads_with_paths_beside_it(tmp_path):
     assert ServiceConfig.from_dict(no_sink).sink is None
 
 
-def test_the_command_line_reports_a_bad_configuration_in_one_line(tmp_path):
+def test_the_command_line_reports_a_bad_configuration_in_one_line(tmp_path, capsys):
     (tmp_path / "service.toml").write_text('[source]\nendpoint = "opc.tcp://127.0.0.1:4840/"\n')
-    run = _run("serve", str(tmp_path / "service.toml"))
-    assert run.returncode == 2 and run.stderr.strip().count("\n") == 0
-    assert "cdmpm serve: error: [source] y is missing" in run.stderr
-    run = _run("serve")
-    assert run.returncode == 2 and "serve needs SERVICE.toml" in run.stderr
+    assert cli.main(["serve", str(tmp_path / "service.toml")]) == 2
+    err = capsys.readouterr().err
+    assert err.strip().count("\n") == 0 and "cdmpm serve: error: [source] y is missing" in err
+    assert cli.main(["serve"]) == 2 and "serve needs SERVICE.toml" in capsys.readouterr().err
+    assert cli.main(["serve", "--status", str(tmp_path / "nowhere")]) == 2
+    assert "no state directory" in capsys.readouterr().err
 
 
 def test_the_sink_publishes_every_part_the_monitor_has(tmp_path):
