@@ -446,43 +446,37 @@ def test_bad_values_are_rejected_counted_and_change_nothing(live, plant, tmp_pat
     p = plant
     live.source.publish(FIRST, p["y"][FIRST], p["u"][FIRST], p["ts"][FIRST])
     live.start_service()
-    rejected = 0
+    expected: list = []
 
     def bad(count, y, u, reason):
-        nonlocal rejected
-        live.source.publish(count, y, u, p["ts"][min(count, LAST - 1)])
-        rejected += 1
-        live.sink.wait_for("RejectedScans", rejected)
+        live.source.publish(count, y, u, p["ts"][count])
+        expected.append(reason)
+        live.sink.wait_for("RejectedScans", len(expected))
 
-    injected = {}
     end = FIRST + WINDOW + STEP + 10  # two windows; the bad values go into the first
     for k in range(FIRST, end):
+        # before the good scan k, with its count: the good one is then taken as if nothing had happened
         if k == FIRST + 60:
             bad(k, p["y"][k][:-1], p["u"][k], "wrong_length")
             bad(k, p["y"][k], p["u"][k][:-2], "wrong_length")
-            injected[k] = 2
         if k == FIRST + 120:
             bad(k, np.full(p["y"].shape[1], np.nan), p["u"][k], "nan_scan")
-            injected[k] = 1
         if k == FIRST + 180:
             bad(k, p["y"][k - 1], p["u"][k], "stale")
-            injected[k] = 1
         live.feed(k)
+        # after the good scan k: its count again with other values, then a count from the past
         if k == FIRST + 150:
             bad(k, p["y"][k] + 1.0, p["u"][k], "counter_repeated")
             bad(k - 7, p["y"][k - 7], p["u"][k - 7], "counter_backwards")
-            injected[k] = 2
-    assert live.sink.read("RejectedScans") == {"RejectedScans": rejected}
+    assert live.sink.read("RejectedScans") == {"RejectedScans": len(expected)}
     assert live.stop_service() == 0
     ref = reference(plant, range(FIRST, end))
     assert len(ref) == 2
     assert (live.state_dir / "report.csv").read_bytes() == csv_text(ref, tmp_path)
-    log = live.log_text()
-    assert log.count("event=scan_rejected") == rejected
-    for reason, n in (("wrong_length", 2), ("nan_scan", 1), ("stale", 1), ("counter_repeated", 1),
-                      ("counter_backwards", 1)):
-        assert log.count(f"reason={reason} ") == n, reason
-    assert status(live.state_dir)["rejected"] == rejected == sum(injected.values())
+    logged = [line.split("reason=")[1].split()[0] for line in live.log_text().splitlines()
+              if "event=scan_rejected" in line]
+    assert logged == expected
+    assert status(live.state_dir)["rejected"] == len(expected) == 6
 
 
 def test_once_takes_the_current_scan_and_exits(live, plant):
