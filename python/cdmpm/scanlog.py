@@ -6,14 +6,15 @@ finds it (its length prefix runs past the end of the file, or its CRC-32 does no
 the last complete record. That scan was never used: it is read again from the source, or counted as missing.
 
 File layout: the 8 bytes ``MAGIC``, then records of ``<u32 payload length><u32 CRC-32 of the payload><payload>``
-(little endian). A payload starts with ``<u8 kind><i64 count><f64 ts><u64 rejected>``:
+(little endian). A payload starts with ``<u8 kind><i64 count><f64 ts><i64 rejected>``, ``rejected`` being the
+number of rejected scans so far (so the count survives the restart of the log after a checkpoint):
 
 - kind ``H`` (header, the first record of every file): ``count`` is the last scan count the checkpoint holds
-  (-1 before the first one), ``rejected`` the number of rejected scans so far;
+  (-1 before the first one);
 - kind ``S`` (an accepted scan): ``count`` its scan count, ``ts`` its timestamp (NaN if unknown), then
   ``<u32 n_bins><u32 n_actuators>`` and the float64 values of y and u;
-- kind ``R`` (a rejected scan): ``count`` the scan count read (-1 if it was unreadable), ``rejected`` the running
-  total including this one, then the reason code as UTF-8.
+- kind ``R`` (a rejected scan): ``count`` the scan count read (-1 if it was unreadable), ``rejected`` including
+  this one, then the reason code as UTF-8.
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ import numpy as np
 
 from .errors import DataError
 
-__all__ = ["LogRecord", "ScanLog", "MAGIC"]
+__all__ = ["MAGIC", "LogRecord", "ScanLog", "read_records"]
 
 MAGIC = b"CDMPMSL1"
 _FRAME = struct.Struct("<II")
