@@ -266,11 +266,9 @@ class SinkReader:
 class Live:
     """Everything one live test needs: the source, a ``cdmpm serve`` subprocess, a sink reader."""
 
-    def __init__(self, plant, tmp_path, **source_options):
+    def __init__(self, plant, tmp_path, bus: Bus, source: ControlSystem, **source_options):
         self.plant, self.tmp = plant, tmp_path
-        self.bus = Bus()
-        n_bins, n_act = plant["y"].shape[1], plant["u"].shape[1]
-        self.source = ControlSystem(self.bus, free_port(), n_bins, n_act)
+        self.bus, self.source = bus, source
         self.sink_endpoint = f"opc.tcp://127.0.0.1:{free_port()}/cdmpm/"
         self.state_dir = tmp_path / "state"
         self.config = tmp_path / "service.toml"
@@ -316,8 +314,6 @@ class Live:
             self.process.kill()
             self.process.wait(WAIT)
         self.sink.close()
-        self.source.stop()
-        self.bus.close()
 
 
 def _env() -> dict:
@@ -336,10 +332,22 @@ def _run(*args) -> subprocess.CompletedProcess:
                           env=_env())
 
 
+@pytest.fixture(scope="module")
+def control_system(plant):
+    """One control system's server for the module (its start takes asyncua a second or two of CPU)."""
+    bus = Bus()
+    source = ControlSystem(bus, free_port(), plant["y"].shape[1], plant["u"].shape[1])
+    yield bus, source
+    source.stop()
+    bus.close()
+
+
 @pytest.fixture
-def live(plant, tmp_path):
-    setup = Live(plant, tmp_path)
-    setup.source.start()
+def live(plant, tmp_path, control_system):
+    bus, source = control_system
+    if source.server is None:  # a test before stopped it
+        source.start()
+    setup = Live(plant, tmp_path, bus, source)
     yield setup
     setup.close()
 
