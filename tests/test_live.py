@@ -634,6 +634,8 @@ def test_a_crash_after_the_rows_and_before_the_checkpoint_writes_each_row_once(p
         fh.write(_scan(FIRST + 251, np.random.default_rng(3)).encode()[:-5])  # and a torn record
     state = StateDir.open(cut, plant["path"])
     assert state.replayed == STEP and state.dropped_bytes > 0 and state.position == FIRST + WINDOW + STEP - 1
+    st = status(cut)  # the replay ended with a checkpoint, and only then was the log restarted
+    assert st["checkpoint_scan"] == state.position and st["logged_scans"] == 0 and st["windows"] == 2
     state.close()
     assert _feed_dir(plant, cut, range(FIRST + WINDOW + STEP, FIRST + 330))
     assert (cut / "report.csv").read_bytes() == (tmp_path / "whole" / "report.csv").read_bytes()

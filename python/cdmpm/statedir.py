@@ -13,7 +13,7 @@ Protocol of one accepted scan: append it to the log (flushed to disk) -> feed th
 append their rows to the CSV (flushed) -> checkpoint -> restart the log with a header naming the checkpoint.
 On start: load the checkpoint (or, the first time, the configured monitor, which is only read), cut the CSV back
 to the rows the checkpoint has produced (a crash after the rows but before the checkpoint left rows that the
-replay writes again), replay the log records after the checkpoint through the same steps, and continue. A kill
+replay writes again), replay the log records after the checkpoint (feed, rows), checkpoint once, and continue. A kill
 at any point therefore ends with the rows of an uninterrupted run, each scan used once.
 """
 
@@ -163,8 +163,10 @@ class StateDir:
             if adm.action != "accept":
                 raise DataError(f"{log.path}: logged scan {rec.count} does not follow scan {self.gate.last_count} "
                                 f"({adm.reason or adm.action})")
-            self._use(adm, rec.ts)
+            self._use(adm, rec.ts, checkpoint=False)
             self.replayed += 1
+        # One checkpoint after the replay: the log is restarted only once every record in it has been used again.
+        self.checkpoint()
 
     def _open_csv(self, rows: int) -> None:
         """Create the CSV, or cut it back to its header and the first ``rows`` rows (see the module docstring)."""
@@ -205,7 +207,7 @@ class StateDir:
         self._log.append(LogRecord(SCAN, adm.count, snap.ts, self.rejected, adm.y, adm.u))
         return Taken(adm, self._use(adm, snap.ts))
 
-    def _use(self, adm: Admission, ts: float) -> MonitorReport:
+    def _use(self, adm: Admission, ts: float, *, checkpoint: bool = True) -> MonitorReport:
         mon = self.monitor
         assert adm.y is not None and adm.u is not None
         if not self.started:
@@ -225,7 +227,8 @@ class StateDir:
         if len(rep):
             self._append_rows(rep)
             self.last_row = _row_of_report(rep, len(rep) - 1)
-            self.checkpoint()
+            if checkpoint:
+                self.checkpoint()
         return rep
 
     def _append_rows(self, rep: MonitorReport) -> None:
