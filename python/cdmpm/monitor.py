@@ -299,7 +299,7 @@ class MismatchMonitor(ParamsMixin):
 
     # -- score --------------------------------------------------------------------------------------------------------
 
-    def score(self, y, u, *, t0: int = 0, ts=None, progress: bool = False) -> MonitorReport:
+    def score(self, y, u, *, t0: int = 0, ts=None, progress: bool = False, client=None) -> MonitorReport:
         """Score every complete window of ``(y, u)``: one report row per window.
 
         Windows end at ``t0 + window, t0 + window + step, ...`` (``end`` counts scans from ``t0``); the votes start
@@ -315,6 +315,10 @@ class MismatchMonitor(ParamsMixin):
             Timestamps of the scans (the report's ``ts`` is that of each window's last scan).
         progress : bool
             Show a progress bar.
+        client : distributed.Client, optional
+            Identify the windows as tasks on this Dask cluster (:mod:`cdmpm.cluster`; needs the ``dask`` extra);
+            ``y``, ``u`` and ``ts`` may then be dask arrays (a :func:`cdmpm.io.open_zarr` record), which are read
+            window by window on the workers, never whole. The rows equal those of the serial ``score`` bit for bit.
 
         Returns
         -------
@@ -323,12 +327,17 @@ class MismatchMonitor(ParamsMixin):
         self._check_fitted()
         setup = self._setup()
         t0 = check_int(t0, "t0", minimum=0)
-        y, u = self._arrays(y, u, setup, "y", "u")
-        ts = timestamps(ts, y.shape[0])
-        ends = window_ends(y.shape[0], setup.window, setup.step)
-        rows = self._rows(y, u, ends, self.identifier_, setup, progress=progress)
-        rep, _ = self._report(ends + t0, ts[ends - 1] if ends.size else ts[:0], rows,
-                              setup.votes.start(setup.parts), setup)
+        if client is None:
+            y, u = self._arrays(y, u, setup, "y", "u")
+            ts = timestamps(ts, y.shape[0])
+            ends = window_ends(y.shape[0], setup.window, setup.step)
+            rows = self._rows(y, u, ends, self.identifier_, setup, progress=progress)
+            ts_end = ts[ends - 1] if ends.size else ts[:0]
+        else:
+            from . import cluster
+
+            ends, rows, ts_end = cluster.score_windows(self, y, u, ts, setup, client, progress=progress)
+        rep, _ = self._report(ends + t0, ts_end, rows, setup.votes.start(setup.parts), setup)
         return rep
 
     def _decision(self, part: str, x, setup: _Setup) -> float:
