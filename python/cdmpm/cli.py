@@ -1,4 +1,5 @@
-"""The ``cdmpm`` command line: ``demo``, ``monitor``, ``study``, ``simulate``, ``identify``, ``scenarios``.
+"""The ``cdmpm`` command line: ``demo``, ``monitor``, ``study``, ``simulate``, ``identify``, ``scenarios``,
+``convert`` (NPZ / CSV to a Zarr record) and ``fleet`` (many loops on a Dask cluster).
 
 Every command that writes files refuses to overwrite existing ones unless given ``--overwrite``.
 """
@@ -6,6 +7,7 @@ Every command that writes files refuses to overwrite existing ones unless given 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import pathlib
 import sys
@@ -160,7 +162,8 @@ def cmd_study(args) -> int:
             raise FileExistsError(f"{path} exists; pass --overwrite to replace it")
     if args.grid:
         return _study_grid(args)
-    results = run_study(args.scenarios or None, args.seeds, progress=not args.quiet)
+    with _client(args) as client:
+        results = run_study(args.scenarios or None, args.seeds, progress=not args.quiet, client=client)
     print(format_study(results))
     if args.json:
         _write_json(pathlib.Path(args.json), {"results": results}, args.overwrite)
@@ -188,9 +191,12 @@ def _study_grid(args) -> int:
     options = parse(args.option, "--option")
     identify_options = parse(args.identify_option, "--identify-option")
     seeds = range(args.n_seeds) if args.n_seeds is not None else args.seeds
-    results = grid.run_grid(args.conditions, args.scenarios, seeds, cache_dir=args.cache, jobs=args.jobs,
-                            options=options, identify_options=identify_options, progress=not args.quiet,
-                            identify=not args.cached_only)
+    if (args.scheduler or args.workers) and args.jobs > 1:
+        raise CdmpmError("give --jobs (local processes) or --scheduler/--workers (a Dask cluster), not both")
+    with _client(args) as client:
+        results = grid.run_grid(args.conditions, args.scenarios, seeds, cache_dir=args.cache, jobs=args.jobs,
+                                options=options, identify_options=identify_options, progress=not args.quiet,
+                                identify=not args.cached_only, client=client)
     print(grid.format_summary(grid.summarise(results)))
     if args.csv:
         grid.write_csv(args.csv, results)
@@ -199,6 +205,62 @@ def _study_grid(args) -> int:
         _write_json(pathlib.Path(args.json), {"results": results}, args.overwrite)
         print(f"wrote {args.json}")
     return 0
+
+
+def _client(args):
+    """A Dask client for ``--scheduler ADDRESS`` or ``--workers N`` (a local cluster), else no client."""
+    if args.scheduler is None and args.workers is None:
+        return contextlib.nullcontext(None)
+    from .cluster import connect
+
+    return connect(args.scheduler, args.workers)
+
+
+def cmd_convert(args) -> int:
+    """Convert an NPZ data file or CSV exports to a Zarr record, a block of scans at a time."""
+    from .convert import convert, read_numbers
+
+    centres = read_numbers(args.centres, "centres") if args.centres else None
+    valid = read_numbers(args.valid_bins, "valid_bins") if args.valid_bins else None
+    t = time.perf_counter()
+    rec = convert(args.source, args.target, u=args.u, centres=centres, bin_width=args.bin_width,
+                  scan_interval=args.scan_interval, valid_bins=valid, chunk_scans=args.chunk_scans,
+                  overwrite=args.overwrite, progress=not args.quiet)
+    dt = time.perf_counter() - t
+    print(f"wrote {rec.path}: {rec.n_scans} scans, {rec.n_bins} bins, {rec.centres.size} actuators "
+          f"({dt:.1f} s, {rec.n_scans / max(dt, 1e-9):,.0f} scans/s)")
+    return 0
+
+
+def cmd_fleet(args) -> int:
+    """Score every loop of a fleet file on a Dask cluster; one report per loop and the fleet summary."""
+    from . import fleet
+
+    flt = fleet.read_fleet(args.fleet)
+    out = pathlib.Path(args.out)
+    fleet.check_outputs(flt, out, args.overwrite)
+    out.mkdir(parents=True, exist_ok=True)
+    n = len(flt.loops)
+
+    def done(i, result):
+        fleet.write_loop(result, out, overwrite=args.overwrite)
+        if not args.quiet:
+            fleet.say_loop(i, n, result)
+
+    t = time.perf_counter()
+    from .cluster import connect
+
+    with connect(args.scheduler, args.workers) as client:  # a local cluster unless --scheduler
+        if not args.quiet:
+            print(f"fleet {flt.name}: {n} loops on {len(client.nthreads())} workers", file=sys.stderr)
+        results = fleet.run_fleet(flt, client, progress=not args.quiet, on_loop=done)
+    summary = fleet.write_outputs(flt, results, out, overwrite=args.overwrite)
+    print(f"{summary['loops_ok']} of {n} loops scored, {summary['loops_failed']} failed "
+          f"({time.perf_counter() - t:.1f} s); wrote {out}")
+    for r in results:
+        if r.status != "ok":
+            print(f"  {r.loop.name}: failed: {r.error}", file=sys.stderr)
+    return 0 if summary["loops_failed"] == 0 else 1
 
 
 def cmd_simulate(args) -> int:
@@ -317,9 +379,31 @@ def build_parser() -> argparse.ArgumentParser:
                         "(operating_point=window); use a separate --cache per setting")
     p.add_argument("--cached-only", action="store_true", help="--grid: score only the runs already in the cache")
     p.add_argument("--csv", help="--grid: write one row per run to this CSV file")
+    _cluster_options(p, "the runs (the grid's identification)", default_local=False)
     p.add_argument("--overwrite", action="store_true")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_study)
+
+    p = sub.add_parser("convert", help="convert an NPZ data file or CSV exports to a Zarr record (in chunks)")
+    p.add_argument("source", help="NPZ data file, or the CSV export of y (one row per scan)")
+    p.add_argument("target", help="the Zarr store to write (a folder, e.g. record.zarr)")
+    p.add_argument("--u", help="CSV: the export of u (one row per scan)")
+    p.add_argument("--centres", help="CSV: a text file of the actuator centres in bin coordinates")
+    p.add_argument("--bin-width", type=float, help="CSV: bin width in mm")
+    p.add_argument("--scan-interval", type=float, help="CSV: seconds between scans (timestamps 0, dt, 2 dt, ...)")
+    p.add_argument("--valid-bins", help="CSV: a text file of 0/1 per bin (default all bins)")
+    p.add_argument("--chunk-scans", type=int, default=4096, help="scans per chunk of the store (default 4096)")
+    p.add_argument("--overwrite", action="store_true")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_convert)
+
+    p = sub.add_parser("fleet", help="score the loops of a fleet file (TOML) on a Dask cluster")
+    p.add_argument("fleet", help="fleet file: [[loop]] tables of name, monitor (saved), data (Zarr record or NPZ)")
+    p.add_argument("--out", required=True, help="folder for the reports and the fleet summary")
+    _cluster_options(p, "the windows", default_local=True)
+    p.add_argument("--overwrite", action="store_true", help="replace the outputs of an earlier run")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_fleet)
 
     p = sub.add_parser("simulate", help="simulate a scenario to an NPZ data file")
     p.add_argument("config", help="scenario TOML file, or a built-in scenario name (see `cdmpm scenarios`)")
@@ -348,6 +432,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--overwrite", action="store_true")
     p.set_defaults(func=cmd_identify)
     return parser
+
+
+def _cluster_options(p, what: str, *, default_local: bool) -> None:
+    group = p.add_mutually_exclusive_group()
+    group.add_argument("--scheduler", metavar="ADDRESS", help=f"run {what} on the Dask cluster of this scheduler "
+                       "(tcp://host:8786)")
+    default = " (default: one per core)" if default_local else ""
+    group.add_argument("--workers", type=_positive_int, metavar="N",
+                       help=f"run {what} on a local Dask cluster of N worker processes{default}")
+
+
+def _positive_int(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {n}")
+    return n
 
 
 def main(argv=None) -> int:

@@ -93,7 +93,7 @@ def _check_lazy(mon, y, u, setup) -> None:
         if x.shape[0] == 0 or x.shape[1] == 0:
             raise DimensionError(f"{name} must not be empty, got shape {x.shape}")
         dt = np.dtype(x.dtype)
-        if not (np.issubdtype(dt, np.number) or dt == bool) or np.issubdtype(dt, np.complexfloating):
+        if not (np.issubdtype(dt, np.number) or dt.kind == "b") or np.issubdtype(dt, np.complexfloating):
             raise TypeError(f"{name} must hold real numbers, got dtype {dt}")
     if y.shape[0] != u.shape[0]:
         raise DimensionError(f"y and u must have the same number of scans, got {y.shape[0]} and {u.shape[0]}")

@@ -257,7 +257,8 @@ def _identify_seed(job) -> tuple:
 
 
 def run_grid(conditions=None, cases=None, seeds=range(20), *, cache_dir=".cache/grid", jobs: int = 1,
-             options=None, identify_options=None, progress: bool = False, identify: bool = True) -> list:
+             options=None, identify_options=None, progress: bool = False, identify: bool = True,
+             client=None) -> list:
     """Run the condition grid: identify what the cache lacks (``jobs`` processes), then score every run.
 
     Parameters
@@ -276,6 +277,9 @@ def run_grid(conditions=None, cases=None, seeds=range(20), *, cache_dir=".cache/
         cached with other settings are identified again, so keep one ``cache_dir`` per setting.
     identify : bool
         False scores only the runs already in the cache.
+    client : distributed.Client, optional
+        Identify on this Dask cluster instead (one task per condition and seed; ``jobs`` is then not used). Its
+        workers write the cache, so ``cache_dir`` must be a folder they share with the client.
 
     Returns
     -------
@@ -294,7 +298,13 @@ def run_grid(conditions=None, cases=None, seeds=range(20), *, cache_dir=".cache/
         # seed-major: early seeds first
         todo = [(c, s, cache_dir, cases, identify_options) for s in seeds for c in conditions]
         t = time.perf_counter()
-        if jobs > 1:
+        if client is not None:
+            from .cluster import map_unordered
+
+            if jobs > 1:
+                raise ValueError("give jobs (local processes) or a Dask client, not both")
+            _report_progress((r for _, r in map_unordered(client, _identify_seed, todo)), len(todo), t, progress)
+        elif jobs > 1:
             with mp.get_context("spawn").Pool(jobs) as pool:
                 done = pool.imap_unordered(_identify_seed, todo)
                 _report_progress(done, len(todo), t, progress)

@@ -1,5 +1,10 @@
-"""Data files: NPZ with keys ``y, u, ts, centres, bin_width`` (optional ``valid_bins``), and CSV exports with one
-row per scan (SPEC section 6). Nothing here unpickles: NPZ files are read with ``allow_pickle=False``."""
+"""Data files: NPZ with keys ``y, u, ts, centres, bin_width`` (optional ``valid_bins``), CSV exports with one
+row per scan (SPEC section 6), and records in Zarr stores read lazily as dask arrays (:func:`save_zarr`,
+:func:`open_zarr`, from :mod:`cdmpm.zarr_record`; the ``dask`` extra). Nothing here unpickles: NPZ files are read
+with ``allow_pickle=False``.
+
+:func:`load_csv` reads a whole export into memory; ``cdmpm convert`` (:func:`cdmpm.convert.convert`) streams a
+long one into a Zarr record instead."""
 
 from __future__ import annotations
 
@@ -18,8 +23,9 @@ from ._validate import (
     refuse_overwrite,
 )
 from .errors import DataError, DimensionError
+from .zarr_record import ZarrRecord, ZarrWriter, open_zarr, save_zarr
 
-__all__ = ["CDData", "load_data", "save_data", "load_csv"]
+__all__ = ["CDData", "ZarrRecord", "ZarrWriter", "load_data", "load_csv", "open_zarr", "save_data", "save_zarr"]
 
 
 @dataclass(frozen=True)

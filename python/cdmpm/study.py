@@ -8,6 +8,8 @@ fraction of windows with exactly the expected verdict before and after.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+
 import numpy as np
 
 from . import scenarios as _scenarios
@@ -42,28 +44,54 @@ def evaluate(scenario, report) -> dict:
     return out
 
 
-def run_study(names=None, seeds=(0, 1, 2), *, progress: bool = False, **monitor_options) -> list:
-    """Run the study; returns one :func:`evaluate` dict per (scenario, seed), with ``seed`` added."""
+def run_study(names=None, seeds=(0, 1, 2), *, progress: bool = False, client=None, **monitor_options) -> list:
+    """Run the study; returns one :func:`evaluate` dict per (scenario, seed), with ``seed`` added.
+
+    ``client``: a ``distributed.Client``; each (scenario, seed) is then a task on its cluster (the results are the
+    same, in the same order).
+    """
     matrix = _scenarios.scenario_matrix()
     names = list(matrix) if names is None else list(names)
-    results = []
-    items = [(n, s) for n in names for s in seeds]
+    jobs = [(n, int(s), monitor_options) for n in names for s in seeds]
+    for name in names:  # an unknown name fails here, before any run
+        if name not in matrix:
+            _scenarios.get(name)
+    bar = None
     if progress:
         from tqdm import tqdm
 
-        items = tqdm(items, desc="scenarios", unit="run")
-    for name, seed in items:
-        scen = matrix[name] if name in matrix else _scenarios.get(name)
-        sim = scen.run(seed)
-        proc = scen.process
-        a, b = scen.training
-        mon = MismatchMonitor(centres=proc.centres, bin_width=proc.bin_width, delay=proc.delay, **monitor_options)
-        mon.fit(sim.y[a:b], sim.u[a:b])
-        rep = mon.score(sim.y[b:], sim.u[b:], t0=b)
-        res = evaluate(scen, rep)
-        res["seed"] = int(seed)
-        results.append(res)
+        bar = tqdm(total=len(jobs), desc="scenarios", unit="run")
+    done: Iterator[tuple]
+    if client is None:
+        done = ((i, _run_one(job)) for i, job in enumerate(jobs))
+    else:
+        from .cluster import map_unordered
+
+        done = map_unordered(client, _run_one, jobs)
+    results: list = [None] * len(jobs)
+    for i, res in done:
+        results[i] = res
+        if bar is not None:
+            bar.update(1)
+    if bar is not None:
+        bar.close()
     return results
+
+
+def _run_one(job: tuple) -> dict:
+    """One (scenario, seed) of the study: simulate, train, score, evaluate."""
+    name, seed, monitor_options = job
+    matrix = _scenarios.scenario_matrix()
+    scen = matrix[name] if name in matrix else _scenarios.get(name)
+    sim = scen.run(seed)
+    proc = scen.process
+    a, b = scen.training
+    mon = MismatchMonitor(centres=proc.centres, bin_width=proc.bin_width, delay=proc.delay, **monitor_options)
+    mon.fit(sim.y[a:b], sim.u[a:b])
+    rep = mon.score(sim.y[b:], sim.u[b:], t0=b)
+    res = evaluate(scen, rep)
+    res["seed"] = int(seed)
+    return res
 
 
 def format_study(results) -> str:

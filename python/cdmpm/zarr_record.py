@@ -131,13 +131,15 @@ class ZarrWriter:
         n_bins = int(group["y"].shape[1])
         if self._valid is not None:
             self._valid = as_bool_mask(self._valid, "valid_bins", n_bins)
-        for key, mine, theirs in (("centres", self.centres, np.asarray(attrs["centres"], float)),
-                                  ("bin_width", self.bin_width, attrs["bin_width"]),
-                                  ("valid_bins", self._valid, np.asarray(attrs["valid_bins"], bool)),
-                                  ("scan_interval", self.scan_interval, attrs.get("scan_interval"))):
+        pairs: tuple[tuple[str, Any, Any], ...] = (
+            ("centres", self.centres, np.asarray(attrs["centres"], float)),
+            ("bin_width", self.bin_width, attrs["bin_width"]),
+            ("valid_bins", self._valid, np.asarray(attrs["valid_bins"], bool)),
+            ("scan_interval", self.scan_interval, attrs.get("scan_interval")))
+        for key, mine, theirs in pairs:
             if key in ("valid_bins", "scan_interval") and mine is None:
                 continue  # not given: the record's own
-            if np.shape(mine) != np.shape(theirs) or not np.array_equal(mine, theirs):
+            if theirs is None or np.shape(mine) != np.shape(theirs) or not np.array_equal(mine, theirs):
                 raise DataError(f"cannot append to {self.path}: its {key} differs from the one given")
         self._group = group
         self._attrs = attrs
