@@ -299,8 +299,9 @@ def _jsonable(obj):
     return obj
 
 
-def say_loop(i: int, n: int, result: LoopResult, stream=sys.stderr) -> None:
-    """One progress line per finished loop."""
+def say_loop(i: int, n: int, result: LoopResult, stream=None) -> None:
+    """One progress line per finished loop (on ``stream``, default standard error)."""
+    stream = sys.stderr if stream is None else stream
     if result.report is None:
         print(f"[{i + 1}/{n}] {result.loop.name}: FAILED ({result.error})", file=stream, flush=True)
         return
