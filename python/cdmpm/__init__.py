@@ -1,6 +1,6 @@
 """cdmpm: model-plant mismatch detection for cross-directional processes from routine closed-loop data."""
 
-from . import datasets, detectors, features, grid, io, reference, scenarios, votes, windows
+from . import cluster, convert, datasets, detectors, features, fleet, grid, io, reference, scenarios, votes, windows
 from .detectors import Calibration, GaussianModel, OneClassModel, PartDetector
 from .errors import CdmpmError, DataError, DimensionError, NotIdentifiableError, ParameterError
 from .features import FeatureMap, NoiseFeatures, SpatialFeatures, TemporalFeatures, register_part
@@ -58,7 +58,10 @@ __all__ = [
     "Realism",
     "SimulationResult",
     "SolverStats",
+    "cluster",
+    "convert",
     "datasets",
+    "fleet",
     "detectors",
     "grid",
     "io",

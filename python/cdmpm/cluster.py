@@ -117,6 +117,9 @@ def score_windows(mon, y, u, ts, setup, client, *, progress: bool = False) -> tu
     """The window ends, their rows (identified on the cluster) and end timestamps of ``score(..., client=)``."""
     lazy = is_dask_array(y) or is_dask_array(u)
     if lazy:
+        # An array in memory beside a dask one is converted and checked whole, as without a client.
+        y = y if is_dask_array(y) else as_float_matrix(y, "y", allow_nan=True)
+        u = u if is_dask_array(u) else as_float_matrix(u, "u", allow_nan=True)
         _check_lazy(mon, y, u, setup)
     else:
         y, u = mon._arrays(y, u, setup, "y", "u")
@@ -149,7 +152,27 @@ def window_rows(mon, y, u, ends: np.ndarray, identifier, setup, client, *, progr
                 desc: str = "windows") -> list:
     """The rows (``MismatchMonitor._row``) of the windows ending at ``ends``, identified as tasks on ``client``.
 
-    ``y`` and ``u`` are checked arrays in memory or dask arrays; the rows are returned in the order of ``ends``.
+    Parameters
+    ----------
+    mon : MismatchMonitor
+    y, u : ndarray or dask.array.Array
+        Checked arrays in memory, or dask arrays (read slice by slice on the workers).
+    ends : ndarray of int
+        Window ends (exclusive) in scans of ``y``.
+    identifier : WindowIdentifier
+        The fitted identifier every window is identified with.
+    setup
+        The monitor's checked configuration (``MismatchMonitor._setup()``).
+    client : distributed.Client
+    progress : bool
+        A progress bar of the windows identified.
+    desc : str
+        Its label.
+
+    Returns
+    -------
+    list of dict
+        One row per window, in the order of ``ends``.
     """
     if ends.size == 0:
         return []
@@ -229,9 +252,20 @@ def _bar(show: bool, total: int, desc: str):
 
 
 def map_unordered(client, fn: Callable, items: Sequence | Iterable) -> Iterator[tuple]:
-    """``fn(item)`` for every item as tasks on ``client``: yield ``(index, result)`` in the order they finish.
+    """``fn(item)`` for every item as tasks on ``client``, a few per worker thread in flight at a time.
 
-    At most a few tasks per worker thread are queued at once (their arguments are small: seeds and names).
+    Parameters
+    ----------
+    client : distributed.Client
+    fn : callable
+        A function the workers can import (a module-level function of cdmpm or of the caller's module).
+    items : sequence
+        Its arguments, one task each (small: seeds, names).
+
+    Yields
+    ------
+    (int, object)
+        The item's index and ``fn(item)``, in the order the tasks finish. A task's error is raised here.
     """
     items = list(items)
 

@@ -89,7 +89,27 @@ class LoopResult:
 
 
 def read_fleet(path) -> Fleet:
-    """Read and check a fleet file; errors name the file, the loop and the key."""
+    """Read and check a fleet file (module docstring).
+
+    Parameters
+    ----------
+    path : path
+        The TOML file; relative paths in it are taken from its folder.
+
+    Returns
+    -------
+    Fleet
+
+    Raises
+    ------
+    FileNotFoundError
+        No file at ``path``.
+    DataError
+        Not valid TOML.
+    ParameterError
+        A key is unknown, missing or of the wrong type, or a loop's name is unsafe or used twice; the message names
+        the file, the loop and the key.
+    """
     path = pathlib.Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"no fleet file at {path}")
@@ -165,9 +185,22 @@ def _record(path: pathlib.Path) -> tuple:
 
 def run_fleet(fleet: Fleet, client, *, progress: bool = False,
               on_loop: Callable[[int, LoopResult], None] | None = None) -> list:
-    """Score every loop of ``fleet`` with its windows as tasks on ``client``; one :class:`LoopResult` per loop.
+    """Score every loop of ``fleet`` with its windows as tasks on ``client``.
 
-    ``on_loop(i, result)`` is called as each loop finishes (to write its report and say so).
+    Parameters
+    ----------
+    fleet : Fleet
+    client : distributed.Client
+    progress : bool
+        A progress bar of each loop's windows.
+    on_loop : callable, optional
+        ``on_loop(i, result)`` as each loop finishes (to write its report and say so).
+
+    Returns
+    -------
+    list of LoopResult
+        In the fleet's order; a loop that failed has ``status == "failed"`` and its error, the others their
+        report (equal to the serial ``score`` of their record).
     """
     from .monitor import MismatchMonitor
 
