@@ -14,8 +14,8 @@ in order to a Zarr record (:class:`cdmpm.io.ZarrWriter`). The segments are simul
 few at a time, so the client holds a few segments at most. At each join the loop restarts from a warmed-up state;
 the windows that straddle a join (window / segment, 2 %) see two runs.
 
-Peak memory per worker is the worker process's maximum resident set size (``getrusage``) over a cluster started
-for that scoring run alone, so it includes the worker's start (the imports) and nothing of the writing.
+Peak memory per worker is the worker process's peak resident set (VmHWM) on a cluster started for that scoring run
+alone, so it includes the worker's start (the imports) and nothing of the writing.
 """
 
 from __future__ import annotations
@@ -44,7 +44,16 @@ def _segment(job: tuple) -> tuple:
 
 
 def _peak_rss_mb() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # kB on Linux
+    """This process's peak resident set (MB): VmHWM, the high-water mark of its own memory map since it started.
+
+    Not ``getrusage``'s ``ru_maxrss``: Linux carries that over fork and exec, so a worker spawned by the client
+    would report the client's peak.
+    """
+    with open("/proc/self/status") as fh:
+        for line in fh:
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024.0  # kB
+    raise RuntimeError("no VmHWM in /proc/self/status (the benchmark's memory figures need Linux)")
 
 
 def _cpu_seconds() -> float:
