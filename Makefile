@@ -5,7 +5,7 @@ VENV    ?= .venv
 BIN      = $(VENV)/bin
 OUT     ?= cdmpm-demo
 
-.PHONY: help venv demo install test test-rust test-python lint bench bench-rust slow
+.PHONY: help venv demo install test test-rust test-python lint bench bench-rust bench-year slow
 
 help:  ## list the targets
 	@grep -E '^[a-z-]+:.*##' $(MAKEFILE_LIST) | sed -E 's/:.*## /\t/'
@@ -42,6 +42,9 @@ lint: install  ## clippy, rustfmt, ruff, mypy and the stub check of the Rust ext
 
 bench: install  ## Python benchmarks: Rust core against the NumPy baseline, in one run
 	$(BIN)/python benches/bench_identify.py
+
+bench-year: install  ## scoring a synthetic loop-month on 1 and 2 local Dask workers (benches/loop_year.py; drop --quick for a year)
+	$(BIN)/python benches/loop_year.py --quick
 
 bench-rust:  ## criterion benches of the Rust kernels
 	cargo bench -p cdmpm-core

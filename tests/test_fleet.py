@@ -57,6 +57,8 @@ def test_cluster_is_local_and_its_workers_import_this_cdmpm(client):
     seen = client.run(lambda: str(pathlib.Path(__import__("cdmpm").__file__).resolve()))
     assert len(seen) == 2 and set(seen.values()) == {str(here)}
     assert all(addr.startswith("tcp://127.0.0.1:") for addr in seen)
+    assert client.scheduler.address.startswith("tcp://127.0.0.1:") and client.dashboard_link.startswith(
+        "http://127.0.0.1:")
     env = client.run(lambda: os.environ.get("PYTHONPATH"))
     assert set(env.values()) == {os.environ.get("PYTHONPATH")}
 
@@ -130,6 +132,11 @@ def test_lazy_checks_read_nothing_and_values_are_checked_per_task(example2, clie
     mon, sim, b = example2
     y, u, ts = _short_record(sim, b, n=900)
     rec = io.save_zarr(tmp_path / "r.zarr", y=y[:, :100], u=u, centres=mon.centres, bin_width=mon.bin_width)
+    store = tmp_path / "r.zarr"
+    chunks = [p for p in store.rglob("*") if p.is_file() and "c" in p.relative_to(store).parts]
+    assert {c.relative_to(store).parts[0] for c in chunks} == {"y", "u"}  # ts is all NaN, the fill: no chunk
+    for chunk in chunks:  # garbage: reading any scan would fail with a codec error
+        chunk.write_bytes(b"garbage")
     with pytest.raises(DimensionError, match="100 bins but the monitor was fitted on 222"):
         mon.score(rec.y, rec.u, client=client)
     with pytest.raises(DataError, match="fewer than one window"):
@@ -149,16 +156,20 @@ def _fleet_files(tmp_path, example2) -> pathlib.Path:
     mon, sim, b = example2
     (tmp_path / "monitors").mkdir()
     mon.save(tmp_path / "monitors" / "pm1")
-    for i, name in enumerate(("pm1-weight", "pm1-moisture", "pm2-weight")):
+    for i, name in enumerate(("pm1-weight", "pm1-moisture")):
         a = b + 1000 * i
         io.save_zarr(tmp_path / f"{name}.zarr", y=sim.y[a:a + 1500], u=sim.u[a:a + 1500],
                      ts=12.0 * np.arange(1500), centres=mon.centres, bin_width=mon.bin_width, chunk_scans=500)
+    # A loop's data may also be an NPZ data file (scan interval 12 s: the same timestamps).
+    io.save_data(tmp_path / "pm2-weight.npz", io.CDData(sim.y[b + 2000:b + 3500], sim.u[b + 2000:b + 3500], 12.0,
+                                                        mon.centres, mon.bin_width, np.ones(sim.y.shape[1], bool)))
     # pm1-moisture's store is corrupt: a chunk of y holds garbage (a disk error, a truncated copy).
     chunk = sorted(p for p in (tmp_path / "pm1-moisture.zarr" / "y" / "c").rglob("*") if p.is_file())[1]
     chunk.write_bytes(b"\x00garbage" * 10)
     lines = ['[fleet]', 'name = "mill"']
-    for name in ("pm1-weight", "pm1-moisture", "pm2-weight"):
-        lines += ["", "[[loop]]", f'name = "{name}"', 'monitor = "monitors/pm1.json"', f'data = "{name}.zarr"']
+    for name, data in (("pm1-weight", "pm1-weight.zarr"), ("pm1-moisture", "pm1-moisture.zarr"),
+                       ("pm2-weight", "pm2-weight.npz")):
+        lines += ["", "[[loop]]", f'name = "{name}"', 'monitor = "monitors/pm1.json"', f'data = "{data}"']
     path = tmp_path / "fleet.toml"
     path.write_text("\n".join(lines) + "\n")
     return path

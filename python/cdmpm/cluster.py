@@ -52,7 +52,7 @@ def connect(scheduler: str | None = None, workers: int | None = None, *, threads
         stores at the same paths.
     workers : int, optional
         Worker processes of the local cluster (default: one per core). The local cluster listens on 127.0.0.1
-        only and has no dashboard; it is closed when the block ends.
+        only (its HTTP endpoint on a free port) and is closed when the block ends.
     threads_per_worker : int
         One by default: a window's identification is single-threaded numerics with Python in between, which
         processes, not threads, run in parallel.
@@ -69,8 +69,11 @@ def connect(scheduler: str | None = None, workers: int | None = None, *, threads
     n = (os.cpu_count() or 1) if workers is None else workers
     if isinstance(n, bool) or not isinstance(n, int) or n < 1:
         raise ParameterError(f"workers must be an integer >= 1, got {workers!r}")
+    # The scheduler's HTTP server runs even with dashboard_address=None (on port 8787, so a second cluster fails
+    # to start); a free port of 127.0.0.1 keeps it local and lets several clusters run side by side.
     with distributed.LocalCluster(n_workers=n, threads_per_worker=threads_per_worker, processes=True,
-                                  host="127.0.0.1", dashboard_address=None, memory_limit=memory_limit) as cluster:
+                                  host="127.0.0.1", dashboard_address="127.0.0.1:0",
+                                  memory_limit=memory_limit) as cluster:
         with distributed.Client(cluster) as client:
             yield client
 
