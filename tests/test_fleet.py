@@ -264,6 +264,9 @@ def test_connect_refuses_both_and_bad_counts(capsys):
     with pytest.raises(ParameterError, match="integer >= 1"):
         with cluster.connect(workers=0):
             pass
+    with pytest.raises(cdmpm.CdmpmError, match="cannot reach the Dask scheduler"):
+        with cluster.connect("tcp://127.0.0.1:1", timeout=1):
+            pass
     for extra in (["--scheduler", "tcp://127.0.0.1:1", "--workers", "2"], ["--workers", "0"]):
         with pytest.raises(SystemExit) as exit_:
             cli.main(["fleet", "f.toml", "--out", "o", *extra])

@@ -27,7 +27,7 @@ import numpy as np
 
 from ._optional import is_dask_array, require
 from ._validate import as_float_matrix
-from .errors import DataError, DimensionError, ParameterError
+from .errors import CdmpmError, DataError, DimensionError, ParameterError
 from .stream import timestamps
 from .windows import window_ends
 
@@ -42,7 +42,7 @@ TASKS_PER_THREAD = 3
 
 @contextlib.contextmanager
 def connect(scheduler: str | None = None, workers: int | None = None, *, threads_per_worker: int = 1,
-            memory_limit: str | float | None = "auto") -> Iterator[Any]:
+            memory_limit: str | float | None = "auto", timeout: float = 30.0) -> Iterator[Any]:
     """A ``distributed.Client`` for the block: of the scheduler at ``scheduler``, or of a local cluster.
 
     Parameters
@@ -58,12 +58,23 @@ def connect(scheduler: str | None = None, workers: int | None = None, *, threads
         processes, not threads, run in parallel.
     memory_limit : str or float or None
         Of each local worker (distributed's ``memory_limit``).
+    timeout : float
+        Seconds to wait for the scheduler at ``scheduler``.
+
+    Raises
+    ------
+    CdmpmError
+        The scheduler cannot be reached.
     """
     distributed = require("distributed", "cdmpm on a Dask cluster")
     if scheduler is not None and workers is not None:
         raise ParameterError("give a scheduler address or a number of local workers, not both")
     if scheduler is not None:
-        with distributed.Client(scheduler) as client:
+        try:
+            remote = distributed.Client(scheduler, timeout=timeout)
+        except OSError as exc:  # refused, unreachable, timed out
+            raise CdmpmError(f"cannot reach the Dask scheduler at {scheduler!r}: {exc}") from None
+        with remote as client:
             yield client
         return
     n = (os.cpu_count() or 1) if workers is None else workers
