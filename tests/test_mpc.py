@@ -37,6 +37,11 @@ def _feasibility(cfg: MPCConfig, U: np.ndarray, u_prev: np.ndarray) -> dict:
     }
 
 
+def _cost(ctrl: CDMPC, g: np.ndarray, U: np.ndarray) -> float:
+    x = U.ravel()
+    return float(x @ ctrl.hessian @ x + 2 * g @ x)
+
+
 def _kkt_residual(ctrl: CDMPC, g: np.ndarray, u_prev: np.ndarray, U: np.ndarray) -> float:
     """Relative stationarity residual with nonnegative multipliers on the active rows: ~0 only at the optimum."""
     x = U.ravel()
@@ -183,7 +188,11 @@ def test_binding_constraints_reach_bounds_and_are_optimal(process, case):
     unc = ctrl.unconstrained(g)
     assert ctrl.violation(unc, u_prev) > 1e-3  # the shortcut is infeasible here
     sol = ctrl.solve(g, u_prev)
-    assert sol.used_clarabel and sol.status == "Solved" and sol.iterations > 0
+    assert sol.path == "banded" and sol.status == "optimal" and not sol.fallback and sol.iterations > 0
+    ref = ctrl.solve(g, u_prev, force_clarabel=True)
+    assert ref.used_clarabel and ref.status == "Solved" and ref.iterations > 0
+    assert np.max(np.abs(ref.moves - sol.moves)) < 1e-5
+    assert _cost(ctrl, g, sol.moves) == pytest.approx(_cost(ctrl, g, ref.moves), rel=1e-8)
     margins = _feasibility(cfg, sol.moves, u_prev)
     assert max(margins.values()) <= TOL
     for name in expected:
@@ -193,7 +202,7 @@ def test_binding_constraints_reach_bounds_and_are_optimal(process, case):
     assert _kkt_residual(ctrl, g, u_prev, sol.moves) < 1e-6
     # The same QP solved twice (warm solver object, fresh data update) gives the same answer.
     again = ctrl.solve(g, u_prev, force_clarabel=True)
-    assert np.max(np.abs(again.moves - sol.moves)) < TOL
+    assert np.max(np.abs(again.moves - ref.moves)) < TOL
 
 
 def test_disabled_shortcut_sends_every_step_to_clarabel(process):
@@ -252,8 +261,10 @@ def test_closed_loop_constraints_hold_at_every_step():
     assert np.isclose(np.abs(du).max(), cfg.du_max, atol=TOL)
     assert np.isclose(u.mean(axis=1).min(), cfg.avg_min, atol=TOL)
     assert np.isclose(np.abs(bend).max(), cfg.bend_max, atol=TOL)
-    assert sim.solver.n_clarabel > 0 and sim.solver.n_failed == 0
-    assert sim.solver.iterations[sim.solver.used_clarabel].min() > 0
+    counts = sim.solver.path_counts()
+    assert counts["banded"] > 0 and sim.solver.n_fallback == 0 and sim.solver.n_failed == 0
+    assert counts["banded"] + counts["clarabel"] + counts["unconstrained"] == sim.n_samples
+    assert sim.solver.iterations[sim.solver.path != 0].min() > 0
     assert set(sim.active) == set(CONSTRAINT_TYPES)
 
 
@@ -290,24 +301,24 @@ def test_mpc_removes_long_wavelengths_of_a_measured_reel_profile():
     assert 1 - _long_wave_energy(avg, cut) / _long_wave_energy(prof, cut) >= 0.80
 
 
-def test_active_set_shortcut_is_exact_in_steady_constrained_operation(process):
-    """Under a static disturbance the active set settles; the warm active-set certificate then replaces clarabel."""
+def test_banded_path_is_exact_in_steady_constrained_operation(process):
+    """Under a static disturbance (bounds binding for good), every banded step equals clarabel's solution."""
     cfg = MPCConfig(horizon=10, control_horizon=2)
     ctrl = CDMPC(process, cfg)
     x = np.arange(process.n_bins)
     dist = 30 * np.sin(2 * np.pi * x / 70)
-    u_hist, statuses = [], []
+    u_hist, paths = [], []
     z = np.zeros(process.n_actuators)
-    for _ in range(60):
+    for _ in range(40):
         # The nominal plant without noise: y = G z + disturbance, z the first-order response to the moves.
         y = process.G @ z + dist
         g, u_prev = ctrl.qp_data(y)
         sol = ctrl.step(y)
-        statuses.append(sol.status)
+        paths.append(sol.path)
         u_hist.append(sol.moves[0])
-        if sol.status == "active set":
+        if sol.path == "banded":
             ref = ctrl.solve(g, u_prev, force_clarabel=True)
-            assert np.max(np.abs(ref.moves - sol.moves)) < TOL
+            assert np.max(np.abs(ref.moves - sol.moves)) < 1e-5
             assert _kkt_residual(ctrl, g, u_prev, sol.moves) < 1e-6
         z = ctrl.f * z + ctrl.h * (u_hist[-ctrl.delay] if len(u_hist) >= ctrl.delay else 0.0)
-    assert statuses.count("active set") > 10, statuses
+    assert paths.count("banded") > 30 and ctrl.n_fallback == 0, paths

@@ -10,8 +10,16 @@ spatial matrix ``G``. The CV cost then lives in actuator space: its Hessian is `
 linear term needs one ``G^T r`` per step. The Hessian (and its Cholesky factor and the clarabel problem) is
 built once; only the linear term and the rate-constraint bounds change from step to step.
 
-Exact shortcut: the problem is strictly convex, so the unconstrained minimiser (one triangular solve pair with
-the cached factor) *is* the QP optimum whenever it satisfies every constraint; only otherwise is clarabel called.
+Solver paths, in order (:attr:`QPSolution.path`):
+
+1. ``"unconstrained"``: the problem is strictly convex, so the unconstrained minimiser (one triangular solve pair
+   with the cached factor) *is* the QP optimum whenever it satisfies every constraint.
+2. ``"banded"``: :class:`cdmpm.qp.BandedQP`, an interior point on the banded structure (actuator-major, ``H`` and
+   the bound, rate and bend rows are banded; the average rows enter by Woodbury) followed by an exact solve on the
+   identified active set, returned only with a KKT certificate.
+3. ``"clarabel"``: the reference (:class:`cdmpm.qp.ClarabelQP`, the condensed dense problem) when the banded path
+   gives no certificate (a "fallback", counted), or when asked for (``force_clarabel``, ``fast_qp=False``,
+   ``use_shortcut=False``).
 """
 
 from __future__ import annotations
@@ -21,7 +29,6 @@ import numbers
 import time
 from dataclasses import dataclass
 
-import clarabel
 import numpy as np
 import scipy.linalg
 import scipy.sparse as sp
@@ -29,11 +36,15 @@ import scipy.sparse as sp
 from ._validate import as_float_vector, check_int
 from .errors import DimensionError, ParameterError
 from .model import CDProcess
+from .qp import BandedQP, ClarabelQP
 
-__all__ = ["CDMPC", "CONSTRAINT_TYPES", "MPCConfig", "QPSolution", "second_difference"]
+__all__ = ["CDMPC", "CONSTRAINT_TYPES", "MPCConfig", "QPSolution", "QP_PATHS", "second_difference"]
 
 #: Constraint types, in the order used by :attr:`QPSolution.active` and ``SimulationResult.active``.
 CONSTRAINT_TYPES = ("u_min", "u_max", "du_max", "avg_min", "avg_max", "bend_max")
+
+#: Solver paths, in the order of the codes in ``SolverStats.path`` (see the module docstring).
+QP_PATHS = ("unconstrained", "banded", "clarabel", "missing scan")
 
 # A bound counts as active when the move is within this distance of it (units of u).
 _ACTIVE_TOL = 1e-7
@@ -172,15 +183,20 @@ class QPSolution:
     moves : ndarray of shape (control_horizon, n_actuators)
         Optimal actuator profiles ``u(t), ..., u(t+Hu-1)``; ``moves[0]`` is applied.
     used_clarabel : bool
-        True when the shortcut was infeasible (or disabled) and clarabel solved the QP.
+        True when clarabel solved the QP (``path == "clarabel"``).
     iterations : int
-        Clarabel's interior-point iterations (0 on the shortcut).
+        Interior-point iterations of the path that solved it (clarabel's, or the banded path's); 0 when
+        unconstrained.
     solve_time : float
-        Wall time of the step's QP in seconds.
+        Wall time of the step's QP in seconds (including a failed banded attempt before a fallback).
     status : str
-        ``"unconstrained"`` on the shortcut, else clarabel's status.
+        ``"unconstrained"``, ``"optimal"`` (banded, certified), or clarabel's status.
     active : dict of str to bool
         Per constraint type (:data:`CONSTRAINT_TYPES`): whether the applied move ``moves[0]`` sits on it.
+    path : str
+        Which path solved the QP: one of :data:`QP_PATHS`.
+    fallback : bool
+        True when the banded path ran but gave no certificate, so clarabel solved the QP.
     """
 
     moves: np.ndarray
@@ -189,6 +205,8 @@ class QPSolution:
     solve_time: float
     status: str
     active: dict
+    path: str = "clarabel"
+    fallback: bool = False
 
 
 class CDMPC:
@@ -202,6 +220,9 @@ class CDMPC:
         Tuning and constraints (default: the paper's Table 2).
     valid_bins : array_like of bool of shape (n_bins,), optional
         Bins the controller sees (False for dead or edge bins): only these enter the CV cost. Default: all.
+    fast_qp : bool
+        Solve constrained steps with the banded path (:class:`cdmpm.qp.BandedQP`) before clarabel. False sends
+        them to clarabel (today's reference; the banded solver is then not built).
 
     Notes
     -----
@@ -209,7 +230,9 @@ class CDMPC:
     ``y(t+d)`` on. The controller's model is driven by its own commanded profiles.
     """
 
-    def __init__(self, process: CDProcess, config: MPCConfig | None = None, *, valid_bins=None) -> None:
+    def __init__(
+        self, process: CDProcess, config: MPCConfig | None = None, *, valid_bins=None, fast_qp: bool = True
+    ) -> None:
         if not isinstance(process, CDProcess):
             raise TypeError(f"process must be a CDProcess, got {type(process).__name__}")
         config = MPCConfig() if config is None else config
@@ -217,6 +240,7 @@ class CDMPC:
             raise TypeError(f"config must be an MPCConfig, got {type(config).__name__}")
         self.process = process
         self.config = config
+        self.fast_qp = bool(fast_qp)
         m, n = process.n_bins, process.n_actuators
         if n < 3:
             raise ParameterError(f"process needs >= 3 actuators for the bending constraint, got {n}")
@@ -274,7 +298,7 @@ class CDMPC:
         H = 0.5 * (H + H.T)
         self.hessian = H  # cost = U^T H U + 2 g^T U + const
         self._chol = scipy.linalg.cho_factor(H, lower=False, check_finite=False)
-        self._build_clarabel()
+        self._build_constraints()
         self.reset()
 
     # -- construction -------------------------------------------------------------------------------------------
@@ -299,51 +323,33 @@ class CDMPC:
                     S[i - 1, min(k - d, Hu - 1)] += w
         return S, a, C
 
-    def _build_clarabel(self) -> None:
-        """Constraint matrix ``A U <= b`` (one nonnegative cone) and the clarabel solver, built once."""
+    def _build_constraints(self) -> None:
+        """The constraint rows ``lo <= R U <= hi`` (two-sided) and both solvers, built once.
+
+        Rows, in order: bounds on every ``u`` (N), rate limits ``u_j - u_{j-1}`` (N; the first move's bounds
+        follow ``u(t-1)``), the mean of each move (Hu), the bends of each move (Hu (n-2)). Clarabel gets them one-
+        sided, ``[R; -R] U <= [hi; -lo]``.
+        """
         cfg, n, Hu = self.config, self.n_actuators, self.control_horizon
         N = Hu * n
-        I = sp.identity(N, format="csc")
-        dD = sp.kron(sp.csc_matrix(np.eye(Hu) - np.eye(Hu, k=-1)), sp.identity(n), format="csc")
-        avg = sp.kron(sp.identity(Hu), sp.csc_matrix(np.full((1, n), 1.0 / n)), format="csc")
-        bend = sp.kron(sp.identity(Hu), sp.csc_matrix(self.D), format="csc")
-        blocks = [I, -I, dD, -dD, avg, -avg, bend, -bend]
-        self._A = sp.vstack(blocks, format="csc")
-        self._A_csr = self._A.tocsr()  # row slices for the active-set solves
-        # H^-1 A^T once: every active-set solve then needs only a column selection and a small (k, k) system.
-        self._HiAT = scipy.linalg.cho_solve(self._chol, self._A.toarray().T, check_finite=False)
-        self._warm_active: np.ndarray | None = None
-        nb = (Hu * (n - 2))
-        self._b0 = np.concatenate(
-            [
-                np.full(N, cfg.u_max),
-                np.full(N, -cfg.u_min),
-                np.full(N, cfg.du_max),
-                np.full(N, cfg.du_max),
-                np.full(Hu, cfg.avg_max),
-                np.full(Hu, -cfg.avg_min),
-                np.full(nb, cfg.bend_max),
-                np.full(nb, cfg.bend_max),
-            ]
+        dD = sp.kron(sp.csr_matrix(np.eye(Hu) - np.eye(Hu, k=-1)), sp.identity(n), format="csr")
+        avg = sp.kron(sp.identity(Hu), sp.csr_matrix(np.full((1, n), 1.0 / n)), format="csr")
+        bend = sp.kron(sp.identity(Hu), sp.csr_matrix(self.D), format="csr")
+        R = sp.vstack([sp.identity(N, format="csr"), dD, avg, bend], format="csr")
+        nb = Hu * (n - 2)
+        self._lo0 = np.concatenate(
+            [np.full(N, cfg.u_min), np.full(N, -cfg.du_max), np.full(Hu, cfg.avg_min), np.full(nb, -cfg.bend_max)]
         )
-        # Rows of the first move's rate constraints, whose bounds move with u(t-1).
-        self._rate_up = slice(2 * N, 2 * N + n)
-        self._rate_dn = slice(3 * N, 3 * N + n)
-        settings = clarabel.DefaultSettings()
-        settings.verbose = False
-        # No presolve, so the problem keeps its shape and clarabel accepts in-place updates of q and b.
-        settings.presolve_enable = False
-        settings.tol_gap_abs = 1e-10
-        settings.tol_gap_rel = 1e-10
-        settings.tol_feas = 1e-10
-        settings.max_iter = 200
-        self._settings = settings
-        self._P = sp.triu(sp.csc_matrix(2.0 * self.hessian), format="csc")
-        self._cones = [clarabel.NonnegativeConeT(self._A.shape[0])]
-        self._solver = clarabel.DefaultSolver(
-            self._P, np.zeros(N), self._A, self._b0.copy(), self._cones, settings
+        self._hi0 = np.concatenate(
+            [np.full(N, cfg.u_max), np.full(N, cfg.du_max), np.full(Hu, cfg.avg_max), np.full(nb, cfg.bend_max)]
         )
-        self._can_update = bool(self._solver.is_data_update_allowed())
+        self._rate0 = slice(N, N + n)  # the first move's rate rows, whose bounds move with u(t-1)
+        self._rows = R
+        self._A = sp.vstack([R, -R], format="csc")  # one-sided, as clarabel sees it (A U <= b)
+        self._clarabel = ClarabelQP(self.hessian, self._A, self._chol)
+        # Actuator-major order (variable k * Hu + j is u_j of actuator k) makes H banded: G^T G is banded in k.
+        order = np.arange(N).reshape(Hu, n).T.ravel()
+        self._banded = BandedQP(self.hessian, R, order=order) if self.fast_qp else None
 
     # -- state --------------------------------------------------------------------------------------------------
 
@@ -358,8 +364,8 @@ class CDMPC:
         # Steady state of the model under u0: z = u0 (unit temporal gain).
         self._z_prev = u0.copy()
         self._dhat = np.zeros(int(self.valid_bins.sum()))
-        self._warm_active = None
         self.n_clarabel = 0
+        self.n_fallback = 0
         self.n_steps = 0
 
     @property
@@ -396,12 +402,17 @@ class CDMPC:
         g -= cfg.q3 * self._u_target
         return g.ravel()
 
+    def constraint_limits(self, u_prev) -> tuple[np.ndarray, np.ndarray]:
+        """Bounds ``(lo, hi)`` of the two-sided rows ``lo <= R U <= hi`` given ``u(t-1)``."""
+        lo, hi = self._lo0.copy(), self._hi0.copy()
+        lo[self._rate0] += u_prev
+        hi[self._rate0] += u_prev
+        return lo, hi
+
     def constraint_bounds(self, u_prev) -> np.ndarray:
-        """Right-hand side ``b`` of ``A U <= b`` given ``u(t-1)``."""
-        b = self._b0.copy()
-        b[self._rate_up] += u_prev
-        b[self._rate_dn] -= u_prev
-        return b
+        """Right-hand side ``b`` of the one-sided ``A U <= b`` (clarabel's form) given ``u(t-1)``."""
+        lo, hi = self.constraint_limits(u_prev)
+        return np.concatenate([hi, -lo])
 
     def violation(self, moves, u_prev) -> float:
         """Largest constraint violation of ``moves`` (Hu, n) given ``u(t-1)``; <= 0 when feasible."""
@@ -444,90 +455,13 @@ class CDMPC:
         return x.reshape(self.control_horizon, self.n_actuators)
 
     def solve_clarabel(self, g, u_prev):
-        """Solve the QP with clarabel; returns ``(moves (Hu, n), iterations, status)``.
-
-        The interior-point solution is polished on its active set (see :meth:`_polish`); the polished active set
-        is remembered to warm-start the next step's active-set shortcut.
-        """
-        q = 2.0 * np.asarray(g, dtype=float)
-        b = self.constraint_bounds(u_prev)
-        if self._can_update:
-            self._solver.update(q=q, b=b)
-        else:  # pragma: no cover - only if a clarabel version refuses updates
-            self._solver = clarabel.DefaultSolver(self._P, q, self._A, b, self._cones, self._settings)
-        sol = self._solver.solve()
-        status = str(sol.status)
-        x = np.asarray(sol.x, dtype=float)
-        if status in ("Solved", "AlmostSolved"):
-            x = self._polish(x, np.asarray(sol.z, dtype=float), np.asarray(sol.s, dtype=float), g, b)
-        return x.reshape(self.control_horizon, self.n_actuators), int(sol.iterations), status
-
-    def _equality_qp(self, g, b, act):
-        """Minimise the cost with the rows ``act`` of ``A U <= b`` held as equalities.
-
-        Returns ``(x, lam)``: ``x = x_u - H^-1 A_a^T lam`` with ``(A_a H^-1 A_a^T) lam = A_a x_u - b_a``; at the QP
-        optimum ``lam >= 0`` (it is half the multiplier of the cost ``U^T H U + 2 g^T U``).
-        """
-        Aa = self._A_csr[act]
-        HiA = self._HiAT[:, act]
-        K = (Aa @ HiA).T  # dense (k, k); the transpose keeps the sparse-times-dense product's layout
-        x_u = scipy.linalg.cho_solve(self._chol, -g, check_finite=False)
-        rhs = Aa @ x_u - b[act]
-        try:
-            cf = scipy.linalg.cho_factor(K, check_finite=False)
-            lam = scipy.linalg.cho_solve(cf, rhs, check_finite=False)
-        except np.linalg.LinAlgError:
-            lam = None
-        if lam is None or not np.all(np.isfinite(lam)) or np.linalg.norm(K @ lam - rhs) > 1e-9 * (
-            1.0 + np.linalg.norm(rhs)
-        ):
-            # Degenerate active sets are common (a bound and a rate limit on the same value, bend rows that imply
-            # each other), making K singular; least squares still gives the unique x.
-            lam = scipy.linalg.lstsq(K, rhs, cond=1e-13, check_finite=False)[0]
-        return x_u - HiA @ lam, lam
-
-    def _polish(self, x, z, s, g, b) -> np.ndarray:
-        """Refine an interior-point solution on its active set (exact up to rounding).
-
-        Clarabel stops at a relative gap, which on this QP's large objective leaves moves ~1e-5 off the optimum.
-        With the active rows guessed from complementarity (``z > s``), the equality-constrained minimiser follows
-        from the cached factor. It is the QP optimum when it is feasible and no worse than clarabel's point (it
-        minimises over a set that holds the optimum); otherwise clarabel's point is kept.
-        """
-        act = np.flatnonzero(z > s)
-        self._warm_active = None
-        if act.size == 0:
-            return x
-        xp, _ = self._equality_qp(g, b, act)
-        feasible = float(np.max(self._A_csr @ xp - b)) <= _SHORTCUT_TOL
-        H = self.hessian
-        no_worse = xp @ H @ xp + 2.0 * g @ xp <= x @ H @ x + 2.0 * g @ x + 1e-12 * (1.0 + abs(g @ x))
-        if feasible and no_worse:
-            self._warm_active = act
-            return xp
-        return x
-
-    def _active_set_shortcut(self, g, b):
-        """Exact shortcut for constrained steps: last step's active set, accepted only on a KKT certificate.
-
-        Held as equalities, the previous active set gives a candidate; if it satisfies every constraint and its
-        multipliers are nonnegative, it meets the KKT conditions of this convex QP and is its optimum. Under a
-        slowly varying disturbance the active set rarely changes, so most constrained steps end here.
-        """
-        act = self._warm_active
-        if act is None:
-            return None
-        x, lam = self._equality_qp(g, b, act)
-        if float(np.max(self._A_csr @ x - b)) > _SHORTCUT_TOL or float(lam.min()) < -1e-10 * (1.0 + np.abs(lam).max()):
-            return None
-        return x.reshape(self.control_horizon, self.n_actuators)
+        """Solve the QP with clarabel (then polished on its active set); returns ``(moves (Hu, n), iterations,
+        status)``."""
+        x, iters, status = self._clarabel.solve(np.asarray(g, dtype=float), self.constraint_bounds(u_prev))
+        return x.reshape(self.control_horizon, self.n_actuators), iters, status
 
     def solve(self, g, u_prev, *, force_clarabel: bool = False) -> QPSolution:
-        """Solve one QP: an exact shortcut when one applies (and is allowed), else clarabel.
-
-        Shortcuts, in order: the unconstrained minimiser when it is feasible (status ``"unconstrained"``); the
-        previous clarabel step's active set when it passes the KKT check (``"active set"``). Otherwise clarabel
-        (its status, ``"Solved"`` when it succeeded).
+        """Solve one QP by the first path that applies (see the module docstring and :attr:`QPSolution.path`).
 
         Parameters
         ----------
@@ -536,21 +470,25 @@ class CDMPC:
         u_prev : ndarray of shape (n_actuators,)
             ``u(t-1)``, for the rate constraint of the first move.
         force_clarabel : bool
-            Solve with clarabel even when a shortcut applies (to compare the paths).
+            Solve with clarabel even when another path applies (to compare the paths).
         """
         t0 = time.perf_counter()
         u_prev = np.asarray(u_prev, dtype=float)
         g = np.asarray(g, dtype=float)
-        moves = self.unconstrained(g)
-        used, iters, status = False, 0, "unconstrained"
         shortcut = self.config.use_shortcut and not force_clarabel
+        moves = self.unconstrained(g)
+        path, iters, status, fallback = "unconstrained", 0, "unconstrained", False
         if not shortcut or self.violation(moves, u_prev) > _SHORTCUT_TOL:
-            warm = self._active_set_shortcut(g, self.constraint_bounds(u_prev)) if shortcut else None
-            if warm is not None:
-                moves, status = warm, "active set"
-            else:
+            path = "clarabel"
+            if shortcut and self._banded is not None:
+                res = self._banded.solve(g, *self.constraint_limits(u_prev))
+                if res.certified:
+                    moves = res.x.reshape(self.control_horizon, self.n_actuators)
+                    path, iters, status = "banded", res.ipm_iterations, res.status
+                else:
+                    fallback = True
+            if path == "clarabel":
                 x, iters, status = self.solve_clarabel(g, u_prev)
-                used = True
                 if status in ("Solved", "AlmostSolved"):
                     moves = x
                 else:
@@ -558,11 +496,13 @@ class CDMPC:
                     moves = np.tile(u_prev, (self.control_horizon, 1))
         return QPSolution(
             moves=moves,
-            used_clarabel=used,
+            used_clarabel=path == "clarabel",
             iterations=iters,
             solve_time=time.perf_counter() - t0,
             status=status,
             active=self._active(moves[0], u_prev),
+            path=path,
+            fallback=fallback,
         )
 
     # -- closed loop ----------------------------------------------------------------------------------------------
@@ -603,6 +543,7 @@ class CDMPC:
                 solve_time=0.0,
                 status="missing scan",
                 active=self._active(u_prev, u_prev),
+                path="missing scan",
             )
         else:
             dhat = self._disturbance(y, z)
@@ -611,6 +552,7 @@ class CDMPC:
         self._advance(z, sol.moves[0])
         self.n_steps += 1
         self.n_clarabel += int(sol.used_clarabel)
+        self.n_fallback += int(sol.fallback)
         return sol
 
     def _advance(self, z, u) -> None:

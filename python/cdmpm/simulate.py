@@ -16,7 +16,7 @@ from __future__ import annotations
 import dataclasses
 import numbers
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy import signal
@@ -25,7 +25,7 @@ from ._threads import single_threaded_blas
 from ._validate import as_float_matrix, as_float_vector, check_int, refuse_overwrite
 from .errors import DimensionError, ParameterError
 from .model import CDProcess, NoiseModel, SpatialParams, response_matrix
-from .mpc import CDMPC, CONSTRAINT_TYPES, MPCConfig
+from .mpc import CDMPC, CONSTRAINT_TYPES, QP_PATHS, MPCConfig
 
 __all__ = [
     "CHANGE_PARAMETERS",
@@ -312,15 +312,20 @@ class SolverStats:
     Attributes
     ----------
     used_clarabel : ndarray of bool of shape (n_samples,)
-        Steps where the shortcut was infeasible and clarabel solved the QP.
+        Steps clarabel solved.
     iterations : ndarray of int of shape (n_samples,)
-        Clarabel's iterations per step (0 on the shortcut).
+        Interior-point iterations of the path that solved each step (0 when unconstrained).
     solve_time : ndarray of shape (n_samples,)
         QP wall time per step in seconds.
     n_failed : int
         Steps where clarabel did not solve the QP (the profile was held).
     total_time : float
         Wall time of the whole simulation in seconds (including warmup).
+    path : ndarray of int8 of shape (n_samples,)
+        Which path solved each step, as an index into :data:`cdmpm.mpc.QP_PATHS` ("unconstrained", "banded",
+        "clarabel", "missing scan"); see :meth:`path_counts`.
+    fallback : ndarray of bool of shape (n_samples,)
+        Steps where the banded path gave no certificate and clarabel solved the QP instead.
     """
 
     used_clarabel: np.ndarray
@@ -328,6 +333,8 @@ class SolverStats:
     solve_time: np.ndarray
     n_failed: int = 0
     total_time: float = 0.0
+    path: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int8))
+    fallback: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
 
     @property
     def n_steps(self) -> int:
@@ -345,9 +352,21 @@ class SolverStats:
     def clarabel_time(self) -> float:
         return float(self.solve_time[self.used_clarabel].sum())
 
+    @property
+    def n_fallback(self) -> int:
+        """Steps where the banded path failed to certify and clarabel ran."""
+        return int(self.fallback.sum())
+
+    def path_counts(self) -> dict:
+        """Steps per solver path, ``{"unconstrained": k, "banded": k, "clarabel": k, "missing scan": k}``."""
+        counts = np.bincount(self.path, minlength=len(QP_PATHS)) if self.path.size else np.zeros(len(QP_PATHS))
+        return {name: int(c) for name, c in zip(QP_PATHS, counts, strict=True)}
+
     def summary(self) -> str:
+        paths = ", ".join(f"{k} {v}" for k, v in self.path_counts().items() if v)
         return (
-            f"{self.n_clarabel}/{self.n_steps} steps by clarabel ({100 * self.clarabel_fraction:.2f}%), "
+            f"{self.n_steps} steps ({paths}; {self.n_fallback} fallbacks to clarabel), "
+            f"{self.n_clarabel}/{self.n_steps} by clarabel ({100 * self.clarabel_fraction:.2f}%), "
             f"{int(self.iterations.sum())} iterations, {self.clarabel_time:.2f} s in clarabel, "
             f"{self.solve_time.sum():.2f} s in the QP, {self.total_time:.2f} s in total"
         )
@@ -721,6 +740,9 @@ def simulate(
     u_cmd = np.zeros((T, n))
     active = np.zeros((T, len(CONSTRAINT_TYPES)), dtype=bool)
     used = np.zeros(T, dtype=bool)
+    path = np.zeros(T, dtype=np.int8)
+    fallback = np.zeros(T, dtype=bool)
+    path_code = {name: i for i, name in enumerate(QP_PATHS)}
     iters = np.zeros(T, dtype=int)
     qp_time = np.zeros(T)
     n_failed = 0
@@ -767,6 +789,8 @@ def simulate(
             cmd = sol.moves[0]
             active[t] = [sol.active[k] for k in CONSTRAINT_TYPES]
             used[t] = sol.used_clarabel
+            path[t] = path_code[sol.path]
+            fallback[t] = sol.fallback
             iters[t] = sol.iterations
             qp_time[t] = sol.solve_time
             if sol.used_clarabel and sol.status not in ("Solved", "AlmostSolved"):
@@ -807,6 +831,8 @@ def simulate(
             solve_time=qp_time[keep].copy(),
             n_failed=n_failed,
             total_time=time.perf_counter() - t_start,
+            path=path[keep].copy(),
+            fallback=fallback[keep].copy(),
         )
     return SimulationResult(
         y=y_out[keep].copy(),

@@ -1,0 +1,610 @@
+"""A structured QP solver for a fixed banded Hessian: augmented Lagrangian with semismooth Newton steps.
+
+Problem: ``minimise x^T H x + 2 g^T x  subject to  lo <= A x <= hi`` with ``H`` symmetric positive definite
+and fixed, ``A`` fixed and sparse, and ``g``, ``lo``, ``hi`` changing from solve to solve (one CD-MPC step each).
+Rows are two-sided (``lo < hi``; infinite bounds allowed).
+
+Method. The augmented Lagrangian of the QP (multipliers ``y``, penalty ``rho``),
+
+    phi(x) = x^T H x + 2 g^T x + (rho / 2) sum_i dist(a_i x + y_i / rho, [lo_i, hi_i])^2,
+
+is a strongly convex piecewise quadratic. Its minimiser is found by Newton steps on the rows currently outside
+their box (``W``): the step solves ``(2 H + rho A_W^T A_W) d = -grad phi``, and an exact line search along ``d``
+(``phi'`` is piecewise linear and increasing, so its root follows from the sorted breakpoints) makes the method
+globally convergent; once ``W`` is right, the full step lands on the minimiser exactly. Then ``y`` is updated to
+``rho * (z - clip(z, lo, hi))`` with ``z = A x + y / rho`` (a proximal step on the dual), which converges to a
+multiplier of the QP at a rate of about ``1 / (1 + rho mu)``; ``rho`` is large, so two or three updates suffice.
+
+Why it is fast: in a suitable variable order (for the CD-MPC, actuator-major) ``H`` is banded, and so are
+``A_W^T A_W`` for rows that touch nearby variables only (bounds, rate limits, bend limits). Those rows go into a
+banded Cholesky factorisation (cost ``n * bandwidth^2``), rebuilt at each Newton step; the few rows that span
+the whole profile (the average limits) enter by a Woodbury correction. No dense ``n x n`` or ``r x r`` matrix is
+formed after construction.
+
+Why it is exact. A solve returns ``certified=True`` only when the point and multipliers satisfy the KKT
+conditions of the QP, checked on the returned values: stationarity ``H x + g + A^T y / 2 = 0`` to ``1e-10``
+(relative), every bound to ``feas_tol``, every multiplier of the right sign (``y_i > 0`` only at an upper bound,
+``< 0`` only at a lower bound; the dual update makes this hold exactly) and complementarity (a row with
+``y_i != 0`` lies within ``feas_tol`` of its bound). Such a point is the exact minimiser of the QP with bounds
+moved by at most ``feas_tol``; the problem being strictly convex, that is the unique optimum up to that
+perturbation. Degenerate active sets (a bound and a rate limit on the same value; bend rows that imply each
+other) need no special handling: the penalty term keeps the Newton matrix positive definite whatever the rank of
+``A_W``, and the multipliers converge to one of the many valid ones. Without a certificate within the iteration
+budget, ``certified`` is False and the caller falls back to an interior-point solver.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import clarabel
+import numpy as np
+import scipy.linalg
+import scipy.sparse as sp
+from scipy.linalg.blas import dsbmv as _dsbmv
+from scipy.linalg.lapack import dpbtrf as _dpbtrf
+from scipy.linalg.lapack import dpbtrs as _dpbtrs
+
+__all__ = ["BandedQP", "ClarabelQP", "QPResult"]
+
+# Stationarity accepted in a certificate, relative to 1 + ||2 g||_inf: the polish solves with a matrix of condition
+# up to ~1e8 (the penalty), so its rounding sits near 1e-10; 1e-9 bounds the move error by ~1e-8.
+_STAT_TOL = 1e-9
+
+
+@dataclass
+class QPResult:
+    """What :meth:`BandedQP.solve` found.
+
+    Attributes
+    ----------
+    x : ndarray of shape (n,)
+        The certified minimiser, or the last iterate when ``certified`` is False.
+    y : ndarray of shape (r,)
+        Multipliers of the rows for the cost ``x^T H x + 2 g^T x`` (positive at an upper bound, negative at a
+        lower bound, zero off the bounds).
+    certified : bool
+        True when ``(x, y)`` passed the KKT check (see the module docstring).
+    status : str
+        ``"optimal"`` or ``"not certified"``.
+    ipm_iterations : int
+        Interior-point iterations (stage 1).
+    polish_factorisations : int
+        Active sets tried by the polish (stage 2); 1 when the interior point identified the set.
+    newton_steps : int
+        Newton steps of the augmented-Lagrangian fallback (stage 3); 0 when the polish certified.
+    max_violation : float
+        Largest bound violation of ``x`` (<= 0 when feasible).
+    stationarity : float
+        ``||2 H x + 2 g + A^T y||_inf / (1 + ||2 g||_inf)``.
+    complementarity : float
+        Largest distance to its bound of a row with a nonzero multiplier.
+    """
+
+    x: np.ndarray
+    y: np.ndarray
+    certified: bool
+    status: str
+    ipm_iterations: int
+    polish_factorisations: int
+    newton_steps: int
+    max_violation: float
+    stationarity: float
+    complementarity: float
+
+
+def _bandwidth(M) -> int:
+    coo = sp.coo_matrix(M)
+    return int(np.max(np.abs(coo.row - coo.col))) if coo.nnz else 0
+
+
+class BandedQP:
+    """Solver for ``min x^T H x + 2 g^T x`` s.t. ``lo <= A x <= hi`` with ``H`` and ``A`` fixed.
+
+    Parameters
+    ----------
+    H : ndarray or sparse matrix of shape (n, n)
+        Symmetric positive definite Hessian of the cost ``x^T H x + 2 g^T x``.
+    A : sparse matrix or ndarray of shape (r, n)
+        Constraint rows.
+    order : array_like of int of shape (n,), optional
+        A permutation of the variables under which ``H`` is banded (for the CD-MPC: actuator-major). Default:
+        reverse Cuthill-McKee on the pattern of ``H``.
+    feas_tol : float
+        Largest bound violation (and complementarity gap) a certified solution may have, in units of ``A x``.
+    ipm_tol : float
+        Where the interior point stops and hands over to the polish (complementarity ``mu`` and relative
+        residuals); the active set is then evident from the slacks and multipliers.
+    max_ipm, max_polish, max_newton : int
+        Budgets of the three stages; past them the result is ``certified=False``.
+
+    Notes
+    -----
+    Rows whose variables lie further apart (in ``order``) than the bandwidth of ``H`` are "dense": they are kept
+    out of the banded factor and enter each Newton step through a Woodbury correction of their number.
+    """
+
+    def __init__(
+        self,
+        H,
+        A,
+        *,
+        order=None,
+        feas_tol: float = 1e-9,
+        ipm_tol: float = 1e-8,
+        max_ipm: int = 50,
+        max_polish: int = 6,
+        max_newton: int = 200,
+    ) -> None:
+        Hs = sp.csr_matrix(H, dtype=float)
+        n = Hs.shape[0]
+        if Hs.shape != (n, n):
+            raise ValueError(f"H must be square, got {Hs.shape}")
+        A = sp.csr_matrix(A, dtype=float)
+        if A.shape[1] != n:
+            raise ValueError(f"A has {A.shape[1]} columns, H is {n} x {n}")
+        if order is None:
+            from scipy.sparse.csgraph import reverse_cuthill_mckee
+
+            order = reverse_cuthill_mckee(Hs, symmetric_mode=True)
+        order = np.asarray(order, dtype=np.intp)
+        if order.shape != (n,) or not np.array_equal(np.sort(order), np.arange(n)):
+            raise ValueError("order must be a permutation of range(n)")
+        self.n, self.n_rows = n, A.shape[0]
+        self.order = order
+        # Everything below lives in the permuted variable order.
+        P = (2.0 * Hs[order][:, order]).tocsr()
+        P = (0.5 * (P + P.T)).tocsr()
+        self._P = P
+        self._A = A[:, order].tocsr()
+        self._AT = self._A.T.tocsr()
+        bw = _bandwidth(P)
+        # Rows spanning more than the band go to the Woodbury correction.
+        coo = self._A.tocoo()
+        lo_col = np.full(self.n_rows, n, dtype=np.intp)
+        hi_col = np.full(self.n_rows, -1, dtype=np.intp)
+        np.minimum.at(lo_col, coo.row, coo.col)
+        np.maximum.at(hi_col, coo.row, coo.col)
+        dense = (hi_col - lo_col) > bw
+        self._dense_rows = np.flatnonzero(dense)
+        self._Ad = self._A[self._dense_rows].toarray()  # (p, n)
+        self.bandwidth = bw
+        # LAPACK's banded upper storage ab[bw + i - j, j] = P[i, j] (i <= j), column-major and flat (so the
+        # factorisation reads it without a copy), and for every local row the positions and values of its outer
+        # product a_i a_i^T in that storage.
+        Pc = sp.triu(P).tocoo()
+        self._ab0 = np.zeros((bw + 1) * n)
+        self._ab0[Pc.col * (bw + 1) + bw + Pc.row - Pc.col] = Pc.data
+        self._abP = self._ab0.reshape(n, bw + 1).T  # a read-only Fortran view for the banded products P x
+        local = np.flatnonzero(~dense)
+        Al = self._A[local].tocsr()
+        ent_row, ent_pos, ent_val = [], [], []
+        for k in range(Al.shape[0]):
+            cols = Al.indices[Al.indptr[k] : Al.indptr[k + 1]]
+            vals = Al.data[Al.indptr[k] : Al.indptr[k + 1]]
+            ii, jj = np.meshgrid(np.arange(cols.size), np.arange(cols.size), indexing="ij")
+            up = cols[ii] <= cols[jj]
+            ci, cj = cols[ii][up], cols[jj][up]
+            ent_row.append(np.full(ci.size, local[k]))
+            ent_pos.append(cj * (bw + 1) + bw + ci - cj)
+            ent_val.append(vals[ii][up] * vals[jj][up])
+        self._ent_row = np.concatenate(ent_row) if ent_row else np.zeros(0, dtype=np.intp)
+        self._ent_pos = np.concatenate(ent_pos) if ent_pos else np.zeros(0, dtype=np.intp)
+        self._ent_val = np.concatenate(ent_val) if ent_val else np.zeros(0)
+        diagP = float(P.diagonal().mean())
+        row_sq = float(np.asarray(self._A.multiply(self._A).sum(axis=1)).mean()) if self.n_rows else 1.0
+        # The polish's penalty: large against the Hessian, so its multiplier iteration contracts by ~1e-6 a step.
+        self.rho = 1e6 * diagP / max(row_sq, 1e-300)
+        self._wcap = 1e14 * diagP / max(row_sq, 1e-300)
+        self.feas_tol = float(feas_tol)
+        self.ipm_tol = float(ipm_tol)
+        self.max_ipm = int(max_ipm)
+        self.max_polish = int(max_polish)
+        self.max_newton = int(max_newton)
+
+    # -- linear algebra -------------------------------------------------------------------------------------------
+
+    def _Px(self, x: np.ndarray) -> np.ndarray:
+        """``P x`` by the symmetric banded BLAS product (faster than the sparse product at these sizes)."""
+        return _dsbmv(self.bandwidth, 1.0, self._abP, x, lower=0)
+
+    def _factor(self, weight: np.ndarray):
+        """Factor ``P + A^T diag(weight) A`` (weight >= 0 per row): banded Cholesky plus a Woodbury term.
+
+        Raises ``numpy.linalg.LinAlgError`` when the banded matrix is numerically not positive definite.
+        """
+        n, bw = self.n, self.bandwidth
+        ab = self._ab0 + np.bincount(self._ent_pos, weights=self._ent_val * weight[self._ent_row], minlength=(bw + 1) * n)
+        cb, info = _dpbtrf(ab.reshape(n, bw + 1).T, lower=0, overwrite_ab=1)
+        if info != 0:
+            raise np.linalg.LinAlgError(f"banded Newton matrix not positive definite (info {info})")
+        wd = weight[self._dense_rows]
+        on = wd > 0
+        if not on.any():
+            return cb, None
+        U = np.asfortranarray(self._Ad[on].T * np.sqrt(wd[on]))  # (n, p)
+        BiU, _ = _dpbtrs(cb, U, lower=0)
+        # (I + U^T B^-1 U) is p x p with p <= the number of dense rows (the control horizon for the CD-MPC).
+        cap_inv = np.linalg.inv(np.eye(U.shape[1]) + U.T @ BiU)
+        return cb, (U, BiU, cap_inv)
+
+    def _apply(self, fac, r: np.ndarray) -> np.ndarray:
+        """``(P + A^T diag(weight) A)^-1 r`` from :meth:`_factor`'s result."""
+        cb, wood = fac
+        x, _ = _dpbtrs(cb, r, lower=0)
+        if wood is not None:
+            U, BiU, cap_inv = wood
+            x = x - BiU @ (cap_inv @ (U.T @ x))
+        return x
+
+    # -- the solve ------------------------------------------------------------------------------------------------
+
+    def solve(self, g, lo, hi) -> QPResult:
+        """Minimise ``x^T H x + 2 g^T x`` subject to ``lo <= A x <= hi``.
+
+        Parameters
+        ----------
+        g : ndarray of shape (n,)
+        lo, hi : ndarray of shape (r,)
+            Bounds (``-inf``/``inf`` for none), ``lo < hi``.
+
+        Returns
+        -------
+        QPResult
+        """
+        o = self.order
+        q = 2.0 * np.asarray(g, dtype=float)[o]
+        lo = np.asarray(lo, dtype=float)
+        hi = np.asarray(hi, dtype=float)
+        if lo.shape != (self.n_rows,) or hi.shape != (self.n_rows,):
+            raise ValueError(f"lo and hi must have shape ({self.n_rows},), got {lo.shape} and {hi.shape}")
+        if np.any(~(lo < hi)):
+            raise ValueError("every row needs lo < hi")
+        x, y, side, n_ipm = self._interior_point(q, lo, hi)
+        x, y, certified, n_polish = self._polish(q, lo, hi, x, y, side)
+        n_newton = 0
+        if not certified:
+            x, y, certified, n_newton = self._augmented_lagrangian(q, lo, hi, x, y)
+        Ax = self._A @ x
+        viol, stat, comp = self._kkt(x, y, q, Ax, lo, hi)
+        xo = np.empty(self.n)
+        xo[o] = x
+        return QPResult(
+            x=xo,
+            y=y,
+            certified=certified,
+            status="optimal" if certified else "not certified",
+            ipm_iterations=n_ipm,
+            polish_factorisations=n_polish,
+            newton_steps=n_newton,
+            max_violation=viol,
+            stationarity=stat,
+            complementarity=comp,
+        )
+
+    def _certified(self, x, y, q, Ax, lo, hi) -> bool:
+        viol, stat, comp = self._kkt(x, y, q, Ax, lo, hi)
+        return viol <= self.feas_tol and stat <= _STAT_TOL and comp <= self.feas_tol
+
+    def _kkt(self, x, y, q, Ax, lo, hi) -> tuple[float, float, float]:
+        """(max violation, relative stationarity, complementarity gap) of ``(x, y)``; the signs of ``y`` are
+        those of the sides by construction (checked here too: a wrong sign counts as an infinite gap)."""
+        viol = float(np.max(np.maximum(Ax - hi, lo - Ax))) if self.n_rows else -np.inf
+        gscale = 1.0 + float(np.max(np.abs(q)))
+        stat = float(np.max(np.abs(self._Px(x) + q + self._AT @ y))) / gscale
+        with np.errstate(invalid="ignore"):
+            gap_hi = np.where(y > 0, np.abs(hi - Ax), 0.0)
+            gap_lo = np.where(y < 0, np.abs(Ax - lo), 0.0)
+        comp = float(max(gap_hi.max(initial=0.0), gap_lo.max(initial=0.0)))
+        return viol, stat, comp
+
+    # -- stage 1: interior point ----------------------------------------------------------------------------------
+
+    def _interior_point(self, q, lo, hi):
+        """Mehrotra predictor-corrector interior-point iterations, stopped once the active set is evident.
+
+        The two sides of every row are stacked as one-sided rows ``C x <= d`` with ``C = [A; -A]``,
+        ``d = [hi; -lo]``, slacks ``s`` and multipliers ``z``; sides with an infinite bound carry ``s = 1, z = 0``
+        and are masked out. Each iteration factors ``P + C^T diag(z/s) C = P + A^T diag(z_hi/s_hi + z_lo/s_lo) A``
+        once and solves with it twice. Returns ``(x, y, side, iterations)`` with ``y = z_hi - z_lo`` and ``side``
+        (+1 / -1 / 0 per row) the bound whose slack is below its multiplier.
+        """
+        A, AT, P = self._A, self._AT, self._P
+        r = self.n_rows
+        fin = np.concatenate([np.isfinite(hi), np.isfinite(lo)])
+        masked = not fin.all()
+        d = np.where(fin, np.concatenate([hi, -lo]), 0.0)
+        m = max(int(fin.sum()), 1)
+        # Start at x = 0 with unit slacks and multipliers: warm starts from the previous step's solution were
+        # measured to save under one iteration in thirteen (interior points do not warm-start well).
+        x = np.zeros(self.n)
+        Cx = np.zeros(2 * r)
+        s = np.where(fin, np.maximum(d, 1.0), 1.0)
+        z = fin.astype(float)
+        gscale = 1.0 + float(np.max(np.abs(q)))
+        bscale = 1.0 + float(np.max(np.abs(d), initial=0.0))
+        tol = self.ipm_tol
+        it = 0
+        for it in range(1, self.max_ipm + 1):
+            rd = self._Px(x) + q + AT @ (z[:r] - z[r:])
+            rp = Cx + s - d
+            if masked:
+                rp[~fin] = 0.0
+            mu = float(s @ z) / m
+            if mu <= tol and np.max(np.abs(rd)) <= tol * gscale and np.max(np.abs(rp), initial=0.0) <= tol * bscale:
+                break
+            ws = z / s
+            try:
+                # Weights of rows at their bounds grow like 1/mu; the cap only guards the factorisation.
+                fac = self._factor(np.minimum(ws[:r] + ws[r:], self._wcap))
+            except np.linalg.LinAlgError:
+                break
+            zrp = z * rp
+
+            def direction(rc):
+                t = (zrp - rc) / s
+                dx = self._apply(fac, -rd - AT @ (t[:r] - t[r:]))
+                Adx = A @ dx
+                ds = -rp - np.concatenate([Adx, -Adx])
+                if masked:
+                    ds[~fin] = 0.0
+                return dx, Adx, ds, -(rc + z * ds) / s
+
+            sz = s * z
+            dx, Adx, ds, dz = direction(sz)
+            alpha = min(_max_step(s, ds), _max_step(z, dz)) if not masked else _masked_step(s, z, ds, dz, fin)
+            mu_aff = float((s + alpha * ds) @ (z + alpha * dz)) / m
+            sigma = (mu_aff / mu) ** 3
+            dx, Adx, ds, dz = direction(sz + ds * dz - sigma * mu)
+            alpha = min(_max_step(s, ds), _max_step(z, dz)) if not masked else _masked_step(s, z, ds, dz, fin)
+            alpha = min(1.0, 0.995 * alpha)
+            x += alpha * dx
+            Cx[:r] += alpha * Adx
+            Cx[r:] = -Cx[:r]
+            s += alpha * ds
+            z += alpha * dz
+        side = np.zeros(r, dtype=np.int8)
+        near = s < z
+        side[near[:r]] = 1
+        side[near[r:]] = -1
+        return x, z[:r] - z[r:], side, it
+
+    # -- stage 2: the exact solve on the identified active set ------------------------------------------------------
+
+    def _polish(self, q, lo, hi, x, y, side):
+        """Solve with the rows ``side != 0`` held at their bounds, and certify.
+
+        The equality-constrained QP is solved by the method of multipliers with one banded factorisation of
+        ``P + rho A_W^T A_W``: ``x = argmin f + y^T (A_W x - t) + rho/2 ||A_W x - t||^2``, ``y += rho (A_W x - t)``,
+        which converges (at ``1 / (1 + rho mu)`` per step) even when ``A_W`` has dependent rows, to the
+        multiplier nearest the interior-point one. A set with wrong-sign multipliers or violated rows is corrected
+        (rows leave or enter) up to ``max_polish`` times.
+        """
+        A, AT, rho = self._A, self._AT, self.rho
+        y = np.where(side > 0, np.maximum(y, 0.0), np.where(side < 0, np.minimum(y, 0.0), 0.0))
+        n_fac = 0
+        for _ in range(self.max_polish):
+            act = side != 0
+            t = np.where(side > 0, hi, np.where(side < 0, lo, 0.0))
+            weight = np.where(act, rho, 0.0)
+            try:
+                fac = self._factor(weight)
+            except np.linalg.LinAlgError:
+                break
+            n_fac += 1
+            tscale = 1e-14 * (1.0 + float(np.max(np.abs(t), initial=0.0)))
+            for _ in range(30):
+                x = self._apply(fac, -q - AT @ (y - weight * t))
+                Ax = A @ x
+                r = np.where(act, Ax - t, 0.0)
+                y = y + weight * r
+                if float(np.max(np.abs(r))) <= tscale:
+                    break
+            # Multipliers of dependent rows may come out with a tiny wrong sign: clipped, the certificate below
+            # (stationarity with the clipped y) decides whether that was harmless.
+            wrong = side * y < 0
+            yc = np.where(wrong, 0.0, y)
+            if self._certified(x, yc, q, Ax, lo, hi):
+                return x, yc, True, n_fac
+            leave = wrong
+            over = Ax - hi > self.feas_tol
+            under = lo - Ax > self.feas_tol
+            if not (leave.any() or over.any() or under.any()):
+                break
+            side = side.copy()
+            side[leave] = 0
+            side[over] = 1
+            side[under] = -1
+            y = np.where(side == 0, 0.0, yc)
+        return x, y, False, n_fac
+
+    # -- stage 3 (fallback): augmented Lagrangian with semismooth Newton steps ------------------------------------
+
+    def _augmented_lagrangian(self, q, lo, hi, x, y):
+        """The globally convergent fallback: minimise the augmented Lagrangian by Newton steps, update ``y``."""
+        rho = self.rho
+        P, A, AT = self._P, self._A, self._AT
+        gscale = 1.0 + float(np.max(np.abs(q)))
+        newton = 0
+        Ax = A @ x
+        while newton < self.max_newton:
+            shift = y / rho
+            while newton < self.max_newton:
+                z = Ax + shift
+                psi = np.maximum(z - hi, 0.0) + np.minimum(z - lo, 0.0)
+                grad = self._Px(x) + q + rho * (AT @ psi)
+                if float(np.max(np.abs(grad))) <= 1e-13 * gscale:
+                    break
+                out = psi != 0.0
+                try:
+                    d = -self._apply(self._factor(np.where(out, rho, 0.0)), grad)
+                except np.linalg.LinAlgError:
+                    return x, y, False, newton
+                newton += 1
+                w = A @ d
+                if np.array_equal(_outside(z + w, lo, hi), out):
+                    # The full step keeps the same rows outside: phi is the quadratic the step minimised on that
+                    # piece, so x + d is its exact minimiser (and, phi being convex, the global one).
+                    x = x + d
+                    Ax = Ax + w
+                    break
+                tau = _line_search(float(d @ grad), float(d @ self._Px(d)), z, w, lo, hi, rho)
+                x = x + tau * d
+                Ax = Ax + tau * w
+            z = Ax + shift
+            y = rho * (np.maximum(z - hi, 0.0) + np.minimum(z - lo, 0.0))
+            if self._certified(x, y, q, Ax, lo, hi):
+                return x, y, True, newton
+        return x, y, False, newton
+
+
+def _outside(z, lo, hi) -> np.ndarray:
+    return (z > hi) | (z < lo)
+
+
+def _line_search(slope0: float, curv: float, z, w, lo, hi, rho: float) -> float:
+    """Exact minimiser ``tau >= 0`` of ``phi(x + tau d)``, a piecewise quadratic along the Newton direction.
+
+    ``phi'(tau) = slope0 + curv tau + rho sum_i w_i [psi_i(z_i + tau w_i) - psi_i(z_i)]`` with ``psi`` the
+    distance-to-box residual: piecewise linear and nondecreasing, so the root is found by walking the sorted
+    breakpoints (where a row crosses one of its bounds). ``slope0`` already contains ``rho w^T psi(z)``.
+    """
+    if slope0 >= 0.0:
+        return 0.0
+    moving = w != 0.0
+    zm, wm, lm, hm = z[moving], w[moving], lo[moving], hi[moving]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t_hi = (hm - zm) / wm
+        t_lo = (lm - zm) / wm
+    # Slope of phi' at tau = 0+: rows outside (or leaving) the box along w contribute rho w^2.
+    out0 = (zm > hm) | ((zm == hm) & (wm > 0)) | (zm < lm) | ((zm == lm) & (wm < 0))
+    slope = curv + rho * float(np.sum(wm[out0] ** 2))
+    # Breakpoints: a row outside moving in becomes free at the bound it crosses; a free row becomes outside at
+    # the bound it reaches; a row may cross both (from above hi to below lo): free at t_hi, outside at t_lo.
+    bp_t, bp_d = [], []
+    rw2 = rho * wm**2
+    up = wm > 0
+    # moving up: crosses lo at t_lo (enters the box) and hi at t_hi (leaves it).
+    for sel, t_in, t_out in ((up, t_lo, t_hi), (~up, t_hi, t_lo)):
+        tin, tout, r2 = t_in[sel], t_out[sel], rw2[sel]
+        m_in = tin > 0
+        bp_t.append(tin[m_in])
+        bp_d.append(-r2[m_in])
+        m_out = tout > 0
+        bp_t.append(tout[m_out])
+        bp_d.append(r2[m_out])
+    t = np.concatenate(bp_t)
+    dl = np.concatenate(bp_d)
+    fin = np.isfinite(t)
+    t, dl = t[fin], dl[fin]
+    order = np.argsort(t, kind="stable")
+    t, dl = t[order], dl[order]
+    # phi' at each breakpoint: phi'(t_k) = slope0 + sum over segments of slope * length.
+    seg_start = np.concatenate([[0.0], t])
+    slopes = slope + np.concatenate([[0.0], np.cumsum(dl)])
+    lengths = np.diff(seg_start)
+    dphi = slope0 + np.concatenate([[0.0], np.cumsum(slopes[:-1] * lengths)])  # phi' at seg_start
+    # The root lies in the first segment whose end has phi' >= 0 (the last segment is unbounded).
+    ends = np.append(dphi[1:], np.inf)
+    k = int(np.argmax(ends >= 0.0))
+    s = max(float(slopes[k]), 1e-300)
+    return float(seg_start[k] - dphi[k] / s)
+
+
+def _max_step(v: np.ndarray, dv: np.ndarray) -> float:
+    """Largest ``alpha <= 1`` keeping ``v + alpha dv >= 0`` (v > 0)."""
+    # 1 / max(-dv / v) without masks: the largest step is 1 / t for t > 1, else the full step.
+    t = float(np.max(-dv / v))
+    return 1.0 if t <= 1.0 else 1.0 / t
+
+
+def _masked_step(s, z, ds, dz, fin) -> float:
+    """:func:`_max_step` over the sides with a finite bound only (the others carry ``z = 0``)."""
+    return min(_max_step(s[fin], ds[fin]), _max_step(z[fin], dz[fin]))
+
+
+class ClarabelQP:
+    """The reference path: clarabel's interior point on the condensed dense problem, then an active-set polish.
+
+    Solves ``min x^T H x + 2 g^T x`` s.t. ``C x <= d`` (one nonnegative cone). The problem is built once (no
+    presolve, so ``q`` and ``d`` are updated in place); clarabel's point is then refined on its active set.
+
+    Parameters
+    ----------
+    H : ndarray of shape (n, n)
+        The Hessian (dense; clarabel gets its upper triangle as ``P = 2 H``).
+    C : sparse matrix of shape (k, n)
+        One-sided constraint rows.
+    chol : tuple
+        ``scipy.linalg.cho_factor(H, lower=False)``, for the polish.
+    """
+
+    def __init__(self, H: np.ndarray, C, chol) -> None:
+        self.H = np.asarray(H, dtype=float)
+        self.C = sp.csc_matrix(C, dtype=float)
+        self._C_csr = self.C.tocsr()
+        self._chol = chol
+        self._HiCT: np.ndarray | None = None  # H^-1 C^T, built on the first polish (69 MB at 2000 x 300)
+        n = self.H.shape[0]
+        settings = clarabel.DefaultSettings()
+        settings.verbose = False
+        # No presolve, so the problem keeps its shape and clarabel accepts in-place updates of q and b.
+        settings.presolve_enable = False
+        settings.tol_gap_abs = 1e-10
+        settings.tol_gap_rel = 1e-10
+        settings.tol_feas = 1e-10
+        settings.max_iter = 200
+        self._settings = settings
+        self._P = sp.triu(sp.csc_matrix(2.0 * self.H), format="csc")
+        self._cones = [clarabel.NonnegativeConeT(self.C.shape[0])]
+        self._solver = clarabel.DefaultSolver(self._P, np.zeros(n), self.C, np.zeros(self.C.shape[0]), self._cones,
+                                              settings)
+        self._can_update = bool(self._solver.is_data_update_allowed())
+
+    def solve(self, g: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, int, str]:
+        """``(x, iterations, status)``; ``x`` polished when clarabel solved the problem."""
+        q = 2.0 * np.asarray(g, dtype=float)
+        if self._can_update:
+            self._solver.update(q=q, b=d)
+        else:  # pragma: no cover - only if a clarabel version refuses updates
+            self._solver = clarabel.DefaultSolver(self._P, q, self.C, d, self._cones, self._settings)
+        sol = self._solver.solve()
+        status = str(sol.status)
+        x = np.asarray(sol.x, dtype=float)
+        if status in ("Solved", "AlmostSolved"):
+            x = self._polish(x, np.asarray(sol.z, dtype=float), np.asarray(sol.s, dtype=float), g, d)
+        return x, int(sol.iterations), status
+
+    def _polish(self, x, z, s, g, d) -> np.ndarray:
+        """Refine an interior-point solution on its active set (exact up to rounding).
+
+        Clarabel stops at a relative gap, which on this QP's large objective leaves moves ~1e-5 off the optimum.
+        With the active rows guessed from complementarity (``z > s``), the equality-constrained minimiser follows
+        from the cached factor. It is kept when it is feasible and no worse than clarabel's point (it minimises
+        over a set that holds the optimum); otherwise clarabel's point is kept.
+        """
+        act = np.flatnonzero(z > s)
+        if act.size == 0:
+            return x
+        if self._HiCT is None:
+            self._HiCT = scipy.linalg.cho_solve(self._chol, self.C.toarray().T, check_finite=False)
+        Ca = self._C_csr[act]
+        HiC = self._HiCT[:, act]
+        K = (Ca @ HiC).T  # dense (k, k); the transpose keeps the sparse-times-dense product's layout
+        x_u = scipy.linalg.cho_solve(self._chol, -g, check_finite=False)
+        rhs = Ca @ x_u - d[act]
+        lam = None
+        try:
+            lam = scipy.linalg.cho_solve(scipy.linalg.cho_factor(K, check_finite=False), rhs, check_finite=False)
+        except np.linalg.LinAlgError:
+            pass
+        if lam is None or not np.all(np.isfinite(lam)) or np.linalg.norm(K @ lam - rhs) > 1e-9 * (
+            1.0 + np.linalg.norm(rhs)
+        ):
+            # Degenerate active sets make K singular; least squares still gives the unique x.
+            lam = scipy.linalg.lstsq(K, rhs, cond=1e-13, check_finite=False)[0]
+        xp = x_u - HiC @ lam
+        feasible = float(np.max(self._C_csr @ xp - d)) <= 1e-9
+        H = self.H
+        no_worse = xp @ H @ xp + 2.0 * g @ xp <= x @ H @ x + 2.0 * g @ x + 1e-12 * (1.0 + abs(g @ x))
+        return xp if feasible and no_worse else x
