@@ -93,6 +93,22 @@ class QPResult:
     complementarity: float
 
 
+@dataclass
+class _IPMState:
+    """The interior point's iterate (one-sided stacked rows, see :meth:`BandedQP._ipm_iterate`)."""
+
+    x: np.ndarray
+    Cx: np.ndarray
+    s: np.ndarray
+    z: np.ndarray
+    d: np.ndarray
+    fin: np.ndarray
+    masked: bool
+    m: int
+    gscale: float
+    bscale: float
+
+
 def _bandwidth(M) -> int:
     coo = sp.coo_matrix(M)
     return int(np.max(np.abs(coo.row - coo.col))) if coo.nnz else 0
@@ -133,8 +149,8 @@ class BandedQP:
         feas_tol: float = 1e-9,
         ipm_tol: float = 1e-8,
         max_ipm: int = 50,
-        max_polish: int = 6,
-        max_newton: int = 200,
+        max_polish: int = 5,
+        max_newton: int = 60,
     ) -> None:
         Hs = sp.csr_matrix(H, dtype=float)
         n = Hs.shape[0]
@@ -260,11 +276,16 @@ class BandedQP:
             raise ValueError(f"lo and hi must have shape ({self.n_rows},), got {lo.shape} and {hi.shape}")
         if np.any(~(lo < hi)):
             raise ValueError("every row needs lo < hi")
-        x, y, side, n_ipm = self._interior_point(q, lo, hi)
-        x, y, certified, n_polish = self._polish(q, lo, hi, x, y, side)
+        st = self._ipm_start(q, lo, hi)
+        n_ipm = self._ipm_iterate(st, q, self.ipm_tol, self.max_ipm)
+        x0, y0, side = self._ipm_guess(st)
+        x, y, certified, n_polish = self._polish(q, lo, hi, x0, y0, side)
         n_newton = 0
         if not certified:
-            x, y, certified, n_newton = self._augmented_lagrangian(q, lo, hi, x, y)
+            # From the interior point (not the polish's last set, which may be far off), the globally convergent
+            # augmented Lagrangian finishes the job. (Continuing the interior point further was tried: at
+            # mu < 1e-10 its Newton matrices are too ill-conditioned to make progress.)
+            x, y, certified, n_newton = self._augmented_lagrangian(q, lo, hi, x0, y0)
         Ax = self._A @ x
         viol, stat, comp = self._kkt(x, y, q, Ax, lo, hi)
         xo = np.empty(self.n)
@@ -300,38 +321,48 @@ class BandedQP:
 
     # -- stage 1: interior point ----------------------------------------------------------------------------------
 
-    def _interior_point(self, q, lo, hi):
-        """Mehrotra predictor-corrector interior-point iterations, stopped once the active set is evident.
+    def _ipm_start(self, q, lo, hi) -> _IPMState:
+        """The interior point's start: ``x = 0``, unit slacks and multipliers (slacks at least the bound).
+
+        Warm starts from the previous step's solution were measured to save under one iteration in thirteen
+        (interior points do not warm-start well), so every solve starts here.
+        """
+        r = self.n_rows
+        fin = np.concatenate([np.isfinite(hi), np.isfinite(lo)])
+        d = np.where(fin, np.concatenate([hi, -lo]), 0.0)
+        return _IPMState(
+            x=np.zeros(self.n),
+            Cx=np.zeros(2 * r),
+            s=np.where(fin, np.maximum(d, 1.0), 1.0),
+            z=fin.astype(float),
+            d=d,
+            fin=fin,
+            masked=not fin.all(),
+            m=max(int(fin.sum()), 1),
+            gscale=1.0 + float(np.max(np.abs(q))),
+            bscale=1.0 + float(np.max(np.abs(d), initial=0.0)),
+        )
+
+    def _ipm_iterate(self, st: _IPMState, q, tol: float, budget: int) -> int:
+        """Mehrotra predictor-corrector iterations on ``st`` (in place) until ``mu`` and the residuals are below
+        ``tol`` (relative); returns the iterations taken.
 
         The two sides of every row are stacked as one-sided rows ``C x <= d`` with ``C = [A; -A]``,
         ``d = [hi; -lo]``, slacks ``s`` and multipliers ``z``; sides with an infinite bound carry ``s = 1, z = 0``
         and are masked out. Each iteration factors ``P + C^T diag(z/s) C = P + A^T diag(z_hi/s_hi + z_lo/s_lo) A``
-        once and solves with it twice. Returns ``(x, y, side, iterations)`` with ``y = z_hi - z_lo`` and ``side``
-        (+1 / -1 / 0 per row) the bound whose slack is below its multiplier.
+        once and solves with it twice.
         """
-        A, AT, P = self._A, self._AT, self._P
+        A, AT = self._A, self._AT
         r = self.n_rows
-        fin = np.concatenate([np.isfinite(hi), np.isfinite(lo)])
-        masked = not fin.all()
-        d = np.where(fin, np.concatenate([hi, -lo]), 0.0)
-        m = max(int(fin.sum()), 1)
-        # Start at x = 0 with unit slacks and multipliers: warm starts from the previous step's solution were
-        # measured to save under one iteration in thirteen (interior points do not warm-start well).
-        x = np.zeros(self.n)
-        Cx = np.zeros(2 * r)
-        s = np.where(fin, np.maximum(d, 1.0), 1.0)
-        z = fin.astype(float)
-        gscale = 1.0 + float(np.max(np.abs(q)))
-        bscale = 1.0 + float(np.max(np.abs(d), initial=0.0))
-        tol = self.ipm_tol
-        it = 0
-        for it in range(1, self.max_ipm + 1):
+        x, Cx, s, z, d, fin, masked, m = st.x, st.Cx, st.s, st.z, st.d, st.fin, st.masked, st.m
+        taken = 0
+        while taken < budget:
             rd = self._Px(x) + q + AT @ (z[:r] - z[r:])
             rp = Cx + s - d
             if masked:
                 rp[~fin] = 0.0
             mu = float(s @ z) / m
-            if mu <= tol and np.max(np.abs(rd)) <= tol * gscale and np.max(np.abs(rp), initial=0.0) <= tol * bscale:
+            if mu <= tol and np.max(np.abs(rd)) <= tol * st.gscale and np.max(np.abs(rp), initial=0.0) <= tol * st.bscale:
                 break
             ws = z / s
             try:
@@ -339,13 +370,16 @@ class BandedQP:
                 fac = self._factor(np.minimum(ws[:r] + ws[r:], self._wcap))
             except np.linalg.LinAlgError:
                 break
+            taken += 1
             zrp = z * rp
 
             def direction(rc):
                 t = (zrp - rc) / s
                 dx = self._apply(fac, -rd - AT @ (t[:r] - t[r:]))
                 Adx = A @ dx
-                ds = -rp - np.concatenate([Adx, -Adx])
+                ds = -rp
+                ds[:r] -= Adx
+                ds[r:] += Adx
                 if masked:
                     ds[~fin] = 0.0
                 return dx, Adx, ds, -(rc + z * ds) / s
@@ -363,11 +397,17 @@ class BandedQP:
             Cx[r:] = -Cx[:r]
             s += alpha * ds
             z += alpha * dz
+        return taken
+
+    def _ipm_guess(self, st: _IPMState):
+        """``(x, y, side)`` of the interior point: ``y = z_hi - z_lo``, ``side`` (+1 / -1 / 0 per row) the bound
+        whose slack is below its multiplier (the active set's guess)."""
+        r = self.n_rows
         side = np.zeros(r, dtype=np.int8)
-        near = s < z
+        near = st.s < st.z
         side[near[:r]] = 1
         side[near[r:]] = -1
-        return x, z[:r] - z[r:], side, it
+        return st.x.copy(), st.z[:r] - st.z[r:], side
 
     # -- stage 2: the exact solve on the identified active set ------------------------------------------------------
 
@@ -376,13 +416,14 @@ class BandedQP:
 
         The equality-constrained QP is solved by the method of multipliers with one banded factorisation of
         ``P + rho A_W^T A_W``: ``x = argmin f + y^T (A_W x - t) + rho/2 ||A_W x - t||^2``, ``y += rho (A_W x - t)``,
-        which converges (at ``1 / (1 + rho mu)`` per step) even when ``A_W`` has dependent rows, to the
-        multiplier nearest the interior-point one. A set with wrong-sign multipliers or violated rows is corrected
-        (rows leave or enter) up to ``max_polish`` times.
+        which converges (at ``1 / (1 + rho mu)`` per step) even when ``A_W`` has dependent rows, to a
+        multiplier near the interior-point one. Up to ``max_polish`` sets are tried (see the block exchange
+        below); returns ``(x, y, certified, factorisations)``.
         """
         A, AT, rho = self._A, self._AT, self.rho
         y = np.where(side > 0, np.maximum(y, 0.0), np.where(side < 0, np.minimum(y, 0.0), 0.0))
         n_fac = 0
+        worst = self.n_rows + 1
         for _ in range(self.max_polish):
             act = side != 0
             t = np.where(side > 0, hi, np.where(side < 0, lo, 0.0))
@@ -406,13 +447,16 @@ class BandedQP:
             yc = np.where(wrong, 0.0, y)
             if self._certified(x, yc, q, Ax, lo, hi):
                 return x, yc, True, n_fac
-            leave = wrong
+            # Block exchange (rows with wrong-sign multipliers leave, violated rows enter), kept only while it
+            # reduces the number of offending rows: such exchanges can cycle or run away on degenerate sets.
             over = Ax - hi > self.feas_tol
             under = lo - Ax > self.feas_tol
-            if not (leave.any() or over.any() or under.any()):
+            offending = int(wrong.sum() + over.sum() + under.sum())
+            if offending >= worst:
                 break
+            worst = offending
             side = side.copy()
-            side[leave] = 0
+            side[wrong] = 0
             side[over] = 1
             side[under] = -1
             y = np.where(side == 0, 0.0, yc)
