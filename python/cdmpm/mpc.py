@@ -36,6 +36,7 @@ import scipy.sparse as sp
 from ._validate import as_float_vector, check_int
 from .errors import DimensionError, ParameterError
 from .model import CDProcess
+from ._threads import single_threaded_blas
 from .qp import BandedQP, ClarabelQP
 
 __all__ = ["CDMPC", "CONSTRAINT_TYPES", "MPCConfig", "QPSolution", "QP_PATHS", "second_difference"]
@@ -460,6 +461,7 @@ class CDMPC:
         x, iters, status = self._clarabel.solve(np.asarray(g, dtype=float), self.constraint_bounds(u_prev))
         return x.reshape(self.control_horizon, self.n_actuators), iters, status
 
+    @single_threaded_blas  # small banded factorisations: BLAS threads only spin (see cdmpm._threads)
     def solve(self, g, u_prev, *, force_clarabel: bool = False) -> QPSolution:
         """Solve one QP by the first path that applies (see the module docstring and :attr:`QPSolution.path`).
 

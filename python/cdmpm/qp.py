@@ -45,6 +45,8 @@ from scipy.linalg.blas import dsbmv as _dsbmv
 from scipy.linalg.lapack import dpbtrf as _dpbtrf
 from scipy.linalg.lapack import dpbtrs as _dpbtrs
 
+from ._threads import single_threaded_blas
+
 __all__ = ["BandedQP", "ClarabelQP", "QPResult"]
 
 # Stationarity accepted in a certificate, relative to 1 + ||2 g||_inf: the polish solves with a matrix of condition
@@ -255,6 +257,7 @@ class BandedQP:
 
     # -- the solve ------------------------------------------------------------------------------------------------
 
+    @single_threaded_blas
     def solve(self, g, lo, hi) -> QPResult:
         """Minimise ``x^T H x + 2 g^T x`` subject to ``lo <= A x <= hi``.
 
@@ -594,9 +597,11 @@ class ClarabelQP:
         settings.verbose = False
         # No presolve, so the problem keeps its shape and clarabel accepts in-place updates of q and b.
         settings.presolve_enable = False
-        settings.tol_gap_abs = 1e-10
-        settings.tol_gap_rel = 1e-10
-        settings.tol_feas = 1e-10
+        # 1e-12: at 1e-10 clarabel's point (even polished) was up to 3e-5 off the optimum on issue 11's
+        # reproduction (KKT residual 3e-5, cost 4e-9 above the certified optimum); at 1e-12 it agrees to 3e-9.
+        settings.tol_gap_abs = 1e-12
+        settings.tol_gap_rel = 1e-12
+        settings.tol_feas = 1e-12
         settings.max_iter = 200
         self._settings = settings
         self._P = sp.triu(sp.csc_matrix(2.0 * self.H), format="csc")
@@ -605,6 +610,7 @@ class ClarabelQP:
                                               settings)
         self._can_update = bool(self._solver.is_data_update_allowed())
 
+    @single_threaded_blas
     def solve(self, g: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, int, str]:
         """``(x, iterations, status)``; ``x`` polished when clarabel solved the problem."""
         q = 2.0 * np.asarray(g, dtype=float)
