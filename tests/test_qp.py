@@ -269,9 +269,9 @@ def test_simulator_reports_paths_and_fallbacks():
     real = ctrl._banded.solve
     calls = {"n": 0}
 
-    def flaky(g, lo, hi):  # every third banded solve "fails" to certify: clarabel takes over, counted
+    def flaky(g, lo, hi, **kw):  # every third banded solve "fails" to certify: clarabel takes over, counted
         calls["n"] += 1
-        res = real(g, lo, hi)
+        res = real(g, lo, hi, **kw)
         if calls["n"] % 3 == 0:
             res.certified = False
         return res

@@ -37,7 +37,7 @@ from ._validate import as_float_vector, check_int
 from .errors import DimensionError, ParameterError
 from .model import CDProcess
 from ._threads import single_threaded_blas
-from .qp import BandedQP, ClarabelQP
+from .qp import BandedQP, ClarabelQP, QPResult
 
 __all__ = ["CDMPC", "CONSTRAINT_TYPES", "MPCConfig", "QPSolution", "QP_PATHS", "second_difference"]
 
@@ -365,6 +365,7 @@ class CDMPC:
         # Steady state of the model under u0: z = u0 (unit temporal gain).
         self._z_prev = u0.copy()
         self._dhat = np.zeros(int(self.valid_bins.sum()))
+        self._warm: QPResult | None = None  # the last banded solution, the next one's starting point
         self.n_clarabel = 0
         self.n_fallback = 0
         self.n_steps = 0
@@ -483,8 +484,9 @@ class CDMPC:
         if not shortcut or self.violation(moves, u_prev) > _SHORTCUT_TOL:
             path = "clarabel"
             if shortcut and self._banded is not None:
-                res = self._banded.solve(g, *self.constraint_limits(u_prev))
+                res = self._banded.solve(g, *self.constraint_limits(u_prev), warm=self._warm)
                 if res.certified:
+                    self._warm = res
                     moves = res.x.reshape(self.control_horizon, self.n_actuators)
                     path, iters, status = "banded", res.ipm_iterations, res.status
                 else:
