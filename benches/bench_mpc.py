@@ -40,8 +40,9 @@ def _reel(n_bins: int) -> np.ndarray:
 def _large_process() -> cdmpm.CDProcess:
     """The 2000-bin, 300-actuator array of benches/bench_identify.py."""
     centres = cdmpm.uniform_centres(300, 7)[:300] * (2000 / 2100)
-    return cdmpm.CDProcess(n_bins=2000, centres=centres, bin_width=5.0, spatial=cdmpm.SpatialParams(0.4, 60.0, 0.1, 1.5),
-                           pole=0.9, delay=2, p=30, noise=cdmpm.CDProcess.paper_example().noise)
+    return cdmpm.CDProcess(n_bins=2000, centres=centres, bin_width=5.0,
+                           spatial=cdmpm.SpatialParams(0.4, 60.0, 0.1, 1.5), pole=0.9, delay=2, p=30,
+                           noise=cdmpm.CDProcess.paper_example().noise)
 
 
 def _cost(ctrl: CDMPC, g: np.ndarray, U: np.ndarray) -> float:
@@ -96,7 +97,8 @@ def bench_reproduction(n_scans: int, check_every: int) -> None:
     du = np.diff(u, axis=0, prepend=np.zeros((1, u.shape[1])))
     bend = u[:, :-2] - 2 * u[:, 1:-1] + u[:, 2:]
     viol = max(u.max() - cfg.u_max, cfg.u_min - u.min(), np.abs(du).max() - cfg.du_max,
-               u.mean(axis=1).max() - cfg.avg_max, cfg.avg_min - u.mean(axis=1).min(), np.abs(bend).max() - cfg.bend_max)
+               u.mean(axis=1).max() - cfg.avg_max, cfg.avg_min - u.mean(axis=1).min(),
+               np.abs(bend).max() - cfg.bend_max)
     print(f"  max constraint violation of the applied profiles: {viol:.1e} (<= 0 satisfied; target <= 1e-6)")
 
     # A second run, every check_every-th step also solved by clarabel (untimed).

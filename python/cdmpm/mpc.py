@@ -33,10 +33,10 @@ import numpy as np
 import scipy.linalg
 import scipy.sparse as sp
 
+from ._threads import single_threaded_blas
 from ._validate import as_float_vector, check_int
 from .errors import DimensionError, ParameterError
 from .model import CDProcess
-from ._threads import single_threaded_blas
 from .qp import BandedQP, ClarabelQP, QPResult
 
 __all__ = ["CDMPC", "CONSTRAINT_TYPES", "MPCConfig", "QPSolution", "QP_PATHS", "second_difference"]

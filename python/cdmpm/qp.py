@@ -111,6 +111,26 @@ class _IPMState:
     bscale: float
 
 
+class _Direction:
+    """The interior point's Newton direction for a complementarity target ``rc`` (predictor ``s z``, corrector
+    ``s z + ds dz - sigma mu``), with the iteration's factor and residuals bound once."""
+
+    def __init__(self, qp: BandedQP, fac, rd, rp, zrp, s, z, st: _IPMState) -> None:
+        self.qp, self.fac, self.rd, self.rp, self.zrp, self.s, self.z, self.st = qp, fac, rd, rp, zrp, s, z, st
+
+    def __call__(self, rc):
+        qp, s, r = self.qp, self.s, self.qp.n_rows
+        t = (self.zrp - rc) / s
+        dx = qp._apply(self.fac, -self.rd - qp._AT @ (t[:r] - t[r:]))
+        Adx = qp._A @ dx
+        ds = -self.rp
+        ds[:r] -= Adx
+        ds[r:] += Adx
+        if self.st.masked:
+            ds[~self.st.fin] = 0.0
+        return dx, Adx, ds, -(rc + self.z * ds) / s
+
+
 def _bandwidth(M) -> int:
     coo = sp.coo_matrix(M)
     return int(np.max(np.abs(coo.row - coo.col))) if coo.nnz else 0
@@ -232,7 +252,9 @@ class BandedQP:
         Raises ``numpy.linalg.LinAlgError`` when the banded matrix is numerically not positive definite.
         """
         n, bw = self.n, self.bandwidth
-        ab = self._ab0 + np.bincount(self._ent_pos, weights=self._ent_val * weight[self._ent_row], minlength=(bw + 1) * n)
+        ab = self._ab0 + np.bincount(
+            self._ent_pos, weights=self._ent_val * weight[self._ent_row], minlength=(bw + 1) * n
+        )
         cb, info = _dpbtrf(ab.reshape(n, bw + 1).T, lower=0, overwrite_ab=1)
         if info != 0:
             raise np.linalg.LinAlgError(f"banded Newton matrix not positive definite (info {info})")
@@ -367,7 +389,7 @@ class BandedQP:
         and are masked out. Each iteration factors ``P + C^T diag(z/s) C = P + A^T diag(z_hi/s_hi + z_lo/s_lo) A``
         once and solves with it twice.
         """
-        A, AT = self._A, self._AT
+        AT = self._AT
         r = self.n_rows
         x, Cx, s, z, d, fin, masked, m = st.x, st.Cx, st.s, st.z, st.d, st.fin, st.masked, st.m
         taken = 0
@@ -377,7 +399,11 @@ class BandedQP:
             if masked:
                 rp[~fin] = 0.0
             mu = float(s @ z) / m
-            if mu <= tol and np.max(np.abs(rd)) <= tol * st.gscale and np.max(np.abs(rp), initial=0.0) <= tol * st.bscale:
+            if (
+                mu <= tol
+                and np.max(np.abs(rd)) <= tol * st.gscale
+                and np.max(np.abs(rp), initial=0.0) <= tol * st.bscale
+            ):
                 break
             ws = z / s
             try:
@@ -386,20 +412,9 @@ class BandedQP:
             except np.linalg.LinAlgError:
                 break
             taken += 1
-            zrp = z * rp
-
-            def direction(rc):
-                t = (zrp - rc) / s
-                dx = self._apply(fac, -rd - AT @ (t[:r] - t[r:]))
-                Adx = A @ dx
-                ds = -rp
-                ds[:r] -= Adx
-                ds[r:] += Adx
-                if masked:
-                    ds[~fin] = 0.0
-                return dx, Adx, ds, -(rc + z * ds) / s
 
             sz = s * z
+            direction = _Direction(self, fac, rd, rp, z * rp, s, z, st)
             dx, Adx, ds, dz = direction(sz)
             alpha = min(_max_step(s, ds), _max_step(z, dz)) if not masked else _masked_step(s, z, ds, dz, fin)
             mu_aff = float((s + alpha * ds) @ (z + alpha * dz)) / m
@@ -482,7 +497,7 @@ class BandedQP:
     def _augmented_lagrangian(self, q, lo, hi, x, y):
         """The globally convergent fallback: minimise the augmented Lagrangian by Newton steps, update ``y``."""
         rho = self.rho
-        P, A, AT = self._P, self._A, self._AT
+        A, AT = self._A, self._AT
         gscale = 1.0 + float(np.max(np.abs(q)))
         newton = 0
         Ax = A @ x
