@@ -3,7 +3,7 @@ the same condensed QP, free and binding, at paper size and at 2000 x 300 (Hu = 4
 (Example 1 plant, ``MPCConfig(du_max=0.05, bend_max=0.2, u_min=-1, u_max=1)``, the reel moisture profile
 resampled, centred and scaled to std 0.5) for 2,000 scans.
 
-Run: ``PYTHONPATH=python python benches/bench_mpc.py [--repeat N] [--scans N] [--check-every K] [--skip-large]``.
+Run: ``PYTHONPATH=python python benches/bench_mpc.py [--steps N] [--scans N] [--check-every K] [--skip-large]``.
 Prints medians and ratios from one run; not a test. Targets (issue 11): a binding step <= 5 ms at paper size and
 <= 100 ms at 2000 x 300, the same optimum as clarabel (cost to 1e-8 relative, moves to 1e-5); 2,000 scans of the
 reproduction in <= 15 s with every constraint to 1e-6 and the moves to clarabel's at every step.
@@ -12,6 +12,7 @@ reproduction in <= 15 s with every constraint to 1e-6 and the moves to clarabel'
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import time
 
@@ -22,13 +23,16 @@ from cdmpm.mpc import CDMPC, MPCConfig
 ISSUE_11 = MPCConfig(du_max=0.05, bend_max=0.2, u_min=-1, u_max=1)
 
 
-def _median(fn, repeat: int) -> float:
-    times = []
+def _median(fn, repeat: int) -> tuple[float, float]:
+    """Median wall time and median CPU time of this process (single-threaded BLAS: on a machine shared with
+    other jobs the CPU time is what the step costs, the wall time what it took)."""
+    wall, cpu = [], []
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    return statistics.median(wall), statistics.median(cpu)
 
 
 def _reel(n_bins: int) -> np.ndarray:
@@ -50,7 +54,9 @@ def _cost(ctrl: CDMPC, g: np.ndarray, U: np.ndarray) -> float:
     return float(x @ ctrl.hessian @ x + 2.0 * g @ x)
 
 
-def bench_steps(name: str, proc: cdmpm.CDProcess, repeat: int, repeat_clarabel: int) -> None:
+def bench_steps(name: str, proc: cdmpm.CDProcess, n_steps: int, n_clarabel: int) -> None:
+    """Per-step times over a closed-loop run of the reproduction (binding) and of the noise-free loop with the
+    disturbance scaled by 1e-3 (free): the path that ran, and clarabel on the same QP for the first steps."""
     t0 = time.perf_counter()
     ctrl = CDMPC(proc, ISSUE_11)
     build = time.perf_counter() - t0
@@ -58,36 +64,51 @@ def bench_steps(name: str, proc: cdmpm.CDProcess, repeat: int, repeat_clarabel: 
     print(f"{name}: {n_var} moves, {ctrl._rows.shape[0]} two-sided rows, banded bandwidth "
           f"{ctrl._banded.bandwidth}; controller built in {build:.2f} s")
     dist = _reel(proc.n_bins)
-    # Free state: a small residual profile, so the unconstrained minimiser is feasible.
-    ctrl.reset()
-    g, u_prev = ctrl.qp_data(1e-3 * dist)
-    states = [("free", g, u_prev)]
-    # Binding state: the reproduction after 30 scans (rate and bend limits on, as at every later scan).
-    sim = cdmpm.simulate(proc, 30, controller=ctrl, disturbance=dist, seed=0)
-    g, u_prev = ctrl.qp_data(sim.y[-1])
-    states.append(("binding", g, u_prev))
-    for state, g, u_prev in states:
-        fast = ctrl.solve(g, u_prev)
-        ref = ctrl.solve(g, u_prev, force_clarabel=True)
-        t_fast = _median(lambda g=g, u_prev=u_prev: ctrl.solve(g, u_prev), repeat)
-        t_ref = _median(lambda g=g, u_prev=u_prev: ctrl.solve(g, u_prev, force_clarabel=True), repeat_clarabel)
-        dx = float(np.max(np.abs(fast.moves - ref.moves)))
-        j_fast, j_ref = _cost(ctrl, g, fast.moves), _cost(ctrl, g, ref.moves)
-        binding = [k for k, v in fast.active.items() if v]
-        print(f"  {state:8s} ({', '.join(binding) or 'nothing'} active on u(t)): {fast.path} {1e3 * t_fast:8.2f} ms "
-              f"({fast.iterations} it.), clarabel {1e3 * t_ref:8.1f} ms ({ref.iterations} it.), "
-              f"ratio {t_ref / t_fast:6.0f}x; max |du| {dx:.1e}, cost rel. diff {(j_fast - j_ref) / abs(j_ref):+.1e}")
+    solve = ctrl.solve
+    quiet = proc.replace(noise=cdmpm.NoiseModel.white(0.0))
+    for state, plant, scale in (("free", quiet, 1e-3), ("binding", proc, 1.0)):
+        rec: dict = {"fast": [], "clarabel": [], "paths": [], "dx": 0.0, "dj": 0.0, "it": [], "it_ref": []}
+
+        def timed(g, u_prev, rec=rec, **kw):
+            t0, c0 = time.perf_counter(), time.process_time()
+            sol = solve(g, u_prev, **kw)
+            rec["fast"].append((time.perf_counter() - t0, time.process_time() - c0))
+            rec["paths"].append(sol.path)
+            rec["it"].append(sol.iterations)
+            if len(rec["clarabel"]) < n_clarabel:
+                t0, c0 = time.perf_counter(), time.process_time()
+                ref = solve(g, u_prev, force_clarabel=True)
+                rec["clarabel"].append((time.perf_counter() - t0, time.process_time() - c0))
+                rec["it_ref"].append(ref.iterations)
+                rec["dx"] = max(rec["dx"], float(np.max(np.abs(sol.moves - ref.moves))))
+                j, j_ref = _cost(ctrl, g, sol.moves), _cost(ctrl, g, ref.moves)
+                rec["dj"] = max(rec["dj"], abs(j - j_ref) / abs(j_ref))
+            return sol
+
+        ctrl.solve = timed  # type: ignore[method-assign]
+        cdmpm.simulate(plant, n_steps, controller=ctrl, disturbance=scale * dist, seed=0)
+        ctrl.solve = solve  # type: ignore[method-assign]
+        paths = {p: rec["paths"].count(p) for p in dict.fromkeys(rec["paths"])}
+        fw, fc = (statistics.median(v) for v in zip(*rec["fast"], strict=True))
+        cw, cc = (statistics.median(v) for v in zip(*rec["clarabel"], strict=True))
+        print(f"  {state}, {n_steps} steps ({', '.join(f'{k} {v}' for k, v in paths.items())}): fast path "
+              f"{1e3 * fw:.2f} ms wall / {1e3 * fc:.2f} ms CPU (median {statistics.median(rec['it']):.0f} it.); "
+              f"clarabel on the first {len(rec['clarabel'])} QPs {1e3 * cw:.1f} / {1e3 * cc:.1f} ms "
+              f"({statistics.median(rec['it_ref']):.0f} it.); ratio {cw / fw:.0f}x wall / "
+              f"{cc / max(fc, 1e-9):.0f}x CPU; "
+              f"max |du| {rec['dx']:.1e}, max cost rel. diff {rec['dj']:.1e}")
 
 
 def bench_reproduction(n_scans: int, check_every: int) -> None:
     proc = cdmpm.CDProcess.paper_example()
     dist = _reel(proc.n_bins)
     ctrl = CDMPC(proc, ISSUE_11)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     sim = cdmpm.simulate(proc, n_scans, controller=ctrl, disturbance=dist, seed=0)
-    elapsed = time.perf_counter() - t0
-    print(f"issue 11 reproduction, {n_scans} scans: {elapsed:.2f} s ({1e3 * elapsed / n_scans:.2f} ms/scan; "
-          f"target <= {15 * n_scans / 2000:.1f} s); QP median {1e3 * np.median(sim.solver.solve_time):.2f} ms, "
+    elapsed, cpu = time.perf_counter() - t0, time.process_time() - c0
+    print(f"issue 11 reproduction, {n_scans} scans: {elapsed:.2f} s wall, {cpu:.2f} s CPU "
+          f"({1e3 * cpu / n_scans:.2f} ms CPU/scan; target <= {15 * n_scans / 2000:.1f} s); QP wall median "
+          f"{1e3 * np.median(sim.solver.solve_time):.2f} ms, "
           f"p99 {1e3 * np.percentile(sim.solver.solve_time, 99):.2f} ms")
     print(f"  solver: {sim.solver.summary()}")
     active = {k: f"{100 * v.mean():.1f}%" for k, v in sim.active.items() if v.any()}
@@ -125,15 +146,16 @@ def bench_reproduction(n_scans: int, check_every: int) -> None:
 
 
 def main() -> None:
+    print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores (wall times count other jobs' load)")
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--repeat", type=int, default=21, help="timings per fast-path median")
+    ap.add_argument("--steps", type=int, default=60, help="closed-loop steps per per-step median (paper size)")
     ap.add_argument("--scans", type=int, default=2000, help="scans of the reproduction")
     ap.add_argument("--check-every", type=int, default=1, help="compare every K-th step with clarabel")
     ap.add_argument("--skip-large", action="store_true")
     args = ap.parse_args()
-    bench_steps("paper size (Example 1)", cdmpm.CDProcess.paper_example(), args.repeat, max(args.repeat // 3, 3))
+    bench_steps("paper size (Example 1)", cdmpm.CDProcess.paper_example(), args.steps, max(args.steps // 3, 3))
     if not args.skip_large:
-        bench_steps("2000 bins x 300 actuators", _large_process(), max(args.repeat // 2, 5), 3)
+        bench_steps("2000 bins x 300 actuators", _large_process(), max(args.steps // 3, 5), 5)
     bench_reproduction(args.scans, args.check_every)
 
 
