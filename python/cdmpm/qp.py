@@ -206,6 +206,7 @@ class BandedQP:
         dense = (hi_col - lo_col) > bw
         self._dense_rows = np.flatnonzero(dense)
         self._Ad = self._A[self._dense_rows].toarray()  # (p, n)
+        self._dense_sq = np.sum(self._Ad**2, axis=1)
         self.bandwidth = bw
         # LAPACK's banded upper storage ab[bw + i - j, j] = P[i, j] (i <= j), column-major and flat (so the
         # factorisation reads it without a copy), and for every local row the positions and values of its outer
@@ -230,12 +231,14 @@ class BandedQP:
         self._ent_pos = np.concatenate(ent_pos) if ent_pos else np.zeros(0, dtype=np.intp)
         self._ent_val = np.concatenate(ent_val) if ent_val else np.zeros(0)
         diagP = float(P.diagonal().mean())
+        self._diagP = diagP
         row_sq = float(np.asarray(self._A.multiply(self._A).sum(axis=1)).mean()) if self.n_rows else 1.0
         # The polish's penalty: large against the Hessian, so its multiplier iteration contracts by ~1e-6 a step.
         self.rho = 1e6 * diagP / max(row_sq, 1e-300)
         self._wcap = 1e14 * diagP / max(row_sq, 1e-300)
         self.feas_tol = float(feas_tol)
         self.ipm_tol = float(ipm_tol)
+        self.ipm_drop = 1e-3  # see _factor: 98 % of the reproduction's factorisations then skip the Woodbury term
         self.max_ipm = int(max_ipm)
         self.max_polish = int(max_polish)
         self.max_newton = int(max_newton)
@@ -246,10 +249,13 @@ class BandedQP:
         """``P x`` by the symmetric banded BLAS product (faster than the sparse product at these sizes)."""
         return _dsbmv(self.bandwidth, 1.0, self._abP, x, lower=0)
 
-    def _factor(self, weight: np.ndarray):
+    def _factor(self, weight: np.ndarray, drop: float = 0.0):
         """Factor ``P + A^T diag(weight) A`` (weight >= 0 per row): banded Cholesky plus a Woodbury term.
 
-        Raises ``numpy.linalg.LinAlgError`` when the banded matrix is numerically not positive definite.
+        ``drop > 0`` leaves out dense rows whose term ``weight ||a||^2`` is below ``drop`` times the mean diagonal
+        of ``P`` (the interior point's inactive average rows: an error of that relative size in a Newton
+        direction, whose residuals are computed exactly, and 0.1 ms saved per factorisation). Raises
+        ``numpy.linalg.LinAlgError`` when the banded matrix is numerically not positive definite.
         """
         n, bw = self.n, self.bandwidth
         ab = self._ab0 + np.bincount(
@@ -259,7 +265,7 @@ class BandedQP:
         if info != 0:
             raise np.linalg.LinAlgError(f"banded Newton matrix not positive definite (info {info})")
         wd = weight[self._dense_rows]
-        on = wd > 0
+        on = wd * self._dense_sq > drop * self._diagP
         if not on.any():
             return cb, None
         U = np.asfortranarray(self._Ad[on].T * np.sqrt(wd[on]))  # (n, p)
@@ -408,7 +414,7 @@ class BandedQP:
             ws = z / s
             try:
                 # Weights of rows at their bounds grow like 1/mu; the cap only guards the factorisation.
-                fac = self._factor(np.minimum(ws[:r] + ws[r:], self._wcap))
+                fac = self._factor(np.minimum(ws[:r] + ws[r:], self._wcap), drop=self.ipm_drop)
             except np.linalg.LinAlgError:
                 break
             taken += 1
