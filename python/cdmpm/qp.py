@@ -155,6 +155,11 @@ class BandedQP:
         residuals); the active set is then evident from the slacks and multipliers.
     max_ipm, max_polish, max_newton : int
         Budgets of the three stages; past them the result is ``certified=False``.
+    ipm_band_tol : float
+        The interior point's Newton matrices leave out entries of ``2 H`` below this fraction of the geometric mean
+        of their diagonal entries, where that narrows the band (its residuals use the full ``H``; the polish and
+        the certificate too). Measured on issue 11's reproduction: 1e-4 narrows the band from 79 to 56 at the
+        same iteration count; 1e-3 gives 52; 3e-3 gives 40 and twice the iterations. 0 keeps the full band.
 
     Notes
     -----
@@ -173,6 +178,7 @@ class BandedQP:
         max_ipm: int = 50,
         max_polish: int = 5,
         max_newton: int = 60,
+        ipm_band_tol: float = 1e-4,
     ) -> None:
         Hs = sp.csr_matrix(H, dtype=float)
         n = Hs.shape[0]
@@ -225,11 +231,25 @@ class BandedQP:
             up = cols[ii] <= cols[jj]
             ci, cj = cols[ii][up], cols[jj][up]
             ent_row.append(np.full(ci.size, local[k]))
-            ent_pos.append(cj * (bw + 1) + bw + ci - cj)
+            ent_pos.append(np.stack([ci, cj]))
             ent_val.append(vals[ii][up] * vals[jj][up])
         self._ent_row = np.concatenate(ent_row) if ent_row else np.zeros(0, dtype=np.intp)
-        self._ent_pos = np.concatenate(ent_pos) if ent_pos else np.zeros(0, dtype=np.intp)
+        ent_ij = np.concatenate(ent_pos, axis=1) if ent_pos else np.zeros((2, 0), dtype=np.intp)
+        self._ent_pos = ent_ij[1] * (bw + 1) + bw + ent_ij[0] - ent_ij[1]
         self._ent_val = np.concatenate(ent_val) if ent_val else np.zeros(0)
+        # The interior point's Newton matrices may use a narrower band: entries of P far from the diagonal are
+        # tiny (G^T G decays with the actuator distance), and an interior point only needs its directions to a
+        # small relative error (its residuals use the exact P). The polish and the certificate use the full band.
+        a_ij = np.abs(Pc.data) / np.sqrt(P.diagonal()[Pc.row] * P.diagonal()[Pc.col])
+        far = Pc.row - Pc.col
+        span = int(np.max(np.abs(far[a_ij > ipm_band_tol]), initial=0))
+        local_span = int(np.max(np.abs(ent_ij[0] - ent_ij[1]), initial=0))
+        bi = max(span, local_span)
+        self._bw_ipm = bi
+        keep = np.abs(far) <= bi
+        self._ab0_ipm = np.zeros((bi + 1) * n)
+        self._ab0_ipm[Pc.col[keep] * (bi + 1) + bi + Pc.row[keep] - Pc.col[keep]] = Pc.data[keep]
+        self._ent_pos_ipm = ent_ij[1] * (bi + 1) + bi + ent_ij[0] - ent_ij[1]
         diagP = float(P.diagonal().mean())
         self._diagP = diagP
         row_sq = float(np.asarray(self._A.multiply(self._A).sum(axis=1)).mean()) if self.n_rows else 1.0
@@ -249,7 +269,7 @@ class BandedQP:
         """``P x`` by the symmetric banded BLAS product (faster than the sparse product at these sizes)."""
         return _dsbmv(self.bandwidth, 1.0, self._abP, x, lower=0)
 
-    def _factor(self, weight: np.ndarray, drop: float = 0.0):
+    def _factor(self, weight: np.ndarray, drop: float = 0.0, ipm: bool = False):
         """Factor ``P + A^T diag(weight) A`` (weight >= 0 per row): banded Cholesky plus a Woodbury term.
 
         ``drop > 0`` leaves out dense rows whose term ``weight ||a||^2`` is below ``drop`` times the mean diagonal
@@ -257,10 +277,10 @@ class BandedQP:
         direction, whose residuals are computed exactly, and 0.1 ms saved per factorisation). Raises
         ``numpy.linalg.LinAlgError`` when the banded matrix is numerically not positive definite.
         """
-        n, bw = self.n, self.bandwidth
-        ab = self._ab0 + np.bincount(
-            self._ent_pos, weights=self._ent_val * weight[self._ent_row], minlength=(bw + 1) * n
-        )
+        n = self.n
+        bw, ab0, pos = (self._bw_ipm, self._ab0_ipm, self._ent_pos_ipm) if ipm else (
+            self.bandwidth, self._ab0, self._ent_pos)
+        ab = ab0 + np.bincount(pos, weights=self._ent_val * weight[self._ent_row], minlength=(bw + 1) * n)
         cb, info = _dpbtrf(ab.reshape(n, bw + 1).T, lower=0, overwrite_ab=1)
         if info != 0:
             raise np.linalg.LinAlgError(f"banded Newton matrix not positive definite (info {info})")
@@ -414,7 +434,7 @@ class BandedQP:
             ws = z / s
             try:
                 # Weights of rows at their bounds grow like 1/mu; the cap only guards the factorisation.
-                fac = self._factor(np.minimum(ws[:r] + ws[r:], self._wcap), drop=self.ipm_drop)
+                fac = self._factor(np.minimum(ws[:r] + ws[r:], self._wcap), drop=self.ipm_drop, ipm=True)
             except np.linalg.LinAlgError:
                 break
             taken += 1
