@@ -1,5 +1,6 @@
 """Benchmark of the closed-loop simulator (SPEC section 7): Example 2's length with the MPC on, and one MPC step
-on each QP path (unconstrained shortcut, warm active set, clarabel) with the paper's 296-variable QP.
+on each QP path (unconstrained shortcut, banded, clarabel) with the paper's 296-variable QP (benches/bench_mpc.py
+times the constrained paths in depth).
 
 Run: ``PYTHONPATH=python python benches/bench_simulate.py [--repeat N] [--skip-example-2]``. Prints timings;
 not a test. Target: 12,200 scans with the MPC in <= 20 s (goal 12 s) on the 2-core development machine.
@@ -57,12 +58,15 @@ def bench_steps(repeat: int) -> None:
     binding = [k for k, v in sol.active.items() if v]
     t_cl = _best(lambda: ctrl.solve(g, u_prev, force_clarabel=True), repeat)
     it = ctrl.solve(g, u_prev, force_clarabel=True).iterations
-    ctrl.solve(g, u_prev, force_clarabel=True)  # leaves its active set as the warm start
-    warm = ctrl.solve(g, u_prev)
-    t_warm = _best(lambda: ctrl.solve(g, u_prev), repeat)
+    def cold():  # no warm start (a repeated solve would start from its own answer)
+        ctrl._warm = None
+        return ctrl.solve(g, u_prev)
+
+    banded = cold()
+    t_banded = _best(cold, repeat)
     print(f"  binding state ({', '.join(binding) or 'later moves'} active): clarabel {1e3 * t_cl:.1f} ms "
-          f"({it} iterations, incl. polish); warm active set ({warm.status}) {1e3 * t_warm:.2f} ms; "
-          f"ratio clarabel/shortcut {t_cl / t_fast:.0f}x")
+          f"({it} iterations, incl. polish); {banded.path} path ({banded.status}) {1e3 * t_banded:.2f} ms; "
+          f"ratio clarabel/shortcut {t_cl / t_fast:.0f}x, clarabel/banded {t_cl / t_banded:.0f}x")
 
 
 def main() -> None:
