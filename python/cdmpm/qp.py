@@ -101,8 +101,7 @@ class _IPMState:
 
     x: np.ndarray
     Cx: np.ndarray
-    s: np.ndarray
-    z: np.ndarray
+    v: np.ndarray  # [s; z]: slacks and multipliers in one array, so one step-length test covers both
     d: np.ndarray
     fin: np.ndarray
     masked: bool
@@ -110,25 +109,42 @@ class _IPMState:
     gscale: float
     bscale: float
 
+    @property
+    def s(self) -> np.ndarray:
+        return self.v[: self.d.size]
+
+    @property
+    def z(self) -> np.ndarray:
+        return self.v[self.d.size :]
+
 
 class _Direction:
     """The interior point's Newton direction for a complementarity target ``rc`` (predictor ``s z``, corrector
-    ``s z + ds dz - sigma mu``), with the iteration's factor and residuals bound once."""
+    ``s z + ds dz - sigma mu``), with the iteration's factor and residuals bound once. Returns ``(dx, A dx, dv)``
+    with ``dv = [ds; dz]``."""
 
-    def __init__(self, qp: BandedQP, fac, rd, rp, zrp, s, z, st: _IPMState) -> None:
-        self.qp, self.fac, self.rd, self.rp, self.zrp, self.s, self.z, self.st = qp, fac, rd, rp, zrp, s, z, st
+    def __init__(self, qp: BandedQP, fac, rd, rp, s, z, st: _IPMState) -> None:
+        self.qp, self.fac, self.rd, self.rp, self.s, self.z, self.st = qp, fac, rd, rp, s, z, st
+        self.zrp = z * rp
 
     def __call__(self, rc):
-        qp, s, r = self.qp, self.s, self.qp.n_rows
+        qp, s, r, k = self.qp, self.s, self.qp.n_rows, self.s.size
         t = (self.zrp - rc) / s
         dx = qp._apply(self.fac, -self.rd - qp._AT @ (t[:r] - t[r:]))
         Adx = qp._A @ dx
-        ds = -self.rp
+        dv = np.empty(2 * k)
+        ds, dz = dv[:k], dv[k:]
+        np.negative(self.rp, out=ds)
         ds[:r] -= Adx
         ds[r:] += Adx
-        if self.st.masked:
+        np.multiply(self.z, ds, out=dz)
+        dz += rc
+        dz /= s
+        np.negative(dz, out=dz)
+        if self.st.masked:  # sides without a bound keep s = 1, z = 0
             ds[~self.st.fin] = 0.0
-        return dx, Adx, ds, -(rc + self.z * ds) / s
+            dz[~self.st.fin] = 0.0
+        return dx, Adx, dv
 
 
 def _bandwidth(M) -> int:
@@ -405,8 +421,7 @@ class BandedQP:
         return _IPMState(
             x=x,
             Cx=Cx,
-            s=s,
-            z=z,
+            v=np.concatenate([s, z]),
             d=d,
             fin=fin,
             masked=not fin.all(),
@@ -426,7 +441,10 @@ class BandedQP:
         """
         AT = self._AT
         r = self.n_rows
-        x, Cx, s, z, d, fin, masked, m = st.x, st.Cx, st.s, st.z, st.d, st.fin, st.masked, st.m
+        x, Cx, v, d, fin, masked, m = st.x, st.Cx, st.v, st.d, st.fin, st.masked, st.m
+        s, z = st.s, st.z  # views into v
+        k = s.size
+        fin2 = np.concatenate([fin, fin]) if masked else fin
         taken = 0
         while taken < budget:
             rd = self._Px(x) + q + AT @ (z[:r] - z[r:])
@@ -447,21 +465,20 @@ class BandedQP:
             except np.linalg.LinAlgError:
                 break
             taken += 1
-
             sz = s * z
-            direction = _Direction(self, fac, rd, rp, z * rp, s, z, st)
-            dx, Adx, ds, dz = direction(sz)
-            alpha = min(_max_step(s, ds), _max_step(z, dz)) if not masked else _masked_step(s, z, ds, dz, fin)
+            direction = _Direction(self, fac, rd, rp, s, z, st)
+            dx, Adx, dv = direction(sz)
+            alpha = _max_step(v, dv) if not masked else _max_step(v[fin2], dv[fin2])
+            ds, dz = dv[:k], dv[k:]
             mu_aff = float((s + alpha * ds) @ (z + alpha * dz)) / m
             sigma = (mu_aff / mu) ** 3
-            dx, Adx, ds, dz = direction(sz + ds * dz - sigma * mu)
-            alpha = min(_max_step(s, ds), _max_step(z, dz)) if not masked else _masked_step(s, z, ds, dz, fin)
+            dx, Adx, dv = direction(sz + ds * dz - sigma * mu)
+            alpha = _max_step(v, dv) if not masked else _max_step(v[fin2], dv[fin2])
             alpha = min(1.0, 0.995 * alpha)
             x += alpha * dx
             Cx[:r] += alpha * Adx
             Cx[r:] = -Cx[:r]
-            s += alpha * ds
-            z += alpha * dz
+            v += alpha * dv
         return taken
 
     def _ipm_guess(self, st: _IPMState):
@@ -625,11 +642,6 @@ def _max_step(v: np.ndarray, dv: np.ndarray) -> float:
     # 1 / max(-dv / v) without masks: the largest step is 1 / t for t > 1, else the full step.
     t = float(np.max(-dv / v))
     return 1.0 if t <= 1.0 else 1.0 / t
-
-
-def _masked_step(s, z, ds, dz, fin) -> float:
-    """:func:`_max_step` over the sides with a finite bound only (the others carry ``z = 0``)."""
-    return min(_max_step(s[fin], ds[fin]), _max_step(z[fin], dz[fin]))
 
 
 class ClarabelQP:
