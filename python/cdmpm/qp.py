@@ -1,36 +1,37 @@
-"""A structured QP solver for a fixed banded Hessian: augmented Lagrangian with semismooth Newton steps.
+"""QP solvers for the CD-MPC's condensed problem: a banded interior point with a certified exact polish, and the
+clarabel reference.
 
 Problem: ``minimise x^T H x + 2 g^T x  subject to  lo <= A x <= hi`` with ``H`` symmetric positive definite
 and fixed, ``A`` fixed and sparse, and ``g``, ``lo``, ``hi`` changing from solve to solve (one CD-MPC step each).
-Rows are two-sided (``lo < hi``; infinite bounds allowed).
+Rows are two-sided (``lo < hi``; infinite bounds allowed). :class:`BandedQP` solves it in three stages:
 
-Method. The augmented Lagrangian of the QP (multipliers ``y``, penalty ``rho``),
+1. **Interior point** (Mehrotra predictor-corrector) on the rows stacked one-sided. Its Newton matrix
+   ``2 H + A^T diag(w) A`` is banded in a suitable variable order (for the CD-MPC, actuator-major): ``H`` is, and
+   so are the outer products of rows that touch nearby variables only (bounds, rate limits, bend limits). One
+   banded Cholesky factorisation (LAPACK ``dpbtrf``, cost ``n * bandwidth^2``) per iteration; the few rows that
+   span the whole profile (the average limits) enter by a Woodbury correction. It starts from the previous
+   solve's solution and stops at ``mu = 1e-8``, where the active set is evident.
+2. **Exact solve on that active set** (the polish): the rows on their bounds held as equalities, solved by the
+   method of multipliers with one banded factorisation of ``2 H + rho A_W^T A_W`` (two or three solves), which
+   copes with dependent rows; a guarded block exchange corrects a wrong guess.
+3. **Fallback**: the augmented Lagrangian ``x^T H x + 2 g^T x + (rho/2) sum dist(a_i x + y_i/rho, [lo_i, hi_i])^2``
+   minimised by semismooth Newton steps with an exact line search (``phi'`` is piecewise linear and increasing,
+   so its root follows from the sorted breakpoints) and the multiplier update ``y = rho (z - clip(z, lo, hi))``:
+   globally convergent, slower, rarely needed.
 
-    phi(x) = x^T H x + 2 g^T x + (rho / 2) sum_i dist(a_i x + y_i / rho, [lo_i, hi_i])^2,
+No dense ``n x n`` or ``r x r`` matrix is formed per solve.
 
-is a strongly convex piecewise quadratic. Its minimiser is found by Newton steps on the rows currently outside
-their box (``W``): the step solves ``(2 H + rho A_W^T A_W) d = -grad phi``, and an exact line search along ``d``
-(``phi'`` is piecewise linear and increasing, so its root follows from the sorted breakpoints) makes the method
-globally convergent; once ``W`` is right, the full step lands on the minimiser exactly. Then ``y`` is updated to
-``rho * (z - clip(z, lo, hi))`` with ``z = A x + y / rho`` (a proximal step on the dual), which converges to a
-multiplier of the QP at a rate of about ``1 / (1 + rho mu)``; ``rho`` is large, so two or three updates suffice.
-
-Why it is fast: in a suitable variable order (for the CD-MPC, actuator-major) ``H`` is banded, and so are
-``A_W^T A_W`` for rows that touch nearby variables only (bounds, rate limits, bend limits). Those rows go into a
-banded Cholesky factorisation (cost ``n * bandwidth^2``), rebuilt at each Newton step; the few rows that span
-the whole profile (the average limits) enter by a Woodbury correction. No dense ``n x n`` or ``r x r`` matrix is
-formed after construction.
-
-Why it is exact. A solve returns ``certified=True`` only when the point and multipliers satisfy the KKT
-conditions of the QP, checked on the returned values: stationarity ``H x + g + A^T y / 2 = 0`` to ``1e-10``
-(relative), every bound to ``feas_tol``, every multiplier of the right sign (``y_i > 0`` only at an upper bound,
-``< 0`` only at a lower bound; the dual update makes this hold exactly) and complementarity (a row with
-``y_i != 0`` lies within ``feas_tol`` of its bound). Such a point is the exact minimiser of the QP with bounds
+Why it is exact. A solve returns ``certified=True`` only when the returned point and multipliers satisfy the KKT
+conditions of the QP, checked on those values with the exact ``H``: stationarity
+``||2 H x + 2 g + A^T y||_inf <= 1e-9 (1 + ||2 g||_inf)``, every bound to ``feas_tol`` (1e-9), every multiplier of
+the sign of its side (``y_i > 0`` only at an upper bound, ``< 0`` only at a lower bound) and complementarity (a
+row with ``y_i != 0`` lies within ``feas_tol`` of its bound). Such a point is the minimiser of the QP with bounds
 moved by at most ``feas_tol``; the problem being strictly convex, that is the unique optimum up to that
 perturbation. Degenerate active sets (a bound and a rate limit on the same value; bend rows that imply each
-other) need no special handling: the penalty term keeps the Newton matrix positive definite whatever the rank of
-``A_W``, and the multipliers converge to one of the many valid ones. Without a certificate within the iteration
-budget, ``certified`` is False and the caller falls back to an interior-point solver.
+other) need no special handling: the penalty keeps every Newton matrix positive definite whatever the rank of
+``A_W``, and the multipliers converge to one of the many valid ones. Without a certificate within the budgets
+(an infeasible problem, or a failure), ``certified`` is False and the caller falls back to :class:`ClarabelQP`.
+See ``docs/mpc.md`` for the measurements.
 """
 
 from __future__ import annotations
