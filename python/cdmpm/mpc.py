@@ -452,8 +452,8 @@ class CDMPC:
         }
 
     def unconstrained(self, g) -> np.ndarray:
-        """Unconstrained minimiser ``-H^{-1} g`` from a cached factor (banded when the banded path is built: 0.1
-        instead of 1.5 ms at 2000 x 300), shape (Hu, n)."""
+        """Unconstrained minimiser ``-H^{-1} g`` from a cached factor (banded when the banded path is built: about
+        0.06 instead of 2.8 ms at 2000 x 300), shape (Hu, n)."""
         if self._banded is not None:
             x = self._banded.unconstrained(g)
         else:
