@@ -452,12 +452,12 @@ class CDMPC:
         }
 
     def unconstrained(self, g) -> np.ndarray:
-        """Unconstrained minimiser ``-H^{-1} g`` from a cached factor (banded when the banded path is built: about
-        0.06 instead of 2.8 ms at 2000 x 300), shape (Hu, n)."""
-        if self._banded is not None:
-            x = self._banded.unconstrained(g)
-        else:
-            x = scipy.linalg.cho_solve(self._chol, -np.asarray(g), check_finite=False)
+        """Unconstrained minimiser ``-H^{-1} g`` from the cached dense factor, shape (Hu, n).
+
+        (The banded factor of ``2 H`` gives it in 0.06 instead of 2.8 ms at 2000 x 300, but not bit for bit: the
+        dense one keeps every simulation that never binds, such as Example 2 under Table 2, identical to before.)
+        """
+        x = scipy.linalg.cho_solve(self._chol, -np.asarray(g), check_finite=False)
         return x.reshape(self.control_horizon, self.n_actuators)
 
     def solve_clarabel(self, g, u_prev):

@@ -269,7 +269,6 @@ class BandedQP:
         self._ent_pos_ipm = ent_ij[1] * (bi + 1) + bi + ent_ij[0] - ent_ij[1]
         diagP = float(P.diagonal().mean())
         self._diagP = diagP
-        self._P_factor: tuple | None = None
         row_sq = float(np.asarray(self._A.multiply(self._A).sum(axis=1)).mean()) if self.n_rows else 1.0
         # The polish's penalty: large against the Hessian, so its multiplier iteration contracts by ~1e-6 a step.
         self.rho = 1e6 * diagP / max(row_sq, 1e-300)
@@ -311,14 +310,6 @@ class BandedQP:
         # (I + U^T B^-1 U) is p x p with p <= the number of dense rows (the control horizon for the CD-MPC).
         cap_inv = np.linalg.inv(np.eye(U.shape[1]) + U.T @ BiU)
         return cb, (U, BiU, cap_inv)
-
-    def unconstrained(self, g) -> np.ndarray:
-        """``-H^-1 g`` (original order) from the banded factor of ``2 H``, factored once on first use."""
-        if self._P_factor is None:
-            self._P_factor = self._factor(np.zeros(self.n_rows))
-        x = np.empty(self.n)
-        x[self.order] = self._apply(self._P_factor, -2.0 * np.asarray(g, dtype=float)[self.order])
-        return x
 
     def _apply(self, fac, r: np.ndarray) -> np.ndarray:
         """``(P + A^T diag(weight) A)^-1 r`` from :meth:`_factor`'s result."""
