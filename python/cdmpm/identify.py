@@ -24,6 +24,7 @@ import numpy as np
 from scipy import signal
 
 from . import reference, uncertainty
+from .alignment import AlignmentEstimate, AlignmentProblem, estimate_alignment
 from ._params import ParamsMixin
 from ._threads import blas_limited, single_threaded_blas
 from ._validate import as_bool_mask, as_float_matrix, as_float_vector, check_int, check_positive, check_real
@@ -170,6 +171,9 @@ class IdentificationResult:
         standard errors and the window-normalised copies the intervals are computed from.
     centres : ndarray of shape (n_actuators,)
         The mapping the model was identified with (what :func:`cdmpm.resid` and :func:`cdmpm.compare` use).
+    alignment : AlignmentEstimate or None
+        The window's mapping error (``identify(..., alignment=True)``; None otherwise): ``delta0``, ``delta1``,
+        their standard errors, and the knots at the estimated mapping (``c`` in the units of ``c_als``).
     """
 
     spatial: SpatialParams
@@ -188,6 +192,7 @@ class IdentificationResult:
     bin_width: float = field(default=1.0, repr=False)
     covariance: dict = field(default_factory=dict, repr=False)
     centres: np.ndarray | None = field(default=None, repr=False)
+    alignment: AlignmentEstimate | None = None
 
     # -- standard errors and intervals (cdmpm.uncertainty) ------------------------------------------------------
 
@@ -376,6 +381,7 @@ def identify(
     detrend: bool | tuple = True,
     backend: str = "rust",
     pole_jackknife: bool | None = None,
+    alignment: bool = False,
 ) -> IdentificationResult:
     """Identify the CD process from one window of (closed-loop) data.
 
@@ -424,6 +430,12 @@ def identify(
         from +1.58 to +0.05 standard errors and the 95 % interval covers the truth in 0.85 of the seeds instead
         of 0.72; forced on in open loop, where the bias is absent, it over-corrects (coverage 0.80 instead of
         0.90). It costs two half-window identifications.
+    alignment : bool
+        Also estimate the mapping error ``(delta0, delta1)`` of the window (:mod:`cdmpm.alignment`), as
+        ``result.alignment``. The rule: after steps 1-7 at the nominal ``centres`` (which stay what every other
+        field is identified with), ``(a, b)`` are held and the mapping is found by variable projection of the
+        knots (step 3 at the mapping found) over ``|delta0| <= `` one actuator spacing and an edge shift
+        ``|delta1| * half_span <=`` one spacing. Default False (a few ms more per window: docs/alignment.md).
 
     Returns
     -------
@@ -457,9 +469,14 @@ def identify(
             raise ParameterError(f"regularization priors have sizes {sizes}, expected ({na}, {nb + 1}, {p})")
     if init_spatial is not None and not isinstance(init_spatial, SpatialParams):
         raise TypeError(f"init_spatial must be a cdmpm.SpatialParams, got {type(init_spatial).__name__}")
+    if not isinstance(alignment, (bool, np.bool_)):
+        raise TypeError(f"alignment must be True or False, got {type(alignment).__name__}")
+    if alignment and centres.size < 2:
+        raise ParameterError("alignment=True needs at least 2 actuators (the stretch is about the sheet's centre)")
     init = _default_init(centres, bin_width, p) if init_spatial is None else init_spatial
     y_in, u_in = y, u
-    win, u, bins, y_scale, u_scale = _window_for(y, u, centres, p, delay, na, nb, valid_bins, detrend, backend)
+    win, u, bins, y_scale, u_scale, y_n = _window_for(y, u, centres, p, delay, na, nb, valid_bins, detrend,
+                                                       backend)
     als, h, f, temporal_sse = _fit_window(win, backend, spatial_knots(init, bin_width, p), na, nb, p, n_iter, tol,
                                           regularization)
     a, b, c_als = als["a"], als["b"], als["c"]
@@ -496,6 +513,9 @@ def identify(
     covariance["spatial_se"] = np.sqrt(np.maximum(np.diag(cov_th), 0.0)) * scale
 
     residuals = e_full[np.asarray(win.usable_times)] * y_scale
+    mapping = None
+    if alignment:
+        mapping = _alignment(win, als, y_n, u, delay, bins, centres, p, covariance["row_correlation"], gain_units)
     c_als = c_als * gain_units
     power = y_scale * y_scale
 
@@ -523,8 +543,20 @@ def identify(
         spatial=spatial, f=float(f), h=float(h), delay=delay, a=a, b=b, c=c, c_als=c_als, residuals=residuals,
         loss_history=np.asarray(als["loss"]) * power, fit_history=np.asarray(als["fit"]) * power,
         regularization=als["regularization"], diagnostics=diagnostics, bin_width=bin_width, covariance=covariance,
-        centres=centres,
+        centres=centres, alignment=mapping,
     )
+
+
+def _alignment(win, als, y_n, u_n, delay, bins, centres, p, inflation, gain_units) -> AlignmentEstimate:
+    """The mapping error of the window with ``(a, b)`` of the alternating fit held (``identify(alignment=True)``),
+    its knots in the result's units."""
+    import dataclasses
+
+    problem = AlignmentProblem(y_n, u_n, als["a"], als["b"], delay, win.usable_times, bins, centres, p, als["P3"])
+    spacing = float(np.median(np.abs(np.diff(centres))))
+    est = estimate_alignment(problem, als["c"], s2=float(als["s2"]), max_shift=spacing, max_edge_shift=spacing,
+                             inflation=max(float(inflation), 1.0))
+    return dataclasses.replace(est, c=est.c * gain_units)
 
 
 # Feedback strength (null standard deviations) above which the window counts as closed loop.
@@ -532,7 +564,7 @@ _FEEDBACK = 5.0
 
 
 def _window_for(y, u, centres, p, delay, na, nb, valid_bins, detrend, backend) -> tuple:
-    """The prepared window in RMS-normalised units: ``(win, u, bins, y_scale, u_scale)`` (checks its data)."""
+    """The prepared window in RMS-normalised units: ``(win, u, bins, y_scale, u_scale, y)`` (checks its data)."""
     y, u, bins, scans = _prepare(y, u, centres, valid_bins, detrend)
     n_scans = y.shape[0]
     if not scans.any():
@@ -558,7 +590,7 @@ def _window_for(y, u, centres, p, delay, na, nb, valid_bins, detrend, backend) -
             f"temporal parameters: the window is too short for delay + nb = {delay + nb} lags, or too many scans "
             f"are missing; usable regression rows: {win.n_rows}"
         )
-    return win, u, bins, y_scale, u_scale
+    return win, u, bins, y_scale, u_scale, y
 
 
 def _fit_window(win, backend, c0, na, nb, p, n_iter, tol, regularization) -> tuple:

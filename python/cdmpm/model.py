@@ -27,6 +27,7 @@ __all__ = [
     "spatial_knots",
     "uniform_centres",
     "zone_centres",
+    "mapped_centres",
     "basis_matrices",
     "response_matrix",
     "knots_to_matrix",
@@ -132,6 +133,21 @@ def zone_centres(
     n_actuators = check_int(n_actuators, "n_actuators", minimum=1)
     position = offset + (1.0 - shrinkage) * (np.arange(n_actuators) + 0.5) * zone_width
     return position / bin_width - 0.5
+
+
+def mapped_centres(centres, delta0: float = 0.0, delta1: float = 0.0) -> np.ndarray:
+    """Centres moved by a mapping error: ``centres + delta0 + delta1 * (centres - mid)``.
+
+    ``mid`` is the sheet's centre in the actuators' frame, halfway between the first and the last centre, so
+    ``delta0`` (bins) shifts every centre alike and ``delta1`` (a fraction) stretches the mapping about the middle:
+    the shift grows linearly from 0 there to ``delta1 * half_span`` bins at the edges. A sheet that shrinks 1 %
+    more than the controller assumes has ``delta1 = -0.01``.
+    """
+    centres = as_float_vector(centres, "centres")
+    delta0 = check_real(delta0, "delta0")
+    delta1 = check_real(delta1, "delta1")
+    mid = 0.5 * (centres[0] + centres[-1])
+    return centres + delta0 + delta1 * (centres - mid)
 
 
 def _interp_weights(n_bins: int, centres: np.ndarray, p: int):

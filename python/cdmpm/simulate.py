@@ -24,10 +24,11 @@ from scipy import signal
 from ._threads import single_threaded_blas
 from ._validate import as_float_matrix, as_float_vector, check_int, refuse_overwrite
 from .errors import DimensionError, ParameterError
-from .model import CDProcess, NoiseModel, SpatialParams, response_matrix
+from .model import CDProcess, NoiseModel, SpatialParams, mapped_centres, response_matrix
 from .mpc import CDMPC, CONSTRAINT_TYPES, MPCConfig
 
 __all__ = [
+    "ALIGNMENT_PARAMETERS",
     "CHANGE_PARAMETERS",
     "SPATIAL_PARAMETERS",
     "TEMPORAL_PARAMETERS",
@@ -41,8 +42,13 @@ __all__ = [
 
 SPATIAL_PARAMETERS = ("gain", "width", "divergence", "attenuation")
 TEMPORAL_PARAMETERS = ("pole", "time_constant", "delay")
+#: The mapping error: where the actuators really act on the sheet against the controller's ``centres``
+#: (:func:`cdmpm.model.mapped_centres`): the global shift ``delta0`` (bins), the stretch ``delta1`` (the shift per
+#: bin of distance from the sheet's centre, so -0.01 is a sheet that shrinks 1 % more) and ``wander`` (a slow
+#: oscillation of ``delta0`` of amplitude ``value`` bins and period ``period`` samples).
+ALIGNMENT_PARAMETERS = ("delta0", "delta1", "wander")
 #: Parameters a :class:`PlantChange` can schedule.
-CHANGE_PARAMETERS = SPATIAL_PARAMETERS + TEMPORAL_PARAMETERS + ("noise",)
+CHANGE_PARAMETERS = SPATIAL_PARAMETERS + TEMPORAL_PARAMETERS + ("noise",) + ALIGNMENT_PARAMETERS
 
 
 def _real(value, name: str) -> float:
@@ -66,7 +72,10 @@ class PlantChange:
         One of ``"gain"``, ``"width"`` (mm), ``"divergence"``, ``"attenuation"`` (the spatial ``theta_S``),
         ``"pole"`` (f), ``"time_constant"`` (Tp in s; ramps linearly in Tp), ``"delay"`` (samples, steps only) or
         ``"noise"`` (``value`` a :class:`NoiseModel`; a ramp interpolates the filter coefficients, the variance and
-        rho).
+        rho), or a mapping error (``ALIGNMENT_PARAMETERS``): ``"delta0"`` (shift of every true centre, bins),
+        ``"delta1"`` (stretch of the mapping about the sheet's centre, a fraction) or ``"wander"`` (``value`` the
+        amplitude in bins of a sine of ``period`` samples added to ``delta0``; a ramp ramps the amplitude). The
+        mapping errors start at 0 and take ``value`` or ``offset``; the controller keeps the nominal centres.
     start : int
         Sample (after any warmup, i.e. an index into the result's arrays) where the change begins.
     value : float, int or NoiseModel, optional
@@ -78,6 +87,8 @@ class PlantChange:
     ramp : int
         0 for a step (the new value holds from ``start``); else the value moves linearly from the old value at
         ``start`` to the new one at ``start + ramp`` and stays there.
+    period : int, optional
+        ``"wander"`` only (and required there): the period of the oscillation in samples, >= 2.
     """
 
     parameter: str
@@ -86,6 +97,7 @@ class PlantChange:
     factor: float | None = None
     offset: float | None = None
     ramp: int = 0
+    period: int | None = None
 
     def __post_init__(self) -> None:
         if self.parameter not in CHANGE_PARAMETERS:
@@ -105,6 +117,17 @@ class PlantChange:
         else:
             for k in given:
                 object.__setattr__(self, k, _real(getattr(self, k), f"PlantChange.{k}"))
+        if self.parameter == "wander":
+            if self.period is None:
+                raise ParameterError("PlantChange('wander') needs period= (samples of one oscillation)")
+            object.__setattr__(self, "period", check_int(self.period, "PlantChange.period", minimum=2))
+        elif self.period is not None:
+            raise ParameterError(f"PlantChange.period is for 'wander' only, not {self.parameter!r}")
+        if self.parameter in ALIGNMENT_PARAMETERS and self.factor is not None:
+            raise ParameterError(f"PlantChange({self.parameter!r}) takes value or offset, not factor (a mapping "
+                                 "error starts at 0)")
+        if self.parameter == "delta1" and self.value is not None and not -0.5 < float(self.value) < 0.5:
+            raise ParameterError(f"PlantChange('delta1').value must be a fraction in (-0.5, 0.5), got {self.value!r}")
         if self.parameter == "delay":
             if self.ramp:
                 raise ParameterError(
@@ -119,9 +142,11 @@ class PlantChange:
 
     @property
     def part(self) -> str:
-        """The model part this change affects: ``"spatial"``, ``"temporal"`` or ``"noise"``."""
+        """The model part this change affects: ``"spatial"``, ``"temporal"``, ``"noise"`` or ``"alignment"``."""
         if self.parameter in SPATIAL_PARAMETERS:
             return "spatial"
+        if self.parameter in ALIGNMENT_PARAMETERS:
+            return "alignment"
         return "temporal" if self.parameter in TEMPORAL_PARAMETERS else "noise"
 
     @property
@@ -131,6 +156,8 @@ class PlantChange:
 
     def to_dict(self) -> dict:
         out: dict = {"parameter": self.parameter, "start": self.start, "ramp": self.ramp}
+        if self.period is not None:
+            out["period"] = self.period
         if self.parameter == "noise":
             nm = self.value
             assert isinstance(nm, NoiseModel)  # checked in __post_init__
@@ -149,7 +176,7 @@ class PlantChange:
                 tuple(d.pop("num")), tuple(d.pop("den")), float(d.pop("variance", 0.01)), float(d.pop("rho", 0.0))
             )
             d["value"] = nm
-        unknown = set(d) - {"parameter", "start", "value", "factor", "offset", "ramp"}
+        unknown = set(d) - {"parameter", "start", "value", "factor", "offset", "ramp", "period"}
         if unknown:
             raise ParameterError(f"PlantChange has no field(s) {sorted(unknown)}")
         return cls(**d)
@@ -274,6 +301,10 @@ class PlantHistory:
         ``s2`` and ``rho`` of ``Sigma``.
     noise_index : ndarray of shape (n_samples,)
         Noise changes completed so far: 0 before the first, ramping to 1 over the first change, and so on.
+    delta0, delta1 : ndarray of shape (n_samples,)
+        The mapping error (``ALIGNMENT_PARAMETERS``): the shift in bins (wander included) and the stretch of the
+        true centres against the controller's (:func:`cdmpm.model.mapped_centres`); empty in histories made
+        before they were kept (read as zero).
     """
 
     gain: np.ndarray
@@ -287,6 +318,14 @@ class PlantHistory:
     noise_variance: np.ndarray
     noise_rho: np.ndarray
     noise_index: np.ndarray
+    delta0: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))
+    delta1: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))
+
+    def mapping_at(self, t: int) -> tuple:
+        """``(delta0, delta1)`` at sample ``t`` (zeros when the history holds none)."""
+        if self.delta0.size == 0:
+            return 0.0, 0.0
+        return float(self.delta0[t]), float(self.delta1[t])
 
     def spatial_at(self, t: int) -> SpatialParams:
         return SpatialParams(
@@ -299,9 +338,12 @@ class PlantHistory:
         return NoiseModel(tuple(num), tuple(den), float(self.noise_variance[t]), float(self.noise_rho[t]))
 
     def process_at(self, process: CDProcess, t: int) -> CDProcess:
-        """The true plant at sample ``t`` as a :class:`CDProcess` (``process`` gives the mapping)."""
+        """The true plant at sample ``t`` as a :class:`CDProcess` (``process`` gives the nominal mapping, which the
+        history's mapping error moves)."""
+        d0, d1 = self.mapping_at(t)
         return process.replace(
-            spatial=self.spatial_at(t), pole=float(self.pole[t]), delay=int(self.delay[t]), noise=self.noise_at(t)
+            spatial=self.spatial_at(t), pole=float(self.pole[t]), delay=int(self.delay[t]), noise=self.noise_at(t),
+            centres=mapped_centres(process.centres, d0, d1),
         )
 
 
@@ -447,6 +489,19 @@ def _scalar_timeline(base: float, changes, T: int, offset: int) -> np.ndarray:
     for ch in sorted(changes, key=lambda c: c.start):
         vals = _apply_change(vals, ch, offset)
     return vals
+
+
+def _mapping_timeline(by_param: dict, T: int, offset: int) -> tuple:
+    """``(delta0, delta1)`` at every internal sample: the stepped or ramped errors, plus each wander's sine (its
+    amplitude stepped or ramped, its phase 0 at the change's start)."""
+    delta0 = _scalar_timeline(0.0, by_param["delta0"], T, offset)
+    delta1 = _scalar_timeline(0.0, by_param["delta1"], T, offset)
+    t = np.arange(T, dtype=float)
+    for ch in by_param["wander"]:
+        amplitude = _apply_change(np.zeros(T), ch, offset)
+        s = ch.start + offset
+        delta0 = delta0 + amplitude * np.sin(2.0 * np.pi * (t - s) / float(ch.period)) * (t >= s)
+    return delta0, delta1
 
 
 def _check_parameter_range(name: str, vals: np.ndarray) -> None:
@@ -688,6 +743,10 @@ def simulate(
     delay = np.rint(_scalar_timeline(process.delay, by_param["delay"], T, warmup)).astype(int)
     _check_parameter_range("delay", delay)
     num, den, var, rho, nindex = _noise_timeline(noise, by_param["noise"], T, warmup)
+    delta0, delta1 = _mapping_timeline(by_param, T, warmup)
+    if np.any(delta1 <= -0.5) or np.any(delta1 >= 0.5):
+        raise ParameterError("scheduled changes drive delta1 (the mapping's stretch) out of (-0.5, 0.5)")
+    mapped = bool(np.any(delta0) or np.any(delta1))
     if np.any(np.abs(rho) >= 1) or np.any(var < 0):
         raise ParameterError("scheduled noise changes give |rho| >= 1 or a negative variance")
 
@@ -739,12 +798,15 @@ def simulate(
 
         bar = tqdm(total=T, desc="simulate", unit="scan")
     for t in range(T):
-        key = (hist["gain"][t], hist["width"][t], hist["divergence"][t], hist["attenuation"][t])
+        key = (hist["gain"][t], hist["width"][t], hist["divergence"][t], hist["attenuation"][t], delta0[t],
+               delta1[t])
         if key != key_prev:
             cached = G_cache.get(key)
             if cached is None:
-                cached = response_matrix(SpatialParams(*key), m, process.centres, process.bin_width, process.p)
-                if len(G_cache) < 4096:
+                centres = mapped_centres(process.centres, key[4], key[5]) if mapped else process.centres
+                cached = response_matrix(SpatialParams(*key[:4]), m, centres, process.bin_width, process.p)
+                # A wandering mapping gives a new matrix every sample: cap the cache's memory, not its count.
+                if len(G_cache) < min(4096, (256 << 20) // max(cached.nbytes, 1)):
                     G_cache[key] = cached
             G = cached
             key_prev = key
@@ -798,6 +860,8 @@ def simulate(
         noise_variance=var[keep].copy(),
         noise_rho=rho[keep].copy(),
         noise_index=nindex[keep].copy(),
+        delta0=delta0[keep].copy(),
+        delta1=delta1[keep].copy(),
     )
     solver = None
     if mpc is not None:
