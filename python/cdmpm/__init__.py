@@ -1,6 +1,7 @@
 """cdmpm: model-plant mismatch detection for cross-directional processes from routine closed-loop data."""
 
-from . import datasets, detectors, features, grid, io, reference, scenarios, votes, windows
+from . import alignment, datasets, detectors, features, grid, io, reference, scenarios, votes, windows
+from .alignment import AlignmentEstimate, AlignmentFeatures
 from .detectors import Calibration, GaussianModel, OneClassModel, PartDetector
 from .errors import CdmpmError, DataError, DimensionError, NotIdentifiableError, ParameterError
 from .features import FeatureMap, NoiseFeatures, SpatialFeatures, TemporalFeatures, register_part
@@ -11,6 +12,7 @@ from .model import (
     SpatialParams,
     basis_matrices,
     knots_to_matrix,
+    mapped_centres,
     pole_from_time_constant,
     response_matrix,
     spatial_knots,
@@ -30,6 +32,10 @@ from .windows import WindowIdentifier
 __version__ = "0.2.0"
 
 __all__ = [
+    "AlignmentEstimate",
+    "AlignmentFeatures",
+    "alignment",
+    "mapped_centres",
     "CDProcess",
     "ClosedLoopIdentifier",
     "Diagnostics",

@@ -38,9 +38,10 @@ from scipy import signal
 
 from ._validate import check_positive
 from .errors import ParameterError
+from .features import FeatureMap, register_part
 from .model import mapped_centres
 
-__all__ = ["AlignmentEstimate", "AlignmentProblem", "estimate_alignment"]
+__all__ = ["ALIGNMENT_KINDS", "AlignmentEstimate", "AlignmentFeatures", "AlignmentProblem", "estimate_alignment"]
 
 
 @dataclass(frozen=True)
@@ -59,8 +60,10 @@ class AlignmentEstimate:
         ``delta1`` times half the span of the centres: the shift it gives at the outermost actuators, in bins.
     covariance : ndarray of shape (2, 2)
         Covariance of ``(delta0, delta1)``.
+    c_als : ndarray of shape (p,)
+        The knots fitted with the estimated mapping (as ``IdentificationResult.c_als``: before step 6).
     c : ndarray of shape (p,)
-        The knots of step 3 at the estimated mapping (the units of ``c_als``: before step 6).
+        The same after step 6 (times the steady-state gain of step 5, as ``IdentificationResult.c``).
     improvement : float
         ``L(0) - L(delta)`` at the final knots, in units of the noise variance: how much better the estimated
         mapping explains the window than the nominal one (about 2 for two parameters fitted to pure noise).
@@ -76,6 +79,7 @@ class AlignmentEstimate:
     delta1_se: float
     edge_shift: float
     covariance: np.ndarray = field(repr=False)
+    c_als: np.ndarray = field(repr=False)
     c: np.ndarray = field(repr=False)
     improvement: float = float("nan")
     n_evaluations: int = 0
@@ -326,6 +330,49 @@ def estimate_alignment(problem: AlignmentProblem, c0, *, s2: float, max_shift: f
     at_bound = bool(np.any(np.isclose(theta, lo) | np.isclose(theta, hi)))
     return AlignmentEstimate(
         delta0=float(theta[0]), delta1=float(theta[1] / hs), delta0_se=float(se[0]), delta1_se=float(se[1]),
-        edge_shift=float(theta[1]), covariance=cov, c=c, improvement=float((F0 - F) / s2),
+        edge_shift=float(theta[1]), covariance=cov, c_als=c, c=c, improvement=float((F0 - F) / s2),
         n_evaluations=problem.n_evaluations, at_bound=at_bound,
     )
+
+
+# -- the monitor's fourth part ----------------------------------------------------------------------------------------
+
+#: The alignment feature vectors :class:`AlignmentFeatures` can build.
+ALIGNMENT_KINDS = ("mapping", "shift")
+
+
+@register_part
+class AlignmentFeatures(FeatureMap):
+    """The alignment part's feature vector: the window's mapping error (:func:`estimate_alignment`).
+
+    ``"mapping"`` (default): ``[delta0, delta1 * half_span]``, the shift and the shift the stretch gives at the
+    outermost actuators, both in bins (so the detector's standardisation treats them alike); ``"shift"``:
+    ``[delta0]`` alone. The identifier estimates the mapping for this part (``needs``); a window without that
+    estimate gives NaN.
+
+    Parameters
+    ----------
+    kind : {"mapping", "shift"}
+    """
+
+    name = "alignment"
+    needs = ("alignment",)
+    _PARAMS = ("kind",)
+
+    def __init__(self, kind="mapping"):
+        self.kind = kind
+
+    def check(self, nominal) -> None:
+        if self.kind not in ALIGNMENT_KINDS:
+            raise ParameterError(f"alignment features kind must be one of {ALIGNMENT_KINDS}, got {self.kind!r}")
+        if np.asarray(nominal.centres).size < 2:
+            raise ParameterError("the alignment part needs at least 2 actuators")
+
+    def size(self, nominal) -> int:
+        return 2 if self.kind == "mapping" else 1
+
+    def __call__(self, est, nominal) -> np.ndarray:
+        centres = np.asarray(nominal.centres, dtype=float)
+        half_span = max(0.5 * float(centres[-1] - centres[0]), 1e-12)
+        d0, d1 = np.asarray(est.alignment, dtype=float)
+        return np.array([d0, d1 * half_span]) if self.kind == "mapping" else np.array([d0])

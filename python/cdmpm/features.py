@@ -62,6 +62,11 @@ class WindowEstimate:
         Standard error of ``f`` (NaN if unknown).
     spatial_se : ndarray of shape (4,)
         Delta-method standard errors of ``theta_S`` (NaN if unknown).
+    alignment, alignment_se : ndarray of shape (2,)
+        The window's mapping error ``(delta0, delta1)`` and its standard errors (:mod:`cdmpm.alignment`; NaN when
+        the identifier did not estimate it).
+    alignment_c, alignment_c_als : ndarray of shape (p,)
+        The knots fitted with the estimated mapping, after and before step 6 (NaN likewise).
     """
 
     a: np.ndarray
@@ -76,23 +81,53 @@ class WindowEstimate:
     identifiable: bool
     f_se: float = float("nan")
     spatial_se: np.ndarray = field(default_factory=lambda: np.full(4, np.nan))
+    alignment: np.ndarray = field(default_factory=lambda: np.full(2, np.nan))
+    alignment_se: np.ndarray = field(default_factory=lambda: np.full(2, np.nan))
+    alignment_c: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    alignment_c_als: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
-    _ARRAYS = ("a", "b", "c", "c_als", "spatial", "spatial_se")
+    _ARRAYS = ("a", "b", "c", "c_als", "spatial", "spatial_se", "alignment", "alignment_se", "alignment_c",
+               "alignment_c_als")
+    # Arrays added after the first records were written: (name, shape of a missing one given p).
+    _LATER = {"alignment": lambda p: (2,), "alignment_se": lambda p: (2,), "alignment_c": lambda p: (p,),
+              "alignment_c_als": lambda p: (p,)}
     _SCALARS = ("f", "h", "delay", "excitation", "identifiable", "f_se")
 
     @classmethod
     def from_result(cls, res) -> WindowEstimate:
         s = res.spatial
+        p = np.asarray(res.c).size
+        al = getattr(res, "alignment", None)
+        mapping = {"alignment": np.full(2, np.nan), "alignment_se": np.full(2, np.nan),
+                   "alignment_c": np.full(p, np.nan), "alignment_c_als": np.full(p, np.nan)}
+        if al is not None:
+            mapping = {"alignment": al.as_array(), "alignment_se": al.se_array(),
+                       "alignment_c": np.asarray(al.c, float), "alignment_c_als": np.asarray(al.c_als, float)}
         return cls(np.asarray(res.a, float), np.asarray(res.b, float), np.asarray(res.c, float),
                    np.asarray(res.c_als, float), float(res.f), float(res.h), int(res.delay),
                    np.array([s.gain, s.width, s.divergence, s.attenuation]), float(res.diagnostics.excitation), True,
-                   float(res.f_se), res.spatial_se.as_array() if res.covariance else np.full(4, np.nan))
+                   float(res.f_se), res.spatial_se.as_array() if res.covariance else np.full(4, np.nan), **mapping)
+
+    @property
+    def has_alignment(self) -> bool:
+        """Whether the window's mapping error was estimated."""
+        return bool(np.all(np.isfinite(self.alignment)))
+
+    def shape_at_mapping(self) -> WindowEstimate:
+        """This estimate with the knots ``c`` and ``c_als`` fitted with the estimated mapping (itself when the
+        mapping was not estimated): what the shape part reads under ``WindowIdentifier(shape_at_mapping=True)``,
+        so that a misaligned mapping is not taken for a changed shape."""
+        if not (self.identifiable and self.has_alignment):
+            return self
+        import dataclasses
+
+        return dataclasses.replace(self, c=self.alignment_c.copy(), c_als=self.alignment_c_als.copy())
 
     @classmethod
     def missing(cls, na: int, nb: int, p: int, delay: int) -> WindowEstimate:
         nan = float("nan")
         return cls(np.full(na, nan), np.full(nb + 1, nan), np.full(p, nan), np.full(p, nan), nan, nan, int(delay),
-                   np.full(4, nan), nan, False)
+                   np.full(4, nan), nan, False, alignment_c=np.full(p, nan), alignment_c_als=np.full(p, nan))
 
     def noise_impulse_response(self, n: int = 30) -> np.ndarray:
         from .identify import noise_impulse_response
@@ -119,10 +154,14 @@ class WindowEstimate:
         # (records written before the standard errors were kept have none: NaN)
         f_se = arrays["f_se"] if "f_se" in arrays else np.full(n, np.nan)
         spatial_se = arrays["spatial_se"] if "spatial_se" in arrays else np.full((n, 4), np.nan)
+        p = np.asarray(arrays["c"]).shape[1] if n else 0
+        later = {k: (arrays[k] if k in arrays else np.full((n, *shape(p)), np.nan))
+                 for k, shape in WindowEstimate._LATER.items()}
         return [WindowEstimate(row("a", i), row("b", i), row("c", i), row("c_als", i), float(arrays["f"][i]),
                                float(arrays["h"][i]), int(arrays["delay"][i]), row("spatial", i),
                                float(arrays["excitation"][i]), bool(arrays["identifiable"][i]), float(f_se[i]),
-                               np.asarray(spatial_se[i], float)) for i in range(n)]
+                               np.asarray(spatial_se[i], float),
+                               **{k: np.asarray(v[i], float) for k, v in later.items()}) for i in range(n)]
 
 
 #: The temporal feature vectors :func:`temporal_features` can build.
@@ -249,6 +288,8 @@ class FeatureMap(ParamsMixin, abc.ABC):
 
     name = ""
     process = True
+    #: What the part needs the identifier to estimate beyond the defaults (``"alignment"``: the mapping error).
+    needs: tuple = ()
 
     @abc.abstractmethod
     def check(self, nominal) -> None:

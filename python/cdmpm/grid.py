@@ -52,6 +52,10 @@ def _fingerprint_of(options: tuple) -> str:
 
     mon = MismatchMonitor(centres=[0.0], bin_width=1.0)
     settings = {"window": mon.window, "step": mon.step, **WindowIdentifier(**dict(options)).get_params()}
+    # Settings added later leave the fingerprint of their default unchanged, so existing caches stay valid.
+    for key, default in (("alignment", None), ("shape_at_mapping", True)):
+        if settings.get(key) == default:
+            settings.pop(key)
     return json.dumps({"version": __version__, **{k: repr(v) for k, v in settings.items()}}, sort_keys=True)
 
 

@@ -24,10 +24,10 @@ import numpy as np
 from scipy import signal
 
 from . import reference, uncertainty
-from .alignment import AlignmentEstimate, AlignmentProblem, estimate_alignment
 from ._params import ParamsMixin
 from ._threads import blas_limited, single_threaded_blas
 from ._validate import as_bool_mask, as_float_matrix, as_float_vector, check_int, check_positive, check_real
+from .alignment import AlignmentEstimate, AlignmentProblem, estimate_alignment
 from .errors import DimensionError, NotIdentifiableError, ParameterError
 from .model import SpatialParams, knots_to_matrix, spatial_knots
 from .regularization import KernelPrior, tune_priors
@@ -490,7 +490,8 @@ def identify(
     products = uncertainty.lag_products(e_full, v_full)
     covariance["row_correlation"] = uncertainty.row_correlation_factor(e_full, v_full, products=products)
     covariance["h_f"] = covariance["h_f"] * covariance["row_correlation"]
-    c = c_als * (h / (1.0 - f) * gain_units)
+    step6 = h / (1.0 - f) * gain_units  # from the normalised c_als to c
+    c = c_als * step6
     f_window = f
     feedback = feedback_strength(e_full, v_full, products=products)
     if pole_jackknife is None:
@@ -515,7 +516,8 @@ def identify(
     residuals = e_full[np.asarray(win.usable_times)] * y_scale
     mapping = None
     if alignment:
-        mapping = _alignment(win, als, y_n, u, delay, bins, centres, p, covariance["row_correlation"], gain_units)
+        mapping = _alignment(win, als, y_n, u, delay, bins, centres, p, covariance["row_correlation"], gain_units,
+                             step6)
     c_als = c_als * gain_units
     power = y_scale * y_scale
 
@@ -547,16 +549,16 @@ def identify(
     )
 
 
-def _alignment(win, als, y_n, u_n, delay, bins, centres, p, inflation, gain_units) -> AlignmentEstimate:
+def _alignment(win, als, y_n, u_n, delay, bins, centres, p, inflation, gain_units, step6) -> AlignmentEstimate:
     """The mapping error of the window with ``(a, b)`` of the alternating fit held (``identify(alignment=True)``),
-    its knots in the result's units."""
+    its knots in the result's units (``step6``: the factor from the window's ``c_als`` to ``c``)."""
     import dataclasses
 
     problem = AlignmentProblem(y_n, u_n, als["a"], als["b"], delay, win.usable_times, bins, centres, p, als["P3"])
     spacing = float(np.median(np.abs(np.diff(centres))))
     est = estimate_alignment(problem, als["c"], s2=float(als["s2"]), max_shift=spacing, max_edge_shift=spacing,
                              inflation=max(float(inflation), 1.0))
-    return dataclasses.replace(est, c=est.c * gain_units)
+    return dataclasses.replace(est, c_als=est.c_als * gain_units, c=est.c_als * step6)
 
 
 # Feedback strength (null standard deviations) above which the window counts as closed loop.

@@ -59,6 +59,8 @@ class _Setup:
         for f in self.features.values():
             f.check(self.nominal)
         self.parts = tuple(self.features)
+        self.needs = tuple(sorted({n for f in self.features.values() for n in getattr(f, "needs", ())}))
+        self.identifier.estimates_alignment(self.needs)  # refuses a part whose needs the identifier turns off
         self.process_parts = tuple(part for part, f in self.features.items() if f.process)
         self.detectors = _detectors_of(mon.detector, self.parts)
         for d in self.detectors.values():
@@ -229,7 +231,8 @@ class MismatchMonitor(ParamsMixin):
     def _row(self, yw, uw, identifier: WindowIdentifier, setup: _Setup) -> dict:
         """One identified window: its estimate and output variance."""
         vb = identifier.valid_mask()
-        return {"estimate": identifier.estimate(yw, uw, setup.nominal), "variance": _output_variance(yw, vb)}
+        return {"estimate": identifier.estimate(yw, uw, setup.nominal, setup.needs),
+                "variance": _output_variance(yw, vb)}
 
     def _rows(self, y, u, ends, identifier, setup, *, progress=False, desc="windows") -> list:
         """The identified windows ending at ``ends``, in order, on ``n_jobs`` threads."""

@@ -126,7 +126,7 @@ class PlantChange:
         if self.parameter in ALIGNMENT_PARAMETERS and self.factor is not None:
             raise ParameterError(f"PlantChange({self.parameter!r}) takes value or offset, not factor (a mapping "
                                  "error starts at 0)")
-        if self.parameter == "delta1" and self.value is not None and not -0.5 < float(self.value) < 0.5:
+        if self.parameter == "delta1" and isinstance(self.value, float) and not -0.5 < self.value < 0.5:
             raise ParameterError(f"PlantChange('delta1').value must be a fraction in (-0.5, 0.5), got {self.value!r}")
         if self.parameter == "delay":
             if self.ramp:

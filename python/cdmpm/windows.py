@@ -58,6 +58,14 @@ class WindowIdentifier(ParamsMixin):
         (docs/monitoring.md).
     valid_bins : array_like of bool, shape (n_bins,), optional
         Bins to use (default every bin that is not all NaN in a window).
+    alignment : bool or None
+        Estimate every window's mapping error (``identify(..., alignment=True)``, :mod:`cdmpm.alignment`): None
+        (default) when a part of the monitor needs it (:class:`cdmpm.AlignmentFeatures`), True always, False
+        never (a part that needs it is then refused).
+    shape_at_mapping : bool
+        When the mapping is estimated, the knots the other parts read are those fitted with the estimated mapping
+        (:meth:`cdmpm.features.WindowEstimate.shape_at_mapping`; default True), so that a shifted mapping is not
+        read as a changed shape; False keeps the knots of the nominal mapping (docs/alignment.md).
 
     Attributes
     ----------
@@ -68,10 +76,10 @@ class WindowIdentifier(ParamsMixin):
     """
 
     _PARAMS = ("na", "nb", "p", "n_iter", "tol", "init_spatial", "priors", "operating_point", "valid_bins",
-               "backend")
+               "backend", "alignment", "shape_at_mapping")
 
     def __init__(self, na=20, nb=50, p=30, n_iter=5, tol=1e-6, init_spatial=None, priors="window",
-                 operating_point="training", valid_bins=None, backend="rust"):
+                 operating_point="training", valid_bins=None, backend="rust", alignment=None, shape_at_mapping=True):
         self.na = na
         self.nb = nb
         self.p = p
@@ -82,6 +90,8 @@ class WindowIdentifier(ParamsMixin):
         self.operating_point = operating_point
         self.valid_bins = valid_bins
         self.backend = backend
+        self.alignment = alignment
+        self.shape_at_mapping = shape_at_mapping
 
     # -- checks ---------------------------------------------------------------------------------------------------
 
@@ -107,6 +117,19 @@ class WindowIdentifier(ParamsMixin):
             as_bool_mask(vb, "valid_bins", getattr(vb, "size", 0))
         if self.backend not in ("rust", "numpy"):
             raise ParameterError(f"backend must be 'rust' or 'numpy', got {self.backend!r}")
+        if self.alignment not in (None, True, False):
+            raise ParameterError(f"alignment must be None, True or False, got {self.alignment!r}")
+        if self.shape_at_mapping not in (True, False):
+            raise ParameterError(f"shape_at_mapping must be True or False, got {self.shape_at_mapping!r}")
+        if self.alignment and self.backend != "rust":
+            raise ParameterError("alignment needs backend='rust' (the knots at a mapping are the core's step 3)")
+
+    def estimates_alignment(self, needs=()) -> bool:
+        """Whether windows get a mapping estimate, for parts that need ``needs``."""
+        if self.alignment is False and "alignment" in needs:
+            raise ParameterError("a part of the monitor needs the mapping estimate (alignment), but the identifier "
+                                 "has alignment=False")
+        return bool(self.alignment) or (self.alignment is None and "alignment" in needs)
 
     def _given_offsets(self) -> bool:
         return isinstance(self.operating_point, (tuple, list))
@@ -152,7 +175,7 @@ class WindowIdentifier(ParamsMixin):
 
     # -- one window -----------------------------------------------------------------------------------------------
 
-    def _identify(self, yw, uw, nominal: Nominal, regularization):
+    def _identify(self, yw, uw, nominal: Nominal, regularization, alignment: bool = False):
         try:
             res = identify(yw, uw, centres=nominal.centres, bin_width=nominal.bin_width, delay=nominal.delay,
                            na=self.na, nb=self.nb, p=self.p, n_iter=self.n_iter, tol=self.tol,
@@ -160,21 +183,23 @@ class WindowIdentifier(ParamsMixin):
                            valid_bins=self.valid_mask(), detrend=self._detrend(), backend=self.backend,
                            # The monitor compares windows with windows identified alike, so a bias common to
                            # all cancels; the jackknife would only add variance and time.
-                           pole_jackknife=False)
+                           pole_jackknife=False, alignment=alignment)
         except NotIdentifiableError:
             return None
         return res if res.diagnostics.identifiable else None
 
-    def identify(self, yw, uw, nominal: Nominal):
-        """The full :class:`cdmpm.IdentificationResult` of one window, or None if it is not identifiable."""
-        return self._identify(yw, uw, nominal, self._regularization())
+    def identify(self, yw, uw, nominal: Nominal, needs=()):
+        """The full :class:`cdmpm.IdentificationResult` of one window, or None if it is not identifiable
+        (``needs``: what the monitor's parts need, see :attr:`cdmpm.FeatureMap.needs`)."""
+        return self._identify(yw, uw, nominal, self._regularization(), self.estimates_alignment(needs))
 
-    def estimate(self, yw, uw, nominal: Nominal) -> WindowEstimate:
+    def estimate(self, yw, uw, nominal: Nominal, needs=()) -> WindowEstimate:
         """What the monitor keeps of one window (``WindowEstimate.missing`` if it is not identifiable)."""
-        res = self.identify(yw, uw, nominal)
+        res = self.identify(yw, uw, nominal, needs)
         if res is None:
             return WindowEstimate.missing(int(self.na), int(self.nb), int(self.p), nominal.delay)
-        return WindowEstimate.from_result(res)
+        est = WindowEstimate.from_result(res)
+        return est.shape_at_mapping() if self.shape_at_mapping else est
 
     # -- persistence ----------------------------------------------------------------------------------------------
 
