@@ -124,7 +124,8 @@ def cmd_monitor(args) -> int:
         raise CdmpmError(f"--train has {train.y.shape[1]} bins x {train.u.shape[1]} actuators but --data has "
                          f"{data.y.shape[1]} x {data.u.shape[1]}")
     mon = MismatchMonitor(centres=train.centres, bin_width=train.bin_width, delay=args.delay, window=args.window,
-                          step=args.step, identifier=WindowIdentifier(valid_bins=train.valid_bins))
+                          step=args.step, identifier=WindowIdentifier(valid_bins=train.valid_bins),
+                          features=_alignment_part(args))
     mon.fit(train.y, train.u, progress=not args.quiet)
     rep = mon.score(data.y, data.u, progress=not args.quiet)
     csv_path.parent.mkdir(parents=True, exist_ok=True)
@@ -151,6 +152,16 @@ def _calibration_line(calibration: dict) -> str:
             f"(per-window rate {windows})")
 
 
+def _alignment_part(args):
+    """``features=`` of a monitor with the alignment part when ``--alignment`` is given (else None: the three
+    built-in parts)."""
+    if not getattr(args, "alignment", False):
+        return None
+    from .alignment import AlignmentFeatures
+
+    return {"alignment": AlignmentFeatures()}
+
+
 def cmd_study(args) -> int:
     """Scenario matrix over seeds: alarm rates before/after each change and delays to the first alarm."""
     from .study import format_study, run_study
@@ -160,7 +171,7 @@ def cmd_study(args) -> int:
             raise FileExistsError(f"{path} exists; pass --overwrite to replace it")
     if args.grid:
         return _study_grid(args)
-    results = run_study(args.scenarios or None, args.seeds, progress=not args.quiet)
+    results = run_study(args.scenarios or None, args.seeds, progress=not args.quiet, features=_alignment_part(args))
     print(format_study(results))
     if args.json:
         _write_json(pathlib.Path(args.json), {"results": results}, args.overwrite)
@@ -187,6 +198,9 @@ def _study_grid(args) -> int:
 
     options = parse(args.option, "--option")
     identify_options = parse(args.identify_option, "--identify-option")
+    if args.alignment:
+        options["features"] = _alignment_part(args)
+        identify_options["alignment"] = True  # the cache then holds every window's mapping estimate
     seeds = range(args.n_seeds) if args.n_seeds is not None else args.seeds
     results = grid.run_grid(args.conditions, args.scenarios, seeds, cache_dir=args.cache, jobs=args.jobs,
                             options=options, identify_options=identify_options, progress=not args.quiet,
@@ -297,6 +311,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--window", type=int, default=400)
     p.add_argument("--step", type=int, default=100)
     p.add_argument("--overwrite", action="store_true")
+    p.add_argument("--alignment", action="store_true", help="add the alignment part (the mapping error per "
+                   "window: p_alignment, s_alignment, alarm_alignment; a few ms more per window)")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_monitor)
 
@@ -316,6 +332,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="--grid: a WindowIdentifier parameter of the identification, name=value "
                         "(operating_point=window); use a separate --cache per setting")
     p.add_argument("--cached-only", action="store_true", help="--grid: score only the runs already in the cache")
+    p.add_argument("--alignment", action="store_true", help="add the alignment part to the monitor (with --grid: "
+                   "identify with alignment=True; use a separate --cache)")
     p.add_argument("--csv", help="--grid: write one row per run to this CSV file")
     p.add_argument("--overwrite", action="store_true")
     p.add_argument("--quiet", action="store_true")

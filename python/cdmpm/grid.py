@@ -195,7 +195,8 @@ def summarise(results) -> dict:
 def _measures(rs) -> dict:
     """False process / noise alarms before the change, detection of the changed part, wrong-part alarms after it."""
     out: dict = {"seeds": len(rs)}
-    pre_proc = [max(r["parts"]["spatial"]["alarm_pre"], r["parts"]["temporal"]["alarm_pre"]) for r in rs]
+    process = [p for p in rs[0]["parts"] if p != "noise"]  # spatial, temporal and any registered process part
+    pre_proc = [max(r["parts"][p]["alarm_pre"] for p in process) for r in rs]
     out["false_process"] = float(np.mean(pre_proc))
     out["false_noise"] = float(np.mean([r["parts"]["noise"]["alarm_pre"] for r in rs]))
     changed = [p for p, d in rs[0]["parts"].items() if d["changed"]]
@@ -203,7 +204,7 @@ def _measures(rs) -> dict:
         det = [min(r["parts"][p]["alarm_post"] for p in changed) for r in rs]
         out["detected"] = float(np.mean(det))
         out["detected_min"] = float(np.min(det))
-        wrong = [max([r["parts"][p]["alarm_post"] for p in ("spatial", "temporal") if p not in changed] or [0.0])
+        wrong = [max([r["parts"][p]["alarm_post"] for p in process if p not in changed] or [0.0])
                  for r in rs]
         out["wrong_part"] = float(np.mean(wrong))
         out["wrong_part_max"] = float(np.max(wrong))
@@ -331,7 +332,7 @@ def write_csv(path, results) -> pathlib.Path:
     path = pathlib.Path(path)
     fields = ["condition", "scenario", "seed", "windows_pre", "windows_post", "verdict_pre_ok", "verdict_post_ok"]
     keys = ("changed", "alarm_pre", "alarm_post", "delay")
-    parts = ("spatial", "temporal", "noise")
+    parts = tuple(results[0]["parts"]) if results else ("spatial", "temporal", "noise")
     with open(path, "w", newline="", encoding="utf-8") as fh:
         w = csv.writer(fh)
         w.writerow(fields + [f"{p}_{k}" for p in parts for k in keys])

@@ -360,7 +360,8 @@ class MismatchMonitor(ParamsMixin):
         alarm = {part: np.zeros(n, bool) for part in parts}
         est_cols = {k: np.zeros(n) for k in ("gain", "width", "divergence", "attenuation", "f", "excitation",
                                              "baseline_index", "output_variance", "f_se", "gain_se", "width_se",
-                                             "divergence_se", "attenuation_se")}
+                                             "divergence_se", "attenuation_se", "delta0", "delta1", "delta0_se",
+                                             "delta1_se")}
         ident = np.array([r["estimate"].identifiable for r in rows], bool)
         held = np.zeros(n, bool)
         verdicts = []
@@ -384,6 +385,8 @@ class MismatchMonitor(ParamsMixin):
             for k, v in zip(("gain", "width", "divergence", "attenuation"), est.spatial):
                 est_cols[k][i] = v
             for k, v in zip(("gain_se", "width_se", "divergence_se", "attenuation_se"), est.spatial_se):
+                est_cols[k][i] = v
+            for k, v in zip(("delta0", "delta1", "delta0_se", "delta1_se"), (*est.alignment, *est.alignment_se)):
                 est_cols[k][i] = v
             est_cols["f"][i] = est.f
             est_cols["f_se"][i] = est.f_se

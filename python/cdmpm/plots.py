@@ -99,11 +99,20 @@ def plot_colormaps(y, u, path, *, events=(), overwrite: bool = False) -> pathlib
     return _save(fig, path, overwrite)
 
 
+def _half_span(truth) -> float:
+    return float(truth.get("half_span", 1.0)) if truth is not None else 1.0
+
+
 def plot_detection(report, path, *, truth=None, training=None, events=(), overwrite: bool = False) -> pathlib.Path:
     """Fig. 5: per-window estimates (left; ``truth`` maps a name to an array over samples) and the scores
-    ``p``, ``s`` of each part next to the baseline index (right)."""
+    ``p``, ``s`` of each part next to the baseline index (right). A fourth part (the alignment part) adds a row:
+    the mapping estimates (left; ``truth["delta0"]``, and ``truth["half_span"]`` to draw ``delta1`` as the shift
+    at the edges) and that part's ``p`` and ``s`` (right); its verdicts join the verdict row."""
     plt = _pyplot()
-    fig, ax = plt.subplots(5, 2, figsize=(13, 11), sharex=True)
+    shown = ("noise", "temporal", "spatial")
+    extra = [q for q in report.parts if q not in shown]
+    rows = 5 + len(extra)
+    fig, ax = plt.subplots(rows, 2, figsize=(13, 11 + 2.2 * len(extra)), sharex=True)
     reports = [r for r in (training, report) if r is not None]
     end = np.concatenate([r.end for r in reports])
     params = (("gain", "gain"), ("width", "width [mm]"), ("divergence", "divergence"),
@@ -117,31 +126,49 @@ def plot_detection(report, path, *, truth=None, training=None, events=(), overwr
         a.set_ylabel(label)
         a.grid(alpha=0.3)
     ax[0, 0].legend(fontsize=8)
-    ax[4, 0].set_xlabel("window end [sample]")
-    for i, part in enumerate(("noise", "temporal", "spatial")):
-        a = ax[i, 1]
-        a.plot(end, np.concatenate([getattr(r, f"p_{part}") for r in reports]), "b.-", lw=0.8,
-               label="p (decision, > 0 normal)")
+
+    def scores(a, part: str, legend: bool) -> None:
+        a.plot(end, np.concatenate([r.p[part] for r in reports]), "b.-", lw=0.8, label="p (decision, > 0 normal)")
         a.axhline(0, color="k", lw=0.6)
         a2 = a.twinx()
-        a2.step(end, np.concatenate([getattr(r, f"s_{part}") for r in reports]), "m-", where="post", lw=1,
+        a2.step(end, np.concatenate([r.s[part] for r in reports]), "m-", where="post", lw=1,
                 label="s (fraction outside)")
         a2.set_ylim(-0.05, 1.05)
         a.set_ylabel(f"{part}")
         a.grid(alpha=0.3)
-        if i == 0:
+        if legend:
             a.legend(loc="upper left", fontsize=8)
             a2.legend(loc="lower left", fontsize=8)
+
+    for i, part in enumerate(shown):
+        scores(ax[i, 1], part, i == 0)
     a = ax[3, 1]
     a.plot(end, np.concatenate([r.baseline_index for r in reports]), "k.-", lw=0.8)
     a.set(ylabel="baseline index", ylim=(0, 1.05))
     a.grid(alpha=0.3)
     a = ax[4, 1]
-    codes = ("normal", "noise", "spatial", "temporal", "spatial+temporal", "not identifiable")
     verdicts = np.concatenate([r.verdict for r in reports])
-    a.plot(end, [codes.index(v) if v in codes else -1 for v in verdicts], "k.", ms=4)
+    codes = ("normal", "noise", "spatial", "temporal", "spatial+temporal", "not identifiable")
+    codes += tuple(sorted(set(verdicts.tolist()) - set(codes)))  # a registered part's verdicts
+    a.plot(end, [codes.index(v) for v in verdicts], "k.", ms=4)
     a.set_yticks(range(len(codes)), codes, fontsize=7)
-    a.set_xlabel("window end [sample]")
+    for k, part in enumerate(extra, start=5):
+        scores(ax[k, 1], part, False)
+        a = ax[k, 0]
+        if part == "alignment":
+            half_span = float(truth.get("half_span", 1.0)) if truth is not None else 1.0
+            a.plot(end, np.concatenate([r.delta0 for r in reports]), "b-", lw=1, label="delta0 [bins]")
+            a.plot(end, np.concatenate([r.delta1 for r in reports]) * half_span, "c-", lw=1,
+                   label="delta1 x half span [bins]" if truth is not None and "half_span" in truth else "delta1")
+            for name, style in (("delta0", "r-."), ("edge_shift", "m:")):
+                if truth is not None and name in truth:
+                    t = np.asarray(truth[name])
+                    a.plot(np.arange(t.size), t, style, label=f"true {name}")
+            a.legend(fontsize=7)
+            a.set_ylabel("mapping error")
+        a.grid(alpha=0.3)
+    ax[-1, 0].set_xlabel("window end [sample]")
+    ax[-1, 1].set_xlabel("window end [sample]")
     for a in ax.ravel():
         if training is not None and len(training):
             a.axvspan(0, training.end[-1], color="g", alpha=0.06)

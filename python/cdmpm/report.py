@@ -3,7 +3,8 @@
 Verdicts use the codes of :meth:`cdmpm.scenarios.Scenario.expected_verdict`: ``"normal"``, ``"noise"`` (a
 noise-model change only), ``"spatial"``, ``"temporal"``, ``"spatial+temporal"`` (a process mismatch; it takes
 precedence over a noise change, which may be present as well), and ``"not identifiable"`` for a window with too
-little data or excitation to identify (never scored as a mismatch).
+little data or excitation to identify (never scored as a mismatch). A registered part adds its name after the
+built-in process parts: with :class:`cdmpm.AlignmentFeatures`, ``"alignment"``, ``"spatial+alignment"``, ...
 """
 
 from __future__ import annotations
@@ -31,7 +32,7 @@ _VERDICT_ORDER = ("spatial", "temporal")
 
 # The per-window columns besides the per-part ones, in CSV order.
 _ESTIMATES = ("output_variance", "gain", "width", "divergence", "attenuation", "f", "excitation", "f_se",
-              "gain_se", "width_se", "divergence_se", "attenuation_se")
+              "gain_se", "width_se", "divergence_se", "attenuation_se", "delta0", "delta1", "delta0_se", "delta1_se")
 
 
 def verdict_of(identifiable: bool, alarms: dict) -> str:
@@ -80,6 +81,9 @@ class MonitorReport:
         pole ``f``, and the excitation diagnostic.
     f_se, gain_se, width_se, divergence_se, attenuation_se : ndarray of float
         Their standard errors (delta method, :mod:`cdmpm.uncertainty`; NaN where unknown).
+    delta0, delta1, delta0_se, delta1_se : ndarray of float
+        The window's mapping error (shift in bins, stretch as a fraction) and its standard errors
+        (:mod:`cdmpm.alignment`; NaN when the mapping was not estimated, as without the alignment part).
     features : dict of str to ndarray
         Feature vectors per part and window (NaN rows if not identifiable); not written to CSV.
     window : int
@@ -110,6 +114,10 @@ class MonitorReport:
     width_se: np.ndarray
     divergence_se: np.ndarray
     attenuation_se: np.ndarray
+    delta0: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    delta1: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    delta0_se: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    delta1_se: np.ndarray = field(default_factory=lambda: np.zeros(0))
     features: dict = field(default_factory=dict, repr=False)
     window: int = 0
     calibration: dict = field(default_factory=dict, repr=False)

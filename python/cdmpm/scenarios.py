@@ -24,6 +24,7 @@ from .mpc import MPCConfig
 from .simulate import PlantChange, Realism, SimulationResult, simulate
 
 __all__ = [
+    "ALIGNMENT_CASES",
     "EXAMPLE_1_LOWPASS_NOISE",
     "EXAMPLE_2_NOISE",
     "EXAMPLE_2_NOISE_AFTER",
@@ -38,8 +39,10 @@ __all__ = [
     "scenario_matrix",
 ]
 
-#: Model parts, in the order verdicts name them.
-PARTS = ("spatial", "temporal", "noise")
+#: Model parts, in the order verdicts name them (``alignment``: the mapping, :class:`cdmpm.AlignmentFeatures`).
+PARTS = ("spatial", "temporal", "alignment", "noise")
+#: The process parts, in the order verdicts name them.
+PROCESS_PARTS = ("spatial", "temporal", "alignment")
 
 #: Example 2's noise filter before the change, H = (1 - 0.6 q^-1) / (1 + 0.4 q^-1).
 EXAMPLE_2_NOISE = NoiseModel((1.0, -0.6), (1.0, 0.4), 0.01)
@@ -56,7 +59,7 @@ class TruthEvent:
     Attributes
     ----------
     part : str
-        ``"spatial"``, ``"temporal"`` or ``"noise"``.
+        ``"spatial"``, ``"temporal"``, ``"alignment"`` or ``"noise"``.
     parameter : str
         The plant parameter that changes (see :class:`cdmpm.PlantChange`).
     start, end : int
@@ -153,10 +156,11 @@ class Scenario:
         """The verdict a correct monitor gives at sample ``t``.
 
         ``"normal"``, ``"noise"`` (a noise-model change only), or the mismatched process parts: ``"spatial"``,
-        ``"temporal"``, ``"spatial+temporal"`` (a process mismatch takes precedence over a noise change).
+        ``"temporal"``, ``"alignment"`` and their combinations such as ``"spatial+temporal"`` (a process mismatch
+        takes precedence over a noise change), in the order of :func:`cdmpm.report.verdict_of`.
         """
         ch = self.changed(t, settled=settled)
-        process = [p for p in ("spatial", "temporal") if ch[p]]
+        process = [p for p in PROCESS_PARTS if ch[p]]
         if process:
             return "+".join(process)
         return "noise" if ch["noise"] else "normal"
@@ -374,6 +378,10 @@ def paper_example_2() -> Scenario:
 MATRIX_SAMPLES = 8000
 MATRIX_CHANGE = 5000
 MATRIX_RAMP = 300
+#: Period of the scenario matrix's sheet wander, in scans.
+WANDER_PERIOD = 2000
+#: The scenario matrix's mapping-error cases (the alignment part's).
+ALIGNMENT_CASES = ("shift_0.5", "shift_1", "shrinkage_1pct", "shrinkage_2pct", "wander_1")
 #: Spatial correlation of the noise between neighbouring bins in the scenario matrix and at the centre of the
 #: condition grid (SPEC section 1: real profiles are correlated; the paper's examples are rho = 0).
 MATRIX_RHO = 0.3
@@ -391,7 +399,10 @@ def scenario_matrix(*, noise: NoiseModel | None = None, noise_after: NoiseModel 
     Each case is Example 2's plant under the Table 2 MPC, 8000 samples after 200 dropped, trained on 0..3999,
     with one change starting at sample 5000 (a 300-sample ramp, except the delay, a step): ``no_change``,
     ``noise_change``, ``gain_x1.5``, ``width_x1.5``, ``time_constant_x2``, ``delay_plus_1``, ``noise_and_width``
-    (both at once).
+    (both at once); and the mapping errors (:data:`ALIGNMENT_CASES`; the controller keeps the nominal centres):
+    ``shift_0.5`` and ``shift_1`` (every true centre moves by half a bin, one bin), ``shrinkage_1pct`` and
+    ``shrinkage_2pct`` (the sheet shrinks 1 %, 2 % more: ``delta1 = -0.01, -0.02``, about 1.1 and 2.2 bins at
+    the edges), ``wander_1`` (``delta0`` oscillates with an amplitude of 1 bin and a period of 2000 scans).
 
     Parameters
     ----------
@@ -427,6 +438,12 @@ def scenario_matrix(*, noise: NoiseModel | None = None, noise_after: NoiseModel 
             ),
             "noise filter change and spatial width x1.5 together",
         ),
+        "shift_0.5": ((PlantChange("delta0", s, value=0.5, ramp=r),), "mapping shift by 0.5 bin"),
+        "shift_1": ((PlantChange("delta0", s, value=1.0, ramp=r),), "mapping shift by 1 bin"),
+        "shrinkage_1pct": ((PlantChange("delta1", s, value=-0.01, ramp=r),), "shrinkage 1 % more"),
+        "shrinkage_2pct": ((PlantChange("delta1", s, value=-0.02, ramp=r),), "shrinkage 2 % more"),
+        "wander_1": ((PlantChange("wander", s, value=1.0, period=WANDER_PERIOD, ramp=r),),
+                     f"sheet wander, amplitude 1 bin over {WANDER_PERIOD} scans"),
     }
     suffix = f" ({tag})" if tag else ""
     return {

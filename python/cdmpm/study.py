@@ -27,11 +27,11 @@ def evaluate(scenario, report) -> dict:
     post = (end - report.window >= settled) if settled is not None else np.zeros(end.size, bool)
     out = {"scenario": scenario.name, "windows_pre": int(pre.sum()), "windows_post": int(post.sum()), "parts": {}}
     expected_post = scenario.expected_verdict(settled, settled=True) if settled is not None else "normal"
-    for part in PARTS:
-        alarm = getattr(report, f"alarm_{part}")
+    for part in report.parts:
+        alarm = report.alarm[part]
         first = report.first_alarm(part, after=start) if start is not None else None
         out["parts"][part] = {
-            "changed": bool(scenario.changed(settled if settled is not None else 0, settled=True)[part]),
+            "changed": bool(scenario.changed(settled if settled is not None else 0, settled=True).get(part, False)),
             "alarm_pre": float(alarm[pre].mean()) if pre.any() else float("nan"),
             "alarm_post": float(alarm[post].mean()) if post.any() else float("nan"),
             "delay": None if first is None else int(first - start),
@@ -68,11 +68,12 @@ def run_study(names=None, seeds=(0, 1, 2), *, progress: bool = False, **monitor_
 
 def format_study(results) -> str:
     """A plain-text table: per scenario, seed and part the alarm rates pre/post and the delay to first alarm."""
-    lines = [f"{'scenario':18s} {'seed':>4s}  " + "  ".join(f"{p + ' pre/post/delay':>26s}" for p in PARTS)
+    parts = tuple(results[0]["parts"]) if results else PARTS
+    lines = [f"{'scenario':18s} {'seed':>4s}  " + "  ".join(f"{p + ' pre/post/delay':>26s}" for p in parts)
              + f"  {'verdict ok pre/post':>20s}"]
     for r in results:
         cells = []
-        for part in PARTS:
+        for part in parts:
             d = r["parts"][part]
             delay = "-" if d["delay"] is None else str(d["delay"])
             mark = "*" if d["changed"] else " "
