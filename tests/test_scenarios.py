@@ -39,8 +39,10 @@ def test_example_2_settings_and_truth():
         "spatial",
         "spatial",
     ]
-    assert s.expected_alarms(6100) == {"spatial": False, "temporal": False, "noise": False}
-    assert s.expected_alarms(6300) == {"spatial": False, "temporal": False, "noise": True}
+    assert s.expected_alarms(6100) == {"spatial": False, "temporal": False, "alignment": False,
+                                         "noise": False}
+    assert s.expected_alarms(6300) == {"spatial": False, "temporal": False, "alignment": False,
+                                         "noise": True}
 
 
 def test_scenario_matrix_verdicts():
@@ -53,6 +55,11 @@ def test_scenario_matrix_verdicts():
         "time_constant_x2": "temporal",
         "delay_plus_1": "temporal",
         "noise_and_width": "spatial",
+        "shift_0.5": "alignment",
+        "shift_1": "alignment",
+        "shrinkage_1pct": "alignment",
+        "shrinkage_2pct": "alignment",
+        "wander_1": "alignment",
     }
     assert list(matrix) == list(expected)
     for name, verdict in expected.items():
@@ -60,7 +67,8 @@ def test_scenario_matrix_verdicts():
         assert s.expected_verdict(s.n_samples - 1) == verdict, name
         assert s.expected_verdict(s.training[1] - 1) == "normal", name
         assert all(ev.start >= s.training[1] for ev in s.truth), name
-    assert matrix["noise_and_width"].changed(6000) == {"spatial": True, "temporal": False, "noise": True}
+    assert matrix["noise_and_width"].changed(6000) == {"spatial": True, "temporal": False, "alignment": False,
+                                                       "noise": True}
 
 
 @pytest.mark.parametrize("name", scenarios.names())

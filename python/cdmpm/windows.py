@@ -121,8 +121,6 @@ class WindowIdentifier(ParamsMixin):
             raise ParameterError(f"alignment must be None, True or False, got {self.alignment!r}")
         if self.shape_at_mapping not in (True, False):
             raise ParameterError(f"shape_at_mapping must be True or False, got {self.shape_at_mapping!r}")
-        if self.alignment and self.backend != "rust":
-            raise ParameterError("alignment needs backend='rust' (the knots at a mapping are the core's step 3)")
 
     def estimates_alignment(self, needs=()) -> bool:
         """Whether windows get a mapping estimate, for parts that need ``needs``."""

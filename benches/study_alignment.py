@@ -1,0 +1,97 @@
+"""The alignment part on the condition grid: detection, wrong-part alarms and the mapping estimates over seeds.
+
+    python benches/study_alignment.py --conditions reference --cases no_change shift_1 width_x1.5 gain_x1.5 \
+        --n-seeds 20 --jobs 2 --cache .cache/grid_alignment
+
+Stage 1 (cached, seconds per run): :func:`cdmpm.grid.identify_case` with ``WindowIdentifier(alignment=True,
+shape_at_mapping=False)``, so every window keeps both the knots of the nominal mapping and those fitted with the
+estimated one. Stage 2 scores each run twice with the alignment part added: the shape part reading the nominal
+knots (``shape=nominal``) and reading the knots at the estimated mapping (``shape=mapping``, the identifier's
+default ``shape_at_mapping=True``). Per case it prints the mean over seeds of the alarm rates of every part before
+the change and once it has settled, the worst seed, the median over seeds of the settled windows' median mapping
+estimates, and the median delay of the first alignment alarm after the change has settled.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+
+import numpy as np
+
+from cdmpm import grid, scenarios
+from cdmpm.alignment import AlignmentFeatures
+
+IDENTIFY = {"alignment": True, "shape_at_mapping": False}
+
+
+def _shape_at_mapping(record: dict) -> dict:
+    out = copy.copy(record)
+    for key in ("train_rows", "score_rows"):
+        out[key] = [{**r, "estimate": r["estimate"].shape_at_mapping()} for r in record[key]]
+    return out
+
+
+def _settled_estimates(scen, record) -> np.ndarray:
+    """``(delta0, delta1)`` of the windows that start after the change has settled."""
+    settled = max((ev.end for ev in scen.truth), default=None)
+    ends = np.asarray(record["score_end"])
+    keep = ends - 400 >= settled if settled is not None else ends > 0
+    est = np.array([r["estimate"].alignment for r, k in zip(record["score_rows"], keep) if k])
+    return est.reshape(-1, 2)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--conditions", nargs="+", default=["reference"])
+    ap.add_argument("--cases", nargs="+", default=["no_change", "shift_1", "width_x1.5", "gain_x1.5"])
+    ap.add_argument("--n-seeds", type=int, default=20)
+    ap.add_argument("--jobs", type=int, default=1)
+    ap.add_argument("--cache", default=".cache/grid_alignment")
+    ap.add_argument("--cached-only", action="store_true")
+    args = ap.parse_args(argv)
+    seeds = range(args.n_seeds)
+    if not args.cached_only:
+        grid.run_grid(args.conditions, args.cases, seeds, cache_dir=args.cache, jobs=args.jobs,
+                      identify_options=IDENTIFY, progress=True, identify=True)
+    options = {"features": {"alignment": AlignmentFeatures()}}
+    table = scenarios.condition_grid()
+    for cond in args.conditions:
+        for shape in ("nominal", "mapping"):
+            print(f"\n{cond}, shape={shape}: mean over seeds (worst seed) of the alarm rates, pre-change / settled")
+            print(f"{'case':16s} {'seeds':>5s} " + " ".join(f"{p + ' pre/post':>22s}" for p in
+                                                          ("alignment", "spatial", "temporal", "noise"))
+                  + f" {'delta0 med':>10s} {'delta1 med':>10s} {'delay':>6s}")
+            for case in args.cases:
+                scen = table[cond][case]
+                rows, est = [], []
+                for s in seeds:
+                    path = grid.cache_path(args.cache, cond, case, s)
+                    if not path.exists():
+                        continue
+                    rec = grid.load_record(path, identify_options=IDENTIFY)
+                    if shape == "mapping":
+                        rec = _shape_at_mapping(rec)
+                    rows.append(grid.score_case(cond, case, rec, options=options))
+                    e = _settled_estimates(scen, rec)
+                    est.append(np.nanmedian(e, axis=0) if len(e) else np.full(2, np.nan))
+                if not rows:
+                    continue
+                cells = []
+                for p in ("alignment", "spatial", "temporal", "noise"):
+                    pre = np.array([r["parts"][p]["alarm_pre"] for r in rows])
+                    post = np.array([r["parts"][p]["alarm_post"] for r in rows])
+                    worst_post = post.min() if rows[0]["parts"][p]["changed"] else post.max()
+                    cells.append(f"{pre.mean():5.3f}({pre.max():4.2f})/{post.mean():5.3f}({worst_post:4.2f})")
+                delays = [r["parts"]["alignment"]["delay"] for r in rows]
+                ramp = max((ev.end - ev.start for ev in scen.truth), default=0)
+                d = [x - ramp for x in delays if x is not None]
+                e = np.array(est)
+                print(f"{case:16s} {len(rows):5d} " + " ".join(f"{c:>22s}" for c in cells)
+                      + f" {np.nanmedian(e[:, 0]):10.3f} {np.nanmedian(e[:, 1]):10.4f} "
+                      + (f"{np.median(d):6.0f}" if d else f"{'-':>6s}"))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

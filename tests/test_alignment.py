@@ -1,0 +1,240 @@
+"""The mapping error: the plant's changes, the per-window estimate (cdmpm.alignment) and the fourth monitor part."""
+
+import numpy as np
+import pytest
+
+import cdmpm
+from cdmpm import MismatchMonitor, PlantChange
+from cdmpm.alignment import AlignmentFeatures, AlignmentProblem
+from cdmpm.errors import ParameterError
+from cdmpm.features import WindowEstimate
+from cdmpm.model import mapped_centres
+
+PROC = cdmpm.CDProcess.paper_example()
+
+
+def _identify(sim, proc=PROC, n=400, **kw):
+    return cdmpm.identify(sim.y[-n:], sim.u[-n:], centres=proc.centres, bin_width=proc.bin_width,
+                          delay=proc.delay, alignment=True, **kw)
+
+
+# -- the plant -----------------------------------------------------------------------------------------------------
+
+
+def test_mapped_centres_shift_and_stretch_about_the_sheet_centre():
+    c = np.array([1.0, 4.0, 7.0, 10.0])
+    np.testing.assert_allclose(mapped_centres(c, 0.5, 0.0), c + 0.5)
+    # The middle (5.5) stays, the edges move by delta1 * half span (4.5 bins).
+    np.testing.assert_allclose(mapped_centres(c, 0.0, -0.02), 5.5 + 0.98 * (c - 5.5))
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    ({"parameter": "wander", "start": 0, "value": 1.0}, "needs period"),
+    ({"parameter": "delta0", "start": 0, "value": 1.0, "period": 100}, "period is for 'wander' only"),
+    ({"parameter": "delta0", "start": 0, "factor": 2.0}, "not factor"),
+    ({"parameter": "delta1", "start": 0, "value": 0.7}, "fraction in"),
+    ({"parameter": "wander", "start": 0, "value": 1.0, "period": 1}, "PlantChange.period"),
+])
+def test_mapping_changes_refuse_bad_arguments_by_name(kwargs, message):
+    with pytest.raises(ParameterError, match=message):
+        PlantChange(**kwargs)
+
+
+def test_mapping_timeline_steps_ramps_and_wander():
+    changes = [PlantChange("delta0", 10, value=1.0, ramp=10), PlantChange("delta1", 5, value=-0.01),
+               PlantChange("wander", 40, value=0.5, period=20)]
+    sim = cdmpm.simulate(PROC, 80, controller=None, changes=changes, seed=1)
+    d0, d1 = sim.plant.delta0, sim.plant.delta1
+    assert d0[9] == 0.0 and d0[15] == pytest.approx(0.5) and d0[20] == 1.0
+    assert d1[4] == 0.0 and np.all(d1[5:] == -0.01)
+    np.testing.assert_allclose(d0[45], 1.0 + 0.5 * np.sin(2 * np.pi * 5 / 20))
+    assert PlantChange("wander", 0, value=1.0, period=9).part == "alignment"
+    assert PlantChange.from_dict(changes[2].to_dict()) == changes[2]
+    true = sim.plant.process_at(PROC, 30)
+    np.testing.assert_allclose(true.centres, mapped_centres(PROC.centres, 1.0, -0.01))
+
+
+def test_a_mapping_error_is_the_plant_with_moved_centres():
+    # Open loop, one seed: a shift from t = 0 gives exactly the output of the plant whose centres moved.
+    moved = PROC.replace(centres=mapped_centres(PROC.centres, 0.7, 0.01))
+    a = cdmpm.simulate(PROC, 50, controller=None, seed=3,
+                       changes=[PlantChange("delta0", 0, value=0.7), PlantChange("delta1", 0, value=0.01)])
+    b = cdmpm.simulate(moved, 50, controller=None, seed=3)
+    np.testing.assert_allclose(a.y, b.y, rtol=0, atol=1e-12)
+
+
+def test_the_controller_keeps_the_nominal_centres():
+    sim = cdmpm.simulate(PROC, 30, changes=[PlantChange("delta0", 0, value=1.0)], seed=0)
+    np.testing.assert_array_equal(sim.centres, PROC.centres)
+    np.testing.assert_array_equal(sim.process.centres, PROC.centres)
+
+
+# -- the estimate --------------------------------------------------------------------------------------------------
+
+
+def _window_problem(sim, proc=PROC):
+    """The pieces identify() builds, for tests of the criterion itself."""
+    import importlib
+
+    ident = importlib.import_module("cdmpm.identify")
+    y, u = sim.y[-400:], sim.u[-400:]
+    win, un, bins, _, _, yn = ident._window_for(y, u, proc.centres, proc.p, proc.delay, 20, 50, None, True, "rust")
+    from cdmpm.model import spatial_knots
+
+    c0 = spatial_knots(ident._default_init(proc.centres, proc.bin_width, proc.p), proc.bin_width, proc.p)
+    als = ident._alternate(win, ident._solver("rust"), c0, 20, 50, proc.p, 5, 1e-6, "kernel")
+    prob = AlignmentProblem(yn, un, als["a"], als["b"], proc.delay, win.usable_times, bins, proc.centres, proc.p,
+                            als["P3"])
+    return win, als, prob
+
+
+def test_the_criterion_at_the_nominal_mapping_is_the_identifications_loss():
+    # Integer distances: the cubic basis equals the linear one at delta = 0, so the actuator-space criterion must
+    # reproduce the core's sum of squared residuals.
+    sim = cdmpm.simulate(PROC, 500, controller=None, seed=2)
+    win, als, prob = _window_problem(sim)
+    c = als["c"]
+    F = prob.loss(np.zeros(2), c)
+    assert F - c @ als["P3"] @ c == pytest.approx(win.loss(als["a"], als["b"], c), rel=1e-9)
+
+
+def test_the_criterions_gradient_matches_finite_differences():
+    sim = cdmpm.simulate(PROC, 500, controller=None, seed=2,
+                         changes=[PlantChange("delta0", 0, value=0.4)])
+    _, als, prob = _window_problem(sim)
+    theta, c = np.array([0.3, 0.2]), als["c"] * 1.01
+    _, grad, _, _ = prob.loss(theta, c, derivatives=True)
+    h = 1e-5
+    for k in range(2):
+        e = np.zeros(2)
+        e[k] = h
+        fd = (prob.loss(theta + e, c) - prob.loss(theta - e, c)) / (2 * h)
+        assert grad[k] == pytest.approx(fd, rel=1e-4)
+    for k in (0, 3, 10):
+        e = np.zeros(c.size)
+        e[k] = h
+        fd = (prob.loss(theta, c + e) - prob.loss(theta, c - e)) / (2 * h)
+        assert grad[2 + k] == pytest.approx(fd, rel=1e-4, abs=1e-6 * abs(grad).max())
+
+
+@pytest.mark.parametrize("d0, d1", [(1.0, 0.0), (-0.6, 0.0), (0.0, -0.02), (0.5, 0.01), (0.0, 0.0)])
+def test_the_estimate_recovers_a_known_mapping_in_open_loop(d0, d1):
+    sim = cdmpm.simulate(PROC, 400, controller=None, warmup=200, seed=4,
+                         changes=[PlantChange("delta0", 0, value=d0), PlantChange("delta1", 0, value=d1)])
+    al = _identify(sim).alignment
+    assert al.delta0 == pytest.approx(d0, abs=0.05) and al.delta1 == pytest.approx(d1, abs=0.001)
+    # Standard errors: small in open loop, and the errors within 4 of them.
+    assert 0 < al.delta0_se < 0.05 and 0 < al.delta1_se < 1e-3
+    assert abs(al.delta0 - d0) < 4 * al.delta0_se + 0.01 and abs(al.delta1 - d1) < 4 * al.delta1_se + 1e-4
+    assert not al.at_bound and al.c.shape == al.c_als.shape == (PROC.p,)
+
+
+def test_the_estimate_recovers_a_shift_in_closed_loop_within_its_error():
+    # Routine closed-loop windows (Table 2 MPC): the shift's standard error is about 0.2 bin per 400 scans.
+    z, est = [], []
+    for seed in range(4):
+        sim = cdmpm.simulate(PROC, 400, warmup=200, seed=seed, changes=[PlantChange("delta0", 0, value=1.0)])
+        al = _identify(sim).alignment
+        assert 0.05 < al.delta0_se < 0.5
+        z.append((al.delta0 - 1.0) / al.delta0_se)
+        est.append(al.delta0)
+    assert abs(np.median(est) - 1.0) < 0.35 and np.max(np.abs(z)) < 4, (est, z)
+
+
+def test_non_integer_mapping_of_a_real_machine():
+    # 466 bins of 15 mm, 91 zones of 78 mm, the sheet 1.5 % narrower at the scanner: the centres fall between
+    # bins, and an extra shift of 1 bin with 0.5 % more shrinkage is recovered.
+    centres = cdmpm.zone_centres(91, 78.0, 15.0, shrinkage=0.015)
+    proc = cdmpm.CDProcess(n_bins=466, centres=centres, bin_width=15.0, spatial=cdmpm.SpatialParams(0.4, 180.0, 0.1,
+                                                                                                    1.5),
+                           pole=PROC.pole, delay=2, p=30, noise=cdmpm.NoiseModel.white(0.01))
+    sim = cdmpm.simulate(proc, 400, controller=None, warmup=100, seed=5,
+                         changes=[PlantChange("delta0", 0, value=1.0), PlantChange("delta1", 0, value=-0.005)])
+    al = _identify(sim, proc).alignment
+    assert al.delta0 == pytest.approx(1.0, abs=0.1) and al.delta1 == pytest.approx(-0.005, abs=0.001)
+
+
+def test_identify_refuses_a_non_boolean_alignment():
+    sim = cdmpm.simulate(PROC, 200, controller=None, seed=0)
+    with pytest.raises(TypeError, match="alignment"):
+        cdmpm.identify(sim.y, sim.u, centres=PROC.centres, bin_width=PROC.bin_width, alignment="yes")
+    res = cdmpm.identify(sim.y, sim.u, centres=PROC.centres, bin_width=PROC.bin_width)
+    assert res.alignment is None
+
+
+def test_window_estimates_keep_the_mapping_and_read_old_records():
+    sim = cdmpm.simulate(PROC, 400, controller=None, warmup=200, seed=6, changes=[PlantChange("delta0", 0, value=1)])
+    est = WindowEstimate.from_result(_identify(sim))
+    assert est.has_alignment and est.alignment[0] == pytest.approx(1.0, abs=0.05)
+    shaped = est.shape_at_mapping()
+    np.testing.assert_array_equal(shaped.c, est.alignment_c)
+    # Fitted with the true mapping, the knots keep the peak that the nominal mapping smears out.
+    assert shaped.c[0] > est.c[0]
+    arrays = WindowEstimate.stack([est, WindowEstimate.missing(20, 50, PROC.p, 2)])
+    back = WindowEstimate.unstack(arrays)
+    np.testing.assert_array_equal(back[0].alignment, est.alignment)
+    old = {k: v for k, v in arrays.items() if not k.startswith("alignment")}
+    assert not WindowEstimate.unstack(old)[0].has_alignment
+
+
+# -- the fourth part -----------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def short_runs():
+    """Closed loop, rho = 0.3: 2000 normal scans to train on, then a step change at 2000 scored over 1600 scans."""
+    noise = cdmpm.scenarios.scenario_matrix()["no_change"].noise
+    proc = PROC.replace(noise=noise)
+    runs = {}
+    for name, change in (("shift", PlantChange("delta0", 2000, value=1.0)),
+                         ("width", PlantChange("width", 2000, factor=1.5))):
+        runs[name] = cdmpm.simulate(proc, 3600, warmup=200, seed=11, changes=[change])
+    mon = MismatchMonitor(centres=proc.centres, bin_width=proc.bin_width, delay=2,
+                          features={"alignment": AlignmentFeatures()})
+    # The noise and the input before 2000 are the same in both runs (one seed): train once.
+    mon.fit(runs["shift"].y[:2000], runs["shift"].u[:2000])
+    return mon, runs
+
+
+def test_the_part_alarms_on_a_shift_and_not_on_a_width_change(short_runs, tmp_path):
+    mon, runs = short_runs
+    rep = {name: mon.score(sim.y[2000:], sim.u[2000:], t0=2000) for name, sim in runs.items()}
+    settled = rep["shift"].end - 400 >= 2000 + 400  # windows after the change and a full vote
+    assert rep["shift"].parts == ("temporal", "spatial", "noise", "alignment")
+    assert rep["shift"].alarm_alignment[settled].mean() >= 0.8
+    assert np.all(rep["shift"].verdict[settled] != "normal")
+    assert "alignment" in set(rep["shift"].verdict[settled])
+    assert not rep["width"].alarm_alignment.any()
+    assert rep["width"].alarm_spatial[settled].mean() >= 0.8
+    np.testing.assert_allclose(np.median(rep["shift"].delta0[settled]), 1.0, atol=0.35)
+    # Save and load: the part, its detector and the identifier's settings come back.
+    back = MismatchMonitor.load(mon.save(tmp_path / "mon")[0])
+    again = back.score(runs["shift"].y[2000:], runs["shift"].u[2000:], t0=2000)
+    np.testing.assert_array_equal(again.p_alignment, rep["shift"].p_alignment)
+    assert {"p_alignment", "s_alignment", "alarm_alignment", "delta0"} <= set(again.columns)
+
+
+def test_the_three_parts_score_as_without_the_fourth_when_the_shape_is_nominal(short_runs):
+    mon, runs = short_runs
+    sim = runs["width"]
+    kw = dict(centres=PROC.centres, bin_width=PROC.bin_width, delay=2)
+    three = MismatchMonitor(**kw).fit(sim.y[:2000], sim.u[:2000])
+    four = MismatchMonitor(**kw, identifier=cdmpm.WindowIdentifier(shape_at_mapping=False),
+                           features={"alignment": AlignmentFeatures()}).fit(sim.y[:2000], sim.u[:2000])
+    a, b = three.score(sim.y[2000:2800], sim.u[2000:2800]), four.score(sim.y[2000:2800], sim.u[2000:2800])
+    for part in ("temporal", "spatial", "noise"):
+        np.testing.assert_array_equal(a.p[part], b.p[part])
+    assert np.all(np.isnan(a.delta0)) and np.all(np.isfinite(b.delta0))
+
+
+def test_monitor_errors_name_the_setting():
+    kw = dict(centres=PROC.centres, bin_width=PROC.bin_width)
+    y = np.zeros((800, PROC.n_bins))
+    u = np.zeros((800, PROC.n_actuators))
+    with pytest.raises(ParameterError, match="alignment features kind"):
+        MismatchMonitor(**kw, features={"alignment": AlignmentFeatures(kind="x")}).fit(y, u)
+    with pytest.raises(ParameterError, match="alignment=False"):
+        MismatchMonitor(**kw, identifier=cdmpm.WindowIdentifier(alignment=False),
+                        features={"alignment": AlignmentFeatures()}).fit(y, u)
+    with pytest.raises(ParameterError, match="alignment must be None, True or False"):
+        MismatchMonitor(**kw, identifier=cdmpm.WindowIdentifier(alignment="on")).fit(y, u)
