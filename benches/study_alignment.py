@@ -18,7 +18,6 @@ import argparse
 import copy
 
 import numpy as np
-
 from cdmpm import grid, scenarios
 from cdmpm.alignment import AlignmentFeatures
 
@@ -49,47 +48,49 @@ def main(argv=None) -> int:
     ap.add_argument("--jobs", type=int, default=1)
     ap.add_argument("--cache", default=".cache/grid_alignment")
     ap.add_argument("--cached-only", action="store_true")
+    ap.add_argument("--kinds", nargs="+", default=["mapping"], help="AlignmentFeatures kinds to score")
+    ap.add_argument("--shapes", nargs="+", default=["nominal", "mapping"], help="knots the shape part reads")
     args = ap.parse_args(argv)
     seeds = range(args.n_seeds)
     if not args.cached_only:
         grid.run_grid(args.conditions, args.cases, seeds, cache_dir=args.cache, jobs=args.jobs,
                       identify_options=IDENTIFY, progress=True, identify=True)
-    options = {"features": {"alignment": AlignmentFeatures()}}
     table = scenarios.condition_grid()
-    for cond in args.conditions:
-        for shape in ("nominal", "mapping"):
-            print(f"\n{cond}, shape={shape}: mean over seeds (worst seed) of the alarm rates, pre-change / settled")
-            print(f"{'case':16s} {'seeds':>5s} " + " ".join(f"{p + ' pre/post':>22s}" for p in
-                                                          ("alignment", "spatial", "temporal", "noise"))
-                  + f" {'delta0 med':>10s} {'delta1 med':>10s} {'delay':>6s}")
-            for case in args.cases:
-                scen = table[cond][case]
-                rows, est = [], []
-                for s in seeds:
-                    path = grid.cache_path(args.cache, cond, case, s)
-                    if not path.exists():
-                        continue
-                    rec = grid.load_record(path, identify_options=IDENTIFY)
-                    if shape == "mapping":
-                        rec = _shape_at_mapping(rec)
-                    rows.append(grid.score_case(cond, case, rec, options=options))
-                    e = _settled_estimates(scen, rec)
-                    est.append(np.nanmedian(e, axis=0) if len(e) else np.full(2, np.nan))
-                if not rows:
+    for cond, kind, shape in ((c, k, s) for c in args.conditions for k in args.kinds for s in args.shapes):
+        options = {"features": {"alignment": AlignmentFeatures(kind=kind)}}
+        print(f"\n{cond}, kind={kind}, shape={shape}: mean over seeds (worst seed) of the alarm rates, "
+              "pre-change / settled")
+        print(f"{'case':16s} {'seeds':>5s} " + " ".join(f"{p + ' pre/post':>22s}" for p in
+                                                      ("alignment", "spatial", "temporal", "noise"))
+              + f" {'delta0 med':>10s} {'delta1 med':>10s} {'delay':>6s}")
+        for case in args.cases:
+            scen = table[cond][case]
+            rows, est = [], []
+            for s in seeds:
+                path = grid.cache_path(args.cache, cond, case, s)
+                if not path.exists():
                     continue
-                cells = []
-                for p in ("alignment", "spatial", "temporal", "noise"):
-                    pre = np.array([r["parts"][p]["alarm_pre"] for r in rows])
-                    post = np.array([r["parts"][p]["alarm_post"] for r in rows])
-                    worst_post = post.min() if rows[0]["parts"][p]["changed"] else post.max()
-                    cells.append(f"{pre.mean():5.3f}({pre.max():4.2f})/{post.mean():5.3f}({worst_post:4.2f})")
-                delays = [r["parts"]["alignment"]["delay"] for r in rows]
-                ramp = max((ev.end - ev.start for ev in scen.truth), default=0)
-                d = [x - ramp for x in delays if x is not None]
-                e = np.array(est)
-                print(f"{case:16s} {len(rows):5d} " + " ".join(f"{c:>22s}" for c in cells)
-                      + f" {np.nanmedian(e[:, 0]):10.3f} {np.nanmedian(e[:, 1]):10.4f} "
-                      + (f"{np.median(d):6.0f}" if d else f"{'-':>6s}"))
+                rec = grid.load_record(path, identify_options=IDENTIFY)
+                if shape == "mapping":
+                    rec = _shape_at_mapping(rec)
+                rows.append(grid.score_case(cond, case, rec, options=options))
+                e = _settled_estimates(scen, rec)
+                est.append(np.nanmedian(e, axis=0) if len(e) else np.full(2, np.nan))
+            if not rows:
+                continue
+            cells = []
+            for p in ("alignment", "spatial", "temporal", "noise"):
+                pre = np.array([r["parts"][p]["alarm_pre"] for r in rows])
+                post = np.array([r["parts"][p]["alarm_post"] for r in rows])
+                worst_post = post.min() if rows[0]["parts"][p]["changed"] else post.max()
+                cells.append(f"{pre.mean():5.3f}({pre.max():4.2f})/{post.mean():5.3f}({worst_post:4.2f})")
+            delays = [r["parts"]["alignment"]["delay"] for r in rows]
+            ramp = max((ev.end - ev.start for ev in scen.truth), default=0)
+            d = [x - ramp for x in delays if x is not None]
+            e = np.array(est)
+            print(f"{case:16s} {len(rows):5d} " + " ".join(f"{c:>22s}" for c in cells)
+                  + f" {np.nanmedian(e[:, 0]):10.3f} {np.nanmedian(e[:, 1]):10.4f} "
+                  + (f"{np.median(d):6.0f}" if d else f"{'-':>6s}"))
     return 0
 
 

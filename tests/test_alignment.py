@@ -1,9 +1,8 @@
 """The mapping error: the plant's changes, the per-window estimate (cdmpm.alignment) and the fourth monitor part."""
 
+import cdmpm
 import numpy as np
 import pytest
-
-import cdmpm
 from cdmpm import MismatchMonitor, PlantChange
 from cdmpm.alignment import AlignmentFeatures, AlignmentProblem
 from cdmpm.errors import ParameterError
