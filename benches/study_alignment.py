@@ -15,6 +15,7 @@ estimates, and the median delay of the first alignment alarm after the change ha
 from __future__ import annotations
 
 import argparse
+import ast
 import copy
 
 import numpy as np
@@ -50,14 +51,20 @@ def main(argv=None) -> int:
     ap.add_argument("--cached-only", action="store_true")
     ap.add_argument("--kinds", nargs="+", default=["mapping"], help="AlignmentFeatures kinds to score")
     ap.add_argument("--shapes", nargs="+", default=["nominal", "mapping"], help="knots the shape part reads")
+    ap.add_argument("--option", action="append", default=[], help="a detection option, name=value (as "
+                    "MismatchMonitor.set_params takes it, e.g. votes__n_average=2)")
     args = ap.parse_args(argv)
     seeds = range(args.n_seeds)
     if not args.cached_only:
         grid.run_grid(args.conditions, args.cases, seeds, cache_dir=args.cache, jobs=args.jobs,
                       identify_options=IDENTIFY, progress=True, identify=True)
     table = scenarios.condition_grid()
+    extra = {}
+    for text in args.option:
+        name, _, value = text.partition("=")
+        extra[name] = ast.literal_eval(value)
     for cond, kind, shape in ((c, k, s) for c in args.conditions for k in args.kinds for s in args.shapes):
-        options = {"features": {"alignment": AlignmentFeatures(kind=kind)}}
+        options = {"features": {"alignment": AlignmentFeatures(kind=kind)}, **extra}
         print(f"\n{cond}, kind={kind}, shape={shape}: mean over seeds (worst seed) of the alarm rates, "
               "pre-change / settled")
         print(f"{'case':16s} {'seeds':>5s} " + " ".join(f"{p + ' pre/post':>22s}" for p in

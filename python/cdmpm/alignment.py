@@ -39,7 +39,6 @@ from scipy import signal
 from ._validate import check_positive
 from .errors import ParameterError
 from .features import FeatureMap, register_part
-from .model import mapped_centres
 
 __all__ = ["ALIGNMENT_KINDS", "AlignmentEstimate", "AlignmentFeatures", "AlignmentProblem", "estimate_alignment"]
 
@@ -143,8 +142,9 @@ class AlignmentProblem:
         self.delay = int(delay)
         y = np.asarray(y, dtype=float)
         u = np.asarray(u, dtype=float)
-        self._y, self._u, self._valid_bins = y, u, bins
         self._scans = ~np.isnan(y[:, bins]).any(axis=1) & ~np.isnan(u).any(axis=1)
+        # The core reads only the valid part; zeros elsewhere, once (every knot refit builds a window on them).
+        self._y, self._u, self._valid_bins = np.nan_to_num(y), np.nan_to_num(u), bins
         yv = np.nan_to_num(y[:, bins])
         uu = np.nan_to_num(u)
         Ay = yv[t].copy()
@@ -159,14 +159,16 @@ class AlignmentProblem:
         self.p = int(p)
         self.penalty = np.asarray(penalty, dtype=float)
         mid = 0.5 * float(self.centres[0] + self.centres[-1])
+        self._offset = self.centres - mid
         self.half_span = max(0.5 * float(self.centres[-1] - self.centres[0]), 1e-12)
         # d centre_j / d theta for theta = (delta0, edge shift): 1, and (centre_j - mid) / half_span.
         self._lever = (self.centres - mid) / self.half_span
         self.n_evaluations = 0
 
     def centres_at(self, theta) -> np.ndarray:
-        """The mapped centres at ``theta = (delta0, edge shift)`` (bins)."""
-        return mapped_centres(self.centres, float(theta[0]), float(theta[1]) / self.half_span)
+        """The mapped centres at ``theta = (delta0, edge shift)`` (bins): :func:`cdmpm.model.mapped_centres`,
+        without its argument checks (called for every evaluation)."""
+        return self.centres + float(theta[0]) + (float(theta[1]) / self.half_span) * self._offset
 
     def _dense(self, rows, cols, values) -> np.ndarray:
         m, n = self.bins.size, self.centres.size
@@ -222,9 +224,9 @@ class AlignmentProblem:
     def _step3(self, theta) -> tuple:
         from . import _core
 
-        win = _core.Window(np.nan_to_num(self._y), np.nan_to_num(self._u),
-                           _core.Basis(self._y.shape[1], self.centres_at(theta), self.p), self.delay, self.a.size,
-                           self.b.size - 1, self._valid_bins, self._scans)
+        basis = _core.Basis(self._y.shape[1], self.centres_at(theta), self.p)
+        win = _core.Window(self._y, self._u, basis, self.delay, self.a.size, self.b.size - 1, self._valid_bins,
+                           self._scans)
         M, r, _ = win.step3(self.a, self.b)
         return np.asarray(M) + self.penalty, np.asarray(r)
 
@@ -258,11 +260,12 @@ def _joint_gauss_newton(problem: AlignmentProblem, theta, c, lo, hi, n_steps: in
             break
         cand_theta = np.clip(theta + step[:2], lo, hi)
         cand_c = c + step[2:]
-        Fc = problem.loss(cand_theta, cand_c)
+        # The derivatives at once: most steps are accepted, and they cost a third more than the criterion alone.
+        Fc, gc, JJc, JKc = problem.loss(cand_theta, cand_c, derivatives=True)
         if Fc < F:
             moved = float(np.max(np.abs(cand_theta - theta)))
             theta, c = cand_theta, cand_c
-            F, g, JJ, JK = problem.loss(theta, c, derivatives=True)
+            F, g, JJ, JK = Fc, gc, JJc, JKc
             if float(np.max(np.abs(theta - theta_M))) > 0.1:
                 MP, theta_M = problem.normal_matrix(theta), theta.copy()
             lam = max(lam * 0.3, 1e-9)
