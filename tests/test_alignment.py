@@ -240,3 +240,18 @@ def test_monitor_errors_name_the_setting():
                         features={"alignment": AlignmentFeatures()}).fit(y, u)
     with pytest.raises(ParameterError, match="alignment must be None, True or False"):
         MismatchMonitor(**kw, identifier=cdmpm.WindowIdentifier(alignment="on")).fit(y, u)
+
+
+def test_the_command_line_and_the_grid_tables_know_the_part():
+    from cdmpm import cli, grid
+
+    args = cli.build_parser().parse_args(["monitor", "--train", "a.npz", "--data", "b.npz", "--alignment"])
+    assert args.alignment and isinstance(cli._alignment_part(args)["alignment"], AlignmentFeatures)
+    assert cli._alignment_part(cli.build_parser().parse_args(["study"])) is None
+    # The grid's measures count the alignment part as a process part.
+    part = lambda changed, pre, post: {"changed": changed, "alarm_pre": pre, "alarm_post": post,  # noqa: E731
+                                       "delay": 100 if post else None}
+    r = {"parts": {"temporal": part(False, 0.0, 0.0), "spatial": part(False, 0.0, 0.1),
+                   "noise": part(False, 0.0, 0.0), "alignment": part(True, 0.02, 0.9)}, "ramp": 0}
+    m = grid._measures([r])
+    assert m["false_process"] == 0.02 and m["detected"] == 0.9 and m["wrong_part"] == 0.1
