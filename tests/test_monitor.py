@@ -98,7 +98,12 @@ def _run_matrix_case(name, seed):
     return scen, mon.score(sim.y[b:], sim.u[b:], t0=b)
 
 
-@pytest.mark.parametrize("name", list(scenarios.scenario_matrix()))
+# The mapping cases need the alignment part, which the default monitor does not have (tests/test_alignment.py,
+# docs/alignment.md).
+_THREE_PART_CASES = [name for name in scenarios.scenario_matrix() if name not in scenarios.ALIGNMENT_CASES]
+
+
+@pytest.mark.parametrize("name", _THREE_PART_CASES)
 def test_scenario_matrix_verdicts(name):
     _verdicts_right(*_run_matrix_case(name, 0))
 
@@ -110,7 +115,7 @@ _GAIN_MISSED = pytest.mark.xfail(strict=True, reason="measured: gain x1.5 found 
 @pytest.mark.slow
 @pytest.mark.parametrize("name, seed", [
     pytest.param(name, seed, marks=_GAIN_MISSED if (name, seed) in {("gain_x1.5", 2), ("gain_x1.5", 3)} else ())
-    for name in scenarios.scenario_matrix() for seed in (1, 2, 3)])
+    for name in _THREE_PART_CASES for seed in (1, 2, 3)])
 def test_scenario_matrix_verdicts_more_seeds(name, seed):
     _verdicts_right(*_run_matrix_case(name, seed))
 
