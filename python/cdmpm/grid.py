@@ -147,7 +147,9 @@ def load_record(path, *, identify_options=None) -> dict:
     with np.load(path, allow_pickle=False) as npz:
         if "fingerprint" not in npz.files or str(npz["fingerprint"]) != _fingerprint(identify_options):
             raise ValueError(f"{path} was identified with other settings or another cdmpm version")
-        ident = WindowIdentifier()
+        # The identifier the run was made with (the settings the fingerprint checked), so that a case identified
+        # later from this record's reused windows is identified alike (alignment=True, say).
+        ident = WindowIdentifier(**(identify_options or {}))
         ident.offsets_ = (npz["op_y"], npz["op_u"]) if "op_y" in npz.files else None
         ident.regularization_ = None  # the default priors="window": every window tunes its own
         return {"train_end": npz["train_end"], "score_end": npz["score_end"], "train_rows": _rows_from(npz, "train"),
