@@ -255,3 +255,19 @@ def test_the_command_line_and_the_grid_tables_know_the_part():
                    "noise": part(False, 0.0, 0.0), "alignment": part(True, 0.02, 0.9)}, "ramp": 0}
     m = grid._measures([r])
     assert m["false_process"] == 0.02 and m["detected"] == 0.9 and m["wrong_part"] == 0.1
+
+
+def test_a_cached_grid_run_keeps_its_identifier_settings(tmp_path):
+    from cdmpm import grid
+
+    ident = cdmpm.WindowIdentifier(alignment=True)
+    ident.offsets_ = None
+    rows = [{"estimate": WindowEstimate.missing(20, 50, PROC.p, 2), "variance": 1.0}]
+    record = {"train_end": np.array([400]), "score_end": np.array([500]), "train_rows": rows, "score_rows": rows,
+              "identifier": ident}
+    grid.save_record(tmp_path / "run.npz", record, identify_options={"alignment": True})
+    back = grid.load_record(tmp_path / "run.npz", identify_options={"alignment": True})
+    # A case identified later from these reused windows must estimate the mapping as this run did.
+    assert back["identifier"].alignment is True
+    with pytest.raises(ValueError, match="other settings"):
+        grid.load_record(tmp_path / "run.npz")
