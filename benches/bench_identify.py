@@ -66,8 +66,9 @@ def threads(quick: bool) -> None:
                         1 if quick else 3)
         out[n_jobs] = (t, reports[-1])
     rep1, rep2 = out[1][1], out[2][1]
-    same = all(np.array_equal(np.asarray(getattr(rep1, k)), np.asarray(getattr(rep2, k)), equal_nan=True)
-               for k in ("end", "verdict", "f", "gain", "width", "f_se", "output_variance")) and all(
+    same = list(rep1.verdict) == list(rep2.verdict) and all(
+        np.array_equal(getattr(rep1, k), getattr(rep2, k), equal_nan=True)
+        for k in ("end", "f", "gain", "width", "f_se", "output_variance")) and all(
         np.array_equal(rep1.p[q], rep2.p[q], equal_nan=True) for q in rep1.p)
     print(f"\nMismatchMonitor.score, Example 2 ({len(rep1)} windows): 1 thread {out[1][0]:.2f} s, "
           f"2 threads {out[2][0]:.2f} s, ratio {out[1][0] / out[2][0]:.2f}x, same report bit for bit: {same}")

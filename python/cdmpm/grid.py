@@ -52,6 +52,10 @@ def _fingerprint_of(options: tuple) -> str:
 
     mon = MismatchMonitor(centres=[0.0], bin_width=1.0)
     settings = {"window": mon.window, "step": mon.step, **WindowIdentifier(**dict(options)).get_params()}
+    # Settings added later leave the fingerprint of their default unchanged, so existing caches stay valid.
+    for key, default in (("alignment", None), ("shape_at_mapping", True)):
+        if settings.get(key) == default:
+            settings.pop(key)
     return json.dumps({"version": __version__, **{k: repr(v) for k, v in settings.items()}}, sort_keys=True)
 
 
@@ -143,7 +147,9 @@ def load_record(path, *, identify_options=None) -> dict:
     with np.load(path, allow_pickle=False) as npz:
         if "fingerprint" not in npz.files or str(npz["fingerprint"]) != _fingerprint(identify_options):
             raise ValueError(f"{path} was identified with other settings or another cdmpm version")
-        ident = WindowIdentifier()
+        # The identifier the run was made with (the settings the fingerprint checked), so that a case identified
+        # later from this record's reused windows is identified alike (alignment=True, say).
+        ident = WindowIdentifier(**(identify_options or {}))
         ident.offsets_ = (npz["op_y"], npz["op_u"]) if "op_y" in npz.files else None
         ident.regularization_ = None  # the default priors="window": every window tunes its own
         return {"train_end": npz["train_end"], "score_end": npz["score_end"], "train_rows": _rows_from(npz, "train"),
@@ -191,7 +197,8 @@ def summarise(results) -> dict:
 def _measures(rs) -> dict:
     """False process / noise alarms before the change, detection of the changed part, wrong-part alarms after it."""
     out: dict = {"seeds": len(rs)}
-    pre_proc = [max(r["parts"]["spatial"]["alarm_pre"], r["parts"]["temporal"]["alarm_pre"]) for r in rs]
+    process = [p for p in rs[0]["parts"] if p != "noise"]  # spatial, temporal and any registered process part
+    pre_proc = [max(r["parts"][p]["alarm_pre"] for p in process) for r in rs]
     out["false_process"] = float(np.mean(pre_proc))
     out["false_noise"] = float(np.mean([r["parts"]["noise"]["alarm_pre"] for r in rs]))
     changed = [p for p, d in rs[0]["parts"].items() if d["changed"]]
@@ -199,7 +206,7 @@ def _measures(rs) -> dict:
         det = [min(r["parts"][p]["alarm_post"] for p in changed) for r in rs]
         out["detected"] = float(np.mean(det))
         out["detected_min"] = float(np.min(det))
-        wrong = [max([r["parts"][p]["alarm_post"] for p in ("spatial", "temporal") if p not in changed] or [0.0])
+        wrong = [max([r["parts"][p]["alarm_post"] for p in process if p not in changed] or [0.0])
                  for r in rs]
         out["wrong_part"] = float(np.mean(wrong))
         out["wrong_part_max"] = float(np.max(wrong))
@@ -337,7 +344,7 @@ def write_csv(path, results) -> pathlib.Path:
     path = pathlib.Path(path)
     fields = ["condition", "scenario", "seed", "windows_pre", "windows_post", "verdict_pre_ok", "verdict_post_ok"]
     keys = ("changed", "alarm_pre", "alarm_post", "delay")
-    parts = ("spatial", "temporal", "noise")
+    parts = tuple(results[0]["parts"]) if results else ("spatial", "temporal", "noise")
     with open(path, "w", newline="", encoding="utf-8") as fh:
         w = csv.writer(fh)
         w.writerow(fields + [f"{p}_{k}" for p in parts for k in keys])
