@@ -192,28 +192,55 @@ pub fn neg_log_marginal_likelihood(
             ));
         }
     }
-    // The block-diagonal square root of the prior, scaled.
-    let mut l = Mat::<f64>::zeros(n, n);
+    // The block-diagonal square root of the prior, scaled, one block at a time: every product with L is done
+    // block by block, about half the work of the dense n x n products.
+    let mut roots = Vec::with_capacity(priors.len());
     let mut starts = Vec::with_capacity(priors.len());
     let mut at = 0;
     for p in priors {
         starts.push(at);
         let (m, r) = (p.size, p.scale.sqrt());
         let root = p.sqrt_unit();
-        for i in 0..m {
-            for j in 0..m {
-                l[(at + i, at + j)] = r * root[i * m + j];
-            }
-        }
+        roots.push(Mat::from_fn(m, m, |i, j| r * root[i * m + j]));
         at += p.size;
     }
     let g = Mat::from_fn(n, n, |i, j| gram[i * n + j]);
     let r = Mat::from_fn(n, 1, |i, _| rhs[i]);
-    let ltg = l.transpose() * &g; // L' G
-    let lgl = &ltg * &l;
-    let s = Mat::from_fn(n, n, |i, j| {
-        lgl[(i, j)] / s2 + if i == j { 1.0 } else { 0.0 }
-    });
+    let mut ltg = Mat::<f64>::zeros(n, n); // L' G
+    for (lb, &s0) in roots.iter().zip(&starts) {
+        let m = lb.nrows();
+        ltg.as_mut()
+            .subrows_mut(s0, m)
+            .copy_from(lb.transpose() * g.as_ref().subrows(s0, m));
+    }
+    let mut s = Mat::<f64>::zeros(n, n); // I + (L' G) L / s2
+    for (lb, &s0) in roots.iter().zip(&starts) {
+        let m = lb.nrows();
+        s.as_mut()
+            .subcols_mut(s0, m)
+            .copy_from(ltg.as_ref().subcols(s0, m) * lb);
+    }
+    for i in 0..n {
+        for j in 0..n {
+            s[(i, j)] /= s2;
+        }
+        s[(i, i)] += 1.0;
+    }
+    // L x and L' x for a column x, block by block.
+    let apply = |x: &Mat<f64>, transpose: bool| {
+        let mut out = Mat::<f64>::zeros(n, 1);
+        for (lb, &s0) in roots.iter().zip(&starts) {
+            let m = lb.nrows();
+            let xb = x.as_ref().subrows(s0, m);
+            let yb = if transpose {
+                lb.transpose() * xb
+            } else {
+                lb * xb
+            };
+            out.as_mut().subrows_mut(s0, m).copy_from(yb);
+        }
+        out
+    };
     let Ok(llt) = s.llt(Side::Lower) else {
         return Ok(MarginalLikelihood {
             value: f64::INFINITY,
@@ -221,7 +248,7 @@ pub fn neg_log_marginal_likelihood(
         });
     };
     let ch = llt.L();
-    let mut v = l.transpose() * &r; // L' r, then ch^-1 L' r
+    let mut v = apply(&r, true); // L' r, then ch^-1 L' r
     solve_lower_triangular_in_place(ch, v.as_mut(), Par::Seq);
     let vv: f64 = (0..n).map(|i| v[(i, 0)] * v[(i, 0)]).sum();
     let logdet: f64 = (0..n).map(|i| ch[(i, i)].ln()).sum();
@@ -235,7 +262,7 @@ pub fn neg_log_marginal_likelihood(
     // theta = L ch^-T v / s2 and g = (r - G theta) / s2.
     let mut w = v;
     solve_upper_triangular_in_place(ch.transpose(), w.as_mut(), Par::Seq);
-    let theta = &l * &w;
+    let theta = apply(&w, false);
     let gt = &g * &theta;
     let gvec: Vec<f64> = (0..n).map(|i| (rhs[i] - gt[(i, 0)] / s2) / s2).collect();
     // X = ch^-1 L' G; the diagonal blocks of W = Phi' Sigma^-1 Phi are G_bb / s2 - X_b' X_b / s2^2.
