@@ -393,7 +393,12 @@ pub fn tune(
             });
         }
     }
-    if lower.iter().zip(upper).any(|(lo, hi)| !(lo <= hi)) || x0.iter().any(|v| !v.is_finite()) {
+    if lower
+        .iter()
+        .zip(upper)
+        .any(|(lo, hi)| lo.is_nan() || hi.is_nan() || lo > hi)
+        || x0.iter().any(|v| !v.is_finite())
+    {
         return Err(invalid(
             "bounds",
             format!("{lower:?} .. {upper:?}, x0 {x0:?}"),
