@@ -399,17 +399,9 @@ fn solve_regularised<'py>(
     penalty: PyReadonlyArray2<'py, f64>,
     condition: bool,
 ) -> CoreResult<(Bound<'py, PyArray1<f64>>, f64, bool)> {
-    let (g, gr, gc) = slice2(&gram);
+    let (g, r) = normal_equations(&gram, &rhs)?;
     let (p, pr, pc) = slice2(&penalty);
-    let r = slice1(&rhs);
     let l = r.len();
-    if gr != l || gc != l {
-        return Err(dim_err(
-            "gram",
-            format!("({l}, {l})"),
-            format!("({gr}, {gc})"),
-        ));
-    }
     if pr != l || pc != l {
         return Err(dim_err(
             "penalty",
@@ -457,6 +449,27 @@ fn lfilter<'py>(
     matrix(py, y, t, k)
 }
 
+/// Row-major `gram` and `rhs` of a system of normal equations.
+type Normals<'a> = (Cow<'a, [f64]>, Cow<'a, [f64]>);
+
+/// The row-major values of a square `gram` and of `rhs`, checked to match.
+fn normal_equations<'a>(
+    gram: &'a PyReadonlyArray2<'_, f64>,
+    rhs: &'a PyReadonlyArray1<'_, f64>,
+) -> CoreResult<Normals<'a>> {
+    let (g, gr, gc) = slice2(gram);
+    let r = slice1(rhs);
+    let l = r.len();
+    if gr != l || gc != l {
+        return Err(dim_err(
+            "gram",
+            format!("({l}, {l})"),
+            format!("({gr}, {gc})"),
+        ));
+    }
+    Ok((g, r))
+}
+
 fn kernel_kind(name: &'static str, kind: &str) -> CoreResult<core::KernelKind> {
     match kind {
         "tc" => Ok(core::KernelKind::Tc),
@@ -490,16 +503,7 @@ fn tune_kernel_priors<'py>(
     ftol: f64,
     gtol: f64,
 ) -> CoreResult<TunedTuple<'py>> {
-    let (g, gr, gc) = slice2(&gram);
-    let r = slice1(&rhs);
-    let l = r.len();
-    if gr != l || gc != l {
-        return Err(dim_err(
-            "gram",
-            format!("({l}, {l})"),
-            format!("({gr}, {gc})"),
-        ));
-    }
+    let (g, r) = normal_equations(&gram, &rhs)?;
     let mut kinds = Vec::with_capacity(blocks.len());
     for (kind, size) in blocks {
         kinds.push((kernel_kind("blocks", &kind)?, size));
@@ -537,16 +541,7 @@ fn neg_log_marginal_likelihood<'py>(
     priors: Vec<(String, usize, f64, f64, f64)>,
     gradient: bool,
 ) -> CoreResult<Marginal<'py>> {
-    let (g, gr, gc) = slice2(&gram);
-    let r = slice1(&rhs);
-    let l = r.len();
-    if gr != l || gc != l {
-        return Err(dim_err(
-            "gram",
-            format!("({l}, {l})"),
-            format!("({gr}, {gc})"),
-        ));
-    }
+    let (g, r) = normal_equations(&gram, &rhs)?;
     let mut blocks = Vec::with_capacity(priors.len());
     for (kind, size, scale, decay, corr) in priors {
         let kind = kernel_kind("priors", &kind)?;
