@@ -71,12 +71,14 @@ def _monitor(scenario) -> MismatchMonitor:
     return mon
 
 
-def identify_case(condition: str, case: str, seed: int, cache_dir, *, reuse=None, identify_options=None) -> dict:
+def identify_case(condition: str, case: str, seed: int, cache_dir, *, reuse=None, identify_options=None,
+                  n_jobs: int | None = None) -> dict:
     """Simulate one run, identify all its windows (training and scoring), and cache the estimates.
 
     ``reuse``: the cached record of ``no_change`` for the same condition and seed; its windows that end at or
     before the change are taken from it. ``identify_options``: :class:`cdmpm.WindowIdentifier` parameters other
-    than the defaults (keep one cache folder per setting). A run already in the cache is read, not redone.
+    than the defaults (keep one cache folder per setting). ``n_jobs``: threads for the windows (the monitor's
+    convention; 1 inside the grid's own worker processes). A run already in the cache is read, not redone.
     Returns the record (also written to ``cache_path``).
     """
     scen = _scenarios.condition_grid()[condition][case]
@@ -88,6 +90,7 @@ def identify_case(condition: str, case: str, seed: int, cache_dir, *, reuse=None
             pass
     sim = scen.run(seed)
     mon = _monitor(scen)
+    mon.n_jobs = n_jobs
     mon.identifier = WindowIdentifier(**(identify_options or {}))
     setup = mon._setup()
     W, S = setup.window, setup.step
@@ -255,11 +258,11 @@ def format_summary(table: dict) -> str:
 
 
 def _identify_seed(job) -> tuple:
-    condition, seed, cache_dir, cases, opts = job
-    base = identify_case(condition, "no_change", seed, cache_dir, identify_options=opts)
+    condition, seed, cache_dir, cases, opts, n_jobs = job
+    base = identify_case(condition, "no_change", seed, cache_dir, identify_options=opts, n_jobs=n_jobs)
     for case in cases:
         if case != "no_change":
-            identify_case(condition, case, seed, cache_dir, reuse=base, identify_options=opts)
+            identify_case(condition, case, seed, cache_dir, reuse=base, identify_options=opts, n_jobs=n_jobs)
     return condition, seed
 
 
@@ -303,7 +306,9 @@ def run_grid(conditions=None, cases=None, seeds=range(20), *, cache_dir=".cache/
     seeds = [int(s) for s in seeds]
     if identify:
         # seed-major: early seeds first
-        todo = [(c, s, cache_dir, cases, identify_options) for s in seeds for c in conditions]
+        # Worker processes (jobs > 1) or cluster tasks are the parallelism: one thread each.
+        threads = 1 if (jobs > 1 or client is not None) else None
+        todo = [(c, s, cache_dir, cases, identify_options, threads) for s in seeds for c in conditions]
         t = time.perf_counter()
         if client is not None:
             from .cluster import map_unordered
