@@ -214,7 +214,7 @@ class Service:
                 self._loop.add_signal_handler(sig, self.stop)
                 done.append(sig)
             except (NotImplementedError, RuntimeError, ValueError):
-                pass
+                pass  # event loops without signal support (Windows' proactor): SIGTERM then ends the process
         return done
 
     def _remove_signals(self, signals: list) -> None:

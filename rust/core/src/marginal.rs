@@ -668,12 +668,12 @@ mod tests {
         ];
         let at = |x: &[f64]| {
             neg_log_marginal_likelihood(&gram, &rhs, yty, 27.0, 0.3, &unpack(&priors, x), false)
-                .unwrap()
+                .unwrap() // ok: test
                 .value
         };
         let x0 = pack(&priors);
-        let got = neg_log_marginal_likelihood(&gram, &rhs, yty, 27.0, 0.3, &priors, true).unwrap();
-        let grad = got.gradient.unwrap();
+        let got = neg_log_marginal_likelihood(&gram, &rhs, yty, 27.0, 0.3, &priors, true).unwrap(); // ok: test
+        let grad = got.gradient.unwrap(); // ok: test
         assert_eq!(grad.len(), 5);
         for (i, g) in grad.iter().enumerate() {
             let h = 1e-5;
@@ -707,7 +707,7 @@ mod tests {
             &upper,
             TuneOptions::default(),
         )
-        .unwrap();
+        .unwrap(); // ok: test
         assert!(t.success, "{}", t.message);
         let at = |x: &[f64]| {
             neg_log_marginal_likelihood(
@@ -719,10 +719,10 @@ mod tests {
                 &super::unpack(&blocks, x),
                 true,
             )
-            .unwrap()
+            .unwrap() // ok: test
         };
         assert!(t.value <= at(&x0).value);
-        let g = at(&t.x).gradient.unwrap();
+        let g = at(&t.x).gradient.unwrap(); // ok: test
         for i in 0..5 {
             assert!(lower[i] <= t.x[i] && t.x[i] <= upper[i]);
             let pg = (t.x[i] - g[i]).clamp(lower[i], upper[i]) - t.x[i];
