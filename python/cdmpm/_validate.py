@@ -48,6 +48,20 @@ def as_float_matrix(value, name: str, *, allow_nan: bool = False) -> np.ndarray:
     return arr
 
 
+def scan_pair(y, u, n_actuators: int, *, y_name: str = "y", u_name: str = "u",
+              model: str = "centres") -> tuple[np.ndarray, np.ndarray]:
+    """``y`` (scans, bins) and ``u`` (scans, actuators) as float matrices (NaN allowed: missing scans), checked
+    to hold the same scans and ``n_actuators`` columns of ``u`` (``model`` names where that count comes from)."""
+    y = as_float_matrix(y, y_name, allow_nan=True)
+    u = as_float_matrix(u, u_name, allow_nan=True)
+    if y.shape[0] != u.shape[0]:
+        raise DimensionError(f"{y_name} and {u_name} must have the same number of scans, "
+                             f"got {y.shape[0]} and {u.shape[0]}")
+    if u.shape[1] != n_actuators:
+        raise DimensionError(f"{u_name} has {u.shape[1]} actuator columns but {model} has {n_actuators} entries")
+    return y, u
+
+
 def _check_finite(arr: np.ndarray, name: str, allow_nan: bool) -> None:
     if np.isinf(arr).any():
         raise ParameterError(f"{name} contains infinite values")

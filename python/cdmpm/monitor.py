@@ -25,7 +25,7 @@ import numpy as np
 from . import persist
 from ._parallel import effective_n_jobs, map_ordered
 from ._params import ParamsMixin
-from ._validate import as_float_matrix, as_float_vector, check_int, check_positive
+from ._validate import as_float_vector, check_int, check_positive, scan_pair
 from .detectors import PartDetector, window_correlation, window_rate
 from .errors import DataError, DimensionError, ParameterError
 from .features import FEATURE_PARTS, FeatureMap, Nominal, WindowEstimate, default_features
@@ -201,11 +201,7 @@ class MismatchMonitor(ParamsMixin):
         return _Setup(self)
 
     def _arrays(self, y, u, setup: _Setup, y_name: str, u_name: str):
-        y = as_float_matrix(y, y_name, allow_nan=True)
-        u = as_float_matrix(u, u_name, allow_nan=True)
-        if y.shape[0] != u.shape[0]:
-            raise DimensionError(f"{y_name} and {u_name} must have the same number of scans, "
-                                 f"got {y.shape[0]} and {u.shape[0]}")
+        y, u = scan_pair(y, u, setup.nominal.centres.size, y_name=y_name, u_name=u_name)
         self._check_widths(y, u, setup, y_name, u_name)
         if y.shape[0] < setup.window:
             raise DataError(f"{y_name} has {y.shape[0]} scans, fewer than one window of {setup.window}")

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import signal, stats
 
-from ._validate import as_float_matrix, check_int, check_real
+from ._validate import check_int, check_real, scan_pair
 from .errors import DataError, DimensionError, ParameterError
 from .model import knots_to_matrix
 from .uncertainty import lag_products
@@ -86,12 +86,7 @@ class CompareResult:
 def _model_arrays(res, y, u, detrend):
     if getattr(res, "centres", None) is None:
         raise ParameterError("res must be an IdentificationResult of cdmpm.identify (it carries the mapping)")
-    y = as_float_matrix(y, "y", allow_nan=True)
-    u = as_float_matrix(u, "u", allow_nan=True)
-    if y.shape[0] != u.shape[0]:
-        raise DimensionError(f"y and u must have the same number of scans, got {y.shape[0]} and {u.shape[0]}")
-    if u.shape[1] != res.centres.size:
-        raise DimensionError(f"u has {u.shape[1]} actuator columns but the model has {res.centres.size}")
+    y, u = scan_pair(y, u, res.centres.size, model="the model's centres")
     bins = np.asarray(res.diagnostics.valid_bins, bool)
     if bins.shape != (y.shape[1],):
         raise DimensionError(f"y has {y.shape[1]} bins but the model was identified on {bins.size}")

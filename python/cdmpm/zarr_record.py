@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from ._optional import require
-from ._validate import as_bool_mask, as_float_matrix, as_float_vector, check_int, check_positive, check_real
+from ._validate import as_bool_mask, as_float_vector, check_int, check_positive, check_real, scan_pair
 from .errors import DataError, DimensionError, ParameterError
 from .stream import timestamps
 
@@ -163,12 +163,7 @@ class ZarrWriter:
     def append(self, y, u, ts=None) -> int:
         """Add the scans ``y`` (k, n_bins), ``u`` (k, n_actuators) and their timestamps ``ts`` (k,) (NaN if
         None); returns the record's number of scans after them. Rows of NaN are missing scans, as in memory."""
-        y = as_float_matrix(y, "y", allow_nan=True)
-        u = as_float_matrix(u, "u", allow_nan=True)
-        if y.shape[0] != u.shape[0]:
-            raise DimensionError(f"y and u must have the same number of scans, got {y.shape[0]} and {u.shape[0]}")
-        if u.shape[1] != self.centres.size:
-            raise DimensionError(f"u has {u.shape[1]} columns but centres has {self.centres.size} entries")
+        y, u = scan_pair(y, u, self.centres.size)
         t = timestamps(ts, y.shape[0])
         if self._group is None:
             self._create(y.shape[1], u.shape[1])
