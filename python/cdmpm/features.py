@@ -19,7 +19,7 @@ the output variance in a window (paper Fig. 5, after Lu et al. 2017a).
 from __future__ import annotations
 
 import abc
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -119,9 +119,7 @@ class WindowEstimate:
         so that a misaligned mapping is not taken for a changed shape."""
         if not (self.identifiable and self.has_alignment):
             return self
-        import dataclasses
-
-        return dataclasses.replace(self, c=self.alignment_c.copy(), c_als=self.alignment_c_als.copy())
+        return replace(self, c=self.alignment_c.copy(), c_als=self.alignment_c_als.copy())
 
     @classmethod
     def missing(cls, na: int, nb: int, p: int, delay: int) -> WindowEstimate:
