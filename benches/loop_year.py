@@ -27,6 +27,7 @@ import resource
 import shutil
 import sys
 import tempfile
+import threading
 import time
 
 import cdmpm
@@ -54,6 +55,39 @@ def _peak_rss_mb() -> float:
             if line.startswith("VmHWM:"):
                 return int(line.split()[1]) / 1024.0  # kB
     raise RuntimeError("no VmHWM in /proc/self/status (the benchmark's memory figures need Linux)")
+
+
+def _rss_mb() -> float:
+    """This process's resident set now (MB): VmRSS."""
+    with open("/proc/self/status") as fh:
+        for line in fh:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024.0  # kB
+    raise RuntimeError("no VmRSS in /proc/self/status (the benchmark's memory figures need Linux)")
+
+
+class _MemorySampler(threading.Thread):
+    """The largest worker's resident set every ``every`` seconds while the scoring runs: whether a worker's
+    memory levels off or keeps growing with the record's length."""
+
+    def __init__(self, client, every: float):
+        super().__init__(daemon=True)
+        self.client, self.every, self.samples = client, every, []
+        self._stop_event = threading.Event()
+        self.t0 = time.perf_counter()
+
+    def run(self) -> None:
+        while not self._stop_event.wait(self.every):
+            try:
+                rss = max(self.client.run(_rss_mb).values())
+            except Exception:  # the cluster is closing: the samples so far stand
+                return
+            self.samples.append((time.perf_counter() - self.t0, rss))
+
+    def stop(self) -> list:
+        self._stop_event.set()
+        self.join()
+        return self.samples
 
 
 def _cpu_seconds() -> float:
@@ -94,21 +128,25 @@ def trained_monitor() -> cdmpm.MismatchMonitor:
     return mon.fit(sim.y, sim.u)
 
 
-def score_on(mon, rec, workers: int, scans: int) -> dict:
-    """Score the first ``scans`` scans of the record on a fresh local cluster of ``workers`` processes."""
+def score_on(mon, rec, workers: int, scans: int, every: float = 30.0) -> dict:
+    """Score the first ``scans`` scans of the record on a fresh local cluster of ``workers`` processes; the
+    largest worker's resident set is sampled every ``every`` seconds."""
     y, u, ts = rec.y[:scans], rec.u[:scans], rec.ts[:scans]
     with cluster.connect(workers=workers) as client:
         client.run(lambda: __import__("cdmpm.monitor"))  # the import is the cluster's start, not the scoring
         cpu0 = sum(client.run(_cpu_seconds).values())
+        sampler = _MemorySampler(client, every)
         t = time.perf_counter()
+        sampler.start()
         rep = mon.score(y, u, ts=ts, client=client, progress=True)
         dt = time.perf_counter() - t
+        samples = sampler.stop()
         cpu = sum(client.run(_cpu_seconds).values()) - cpu0
         peaks = client.run(_peak_rss_mb)
     # The CPU the workers got: on a shared machine, other processes' load shows as utilisation below 1.
     return {"workers": workers, "windows": len(rep), "seconds": dt, "windows_per_s": len(rep) / dt,
             "peak_mb": max(peaks.values()), "client_peak_mb": _peak_rss_mb(), "report": rep,
-            "utilisation": cpu / (dt * workers), "windows_per_cpu_s": len(rep) / cpu}
+            "utilisation": cpu / (dt * workers), "windows_per_cpu_s": len(rep) / cpu, "rss": samples}
 
 
 def conversion_speed(rec, tmp: pathlib.Path, n: int = 20_000) -> None:
@@ -146,6 +184,7 @@ def main() -> None:
     ap.add_argument("--store", help="the Zarr record (default: a temporary folder, removed at the end); an "
                                     "existing record of the right length is reused")
     ap.add_argument("--no-convert", action="store_true", help="skip the conversion timings")
+    ap.add_argument("--every", type=float, default=30.0, help="seconds between samples of the workers' memory")
     args = ap.parse_args()
     days = args.days if args.days is not None else (30 if args.quick else 365)
     n_scans = int(round(days * SCANS_PER_DAY))
@@ -170,13 +209,17 @@ def main() -> None:
         scans = n_scans if args.score_days is None else min(n_scans, int(round(args.score_days * SCANS_PER_DAY)))
         results = []
         for w in args.workers:
-            r = score_on(mon, rec, w, scans)
+            r = score_on(mon, rec, w, scans, args.every)
             results.append(r)
             print(f"{w} worker(s): {r['windows']:,} windows of {scans:,} scans in {r['seconds']:.1f} s = "
                   f"{r['windows_per_s']:.2f} windows/s; peak memory per worker {r['peak_mb']:.0f} MB "
                   f"(client {r['client_peak_mb']:.0f} MB); the workers' CPU {r['utilisation']:.0%} of "
                   f"{w} core(s), {r['windows_per_cpu_s']:.1f} windows per CPU second; load average "
                   f"{os.getloadavg()[0]:.1f}")
+            if r["rss"]:
+                share = r["windows"] / r["seconds"]
+                print("  largest worker's resident set during the run (MB), at about N windows done: " + ", ".join(
+                    f"{t * share:,.0f}: {mb:.0f}" for t, mb in r["rss"]))
         first = results[0]
         for r in results[1:]:
             same = all(np.array_equal(getattr(first["report"], c), getattr(r["report"], c),

@@ -61,6 +61,10 @@ def test_cluster_is_local_and_its_workers_import_this_cdmpm(client):
         "http://127.0.0.1:")
     env = client.run(lambda: os.environ.get("PYTHONPATH"))
     assert set(env.values()) == {os.environ.get("PYTHONPATH")}
+    # No statistical profiler on the workers: its samples of the last 1000 s made a worker's memory grow with the
+    # length of the record (docs/fleet.md).
+    profiling = client.run(lambda: __import__("dask").config.get("distributed.worker.profile.enabled"))
+    assert set(profiling.values()) == {False}
 
 
 def test_score_on_the_cluster_equals_the_serial_score_on_example_2(example2, client):

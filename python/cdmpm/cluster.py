@@ -42,7 +42,8 @@ TASKS_PER_THREAD = 3
 
 @contextlib.contextmanager
 def connect(scheduler: str | None = None, workers: int | None = None, *, threads_per_worker: int = 1,
-            memory_limit: str | float | None = "auto", timeout: float = 30.0) -> Iterator[Any]:
+            memory_limit: str | float | None = "auto", timeout: float = 30.0,
+            profile: bool = False) -> Iterator[Any]:
     """A ``distributed.Client`` for the block: of the scheduler at ``scheduler``, or of a local cluster.
 
     Parameters
@@ -60,6 +61,11 @@ def connect(scheduler: str | None = None, workers: int | None = None, *, threads
         Of each local worker (distributed's ``memory_limit``).
     timeout : float
         Seconds to wait for the scheduler at ``scheduler``.
+    profile : bool
+        Run distributed's statistical profiler on the local workers (off by default). It samples every thread
+        every 10 ms and keeps the last 1000 seconds of samples, so a worker's memory grows by tens of MB over its
+        first quarter of an hour (measured: +60 MB per worker scoring a loop-year, docs/fleet.md); without it a
+        worker's memory stays flat. Only the dashboard's profile page reads these samples.
 
     Raises
     ------
@@ -82,11 +88,15 @@ def connect(scheduler: str | None = None, workers: int | None = None, *, threads
         raise ParameterError(f"workers must be an integer >= 1, got {workers!r}")
     # The scheduler's HTTP server runs even with dashboard_address=None (on port 8787, so a second cluster fails
     # to start); a free port of 127.0.0.1 keeps it local and lets several clusters run side by side.
-    with distributed.LocalCluster(n_workers=n, threads_per_worker=threads_per_worker, processes=True,
-                                  host="127.0.0.1", dashboard_address="127.0.0.1:0",
-                                  memory_limit=memory_limit) as cluster:
+    # The nanny hands the client's configuration to the worker processes it starts.
+    dask = require("dask", "cdmpm on a Dask cluster")
+    with dask.config.set({"distributed.worker.profile.enabled": bool(profile)}), \
+            distributed.LocalCluster(n_workers=n, threads_per_worker=threads_per_worker, processes=True,
+                                     host="127.0.0.1", dashboard_address="127.0.0.1:0",
+                                     memory_limit=memory_limit) as cluster:
         with distributed.Client(cluster) as client:
             yield client
+
 
 
 def _threads(client) -> int:
