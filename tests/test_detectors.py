@@ -93,3 +93,25 @@ def test_calibrated_svm_has_a_threshold_beyond_the_held_out_windows():
     assert cal.held_out_rate <= 0.1 and cal.threshold > cal.held_out_mean
     far = X.mean(0) + 10 * X.std(0)
     assert cal.threshold - model.transform(model.statistic(far[None]))[0] < 0
+
+
+def test_a_part_votes_over_its_own_windows_and_its_state_round_trips():
+    from cdmpm.votes import VoteRule, VoteState
+
+    rule = VoteRule(parts={"alignment": {"n_recent": 10, "threshold": 0.5}})
+    rule.check()
+    assert (rule.of("alignment").n_recent, rule.of("alignment").votes_needed) == (10, 5)
+    assert (rule.of("spatial").n_recent, rule.of("spatial").votes_needed) == (5, 3)
+    state = rule.start(("spatial", "alignment", "noise"))
+    for k in range(12):
+        state, s, _ = rule.push(state, {"spatial": -1.0, "alignment": -1.0 if k % 2 else 1.0, "noise": 1.0},
+                                window=400, step=100)
+        state = VoteState.from_dict(state.to_dict())
+    assert len(state.votes["alignment"]) == 10 and len(state.votes["spatial"]) == 5
+    assert s["alignment"] == 0.5 and s["spatial"] == 1.0 and s["noise"] == 0.0
+
+
+def test_a_longer_vote_lets_each_window_exceed_more_often_for_the_same_alarm_rate():
+    short = window_rate(0.01, n_recent=5, votes=3, window_fraction=0.25)
+    long = window_rate(0.01, n_recent=10, votes=5, window_fraction=0.25)
+    assert 0.01 < short < long < 0.2

@@ -354,6 +354,10 @@ def test_not_identifiable_windows_are_never_mismatch(example2):
     ({"step": -1}, "step"),
     ({"votes": VoteRule(threshold=1.5)}, "threshold"),
     ({"votes": VoteRule(n_average=0)}, "n_average"),
+    ({"votes": VoteRule(parts={"spatial": {"n_recent": 0}})}, "n_recent"),
+    ({"votes": VoteRule(parts={"spatial": {"threshold": 0.0}})}, "threshold"),
+    ({"votes": VoteRule(parts={"spatial": {"window": 10}})}, "parts"),
+    ({"votes": VoteRule(parts={"alignment": {"n_recent": 10}})}, "votes.parts"),
     ({"votes": VoteRule(n_average=2), "detector": PartDetector(kind="svm")}, "n_average"),
     ({"votes": "3 of 5"}, "votes"),
     ({"detector": PartDetector(inflation=-1.0)}, "inflation"),
@@ -450,7 +454,8 @@ def test_training_report_keeps_the_false_alarm_rate(example2):
 
 @pytest.mark.parametrize("options", [{"detector": PartDetector(kind="svm", n_resample=100)},
                                      {"detector": PartDetector(kind="svm", n_resample=100, false_alarm_rate=None)},
-                                     {"votes": VoteRule(n_average=3)}])
+                                     {"votes": VoteRule(n_average=3)},
+                                     {"votes": VoteRule(parts={"spatial": {"n_recent": 10, "threshold": 0.5}})}])
 def test_other_detectors_save_load_and_stream_identically(example2, tmp_path, options):
     scen, sim, _, _ = example2
     a, b = scen.training
@@ -464,7 +469,12 @@ def test_other_detectors_save_load_and_stream_identically(example2, tmp_path, op
     back.reset()
     rows = [back.update(y[t], u[t]) for t in range(y.shape[0])]
     np.testing.assert_array_equal(cdmpm.MonitorReport.concat(rows).p_spatial, before.p_spatial)
-    if "votes" in options:
+    if "votes" in options and options["votes"].parts:
+        # The spatial part votes over its own 10 windows, the others over 5.
+        assert set(np.round(before.s_spatial * 10, 9)) <= set(range(11))
+        assert set(np.round(before.s_temporal * 5, 9)) <= set(range(6))
+        np.testing.assert_array_equal(before.alarm_spatial, before.s_spatial >= 0.5)
+    elif "votes" in options:
         # Windows before n_average are in do not vote.
         assert np.isnan(before.p_spatial[:2]).all() and np.isfinite(before.p_spatial[2:]).all()
 

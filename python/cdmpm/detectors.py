@@ -21,6 +21,7 @@ model, the identity for the SVM's ``-decision``): positive inside, as the paper'
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -312,6 +313,7 @@ def window_correlation(lag, window_fraction: float, n_average: int = 1) -> np.nd
     return num / base(d).sum()
 
 
+@functools.lru_cache(maxsize=64)  # a fixed 200,000-draw sample per call: the same arguments, the same rate
 def window_rate(alarm_rate: float, *, n_recent: int, votes: int, window_fraction: float,
                 n_average: int = 1) -> float:
     """The per-window exceedance probability that makes ``votes`` of ``n_recent`` windows exceed with probability

@@ -69,6 +69,9 @@ class _Setup:
         if not isinstance(self.votes, VoteRule):
             raise ParameterError(f"votes must be a cdmpm.VoteRule, got {type(mon.votes).__name__}")
         self.votes.check()
+        if set(self.votes.parts or ()) - set(self.parts):
+            raise ParameterError(f"votes.parts names parts {sorted(set(self.votes.parts) - set(self.parts))} that "
+                                 f"the monitor does not have (its parts: {self.parts})")
         if int(self.votes.n_average) > 1 and any(d.kind != "gaussian" for d in self.detectors.values()):
             raise ParameterError("n_average > 1 needs the Gaussian detector (the SVM's decision has no known "
                                  "distribution for a mean of windows)")
@@ -276,21 +279,20 @@ class MismatchMonitor(ParamsMixin):
                             f"least {_MIN_TRAINING_WINDOWS} (more training data, or data with more excitation)")
         feats = [self._features(r["estimate"], setup) for r in ok]
         rule = setup.votes
-        # The target is the rate of alarms (a vote over n_recent windows); each window may exceed more often.
-        rates = {}
-        for det in setup.detectors.values():
-            if det.false_alarm_rate is not None and det.false_alarm_rate not in rates:
-                rates[det.false_alarm_rate] = window_rate(
-                    float(det.false_alarm_rate), n_recent=int(rule.n_recent), window_fraction=setup.fraction,
-                    votes=rule.votes_needed, n_average=int(rule.n_average))
         self.detectors_ = {}
         for i, part in enumerate(setup.parts):
             det = setup.detectors[part]
+            # The target is the rate of alarms (a vote over the part's n_recent windows); each window may exceed
+            # more often.
+            own = rule.of(part)
+            rate = 0.0 if det.false_alarm_rate is None else window_rate(
+                float(det.false_alarm_rate), n_recent=int(own.n_recent), window_fraction=setup.fraction,
+                votes=own.votes_needed, n_average=int(rule.n_average))
             X = np.array([f[part] for f in feats])
             # Windows within ceil(window / step) - 1 of a held-out block share scans with it.
             self.detectors_[part] = det.clone().fit(
-                X, part=part, index=i, window_rate=rates.get(det.false_alarm_rate, 0.0),
-                guard=-(-setup.window // setup.step) - 1, window_fraction=setup.fraction)
+                X, part=part, index=i, window_rate=rate, guard=-(-setup.window // setup.step) - 1,
+                window_fraction=setup.fraction)
         variances = np.array([r["variance"] for r in rows])
         if not np.isfinite(variances).any():
             raise DataError("y_train has no bin with readings in any window")
@@ -370,7 +372,7 @@ class MismatchMonitor(ParamsMixin):
         ident = np.array([r["estimate"].identifiable for r in rows], bool)
         held = np.zeros(n, bool)
         verdicts = []
-        threshold = float(setup.votes.threshold)
+        threshold = {part: float(setup.votes.of(part).threshold) for part in parts}
         for i, r in enumerate(rows):
             if ident[i]:
                 state, means = setup.votes.remember(state, {part: feats[part][i] for part in parts})
@@ -381,7 +383,7 @@ class MismatchMonitor(ParamsMixin):
                                                    window=setup.window, step=setup.step, holds=setup.process_parts)
             for part in parts:
                 s[part][i] = s_i[part]
-                alarm[part][i] = bool(ident[i] and s_i[part] >= threshold)
+                alarm[part][i] = bool(ident[i] and s_i[part] >= threshold[part])
             J = r["variance"]
             est_cols["baseline_index"][i] = (min(1.0, self.variance_train_ / J) if J > 0
                                              else (1.0 if J == 0 else np.nan))

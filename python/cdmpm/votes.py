@@ -69,6 +69,14 @@ class VoteState:
             raise DataError(f"not a saved vote state: {type(exc).__name__}: {exc}") from None
 
 
+def _check_vote(n_recent, threshold, where: str) -> None:
+    at = f"{where}: " if where else ""
+    check_int(n_recent, f"{at}n_recent", minimum=1)
+    if (isinstance(threshold, bool) or not isinstance(threshold, (int, float, np.floating))
+            or not 0 < threshold <= 1):
+        raise ParameterError(f"{at}threshold must be in (0, 1], got {threshold!r}")
+
+
 class VoteRule(ParamsMixin):
     """Score ``s`` = fraction of the last ``n_recent`` windows with ``p < 0``; alarm when ``s >= threshold``.
 
@@ -86,29 +94,50 @@ class VoteRule(ParamsMixin):
     n_average : int
         Windows whose mean features are scored (default 1: each window alone). Windows before ``n_average``
         identifiable ones are in do not vote.
+    parts : dict of str to dict, optional
+        A part's own vote, ``{"alignment": {"n_recent": 10, "threshold": 0.5}}``: its ``n_recent`` and
+        ``threshold`` in place of the two above (either may be left out). A longer vote suits a part whose
+        mismatch, once there, stays (a misalignment): its calibration lets each window exceed more often for the
+        same alarm rate, so a weak but persistent shift is found in more windows, one vote length later
+        (docs/alignment.md). :meth:`of` gives the rule a part votes by.
     """
 
-    _PARAMS = ("n_recent", "threshold", "noise_holdoff", "n_average")
+    _PARAMS = ("n_recent", "threshold", "noise_holdoff", "n_average", "parts")
+    _OWN = ("n_recent", "threshold")
 
-    def __init__(self, n_recent=5, threshold=0.6, noise_holdoff=None, n_average=1):
+    def __init__(self, n_recent=5, threshold=0.6, noise_holdoff=None, n_average=1, parts=None):
         self.n_recent = n_recent
         self.threshold = threshold
         self.noise_holdoff = noise_holdoff
         self.n_average = n_average
+        self.parts = parts
 
     def check(self) -> None:
         """Raise :class:`~cdmpm.errors.ParameterError` naming the first bad parameter."""
-        check_int(self.n_recent, "n_recent", minimum=1)
-        thr = self.threshold
-        if isinstance(thr, bool) or not isinstance(thr, (int, float, np.floating)) or not 0 < thr <= 1:
-            raise ParameterError(f"threshold must be in (0, 1], got {thr!r}")
+        _check_vote(self.n_recent, self.threshold, "")
         if self.noise_holdoff is not None:
             check_int(self.noise_holdoff, "noise_holdoff", minimum=0)
         check_int(self.n_average, "n_average", minimum=1)
+        if self.parts is None:
+            return
+        if not isinstance(self.parts, dict):
+            raise ParameterError(f"parts must be a dict of part name to {{'n_recent': .., 'threshold': ..}}, got "
+                                 f"{self.parts!r}")
+        for part, own in self.parts.items():
+            if not isinstance(part, str) or not isinstance(own, dict) or set(own) - set(self._OWN):
+                raise ParameterError(f"parts[{part!r}] must be a dict with keys among {self._OWN}, got {own!r}")
+            _check_vote(own.get("n_recent", self.n_recent), own.get("threshold", self.threshold),
+                        f"parts[{part!r}]")
+
+    def of(self, part: str) -> VoteRule:
+        """The rule ``part`` votes by: its own ``n_recent`` and ``threshold`` where ``parts`` gives them."""
+        own = (self.parts or {}).get(part, {})
+        return VoteRule(n_recent=own.get("n_recent", self.n_recent), threshold=own.get("threshold", self.threshold),
+                        noise_holdoff=self.noise_holdoff, n_average=self.n_average)
 
     @property
     def votes_needed(self) -> int:
-        """Negative windows among the last ``n_recent`` that raise an alarm."""
+        """Negative windows among the last ``n_recent`` that raise an alarm (of a part: ``of(part).votes_needed``)."""
         return int(np.ceil(float(self.threshold) * int(self.n_recent) - 1e-9))
 
     def holdoff(self, window: int, step: int) -> int:
@@ -149,9 +178,9 @@ class VoteRule(ParamsMixin):
             hold = self.holdoff(window, step)
         held = hold > 0
         hold = max(hold - 1, 0)
-        n = int(self.n_recent)
         s = {}
         for part, value in p.items():
+            n = int(self.of(part).n_recent)
             negative = bool(value < 0)  # NaN (not identifiable) is not negative
             v = (*votes.get(part, ()), (negative, held and part in holds))[-n:]
             votes[part] = v
