@@ -301,3 +301,26 @@ def test_issue_11_acceptance_2000_scans_every_step_against_clarabel():
     assert worst["compared"] == 2000 and sim.solver.n_failed == 0
     assert worst["violation"] <= FEAS_TOL
     assert worst["move"] <= MOVE_TOL and worst["cost"] <= COST_TOL, worst
+
+
+def test_core_csr_product_has_scipys_bits_and_refuses_bad_arrays():
+    import pickle
+
+    from cdmpm import _core
+
+    rng = np.random.default_rng(5)
+    for shape in ((884, 296), (296, 884), (0, 7), (7, 0)):
+        M = sp.random(*shape, density=0.05, random_state=rng, format="csr")
+        C = _core.CsrMatrix(M.shape, M.indptr.astype(np.int64), M.indices.astype(np.int64), M.data)
+        x = rng.standard_normal(shape[1])
+        np.testing.assert_array_equal(C.matvec(x), M @ x)
+        np.testing.assert_array_equal(pickle.loads(pickle.dumps(C)).matvec(x), M @ x)
+    with pytest.raises(cdmpm.DimensionError, match="x"):
+        C.matvec(np.ones(3))
+    ip, ix = np.array([0, 1, 2], np.int64), np.array([0, 5], np.int64)
+    with pytest.raises(cdmpm.ParameterError, match="indices"):
+        _core.CsrMatrix((2, 3), ip, ix, np.ones(2))
+    with pytest.raises(cdmpm.ParameterError, match="indptr"):
+        _core.CsrMatrix((2, 3), np.array([0, 2, 1], np.int64), np.array([0, 1], np.int64), np.ones(2))
+    with pytest.raises(cdmpm.DataError, match="data"):
+        _core.CsrMatrix((2, 3), ip, np.array([0, 1], np.int64), np.array([1.0, np.nan]))

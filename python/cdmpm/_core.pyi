@@ -11,10 +11,38 @@ from typing import Self, final
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["Basis", "Window", "solve_regularised", "fit_spatial", "lfilter", "neg_log_marginal_likelihood",
+__all__ = ["Basis", "CsrMatrix", "Window", "solve_regularised", "fit_spatial", "lfilter", "neg_log_marginal_likelihood",
            "tune_kernel_priors"]
 
 _F = NDArray[np.float64]
+_I = NDArray[np.int64]
+
+@final
+class CsrMatrix:
+    """A compressed-sparse-row matrix whose product with a vector skips SciPy's operator dispatch (the constrained
+    MPC's interior point multiplies by its constraint matrix some 70 times a QP).
+
+    Each row is summed in the order of its stored entries, as SciPy's ``csr_matvec``: the same bits.
+
+    Parameters
+    ----------
+    shape : (int, int)
+        Rows and columns, >= 0.
+    indptr : ndarray of int64, shape (rows + 1,)
+        Row offsets, non-decreasing from 0 to the number of entries.
+    indices : ndarray of int64, shape (nnz,)
+        Column of each entry, in ``[0, columns)``.
+    data : ndarray of float64, shape (nnz,)
+        Finite values.
+    """
+
+    def __new__(cls, shape: tuple[int, int], indptr: _I, indices: _I, data: _F) -> Self: ...
+    @property
+    def shape(self) -> tuple[int, int]:
+        """(rows, columns)."""
+    def matvec(self, x: _F) -> _F:
+        """``A x`` for ``x`` of shape (columns,)."""
+    def __reduce__(self) -> tuple[type[CsrMatrix], tuple[tuple[int, int], _I, _I, _F]]: ...
 
 @final
 class Basis:

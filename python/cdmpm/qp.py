@@ -46,6 +46,7 @@ from scipy.linalg.blas import dsbmv as _dsbmv
 from scipy.linalg.lapack import dpbtrf as _dpbtrf
 from scipy.linalg.lapack import dpbtrs as _dpbtrs
 
+from . import _core
 from ._threads import single_threaded_blas
 
 __all__ = ["BandedQP", "ClarabelQP", "QPResult"]
@@ -131,8 +132,8 @@ class _Direction:
     def __call__(self, rc):
         qp, s, r, k = self.qp, self.s, self.qp.n_rows, self.s.size
         t = (self.zrp - rc) / s
-        dx = qp._apply(self.fac, -self.rd - qp._AT @ (t[:r] - t[r:]))
-        Adx = qp._A @ dx
+        dx = qp._apply(self.fac, -self.rd - qp._AT.matvec(t[:r] - t[r:]))
+        Adx = qp._A.matvec(dx)
         dv = np.empty(2 * k)
         ds, dz = dv[:k], dv[k:]
         np.negative(self.rp, out=ds)
@@ -146,6 +147,12 @@ class _Direction:
             ds[~self.st.fin] = 0.0
             dz[~self.st.fin] = 0.0
         return dx, Adx, dv
+
+
+def _csr(M) -> _core.CsrMatrix:
+    """The core's copy of a SciPy CSR matrix (``.matvec(x)``: its product with a vector)."""
+    return _core.CsrMatrix(M.shape, np.asarray(M.indptr, dtype=np.int64), np.asarray(M.indices, dtype=np.int64),
+                           np.asarray(M.data, dtype=float))
 
 
 def _bandwidth(M) -> int:
@@ -217,18 +224,20 @@ class BandedQP:
         P = (2.0 * Hs[order][:, order]).tocsr()
         P = (0.5 * (P + P.T)).tocsr()
         self._P = P
-        self._A = A[:, order].tocsr()
-        self._AT = self._A.T.tocsr()
+        A = A[:, order].tocsr()
+        # The iterations' products with A and A^T (some 70 a QP) go through the core's CSR matrix: the same sums
+        # in the same order as SciPy's, without its dispatch (measured: 0.5 ms of a 5.5 ms QP at paper size).
+        self._A, self._AT = _csr(A), _csr(A.T.tocsr())
         bw = _bandwidth(P)
         # Rows spanning more than the band go to the Woodbury correction.
-        coo = self._A.tocoo()
+        coo = A.tocoo()
         lo_col = np.full(self.n_rows, n, dtype=np.intp)
         hi_col = np.full(self.n_rows, -1, dtype=np.intp)
         np.minimum.at(lo_col, coo.row, coo.col)
         np.maximum.at(hi_col, coo.row, coo.col)
         dense = (hi_col - lo_col) > bw
         self._dense_rows = np.flatnonzero(dense)
-        self._Ad = self._A[self._dense_rows].toarray()  # (p, n)
+        self._Ad = A[self._dense_rows].toarray()  # (p, n)
         self._dense_sq = np.sum(self._Ad**2, axis=1)
         self.bandwidth = bw
         # LAPACK's banded upper storage ab[bw + i - j, j] = P[i, j] (i <= j), column-major and flat (so the
@@ -239,7 +248,7 @@ class BandedQP:
         self._ab0[Pc.col * (bw + 1) + bw + Pc.row - Pc.col] = Pc.data
         self._abP = self._ab0.reshape(n, bw + 1).T  # a read-only Fortran view for the banded products P x
         local = np.flatnonzero(~dense)
-        Al = self._A[local].tocsr()
+        Al = A[local].tocsr()
         ent_row, ent_pos, ent_val = [], [], []
         for k in range(Al.shape[0]):
             cols = Al.indices[Al.indptr[k] : Al.indptr[k + 1]]
@@ -269,7 +278,7 @@ class BandedQP:
         self._ent_pos_ipm = ent_ij[1] * (bi + 1) + bi + ent_ij[0] - ent_ij[1]
         diagP = float(P.diagonal().mean())
         self._diagP = diagP
-        row_sq = float(np.asarray(self._A.multiply(self._A).sum(axis=1)).mean()) if self.n_rows else 1.0
+        row_sq = float(np.asarray(A.multiply(A).sum(axis=1)).mean()) if self.n_rows else 1.0
         # The polish's penalty: large against the Hessian, so its multiplier iteration contracts by ~1e-6 a step.
         self.rho = 1e6 * diagP / max(row_sq, 1e-300)
         self._wcap = 1e14 * diagP / max(row_sq, 1e-300)
@@ -358,7 +367,7 @@ class BandedQP:
             # augmented Lagrangian finishes the job. (Continuing the interior point further was tried: at
             # mu < 1e-10 its Newton matrices are too ill-conditioned to make progress.)
             x, y, certified, n_newton = self._augmented_lagrangian(q, lo, hi, x0, y0)
-        Ax = self._A @ x
+        Ax = self._A.matvec(x)
         viol, stat, comp = self._kkt(x, y, q, Ax, lo, hi)
         xo = np.empty(self.n)
         xo[o] = x
@@ -384,7 +393,7 @@ class BandedQP:
         those of the sides by construction (checked here too: a wrong sign counts as an infinite gap)."""
         viol = float(np.max(np.maximum(Ax - hi, lo - Ax))) if self.n_rows else -np.inf
         gscale = 1.0 + float(np.max(np.abs(q)))
-        stat = float(np.max(np.abs(self._Px(x) + q + self._AT @ y))) / gscale
+        stat = float(np.max(np.abs(self._Px(x) + q + self._AT.matvec(y)))) / gscale
         with np.errstate(invalid="ignore"):
             gap_hi = np.where(y > 0, np.abs(hi - Ax), 0.0)
             gap_lo = np.where(y < 0, np.abs(Ax - lo), 0.0)
@@ -406,7 +415,7 @@ class BandedQP:
             z = fin.astype(float)
         else:
             x = np.array(warm[0], dtype=float)
-            Ax = self._A @ x
+            Ax = self._A.matvec(x)
             Cx = np.concatenate([Ax, -Ax])
             s = np.where(fin, np.maximum(d - Cx, 0.1), 1.0)
             z = np.where(fin, np.maximum(np.concatenate([warm[1], -warm[1]]), 0.0) + 0.1, 0.0)
@@ -439,7 +448,7 @@ class BandedQP:
         fin2 = np.concatenate([fin, fin]) if masked else fin
         taken = 0
         while taken < budget:
-            rd = self._Px(x) + q + AT @ (z[:r] - z[r:])
+            rd = self._Px(x) + q + AT.matvec(z[:r] - z[r:])
             rp = Cx + s - d
             if masked:
                 rp[~fin] = 0.0
@@ -509,8 +518,8 @@ class BandedQP:
             n_fac += 1
             tscale = 1e-14 * (1.0 + float(np.max(np.abs(t), initial=0.0)))
             for _ in range(30):
-                x = self._apply(fac, -q - AT @ (y - weight * t))
-                Ax = A @ x
+                x = self._apply(fac, -q - AT.matvec(y - weight * t))
+                Ax = A.matvec(x)
                 r = np.where(act, Ax - t, 0.0)
                 y = y + weight * r
                 if float(np.max(np.abs(r))) <= tscale:
@@ -544,13 +553,13 @@ class BandedQP:
         A, AT = self._A, self._AT
         gscale = 1.0 + float(np.max(np.abs(q)))
         newton = 0
-        Ax = A @ x
+        Ax = A.matvec(x)
         while newton < self.max_newton:
             shift = y / rho
             while newton < self.max_newton:
                 z = Ax + shift
                 psi = np.maximum(z - hi, 0.0) + np.minimum(z - lo, 0.0)
-                grad = self._Px(x) + q + rho * (AT @ psi)
+                grad = self._Px(x) + q + rho * AT.matvec(psi)
                 if float(np.max(np.abs(grad))) <= 1e-13 * gscale:
                     break
                 out = psi != 0.0
@@ -559,7 +568,7 @@ class BandedQP:
                 except np.linalg.LinAlgError:
                     return x, y, False, newton
                 newton += 1
-                w = A @ d
+                w = A.matvec(d)
                 if np.array_equal(_outside(z + w, lo, hi), out):
                     # The full step keeps the same rows outside: phi is the quadratic the step minimised on that
                     # piece, so x + d is its exact minimiser (and, phi being convex, the global one).

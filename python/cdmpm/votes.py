@@ -96,10 +96,13 @@ class VoteRule(ParamsMixin):
         identifiable ones are in do not vote.
     parts : dict of str to dict, optional
         A part's own vote, ``{"alignment": {"n_recent": 10, "threshold": 0.5}}``: its ``n_recent`` and
-        ``threshold`` in place of the two above (either may be left out). A longer vote suits a part whose
-        mismatch, once there, stays (a misalignment): its calibration lets each window exceed more often for the
-        same alarm rate, so a weak but persistent shift is found in more windows, one vote length later
-        (docs/alignment.md). :meth:`of` gives the rule a part votes by.
+        ``threshold`` in place of the two above (either may be left out); each part's threshold is calibrated for
+        its own vote. A longer vote lets each window exceed more often for the same alarm rate, which finds a
+        weak persistent mismatch in more windows one vote length later, but only as long as the part's normal
+        windows are correlated through their shared scans alone. Measured on the alignment part (5 of 10,
+        docs/alignment.md): a 1-bin shift in 0.88 of the settled windows instead of 0.75, and ten times the
+        false alarms, because the closed loop's mapping estimate wanders slowly. :meth:`of` gives the rule a
+        part votes by.
     """
 
     _PARAMS = ("n_recent", "threshold", "noise_holdoff", "n_average", "parts")

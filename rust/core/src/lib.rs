@@ -21,6 +21,7 @@ pub mod kernels;
 pub mod lagged;
 pub mod marginal;
 pub mod solve;
+pub mod sparse;
 pub mod spatial;
 pub mod temporal;
 #[cfg(test)]
@@ -35,5 +36,6 @@ pub use marginal::{
     Tuned,
 };
 pub use solve::{solve_regularised, solve_regularised_with, Solution};
+pub use sparse::CsrMatrix;
 pub use spatial::fit_spatial;
 pub use window::{Normal, Orders, TemporalFit, Window};

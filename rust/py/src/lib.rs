@@ -91,6 +91,99 @@ fn matrix<'py>(
     Ok(a.into_pyarray(py))
 }
 
+/// A CSR matrix whose products with a vector skip SciPy's operator dispatch (the MPC's interior point).
+#[pyclass(name = "CsrMatrix", module = "cdmpm._core", frozen)]
+struct PyCsrMatrix {
+    inner: core::CsrMatrix,
+}
+
+#[pymethods]
+impl PyCsrMatrix {
+    #[new]
+    fn new(
+        shape: (i64, i64),
+        indptr: PyReadonlyArray1<'_, i64>,
+        indices: PyReadonlyArray1<'_, i64>,
+        data: PyReadonlyArray1<'_, f64>,
+    ) -> CoreResult<Self> {
+        let (rows, cols) = shape;
+        if rows < 0 || cols < 0 {
+            return Err(CoreErr(CoreError::InvalidArgument {
+                name: "shape",
+                value: format!("({rows}, {cols})"),
+                reason: "must not be negative".into(),
+            }));
+        }
+        let (ip, ix, d) = (indptr.as_slice(), indices.as_slice(), slice1(&data));
+        let inner = match (ip, ix) {
+            (Ok(ip), Ok(ix)) => core::CsrMatrix::new(rows as usize, cols as usize, ip, ix, &d)?,
+            _ => core::CsrMatrix::new(
+                rows as usize,
+                cols as usize,
+                &indptr.as_array().to_vec(),
+                &indices.as_array().to_vec(),
+                &d,
+            )?,
+        };
+        Ok(PyCsrMatrix { inner })
+    }
+
+    #[getter]
+    fn shape(&self) -> (usize, usize) {
+        (self.inner.n_rows(), self.inner.n_cols())
+    }
+
+    fn matvec<'py>(
+        &self,
+        py: Python<'py>,
+        x: PyReadonlyArray1<'py, f64>,
+    ) -> CoreResult<Bound<'py, PyArray1<f64>>> {
+        let x = slice1(&x);
+        Ok(self.inner.matvec(&x)?.into_pyarray(py))
+    }
+
+    /// Pickled as its arrays (a controller holding one can be copied or sent to a worker).
+    #[allow(clippy::type_complexity)]
+    fn __reduce__<'py>(
+        slf: &Bound<'py, Self>,
+        py: Python<'py>,
+    ) -> PyResult<(
+        Bound<'py, PyAny>,
+        (
+            (usize, usize),
+            Bound<'py, PyArray1<i64>>,
+            Bound<'py, PyArray1<i64>>,
+            Bound<'py, PyArray1<f64>>,
+        ),
+    )> {
+        let me = slf.get();
+        let (ip, ix, d) = me.inner.parts();
+        let as_i64 = |v: &[usize]| {
+            v.iter()
+                .map(|&k| k as i64)
+                .collect::<Vec<i64>>()
+                .into_pyarray(py)
+        };
+        Ok((
+            slf.get_type().into_any(),
+            (
+                (me.inner.n_rows(), me.inner.n_cols()),
+                as_i64(ip),
+                as_i64(ix),
+                d.to_vec().into_pyarray(py),
+            ),
+        ))
+    }
+
+    fn __repr__(&self) -> String {
+        format!(
+            "CsrMatrix(shape=({}, {}))",
+            self.inner.n_rows(),
+            self.inner.n_cols()
+        )
+    }
+}
+
 /// Sparse spatial basis `G(c) = sum_k c_k E_k` of one mapping.
 #[pyclass(name = "Basis", module = "cdmpm._core", frozen)]
 struct PyBasis {
@@ -561,6 +654,7 @@ fn neg_log_marginal_likelihood<'py>(
 #[pymodule]
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<PyBasis>()?;
+    m.add_class::<PyCsrMatrix>()?;
     m.add_class::<PyWindow>()?;
     m.add_function(wrap_pyfunction!(solve_regularised, m)?)?;
     m.add_function(wrap_pyfunction!(fit_spatial, m)?)?;
