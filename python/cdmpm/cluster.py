@@ -98,7 +98,6 @@ def connect(scheduler: str | None = None, workers: int | None = None, *, threads
             yield client
 
 
-
 def _threads(client) -> int:
     return max(1, sum(client.nthreads().values()))
 
