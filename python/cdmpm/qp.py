@@ -226,7 +226,7 @@ class BandedQP:
         self._P = P
         A = A[:, order].tocsr()
         # The iterations' products with A and A^T (some 70 a QP) go through the core's CSR matrix: the same sums
-        # in the same order as SciPy's, without its dispatch (measured: 0.4 ms of a 4.5 ms QP at paper size, docs/mpc.md).
+        # in the same order as SciPy's, without its dispatch (0.4 ms of a 4.5 ms QP at paper size, docs/mpc.md).
         self._A, self._AT = _csr(A), _csr(A.T.tocsr())
         bw = _bandwidth(P)
         # Rows spanning more than the band go to the Woodbury correction.

@@ -169,9 +169,18 @@ def null_sigmas(e: np.ndarray, v: np.ndarray, *, band: int = 10, products=None) 
     if not (T > 0 and tr_e > 0 and tr_v > 0):
         return float("nan"), float("nan")
     pe = lag_products(e, e, band)
+    return float(np.sqrt(_banded(pe) / T) / tr_e), _cross_sigma(e, v, tr_e, tr_v, band, products)
+
+
+def _banded(q: np.ndarray) -> float:
+    return abs(float(q[0] + 2.0 * q[1:].sum()))
+
+
+def _cross_sigma(e, v, tr_e: float, tr_v: float, band: int, products) -> float:
+    """The cross-correlation's null standard deviation of :func:`null_sigmas` (``e`` with at least one scan;
+    ``tr_e``, ``tr_v``: the sums of squares of ``e`` and ``v``, both positive)."""
     pv = lag_products(e, v, band) if products is None else np.asarray(products)
-    banded = lambda q: abs(float(q[0] + 2.0 * q[1:].sum()))  # noqa: E731
-    return float(np.sqrt(banded(pe) / T) / tr_e), float(np.sqrt(banded(pv) / (tr_e * tr_v * T)))
+    return float(np.sqrt(_banded(pv) / (tr_e * tr_v * e.shape[0])))
 
 
 def feedback_strength(e: np.ndarray, v: np.ndarray, max_lag: int = 5, band: int = 10, products=None) -> float:
@@ -181,7 +190,9 @@ def feedback_strength(e: np.ndarray, v: np.ndarray, max_lag: int = 5, band: int 
     T = e.shape[0]
     if T <= max_lag + 1:
         return float("nan")
-    _, sigma = null_sigmas(e, v, band=band, products=products)
+    # Only the cross term's sigma: the autocorrelation's lag products (half of null_sigmas) are not needed here.
+    tr_e, tr_v = float(np.einsum("ti,ti->", e, e)), float(np.einsum("ti,ti->", v, v))
+    sigma = _cross_sigma(e, v, tr_e, tr_v, band, products) if tr_e > 0 and tr_v > 0 else float("nan")
     ee, vv = float(np.sum(e * e)), float(np.sum(v * v))
     if not (ee > 0 and vv > 0 and sigma > 0):
         return float("nan")
