@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import os
 import pathlib
+import time
 
 import cdmpm
 import dask
@@ -74,6 +75,31 @@ def test_score_on_the_cluster_equals_the_serial_score_on_example_2(example2, cli
     assert len(serial) > 70
     _assert_same_report(serial, on_cluster)
     assert np.any(serial.alarm_spatial)  # Example 2's mismatch is seen: the rows are not trivially equal
+
+
+def test_report_built_in_blocks_as_rows_arrive_equals_the_serial_score(example2, client, monkeypatch):
+    from cdmpm import monitor
+
+    mon, sim, b = example2
+    serial = mon.score(sim.y[b:b + 2400], sim.u[b:b + 2400], t0=b)
+    monkeypatch.setattr(monitor, "_REPORT_BLOCK", 4)  # blocks of 4 windows, votes carried over
+    monkeypatch.setattr(cluster, "AHEAD_PER_THREAD", 1)
+    _assert_same_report(serial, mon.score(sim.y[b:b + 2400], sim.u[b:b + 2400], t0=b, client=client))
+
+
+def test_tasks_never_run_further_ahead_of_the_oldest_than_allowed(client):
+    # The client holds the rows that finished after a task still running: at most max_ahead tasks' worth.
+    def submit(i):
+        return client.submit(time.sleep, 0.6 if i == 0 else 0.01, pure=False)
+
+    waiting, nxt, most = set(), 0, 0
+    for i, _ in cluster._pipeline(client, submit, 40, max_ahead=8):
+        waiting.add(i)
+        while nxt in waiting:
+            waiting.remove(nxt)
+            nxt += 1
+        most = max(most, len(waiting))
+    assert nxt == 40 and 3 <= most <= 8
 
 
 def _short_record(sim, b, n=1500):

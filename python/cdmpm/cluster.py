@@ -6,7 +6,8 @@ cluster. :func:`score_windows` cuts the window ends into batches of consecutive 
 batch and the scans it covers, ``batch[0] - window .. batch[-1]`` (neighbouring tasks overlap by
 ``window - step`` scans, so a window that straddles a chunk boundary of the store is read whole), and identifies
 its windows with the monitor's own ``_row``, exactly as the serial ``score`` does. The rows come back, are put in
-time order, and the client runs the votes: the report equals the serial one bit for bit.
+time order, and the client runs the votes on them a block at a time (the votes carried from block to block), so
+it holds a block of rows, not the record's: the report equals the serial one bit for bit.
 
 A dask array (a :func:`cdmpm.io.open_zarr` record) is never computed whole: each task's graph is the slice of
 its scans, read by the worker from the store. An array in memory is sent slice by slice (scattered to the
@@ -38,6 +39,8 @@ __all__ = ["connect", "map_unordered", "score_windows", "window_rows"]
 MAX_WINDOWS_PER_TASK = 16
 #: Tasks per worker thread in flight: the next task is queued before the last one finishes, and no more.
 TASKS_PER_THREAD = 3
+#: How far (in tasks per worker thread) the windows' tasks may run ahead of the oldest unfinished one.
+AHEAD_PER_THREAD = 8
 
 
 @contextlib.contextmanager
@@ -137,7 +140,8 @@ def _end_times(ts, n: int, ends: np.ndarray) -> np.ndarray:
 
 
 def score_windows(mon, y, u, ts, setup, client, *, progress: bool = False) -> tuple:
-    """The window ends, their rows (identified on the cluster) and end timestamps of ``score(..., client=)``."""
+    """The window ends, their end timestamps and their rows of ``score(..., client=)``: an iterator that identifies
+    them on the cluster and yields them in time order (:func:`window_rows`)."""
     lazy = is_dask_array(y) or is_dask_array(u)
     if lazy:
         # An array in memory beside a dask one is converted and checked whole, as without a client.
@@ -148,8 +152,8 @@ def score_windows(mon, y, u, ts, setup, client, *, progress: bool = False) -> tu
         y, u = mon._arrays(y, u, setup, "y", "u")
     n = int(y.shape[0])
     ends = window_ends(n, setup.window, setup.step)
-    rows = window_rows(mon, y, u, ends, mon.identifier_, setup, client, progress=progress)
-    return ends, rows, _end_times(ts, n, ends)
+    ts_end = _end_times(ts, n, ends)
+    return ends, ts_end, window_rows(mon, y, u, ends, mon.identifier_, setup, client, progress=progress)
 
 
 def _batch_rows(job: tuple, ys, us, local_ends, start: int) -> list:
@@ -172,8 +176,13 @@ def _batches(ends: np.ndarray, threads: int) -> list:
 
 
 def window_rows(mon, y, u, ends: np.ndarray, identifier, setup, client, *, progress: bool = False,
-                desc: str = "windows") -> list:
-    """The rows (``MismatchMonitor._row``) of the windows ending at ``ends``, identified as tasks on ``client``.
+                desc: str = "windows") -> Iterator[dict]:
+    """The rows (``MismatchMonitor._row``) of the windows ending at ``ends``, identified as tasks on ``client``
+    and yielded in the order of ``ends``.
+
+    The tasks run a few ahead of the oldest unfinished one and no further, so the rows waiting for an earlier one
+    are a few tasks' worth, and a caller that consumes them as they come holds a bounded number whatever the
+    length of ``ends``.
 
     Parameters
     ----------
@@ -192,13 +201,13 @@ def window_rows(mon, y, u, ends: np.ndarray, identifier, setup, client, *, progr
     desc : str
         Its label.
 
-    Returns
-    -------
-    list of dict
+    Yields
+    ------
+    dict
         One row per window, in the order of ``ends``.
     """
     if ends.size == 0:
-        return []
+        return
     dask = require("dask", "score(client=)")
     W = setup.window
     batches = _batches(np.asarray(ends, dtype=np.int64), _threads(client))
@@ -218,45 +227,52 @@ def window_rows(mon, y, u, ends: np.ndarray, identifier, setup, client, *, progr
         return client.submit(_batch_rows, job, client.scatter(ys, hash=False), client.scatter(us, hash=False),
                              local, a, pure=False)
 
-    results: list = [None] * len(batches)
+    waiting: dict = {}  # finished batches after one that is still running
+    nxt = 0
     bar = _bar(progress, int(ends.size), desc)
     try:
-        for i, rows in _pipeline(client, submit, len(batches)):
-            results[i] = rows
+        for i, rows in _pipeline(client, submit, len(batches), max_ahead=AHEAD_PER_THREAD * _threads(client)):
+            waiting[i] = rows
             if bar is not None:
                 bar.update(len(rows))
+            while nxt in waiting:
+                yield from waiting.pop(nxt)
+                nxt += 1
     finally:
         if bar is not None:
             bar.close()
         client.cancel([job])
-    return [row for rows in results for row in rows]
 
 
-def _pipeline(client, submit: Callable[[int], Any], n_tasks: int) -> Iterator[tuple]:
+def _pipeline(client, submit: Callable[[int], Any], n_tasks: int, *, max_ahead: int | None = None) -> Iterator[tuple]:
     """Run ``submit(0..n_tasks-1)`` with a bounded number in flight; yield ``(i, result)`` as they complete.
 
-    A task's error is raised here (its remaining siblings are cancelled).
+    ``max_ahead``: never submit task ``i`` while task ``i - max_ahead`` (or an earlier one) is still running, so
+    a consumer that puts the results in order waits for at most ``max_ahead`` of them. A task's error is raised
+    here (its remaining siblings are cancelled).
     """
     distributed = require("distributed", "cdmpm on a Dask cluster")
     limit = TASKS_PER_THREAD * _threads(client)
+    ahead = n_tasks if max_ahead is None else max(int(max_ahead), limit)
     index: dict = {}
     done = distributed.as_completed()
     nxt = 0
-    try:
-        while nxt < min(limit, n_tasks):
+
+    def fill() -> None:
+        nonlocal nxt
+        while nxt < n_tasks and len(index) < limit and nxt < min(index.values(), default=nxt) + ahead:
             fut = submit(nxt)
             index[fut] = nxt
             done.add(fut)
             nxt += 1
+
+    try:
+        fill()
         for fut in done:
             i = index.pop(fut)
             result = fut.result()
             fut.release()
-            if nxt < n_tasks:
-                new = submit(nxt)
-                index[new] = nxt
-                done.add(new)
-                nxt += 1
+            fill()
             yield i, result
     finally:
         if index:

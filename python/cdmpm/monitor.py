@@ -18,6 +18,7 @@ The measurements behind each default, on the condition grid of SPEC section 5, a
 from __future__ import annotations
 
 import copy
+import itertools
 import warnings
 
 import numpy as np
@@ -40,6 +41,8 @@ __all__ = ["MismatchMonitor", "StreamState"]
 _FORMAT = "cdmpm.MismatchMonitor"
 _FORMAT_VERSION = 2
 _MIN_TRAINING_WINDOWS = 3
+#: Windows per block of a report built as the rows arrive (``score(client=)``).
+_REPORT_BLOCK = 1024
 
 
 class _Setup:
@@ -348,9 +351,22 @@ class MismatchMonitor(ParamsMixin):
         else:
             from . import cluster
 
-            ends, rows, ts_end = cluster.score_windows(self, y, u, ts, setup, client, progress=progress)
+            ends, ts_end, rows = cluster.score_windows(self, y, u, ts, setup, client, progress=progress)
+            return self._report_in_blocks(ends + t0, ts_end, rows, setup)
         rep, _ = self._report(ends + t0, ts_end, rows, setup.votes.start(setup.parts), setup)
         return rep
+
+    def _report_in_blocks(self, ends, ts, rows, setup: _Setup) -> MonitorReport:
+        """The report of rows that arrive in time order (an iterator), built ``_REPORT_BLOCK`` windows at a time
+        with the votes carried over, so only a block of rows (their estimates) is held at once: the same report
+        as one :meth:`_report` of them all (as :meth:`update` in chunks equals ``score``)."""
+        state = setup.votes.start(setup.parts)
+        reports = []
+        for a in range(0, max(len(ends), 1), _REPORT_BLOCK):
+            block = list(itertools.islice(rows, _REPORT_BLOCK))
+            rep, state = self._report(ends[a:a + len(block)], ts[a:a + len(block)], block, state, setup)
+            reports.append(rep)
+        return MonitorReport.concat(reports)
 
     def _decision(self, part: str, x, setup: _Setup) -> float:
         return float(self.detectors_[part].decision(x[None], variance_factor=setup.variance_factor)[0])
