@@ -44,26 +44,27 @@ def _segment(job: tuple) -> tuple:
     return sim.y, sim.u
 
 
+def _status_mb(key: str) -> float:
+    """A memory figure of this process from /proc/self/status (MB)."""
+    with open("/proc/self/status") as fh:
+        for line in fh:
+            if line.startswith(key + ":"):
+                return int(line.split()[1]) / 1024.0  # kB
+    raise RuntimeError(f"no {key} in /proc/self/status (the benchmark's memory figures need Linux)")
+
+
 def _peak_rss_mb() -> float:
     """This process's peak resident set (MB): VmHWM, the high-water mark of its own memory map since it started.
 
     Not ``getrusage``'s ``ru_maxrss``: Linux carries that over fork and exec, so a worker spawned by the client
     would report the client's peak.
     """
-    with open("/proc/self/status") as fh:
-        for line in fh:
-            if line.startswith("VmHWM:"):
-                return int(line.split()[1]) / 1024.0  # kB
-    raise RuntimeError("no VmHWM in /proc/self/status (the benchmark's memory figures need Linux)")
+    return _status_mb("VmHWM")
 
 
 def _rss_mb() -> float:
     """This process's resident set now (MB): VmRSS."""
-    with open("/proc/self/status") as fh:
-        for line in fh:
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024.0  # kB
-    raise RuntimeError("no VmRSS in /proc/self/status (the benchmark's memory figures need Linux)")
+    return _status_mb("VmRSS")
 
 
 class _MemorySampler(threading.Thread):
