@@ -109,8 +109,8 @@ mod tests {
 
     // [[1, 0, 2], [0, 0, 0], [0, 3, 4]]
     fn example() -> CsrMatrix {
-        CsrMatrix::new(3, 3, &[0, 2, 2, 4], &[0, 2, 1, 2], &[1.0, 2.0, 3.0, 4.0]).unwrap()
-        // ok: test
+        let m = CsrMatrix::new(3, 3, &[0, 2, 2, 4], &[0, 2, 1, 2], &[1.0, 2.0, 3.0, 4.0]);
+        m.unwrap() // ok: test
     }
 
     #[test]
