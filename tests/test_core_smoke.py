@@ -70,6 +70,34 @@ def test_residuals_match_numpy_reference():
     np.testing.assert_array_equal(w.usable_times, ref.usable_times)
 
 
+def test_first_lag_sums_match_numpy_reference():
+    """The sums of the first-lag fit over runs of valid scans and valid bins, against the NumPy oracle."""
+    from cdmpm.model import basis_matrices
+
+    rng = np.random.default_rng(8)
+    m, n, N, p = 15, 5, 90, 4
+    centres = 3.0 * np.arange(n) + 1.2
+    y, u = rng.standard_normal((N, m)), rng.standard_normal((N, n))
+    vb, vs = np.ones(m, bool), np.ones(N, bool)
+    vb[[0, 9]] = False
+    vs[[25, 60]] = False
+    y[:, 0] = np.nan
+    y[25] = np.nan
+    w = _core.Window(y, u, _core.Basis(m, centres, p), 2, 3, 4, vb, vs)
+    ref = reference.NumpyWindow(np.nan_to_num(y), u, basis_matrices(m, centres, p), 2, 3, 4, vb, vs)
+    a, c = np.array([0.2, -0.1, 0.05]), np.exp(-np.arange(p))
+    for f in (0.3, 0.9):
+        got, want = np.array(w.temporal_lag_sums(a, c, f)), np.array(ref.temporal_lag_sums(a, c, f))
+        np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-12 * np.abs(want).max())
+        # The first two are the first-order fit's P(f) and Q(f).
+        P, Q, syt = w.temporal_profile(a, c, np.array([f]))
+        np.testing.assert_allclose(got[[0, 1, 5]], [P[0], Q[0], syt], rtol=1e-12)
+    with pytest.raises(errors.DataError):
+        w.temporal_lag_sums(a, c, float("nan"))
+    with pytest.raises(errors.DimensionError):
+        w.temporal_lag_sums(a[:2], c, 0.5)
+
+
 def test_errors_are_cdmpm_exceptions():
     with pytest.raises(errors.ParameterError):
         _core.Basis(0, np.array([1.0]), 3)

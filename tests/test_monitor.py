@@ -311,10 +311,25 @@ def test_flat_arguments_of_the_first_release_are_deprecated_aliases():
         MismatchMonitor(**kw, bogus=1)
 
 
+def test_a_format_2_summary_monitor_loads_with_the_features_it_was_fitted_on(example2, tmp_path):
+    """Format 2 saved the nonparametric lag ratio as kind "summary"; it loads as "lag_ratio", not as the
+    first-lag share that "summary" means now (a detector fitted on one must not score the other)."""
+    _, _, mon, _ = example2
+    assert mon._setup().features["temporal"].kind == "summary"  # the default
+    js, _ = mon.save(tmp_path / "m")
+    doc = json.loads(js.read_text())
+    assert doc["version"] == 3
+    doc["version"] = 2
+    js.write_text(json.dumps(doc))
+    assert MismatchMonitor.load(tmp_path / "m").features["temporal"].kind == "lag_ratio"
+    assert MismatchMonitor.load(tmp_path / "m").features["spatial"].kind == "summary"
+
+
 def test_a_monitor_saved_by_the_first_release_loads_and_scores_as_it_did(example2):
     _, sim, _, _ = example2
     here = pathlib.Path(__file__).parent / "data"  # written by cdmpm 0.1.0 (format version 1)
     back = MismatchMonitor.load(here / "monitor_v1")
+    assert back.features["temporal"].kind == "lag_ratio"  # what 0.1 called "summary"
     rep = back.score(sim.y[7600:8800], sim.u[7600:8800])
     with np.load(here / "monitor_v1_expected.npz") as want:
         for name in want.files:

@@ -1,6 +1,8 @@
 """Standard errors and intervals of the identification (cdmpm.uncertainty), and model validation on data
 (cdmpm.resid, cdmpm.compare)."""
 
+import dataclasses
+
 import cdmpm
 import numpy as np
 import pytest
@@ -51,6 +53,21 @@ def test_knot_and_pole_intervals_cover_the_truth_in_open_loop(proc, open_loop):
     assert 0.85 <= cover.mean() <= 1.0
     f_cover = np.mean([lo <= proc.pole <= hi for lo, hi in (r.f_ci(0.95) for _, r in open_loop)])
     assert f_cover >= 0.75  # 12 seeds: a 95 % interval misses 2 or more with probability 0.12
+
+
+def test_first_lag_share_is_one_at_the_right_delay_and_zero_a_scan_later(proc, open_loop):
+    """The first-lag share (the temporal part's delay feature) reads 1 when the delay is right, within its
+    interval at about the stated rate, and near 0 when the process's delay is one scan longer than assumed (0.08-0.12
+    in open loop: the pole is then fitted a little slow, 0.925 against 0.909, which leaves a little response at
+    the first lag)."""
+    z = np.array([(r.first_lag_share - 1.0) / r.first_lag_share_se for _, r in open_loop])
+    assert np.all(np.isfinite(z))
+    assert np.mean(np.abs(z) <= 1.96) >= 0.75  # 12 seeds, as for the pole above
+    late = dataclasses.replace(proc, delay=proc.delay + 1)
+    for seed in range(3):
+        sim = cdmpm.simulate(late, 400, controller=None, input_std=0.3, seed=seed)
+        res = identify(sim.y, sim.u, centres=proc.centres, bin_width=proc.bin_width, delay=proc.delay)
+        assert abs(res.first_lag_share) < 0.25 and 1.0 - res.first_lag_share > 20 * res.first_lag_share_se
 
 
 def test_spatial_interval_holds_the_valley_the_knots_cannot_resolve(proc, open_loop):

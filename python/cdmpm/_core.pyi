@@ -145,6 +145,11 @@ class Window:
         """``(P, Q, syt)``: ``P(f) = sum x_f . A y`` and ``Q(f) = sum x_f . x_f`` at each pole of ``fs`` and
         ``syt = sum (A y)^2`` over the rows of ``temporal_fit``, whose whole sum of squares at ``(h, f)`` is
         ``syt - 2 h P(f) + h^2 Q(f)``."""
+    def temporal_lag_sums(self, a: _F, c: _F, f: float) -> tuple[float, float, float, float, float, float]:
+        """``(P, Q, Ps, Qxs, Qss, syt)`` of the first-lag fit at the pole ``f``: ``A y = alpha x_f + gamma s``
+        with ``s(t) = (A G(c) u)(t - d)`` and ``x_f`` of ``temporal_fit``; ``P = sum x_f . A y``, ``Q = sum x_f .
+        x_f``, ``Ps = sum s . A y``, ``Qxs = sum x_f . s``, ``Qss = sum s . s`` over its rows, ``syt = sum (A
+        y)^2``."""
     def temporal_fit(self, a: _F, c: _F, f_min: float, f_max: float) -> tuple[float, float, float]:
         """Pooled first-order output-error fit of ``A y = h / (1 - f q^-1) A G(c) u(t - d)``; returns ``(h, f, sse)``.
 

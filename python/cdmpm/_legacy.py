@@ -1,5 +1,6 @@
-"""Monitors saved by the first release (format version 1: flat parameters, no stream state), upgraded to the
-document and arrays of format 2 so that one loader reads both."""
+"""Monitors saved by earlier releases, upgraded so that one loader reads them all: format 1 (the first release:
+flat parameters, no stream state) to the document and arrays of format 2, and format 2 to 3 (the temporal
+features saved as ``"summary"`` were the nonparametric lag ratio, ``"lag_ratio"`` since format 3)."""
 
 from __future__ import annotations
 
@@ -55,3 +56,13 @@ def upgrade_v1(cls, doc: dict, arrays: dict) -> tuple:
     new_arrays.update(state_y=np.zeros((0, int(n_bins))), state_u=np.zeros((0, setup.nominal.centres.size)),
                       state_ts=np.zeros(0))
     return new_doc, new_arrays
+
+
+def upgrade_v2(doc: dict) -> dict:
+    """The document of format 3 for one of format 2 (or 1, upgraded): a temporal part saved with ``kind="summary"``
+    was fitted on ``[logit f, ir_d / ir_(d+1)]``, which format 3 calls ``"lag_ratio"``."""
+    doc = copy.deepcopy(doc)
+    for f in doc["params"]["features"]:
+        if f.get("part") == "temporal" and f.get("params", {}).get("kind") == "summary":
+            f["params"]["kind"] = "lag_ratio"
+    return doc

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import abc
 from dataclasses import dataclass, field, replace
+from typing import Any
 
 import numpy as np
 
@@ -67,6 +68,8 @@ class WindowEstimate:
         the identifier did not estimate it).
     alignment_c, alignment_c_als : ndarray of shape (p,)
         The knots fitted with the estimated mapping, after and before step 6 (NaN likewise).
+    first_lag_share, first_lag_share_se : float
+        As in :class:`cdmpm.IdentificationResult` (NaN in records written before it was kept).
     """
 
     a: np.ndarray
@@ -85,13 +88,17 @@ class WindowEstimate:
     alignment_se: np.ndarray = field(default_factory=lambda: np.full(2, np.nan))
     alignment_c: np.ndarray = field(default_factory=lambda: np.zeros(0))
     alignment_c_als: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    first_lag_share: float = float("nan")
+    first_lag_share_se: float = float("nan")
 
     _ARRAYS = ("a", "b", "c", "c_als", "spatial", "spatial_se", "alignment", "alignment_se", "alignment_c",
                "alignment_c_als")
     # Arrays added after the first records were written: (name, shape of a missing one given p).
     _LATER = {"alignment": lambda p: (2,), "alignment_se": lambda p: (2,), "alignment_c": lambda p: (p,),
               "alignment_c_als": lambda p: (p,)}
-    _SCALARS = ("f", "h", "delay", "excitation", "identifiable", "f_se")
+    _SCALARS = ("f", "h", "delay", "excitation", "identifiable", "f_se", "first_lag_share", "first_lag_share_se")
+    # Scalars added after the first records were written (NaN in a record without them).
+    _LATER_SCALARS = ("first_lag_share", "first_lag_share_se")
 
     @classmethod
     def from_result(cls, res) -> WindowEstimate:
@@ -106,7 +113,8 @@ class WindowEstimate:
         return cls(np.asarray(res.a, float), np.asarray(res.b, float), np.asarray(res.c, float),
                    np.asarray(res.c_als, float), float(res.f), float(res.h), int(res.delay),
                    np.array([s.gain, s.width, s.divergence, s.attenuation]), float(res.diagnostics.excitation), True,
-                   float(res.f_se), res.spatial_se.as_array() if res.covariance else np.full(4, np.nan), **mapping)
+                   float(res.f_se), res.spatial_se.as_array() if res.covariance else np.full(4, np.nan), **mapping,
+                   first_lag_share=float(res.first_lag_share), first_lag_share_se=float(res.first_lag_share_se))
 
     @property
     def has_alignment(self) -> bool:
@@ -155,15 +163,20 @@ class WindowEstimate:
         p = np.asarray(arrays["c"]).shape[1] if n else 0
         later = {k: (arrays[k] if k in arrays else np.full((n, *shape(p)), np.nan))
                  for k, shape in WindowEstimate._LATER.items()}
+        scalars = {k: (arrays[k] if k in arrays else np.full(n, np.nan)) for k in WindowEstimate._LATER_SCALARS}
+
+        def added(i: int) -> dict[str, Any]:
+            return {**{k: np.asarray(v[i], float) for k, v in later.items()},
+                    **{k: float(v[i]) for k, v in scalars.items()}}
+
         return [WindowEstimate(row("a", i), row("b", i), row("c", i), row("c_als", i), float(arrays["f"][i]),
                                float(arrays["h"][i]), int(arrays["delay"][i]), row("spatial", i),
                                float(arrays["excitation"][i]), bool(arrays["identifiable"][i]), float(f_se[i]),
-                               np.asarray(spatial_se[i], float),
-                               **{k: np.asarray(v[i], float) for k, v in later.items()}) for i in range(n)]
+                               np.asarray(spatial_se[i], float), **added(i)) for i in range(n)]
 
 
 #: The temporal feature vectors :func:`temporal_features` can build.
-TEMPORAL_KINDS = ("summary", "pole", "parametric", "nonparametric", "combined")
+TEMPORAL_KINDS = ("summary", "lag_ratio", "pole", "parametric", "nonparametric", "combined")
 #: The spatial feature vectors :func:`spatial_features` can build.
 SPATIAL_KINDS = ("summary", "nonparametric", "rescaled")
 
@@ -171,13 +184,16 @@ SPATIAL_KINDS = ("summary", "nonparametric", "rescaled")
 def temporal_features(res, n: int, kind: str, *, n_nonparametric: int | None = None) -> np.ndarray:
     """Temporal feature vector of an :class:`~cdmpm.IdentificationResult` or :class:`WindowEstimate`.
 
-    ``"summary"``: :func:`temporal_summary` (2 values); ``"pole"``: its first value, ``logit f``;
+    ``"summary"``: :func:`temporal_summary` (2 values); ``"lag_ratio"``: the first release's summary, ``[logit f,
+    ir_d / ir_(d+1)]`` of the nonparametric response; ``"pole"``: the first value of either, ``logit f``;
     ``"parametric"``: the unit-gain IR of ``q^-d h / (1 - f q^-1)`` (``n`` values); ``"nonparametric"``: the
     unit-gain IR of ``q^-d B(q) / A(q)`` (``n`` values); ``"combined"``: the parametric IR (``n`` values)
     followed by the first ``n_nonparametric`` (default ``n``) values of the nonparametric one.
     """
     if kind == "summary":
         return temporal_summary(res)
+    if kind == "lag_ratio":
+        return temporal_lag_ratio(res)
     if kind == "pole":
         return temporal_summary(res)[:1]
     if kind == "parametric":
@@ -191,13 +207,25 @@ def temporal_features(res, n: int, kind: str, *, n_nonparametric: int | None = N
     raise ValueError(f"unknown temporal feature kind {kind!r}; use one of {TEMPORAL_KINDS}")
 
 
-def temporal_summary(res) -> np.ndarray:
-    """``[logit f, ir_d / ir_(d+1)]``: the first-order pole on a scale where its spread is symmetric, and the
-    ratio of the first two lags of the nonparametric unit-gain response (which a longer delay lowers)."""
+def _logit_pole(res) -> float:
     f = float(np.clip(res.f, 1e-12, 1 - 1e-12))
+    return float(np.log(f / (1.0 - f)))
+
+
+def temporal_summary(res) -> np.ndarray:
+    """``[logit f, first-lag share]``: the first-order pole on a scale where its spread is symmetric, and the
+    response at the delay relative to the first-order model's (``first_lag_share``: 1 with the nominal delay, 0
+    when the delay is a scan longer). Both come from the output-error fit, which a change of the noise model
+    alone leaves in place (docs/monitoring.md)."""
+    return np.array([_logit_pole(res), float(res.first_lag_share)])
+
+
+def temporal_lag_ratio(res) -> np.ndarray:
+    """``[logit f, ir_d / ir_(d+1)]``: the pole, and the ratio of the first two lags of the nonparametric
+    unit-gain response ``B / A`` (which a longer delay lowers, and a change of the noise model moves too)."""
     d = int(res.delay)
     ir = res.temporal_impulse_response(d + 2, parametric=False)
-    return np.array([np.log(f / (1.0 - f)), ir[d] / ir[d + 1] if ir[d + 1] != 0 else np.nan])
+    return np.array([_logit_pole(res), ir[d] / ir[d + 1] if ir[d + 1] != 0 else np.nan])
 
 
 def spatial_summary(res, n_local: int) -> np.ndarray:
@@ -319,8 +347,9 @@ class TemporalFeatures(FeatureMap):
 
     Parameters
     ----------
-    kind : {"summary", "pole", "parametric", "nonparametric", "combined"}
-        Default ``"summary"``, ``[logit f, ir_d / ir_(d+1)]`` (docs/monitoring.md).
+    kind : {"summary", "lag_ratio", "pole", "parametric", "nonparametric", "combined"}
+        Default ``"summary"``, ``[logit f, first-lag share]`` (:func:`temporal_summary`, docs/monitoring.md);
+        ``"lag_ratio"`` the first release's ``[logit f, ir_d / ir_(d+1)]``.
     n_lags : int
         Impulse-response length of the IR kinds (lag 0 first, default 50, at least ``delay + 1``).
     n_nonparametric : int
@@ -342,8 +371,8 @@ class TemporalFeatures(FeatureMap):
         check_int(self.n_nonparametric, "n_nonparametric", minimum=nominal.delay + 1)
 
     def size(self, nominal) -> int:
-        return {"summary": 2, "pole": 1, "parametric": int(self.n_lags), "nonparametric": int(self.n_lags),
-                "combined": int(self.n_lags) + int(self.n_nonparametric)}[self.kind]
+        return {"summary": 2, "lag_ratio": 2, "pole": 1, "parametric": int(self.n_lags),
+                "nonparametric": int(self.n_lags), "combined": int(self.n_lags) + int(self.n_nonparametric)}[self.kind]
 
     def __call__(self, est, nominal) -> np.ndarray:
         return temporal_features(est, int(self.n_lags), self.kind, n_nonparametric=int(self.n_nonparametric))

@@ -56,7 +56,9 @@ def _fingerprint_of(options: tuple) -> str:
     for key, default in (("alignment", None), ("shape_at_mapping", True)):
         if settings.get(key) == default:
             settings.pop(key)
-    return json.dumps({"version": __version__, **{k: repr(v) for k, v in settings.items()}}, sort_keys=True)
+    # The estimate's format: 2 keeps the first-lag share, which records of format 1 lack.
+    return json.dumps({"version": __version__, "estimate_format": 2, **{k: repr(v) for k, v in settings.items()}},
+                      sort_keys=True)
 
 
 def cache_path(cache_dir, condition: str, case: str, seed: int) -> pathlib.Path:

@@ -174,6 +174,10 @@ class IdentificationResult:
     alignment : AlignmentEstimate or None
         The window's mapping error (``identify(..., alignment=True)``; None otherwise): ``delta0``, ``delta1``,
         their standard errors, and the knots at the estimated mapping (``c`` in the units of ``c_als``).
+    first_lag_share : float
+        The response at the delay relative to the first-order model's, with the first lag free
+        (:func:`cdmpm.uncertainty.first_lag_share`): about 1 when the delay is right, about 0 when the process's
+        delay is one scan longer than ``delay``.
     """
 
     spatial: SpatialParams
@@ -193,6 +197,7 @@ class IdentificationResult:
     covariance: dict = field(default_factory=dict, repr=False)
     centres: np.ndarray | None = field(default=None, repr=False)
     alignment: AlignmentEstimate | None = None
+    first_lag_share: float = float("nan")
 
     # -- standard errors and intervals (cdmpm.uncertainty) ------------------------------------------------------
 
@@ -222,6 +227,12 @@ class IdentificationResult:
     def f_se(self) -> float:
         """Standard error of the pole ``f`` (NaN when ``f`` is at its bounds)."""
         return float(np.sqrt(self.covariance["h_f"][1, 1])) if "h_f" in self.covariance else float("nan")
+
+    @property
+    def first_lag_share_se(self) -> float:
+        """Standard error of ``first_lag_share`` (NaN when it is undetermined)."""
+        var = self.covariance.get("first_lag_share", float("nan"))
+        return float(np.sqrt(var)) if var >= 0 else float("nan")
 
     @property
     def spatial_se(self) -> SpatialParams:
@@ -491,6 +502,8 @@ def identify(
     products = uncertainty.lag_products(e_full, v_full)
     covariance["row_correlation"] = uncertainty.row_correlation_factor(e_full, v_full, products=products)
     covariance["h_f"] = covariance["h_f"] * covariance["row_correlation"]
+    first_lag, first_lag_var = uncertainty.first_lag_share(win.temporal_lag_sums(a, c_als, f), int(win.n_rows))
+    covariance["first_lag_share"] = first_lag_var * covariance["row_correlation"]
     step6 = h / (1.0 - f) * gain_units  # from the normalised c_als to c
     c = c_als * step6
     f_window = f
@@ -551,7 +564,7 @@ def identify(
         spatial=spatial, f=float(f), h=float(h), delay=delay, a=a, b=b, c=c, c_als=c_als, residuals=residuals,
         loss_history=np.asarray(als["loss"]) * power, fit_history=np.asarray(als["fit"]) * power,
         regularization=als["regularization"], diagnostics=diagnostics, bin_width=bin_width, covariance=covariance,
-        centres=centres, alignment=mapping,
+        centres=centres, alignment=mapping, first_lag_share=first_lag,
     )
 
 

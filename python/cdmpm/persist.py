@@ -23,7 +23,10 @@ from .votes import VoteRule, VoteState
 from .windows import WindowIdentifier
 
 FORMAT = "cdmpm.MismatchMonitor"
-FORMAT_VERSION = 2
+FORMAT_VERSION = 3
+# Version 3: the temporal kind "summary" is [logit f, first-lag share]; what versions 1 and 2 saved as "summary"
+# (and fitted their detectors on) is now "lag_ratio", and they load as that.
+_READS = (1, 2, FORMAT_VERSION)
 
 
 def save(mon, path, *, overwrite: bool = False) -> tuple:
@@ -74,8 +77,8 @@ def load(cls, path):
     if not isinstance(doc, dict) or doc.get("format") != FORMAT:
         raise DataError(f"{js} is not a saved MismatchMonitor")
     version = doc.get("version")
-    if version not in (1, FORMAT_VERSION):
-        raise DataError(f"{js} has format version {version!r}; this cdmpm reads 1 and {FORMAT_VERSION}")
+    if version not in _READS:
+        raise DataError(f"{js} has format version {version!r}; this cdmpm reads versions {_READS}")
     try:
         with open(nz, "rb") as fh:  # opened here so that it is closed even when numpy fails to read it
             npz = np.load(fh, allow_pickle=False)
@@ -89,6 +92,8 @@ def load(cls, path):
             doc, arrays = _legacy.upgrade_v1(cls, doc, arrays)
         elif "npz_sha256" not in doc:
             raise DataError(f"{js} does not record the SHA-256 of its NPZ file")
+        if version < 3:
+            doc = _legacy.upgrade_v2(doc)
         return _load_v2(cls, doc, arrays, js, nz)
     except (KeyError, TypeError, ValueError, AttributeError, IndexError) as exc:
         if isinstance(exc, (DataError, ParameterError, DimensionError)):

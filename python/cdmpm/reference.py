@@ -146,6 +146,17 @@ class NumpyWindow:
         return (np.array([float(np.sum(x * ytt)) for x in xs]), np.array([float(np.sum(x * x)) for x in xs]),
                 float(np.sum(ytt * ytt)))
 
+    def temporal_lag_sums(self, a, c, f):
+        """``(P, Q, Ps, Qxs, Qss, syt)`` of the first-lag fit at the pole ``f`` (``A y = alpha x_f + gamma s``,
+        ``s(t) = (A G(c) u)(t - d)``)."""
+        xf, ytt = self._temporal_parts(a, c)
+        x = xf(float(f))
+        A = np.concatenate([[1.0], np.asarray(a, dtype=float)])
+        ut = signal.lfilter(A, [1.0], self._w(c)[:, self.valid_bins], axis=0)
+        s = ut[self.usable_times - self.delay]
+        return (float(np.sum(x * ytt)), float(np.sum(x * x)), float(np.sum(s * ytt)), float(np.sum(x * s)),
+                float(np.sum(s * s)), float(np.sum(ytt * ytt)))
+
     def _temporal_parts(self, a, c):
         """``x_f(f)`` at the usable times, and the target ``A y`` there."""
         a = np.asarray(a, dtype=float)

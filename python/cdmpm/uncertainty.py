@@ -9,14 +9,16 @@ What :func:`cdmpm.identify` computes, in the window's RMS-normalised units (``id
 - ``(h, f)`` of the first-order fit (step 5): ``2 sigma2 H^-1`` with ``H`` the Hessian of its sum of squares in
   ``(h, f)``, from that sum's terms at ``f`` and ``f +- delta`` (the core's ``temporal_profile``) and
   ``sigma2 = sse / (n_rows - 2)``;
+- the first-lag share of the temporal response (:func:`first_lag_share`): the least-squares variance of its two
+  coefficients at the fitted pole, by the delta method;
 - ``c = c_als * g`` with the steady-state gain ``g = h / (1 - f)`` (step 6): ``g^2 Cov(c_als) + c_als c_als' Var(g)``;
 - ``theta_S`` (step 7, unweighted least squares to the knots): ``J^+ Cov(c) J^+'`` with ``J`` the Jacobian of
   the knots in ``theta_S`` (central differences) and ``J^+`` its pseudo-inverse, so that a direction the knots do
   not determine gets a large standard error rather than an error.
 
-Each block is conditional on the others' estimates (the alternating fit's blocks). The pole's covariance is
-multiplied by :func:`row_correlation_factor` (bins of one scan are correlated rows); the other blocks take the
-rows as independent. ``docs/uncertainty.md`` has the coverage measured over seeds.
+Each block is conditional on the others' estimates (the alternating fit's blocks). The pole's covariance and the
+first-lag share's variance are multiplied by :func:`row_correlation_factor` (bins of one scan are correlated
+rows); the other blocks take the rows as independent. ``docs/uncertainty.md`` has the coverage measured over seeds.
 """
 
 from __future__ import annotations
@@ -26,8 +28,8 @@ from scipy import stats
 
 from .model import SpatialParams, spatial_knots
 
-__all__ = ["posterior_covariance", "normalised_covariance", "temporal_covariance", "spatial_covariance",
-           "interval"]
+__all__ = ["posterior_covariance", "normalised_covariance", "temporal_covariance", "first_lag_share",
+           "spatial_covariance", "interval"]
 
 
 def posterior_covariance(gram: np.ndarray, penalty: np.ndarray, s2: float) -> np.ndarray:
@@ -74,6 +76,37 @@ def temporal_covariance(profile, f: float, h: float, sse: float, n_rows: int, f_
     if not (cov[0, 0] > 0 and cov[1, 1] > 0):
         return np.full((2, 2), np.nan)
     return cov
+
+
+def first_lag_share(sums, n_rows: int) -> tuple:
+    """The response at the delay relative to the first-order model's, and its variance: ``(share, variance)``.
+
+    At the fitted pole ``f``, the first-order model ``h / (1 - f q^-1) q^-d`` gets a free first lag:
+    ``A y = alpha x_f + gamma s + e`` with ``s(t) = (A G(c) u)(t - d)``, the impulse response
+    ``(alpha + gamma, alpha f, alpha f^2, ...)``. The share is ``(alpha + gamma) / alpha``: 1 for a first-order
+    response with the nominal delay, 0 when the true delay is one scan longer (the response then starts a lag
+    later). It is an output-error estimate with the window's ``A`` as the prefilter, so a change of the noise
+    model alone does not move it as it moves the nonparametric ``B / A`` (docs/monitoring.md).
+
+    ``sums`` = ``(P, Q, Ps, Qxs, Qss, syt)`` of the core's ``Window.temporal_lag_sums``; ``n_rows`` the fit's
+    pooled rows. The variance is ``J s2 M^-1 J'`` (``M`` the 2 x 2 normal matrix, ``s2 = sse / (n_rows - 2)``,
+    ``J`` the gradient of the share in ``(alpha, gamma)``), for independent rows. NaN when the normal matrix is
+    singular or ``alpha`` is zero.
+    """
+    P, Q, Ps, Qxs, Qss, syt = (float(v) for v in sums)
+    M = np.array([[Q, Qxs], [Qxs, Qss]])
+    r = np.array([P, Ps])
+    try:
+        alpha, gamma = np.linalg.solve(M, r)
+        M_inv = np.linalg.inv(M)
+    except np.linalg.LinAlgError:
+        return float("nan"), float("nan")
+    if not (np.isfinite(alpha) and alpha != 0.0):
+        return float("nan"), float("nan")
+    sse = max(syt - float(alpha * P + gamma * Ps), 0.0)  # at the least-squares optimum
+    s2 = sse / max(int(n_rows) - 2, 1)
+    J = np.array([-gamma / alpha**2, 1.0 / alpha])
+    return float(1.0 + gamma / alpha), float(s2 * J @ M_inv @ J)
 
 
 def row_correlation_factor(e: np.ndarray, v: np.ndarray, max_lag: int = 10, products=None) -> float:

@@ -173,6 +173,55 @@ pub(crate) fn profile(
     Ok((p, q, prep.syt))
 }
 
+/// The sums of the first-lag fit at the pole `f`: `yt = alpha x_f + gamma s + e`, with `s(t) = ut(t - d)` the
+/// filtered input at the delay itself (the regressors span the model `(alpha + gamma + alpha f q^-1 + ...)` of a
+/// first-order response whose first lag is free). Returns `[P, Q, Ps, Qxs, Qss, syt]`: `P = sum x_f . yt`,
+/// `Q = sum x_f^2`, `Ps = sum s . yt`, `Qxs = sum x_f . s`, `Qss = sum s^2` over the rows of the fit, and
+/// `sum yt^2`. One plain pass over the prepared data (it runs once per window, after the fit).
+pub(crate) fn lag_sums(w: &Window, a: &[f64], c: &[f64], f: f64) -> Result<[f64; 6]> {
+    w.check_a_pub(a)?;
+    let g = w.basis().pair_values(c)?;
+    check_finite("f", &[f], 1)?;
+    let prep = prepare(w, a, &g);
+    let np = prep.n_pad;
+    // Per-lane sums (independent, so the loops vectorise), reduced in a fixed order at the end.
+    let mut acc = vec![[0.0f64; 5]; np];
+    let (mut x, mut mx) = (vec![0.0; np], vec![0.0; np]);
+    for r in &prep.runs {
+        x.iter_mut().for_each(|v| *v = 0.0);
+        mx.iter_mut().for_each(|v| *v = 0.0);
+        for k in 0..r.n_rec {
+            let row = (r.s_row + k) * np;
+            let (s, ms) = (&prep.s[row..row + np], &prep.ms[row..row + np]);
+            for j in 0..np {
+                x[j] = f * x[j] + s[j];
+                mx[j] = f * mx[j] + ms[j];
+            }
+            if k < r.n_pre {
+                continue;
+            }
+            let grow = (r.g_row + k - r.n_pre) * np;
+            let gy = &prep.gy[grow..grow + np];
+            for j in 0..np {
+                let l = &mut acc[j];
+                l[0] += x[j] * gy[j];
+                l[1] += x[j] * mx[j];
+                l[2] += s[j] * gy[j];
+                l[3] += x[j] * ms[j];
+                l[4] += s[j] * ms[j];
+            }
+        }
+    }
+    let mut out = [0.0f64; 6];
+    for l in &acc {
+        for k in 0..5 {
+            out[k] += l[k];
+        }
+    }
+    out[5] = prep.syt;
+    Ok(out)
+}
+
 fn prepare(w: &Window, a: &[f64], g: &[f64]) -> Prepared {
     let o = w.orders();
     let parts = w.parts();
@@ -505,6 +554,21 @@ mod tests {
         );
         assert!(sse(1) > sse(0) && sse(2) > sse(1));
         assert_eq!(pp.len(), 3);
+        // The first-lag fit of an exact first-order response: gamma = 0, so the share is 1, and its first two
+        // sums are the profile's P and Q.
+        let s = w.temporal_lag_sums(&a, &c, fit.f).unwrap(); // ok: test
+        let (pq, qq0) = (pp[0], qq[0]);
+        assert!(
+            (s[0] - pq).abs() < 1e-12 * pq.abs().max(1.0)
+                && (s[1] - qq0).abs() < 1e-12 * qq0.max(1.0)
+        );
+        let det = s[1] * s[4] - s[3] * s[3];
+        let gamma = (s[1] * s[2] - s[3] * s[0]) / det;
+        let alpha = (s[4] * s[0] - s[3] * s[2]) / det;
+        assert!(
+            (alpha - h0).abs() < 1e-6 && gamma.abs() < 1e-6,
+            "alpha {alpha} gamma {gamma}"
+        );
     }
 
     #[test]
@@ -540,5 +604,13 @@ mod tests {
         ));
         let fit = w.temporal_fit(&[0.1], &[1.0; 3], 0.5, 0.5).unwrap(); // ok: test
         assert_eq!(fit.f, 0.5);
+        assert!(matches!(
+            w.temporal_lag_sums(&[0.1], &[1.0; 3], f64::INFINITY),
+            Err(CoreError::NotFinite { .. })
+        ));
+        assert!(matches!(
+            w.temporal_lag_sums(&[], &[1.0; 3], 0.5),
+            Err(CoreError::Dimension { name: "a", .. })
+        ));
     }
 }

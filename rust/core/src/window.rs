@@ -586,6 +586,11 @@ impl Window {
         crate::temporal::profile(self, a, c, fs)
     }
 
+    /// `[P, Q, Ps, Qxs, Qss, syt]` of the first-lag fit at the pole `f` (see [`crate::temporal::lag_sums`]).
+    pub fn temporal_lag_sums(&self, a: &[f64], c: &[f64], f: f64) -> Result<[f64; 6]> {
+        crate::temporal::lag_sums(self, a, c, f)
+    }
+
     // Accessors used by the temporal fit.
     pub(crate) fn parts(&self) -> WindowParts<'_> {
         WindowParts {

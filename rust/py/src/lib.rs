@@ -467,6 +467,17 @@ impl PyWindow {
         Ok((p.into_pyarray(py), q.into_pyarray(py), syt))
     }
 
+    fn temporal_lag_sums(
+        &self,
+        py: Python<'_>,
+        a: PyReadonlyArray1<'_, f64>,
+        c: PyReadonlyArray1<'_, f64>,
+        f: f64,
+    ) -> CoreResult<[f64; 6]> {
+        let (a, c) = (slice1(&a), slice1(&c));
+        Ok(py.detach(|| self.inner.temporal_lag_sums(&a, &c, f))?)
+    }
+
     fn __repr__(&self) -> String {
         let o = self.inner.orders();
         format!(
