@@ -1,6 +1,9 @@
 """Markdown tables of the condition grid for docs/monitoring.md, from the cached runs (see benches/study_grid.py).
 
-    python benches/grid_tables.py [--cache .cache/grid] [--n-seeds 20]
+    python benches/grid_tables.py [--cache .cache/grid] [--n-seeds 20] [--identify-option recentre=False]
+
+(``--identify-option``: the identification settings the cache was made with, as ``cdmpm study`` takes them; a
+cache made before ``recentre`` existed needs ``recentre=False``.)
 
 Scores the cached grid with each monitor variant compared in docs/monitoring.md and prints: the worst condition
 and grid mean per acceptance measure for every variant, the default's detection and delay per case, and the
@@ -10,6 +13,7 @@ realised false-alarm rates for several targets. Needs the identified grid in the
 from __future__ import annotations
 
 import argparse
+import ast
 
 import numpy as np
 from cdmpm import grid
@@ -23,6 +27,7 @@ VARIANTS = {
     "calibrated Gaussian, first-round features": dict(FIRST_ROUND_FEATURES),
     "calibrated SVM, summary features": dict(detector__kind="svm"),
     "default (calibrated Gaussian, summary features)": {},
+    "default with 0.2's temporal features (the nonparametric lag ratio)": dict(features__temporal__kind="lag_ratio"),
     "default, features averaged over 3 windows": dict(votes__n_average=3),
 }
 PROCESS = ("gain_x1.5", "width_x1.5", "time_constant_x2", "delay_plus_1", "noise_and_width")
@@ -48,12 +53,17 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cache", default=".cache/grid")
     ap.add_argument("--n-seeds", type=int, default=20)
+    ap.add_argument("--identify-option", action="append", default=[], metavar="NAME=VALUE")
     args = ap.parse_args(argv)
     seeds = range(args.n_seeds)
+    identify_options = {}
+    for text in args.identify_option:
+        name, _, value = text.partition("=")
+        identify_options[name] = ast.literal_eval(value)
 
     def table(options):
         return grid.summarise(grid.run_grid(None, None, seeds, cache_dir=args.cache, options=options,
-                                            identify=False))
+                                            identify_options=identify_options or None, identify=False))
 
     tables = {name: table(opts) for name, opts in VARIANTS.items()}
     names = list(measures(next(iter(tables.values()))))

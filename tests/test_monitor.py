@@ -321,8 +321,9 @@ def test_a_format_2_summary_monitor_loads_with_the_features_it_was_fitted_on(exa
     assert doc["version"] == 3
     doc["version"] = 2
     js.write_text(json.dumps(doc))
-    assert MismatchMonitor.load(tmp_path / "m").features["temporal"].kind == "lag_ratio"
-    assert MismatchMonitor.load(tmp_path / "m").features["spatial"].kind == "summary"
+    back = MismatchMonitor.load(tmp_path / "m")
+    assert back.features["temporal"].kind == "lag_ratio" and back.features["spatial"].kind == "summary"
+    assert back.identifier.recentre is False and back.identifier_.recentre is False  # as format 2 identified
 
 
 def test_a_monitor_saved_by_the_first_release_loads_and_scores_as_it_did(example2):
@@ -330,6 +331,7 @@ def test_a_monitor_saved_by_the_first_release_loads_and_scores_as_it_did(example
     here = pathlib.Path(__file__).parent / "data"  # written by cdmpm 0.1.0 (format version 1)
     back = MismatchMonitor.load(here / "monitor_v1")
     assert back.features["temporal"].kind == "lag_ratio"  # what 0.1 called "summary"
+    assert back.identifier_.recentre is False
     rep = back.score(sim.y[7600:8800], sim.u[7600:8800])
     with np.load(here / "monitor_v1_expected.npz") as want:
         for name in want.files:
@@ -394,6 +396,7 @@ def test_not_identifiable_windows_are_never_mismatch(example2):
     ({"features": {"spatial": cdmpm.SpatialFeatures(kind="knots")}}, "kind"),
     ({"identifier": WindowIdentifier(priors="never")}, "priors"),
     ({"identifier": WindowIdentifier(operating_point="median")}, "operating_point"),
+    ({"identifier": WindowIdentifier(recentre="yes")}, "recentre"),
     ({"identifier": {"na": 3}}, "identifier"),
     ({"n_jobs": 0}, "n_jobs"),
     ({"n_jobs": 1.5}, "n_jobs"),
@@ -442,6 +445,36 @@ def test_operating_point_comes_from_the_training_period(example2):
     window = make_monitor(proc, identifier=WindowIdentifier(operating_point="window"))
     window.fit(sim.y[a:a + 1500], sim.u[a:a + 1500])
     assert window.identifier_.offsets_ is None and window.identifier.operating_point == "window"
+
+
+def test_an_operating_point_the_window_contradicts_is_moved_toward_its_means(example2):
+    """recentre: offsets the window's noise model explains leave the window as it was, bit for bit; an operating
+    point off by more than the noise allows is moved most of the way to the window's means, which takes the
+    pole back toward its estimate at the true operating point."""
+    from cdmpm.windows import recentring
+
+    scen, sim, mon, _ = example2
+    nominal = mon._setup().nominal
+    y0, u0 = mon.identifier_.offsets_
+    yw, uw = sim.y[3000:3400], sim.u[3000:3400]
+    plain = WindowIdentifier(recentre=False)
+    plain.offsets_, plain.regularization_ = (y0, u0), None
+    moving = WindowIdentifier()
+    moving.offsets_, moving.regularization_ = (y0, u0), None
+    res = plain.identify(yw, uw, nominal)
+    assert recentring(yw, y0, res) == 0.0
+    same, ref = moving.estimate(yw, uw, nominal), plain.estimate(yw, uw, nominal)
+    for name in ("a", "b", "c", "f", "first_lag_share", "spatial"):
+        np.testing.assert_array_equal(getattr(same, name), getattr(ref, name), err_msg=name)
+    # An operating point off by 0.01 per bin: offsets with about 4 times the energy the window's noise explains,
+    # so the share is about 1 - 1/4.
+    off = y0 + 0.01 * np.random.default_rng(0).standard_normal(y0.size)
+    plain.offsets_, moving.offsets_ = (off, u0), (off, u0)
+    wrong = plain.identify(yw, uw, nominal)
+    share = recentring(yw, off, wrong)
+    assert 0.6 < share < 0.9
+    moved = moving.identify(yw, uw, nominal)
+    assert abs(moved.f - res.f) < 0.5 * abs(wrong.f - res.f)
 
 
 def test_calibration_is_reported_on_the_monitor_and_in_the_summary(example2):

@@ -1,6 +1,7 @@
-"""Monitors saved by earlier releases, upgraded so that one loader reads them all: format 1 (the first release:
-flat parameters, no stream state) to the document and arrays of format 2, and format 2 to 3 (the temporal
-features saved as ``"summary"`` were the nonparametric lag ratio, ``"lag_ratio"`` since format 3)."""
+"""Monitors saved by earlier releases, upgraded so that one loader reads them all and scores as they did: format 1
+(the first release: flat parameters, no stream state) to the document and arrays of format 2, and format 2 to 3
+(the temporal features saved as ``"summary"`` were the nonparametric lag ratio, ``"lag_ratio"`` since format 3;
+the windows were identified without recentring)."""
 
 from __future__ import annotations
 
@@ -60,8 +61,10 @@ def upgrade_v1(cls, doc: dict, arrays: dict) -> tuple:
 
 def upgrade_v2(doc: dict) -> dict:
     """The document of format 3 for one of format 2 (or 1, upgraded): a temporal part saved with ``kind="summary"``
-    was fitted on ``[logit f, ir_d / ir_(d+1)]``, which format 3 calls ``"lag_ratio"``."""
+    was fitted on ``[logit f, ir_d / ir_(d+1)]``, which format 3 calls ``"lag_ratio"``; and its windows were
+    identified without recentring (``WindowIdentifier(recentre=False)``), as they go on being."""
     doc = copy.deepcopy(doc)
+    doc["identifier"]["params"]["recentre"] = False
     for f in doc["params"]["features"]:
         if f.get("part") == "temporal" and f.get("params", {}).get("kind") == "summary":
             f["params"]["kind"] = "lag_ratio"

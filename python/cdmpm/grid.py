@@ -53,7 +53,8 @@ def _fingerprint_of(options: tuple) -> str:
     mon = MismatchMonitor(centres=[0.0], bin_width=1.0)
     settings = {"window": mon.window, "step": mon.step, **WindowIdentifier(**dict(options)).get_params()}
     # Settings added later leave the fingerprint of their default unchanged, so existing caches stay valid.
-    for key, default in (("alignment", None), ("shape_at_mapping", True)):
+    # (recentre=False is how every window was identified before the setting existed.)
+    for key, default in (("alignment", None), ("shape_at_mapping", True), ("recentre", False)):
         if settings.get(key) == default:
             settings.pop(key)
     # The estimate's format: 2 keeps the first-lag share, which records of format 1 lack.

@@ -18,7 +18,7 @@ from .features import Nominal, WindowEstimate
 from .identify import Regularization, identify
 from .model import SpatialParams
 
-__all__ = ["WindowIdentifier", "window_ends"]
+__all__ = ["WindowIdentifier", "moved_offsets", "recentring", "window_ends"]
 
 PRIORS = ("window", "training", "none")
 OPERATING_POINTS = ("training", "window", "none")
@@ -35,6 +35,45 @@ def column_means(x: np.ndarray) -> np.ndarray:
     count = finite.sum(axis=0)
     total = np.where(finite, x, 0.0).sum(axis=0)
     return np.where(count > 0, total / np.maximum(count, 1), 0.0)
+
+
+#: A window's offsets from the operating point count as evidence that it is off when their energy is at least
+#: this multiple of what the window's noise model explains (normal closed-loop windows: 0.6-1.0).
+RECENTRE_RATIO = 2.0
+
+
+def recentring(yw, y_offset, res) -> float:
+    """How far to move the operating point toward a window's means: 0, or the empirical-Bayes share
+    ``1 - pred / obs`` when ``obs >= RECENTRE_RATIO * pred``.
+
+    ``obs`` is the mean over the fit's bins of ``(mean_t y_i - y_offset_i)^2``; ``pred = s2 / (A(1)^2 n)``, the
+    variance of the mean of ``n`` scans of the window's own noise model ``e / A(q)`` (``s2`` its innovation
+    variance). An operating point that is right leaves offsets of about ``pred``; an error ``delta`` in it adds
+    ``delta^2`` to every bin. Modelling that error as a per-bin intercept with variance ``tau^2 = obs - pred``,
+    its posterior mean is the share ``tau^2 / obs`` of the window's offsets.
+    """
+    bins = np.asarray(res.diagnostics.valid_bins, dtype=bool)
+    y = np.asarray(yw, dtype=float)[:, bins]
+    n = int(np.sum(np.all(np.isfinite(y), axis=1)))
+    off = np.asarray(y_offset, dtype=float)[bins]
+    d = column_means(y) - off
+    d = d[np.isfinite(d)]
+    a1 = 1.0 + float(np.sum(res.a))
+    if n == 0 or d.size == 0 or not a1 != 0.0:
+        return 0.0
+    pred = float(res.diagnostics.noise_variance) / (a1 * a1 * n)
+    obs = float(np.mean(d * d))
+    if not (pred > 0 and np.isfinite(obs)) or obs < RECENTRE_RATIO * pred:
+        return 0.0
+    return 1.0 - pred / obs
+
+
+def moved_offsets(yw, uw, offsets, share: float) -> tuple:
+    """The operating point moved the ``share`` of the way to the window's means (``y`` and ``u`` alike: the
+    intercept of the window's equation holds both)."""
+    y0, u0 = (np.asarray(o, dtype=float) for o in offsets)
+    return (y0 + share * (column_means(np.asarray(yw, float)) - y0),
+            u0 + share * (column_means(np.asarray(uw, float)) - u0))
 
 
 class WindowIdentifier(ParamsMixin):
@@ -56,6 +95,12 @@ class WindowIdentifier(ParamsMixin):
         low-frequency content that carries the steady-state gain: measured on the grid, gain x1.5 is found in
         0.62 of the settled windows with window means against 0.81 with the training means
         (docs/monitoring.md).
+    recentre : bool
+        With a fixed operating point (training or given): when a window's means sit further from it than the
+        window's own noise model explains, move the operating point toward them and identify the window again
+        (:func:`recentring`; default True). The training means of slow (low-pass) noise carry a sampling error
+        that becomes a constant offset once the noise changes; the ARX fit then biases ``A`` and the pole
+        (docs/monitoring.md). Windows whose offsets the noise explains are identified once, as without it.
     valid_bins : array_like of bool, shape (n_bins,), optional
         Bins to use (default every bin that is not all NaN in a window).
     alignment : bool or None
@@ -75,11 +120,12 @@ class WindowIdentifier(ParamsMixin):
         The fixed priors (``priors="training"`` or a Regularization given), else None.
     """
 
-    _PARAMS = ("na", "nb", "p", "n_iter", "tol", "init_spatial", "priors", "operating_point", "valid_bins",
-               "backend", "alignment", "shape_at_mapping")
+    _PARAMS = ("na", "nb", "p", "n_iter", "tol", "init_spatial", "priors", "operating_point", "recentre",
+               "valid_bins", "backend", "alignment", "shape_at_mapping")
 
     def __init__(self, na=20, nb=50, p=30, n_iter=5, tol=1e-6, init_spatial=None, priors="window",
-                 operating_point="training", valid_bins=None, backend="rust", alignment=None, shape_at_mapping=True):
+                 operating_point="training", recentre=True, valid_bins=None, backend="rust", alignment=None,
+                 shape_at_mapping=True):
         self.na = na
         self.nb = nb
         self.p = p
@@ -88,6 +134,7 @@ class WindowIdentifier(ParamsMixin):
         self.init_spatial = init_spatial
         self.priors = priors
         self.operating_point = operating_point
+        self.recentre = recentre
         self.valid_bins = valid_bins
         self.backend = backend
         self.alignment = alignment
@@ -110,6 +157,8 @@ class WindowIdentifier(ParamsMixin):
         if not (self._given_offsets() or self.operating_point in OPERATING_POINTS):
             raise ParameterError(f"operating_point must be one of {OPERATING_POINTS} or a pair (y_offset, "
                                  f"u_offset), got {self.operating_point!r}")
+        if self.recentre not in (True, False):
+            raise ParameterError(f"recentre must be True or False, got {self.recentre!r}")
         if self.valid_bins is not None:
             vb = self.valid_bins if isinstance(self.valid_bins, (str, bytes)) else np.asarray(self.valid_bins)
             if isinstance(vb, np.ndarray) and vb.ndim != 1:
@@ -174,14 +223,22 @@ class WindowIdentifier(ParamsMixin):
     # -- one window -----------------------------------------------------------------------------------------------
 
     def _identify(self, yw, uw, nominal: Nominal, regularization, alignment: bool = False):
+        def run(detrend):
+            return identify(yw, uw, centres=nominal.centres, bin_width=nominal.bin_width, delay=nominal.delay,
+                            na=self.na, nb=self.nb, p=self.p, n_iter=self.n_iter, tol=self.tol,
+                            init_spatial=self.init_spatial, regularization=regularization,
+                            valid_bins=self.valid_mask(), detrend=detrend, backend=self.backend,
+                            # The monitor compares windows with windows identified alike, so a bias common to
+                            # all cancels; the jackknife would only add variance and time.
+                            pole_jackknife=False, alignment=alignment)
+
+        detrend = self._detrend()
         try:
-            res = identify(yw, uw, centres=nominal.centres, bin_width=nominal.bin_width, delay=nominal.delay,
-                           na=self.na, nb=self.nb, p=self.p, n_iter=self.n_iter, tol=self.tol,
-                           init_spatial=self.init_spatial, regularization=regularization,
-                           valid_bins=self.valid_mask(), detrend=self._detrend(), backend=self.backend,
-                           # The monitor compares windows with windows identified alike, so a bias common to
-                           # all cancels; the jackknife would only add variance and time.
-                           pole_jackknife=False, alignment=alignment)
+            res = run(detrend)
+            if self.recentre and self.offsets_ is not None:
+                share = recentring(yw, self.offsets_[0], res)
+                if share > 0.0:
+                    res = run(moved_offsets(yw, uw, self.offsets_, share))
         except NotIdentifiableError:
             return None
         return res if res.diagnostics.identifiable else None
