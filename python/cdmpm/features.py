@@ -216,7 +216,7 @@ def temporal_summary(res) -> np.ndarray:
     """``[logit f, first-lag share]``: the first-order pole on a scale where its spread is symmetric, and the
     response at the delay relative to the first-order model's (``first_lag_share``: 1 with the nominal delay, 0
     when the delay is a scan longer). Both come from the output-error fit, which a change of the noise model
-    alone leaves in place (docs/monitoring.md)."""
+    alone moves little (docs/monitoring.md)."""
     return np.array([_logit_pole(res), float(res.first_lag_share)])
 
 

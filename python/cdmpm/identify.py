@@ -175,9 +175,9 @@ class IdentificationResult:
         The window's mapping error (``identify(..., alignment=True)``; None otherwise): ``delta0``, ``delta1``,
         their standard errors, and the knots at the estimated mapping (``c`` in the units of ``c_als``).
     first_lag_share : float
-        The response at the delay relative to the first-order model's, with the first lag free
-        (:func:`cdmpm.uncertainty.first_lag_share`): about 1 when the delay is right, about 0 when the process's
-        delay is one scan longer than ``delay``.
+        The response at the delay relative to the first-order model's, with the first lag free, at the window's
+        fitted pole (``diagnostics.f_window``; :func:`cdmpm.uncertainty.first_lag_share`): about 1 when the delay
+        is right, about 0 when the process's delay is one scan longer than ``delay``.
     """
 
     spatial: SpatialParams
