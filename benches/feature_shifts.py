@@ -11,12 +11,10 @@ first-lag share's own spread against its standard error in the training windows,
 
 from __future__ import annotations
 
-import argparse
-import ast
-
 import numpy as np
 from cdmpm import grid, scenarios
 from cdmpm.features import temporal_lag_ratio, temporal_summary
+from grid_tables import cache_arguments  # benches/, the script's own folder
 
 CASES = ("gain_x1.5", "width_x1.5", "delay_plus_1", "time_constant_x2", "noise_change")
 FEATURES = {
@@ -34,12 +32,7 @@ def _settled_and_training(rec, settle: int, window: int) -> tuple:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--cache", default=".cache/grid")
-    ap.add_argument("--n-seeds", type=int, default=20)
-    ap.add_argument("--identify-option", action="append", default=[], metavar="NAME=VALUE")
-    args = ap.parse_args(argv)
-    ident = {name: ast.literal_eval(value) for name, _, value in (t.partition("=") for t in args.identify_option)}
+    args, ident = cache_arguments(__doc__.splitlines()[0], argv)
     conditions = list(scenarios.condition_grid())
     window = 400
     settle = scenarios.MATRIX_CHANGE + 300

@@ -49,17 +49,21 @@ def measures(table) -> dict:
     return out
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def cache_arguments(description: str, argv=None) -> tuple:
+    """``(args, identify_options)`` of the arguments every cached-grid script takes: ``--cache``, ``--n-seeds`` and
+    ``--identify-option NAME=VALUE`` (repeatable; the settings the cache was identified with)."""
+    ap = argparse.ArgumentParser(description=description)
     ap.add_argument("--cache", default=".cache/grid")
     ap.add_argument("--n-seeds", type=int, default=20)
     ap.add_argument("--identify-option", action="append", default=[], metavar="NAME=VALUE")
     args = ap.parse_args(argv)
+    options = {name: ast.literal_eval(value) for name, _, value in (t.partition("=") for t in args.identify_option)}
+    return args, options
+
+
+def main(argv=None) -> int:
+    args, identify_options = cache_arguments(__doc__.splitlines()[0], argv)
     seeds = range(args.n_seeds)
-    identify_options = {}
-    for text in args.identify_option:
-        name, _, value = text.partition("=")
-        identify_options[name] = ast.literal_eval(value)
 
     def table(options):
         return grid.summarise(grid.run_grid(None, None, seeds, cache_dir=args.cache, options=options,
