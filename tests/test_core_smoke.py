@@ -48,21 +48,29 @@ def test_window_runs_and_losses_agree():
     assert 0.01 <= f <= 0.99 and np.isfinite(h) and sse >= 0
 
 
-def test_residuals_match_numpy_reference():
-    from cdmpm import reference
+def _window_and_oracle(seed: int, n_scans: int, missing_scans, p: int = 4) -> tuple:
+    """A core window and its NumPy oracle on random data with two invalid bins (bin 0 all NaN) and the given
+    missing scans (the first of them NaN in y), delay 2, na 3, nb 4."""
     from cdmpm.model import basis_matrices
 
-    rng = np.random.default_rng(5)
-    m, n, N, p = 15, 5, 70, 4
+    rng = np.random.default_rng(seed)
+    m, n = 15, 5
     centres = 3.0 * np.arange(n) + 1.2
-    y, u = rng.standard_normal((N, m)), rng.standard_normal((N, n))
-    vb, vs = np.ones(m, bool), np.ones(N, bool)
+    y, u = rng.standard_normal((n_scans, m)), rng.standard_normal((n_scans, n))
+    vb, vs = np.ones(m, bool), np.ones(n_scans, bool)
     vb[[0, 9]] = False
-    vs[[25, 40]] = False
+    vs[list(missing_scans)] = False
     y[:, 0] = np.nan
-    y[25] = np.nan
+    y[missing_scans[0]] = np.nan
     w = _core.Window(y, u, _core.Basis(m, centres, p), 2, 3, 4, vb, vs)
-    ref = reference.NumpyWindow(y, u, basis_matrices(m, centres, p), 2, 3, 4, vb, vs)
+    # The oracle's filters run over every scan, so it gets zeros where the core reads nothing.
+    ref = reference.NumpyWindow(np.nan_to_num(y), u, basis_matrices(m, centres, p), 2, 3, 4, vb, vs)
+    return w, ref
+
+
+def test_residuals_match_numpy_reference():
+    p = 4
+    w, ref = _window_and_oracle(5, 70, (25, 40), p)
     a, b, c = np.array([0.2, -0.1, 0.05]), np.linspace(1.0, 0.2, 5), np.exp(-np.arange(p))
     e, e_ref = w.residuals(a, b, c), ref._residuals(a, b, c)
     assert e.shape == e_ref.shape
@@ -72,19 +80,8 @@ def test_residuals_match_numpy_reference():
 
 def test_first_lag_sums_match_numpy_reference():
     """The sums of the first-lag fit over runs of valid scans and valid bins, against the NumPy oracle."""
-    from cdmpm.model import basis_matrices
-
-    rng = np.random.default_rng(8)
-    m, n, N, p = 15, 5, 90, 4
-    centres = 3.0 * np.arange(n) + 1.2
-    y, u = rng.standard_normal((N, m)), rng.standard_normal((N, n))
-    vb, vs = np.ones(m, bool), np.ones(N, bool)
-    vb[[0, 9]] = False
-    vs[[25, 60]] = False
-    y[:, 0] = np.nan
-    y[25] = np.nan
-    w = _core.Window(y, u, _core.Basis(m, centres, p), 2, 3, 4, vb, vs)
-    ref = reference.NumpyWindow(np.nan_to_num(y), u, basis_matrices(m, centres, p), 2, 3, 4, vb, vs)
+    p = 4
+    w, ref = _window_and_oracle(8, 90, (25, 60), p)
     a, c = np.array([0.2, -0.1, 0.05]), np.exp(-np.arange(p))
     for f in (0.3, 0.9):
         got, want = np.array(w.temporal_lag_sums(a, c, f)), np.array(ref.temporal_lag_sums(a, c, f))

@@ -97,10 +97,10 @@ def first_lag_share(sums, n_rows: int) -> tuple:
     M = np.array([[Q, Qxs], [Qxs, Qss]])
     r = np.array([P, Ps])
     try:
-        alpha, gamma = np.linalg.solve(M, r)
-        M_inv = np.linalg.inv(M)
+        M_inv = np.linalg.inv(M)  # 2 x 2: the estimate and its covariance from one inverse
     except np.linalg.LinAlgError:
         return float("nan"), float("nan")
+    alpha, gamma = M_inv @ r
     if not (np.isfinite(alpha) and alpha != 0.0):
         return float("nan"), float("nan")
     sse = max(syt - float(alpha * P + gamma * Ps), 0.0)  # at the least-squares optimum
