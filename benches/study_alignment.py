@@ -19,7 +19,7 @@ import ast
 import copy
 
 import numpy as np
-from cdmpm import grid, scenarios
+from cdmpm import PartDetector, grid, scenarios
 from cdmpm.alignment import AlignmentFeatures
 
 IDENTIFY = {"alignment": True, "shape_at_mapping": False}
@@ -51,13 +51,20 @@ def main(argv=None) -> int:
     ap.add_argument("--cached-only", action="store_true")
     ap.add_argument("--kinds", nargs="+", default=["mapping"], help="AlignmentFeatures kinds to score")
     ap.add_argument("--shapes", nargs="+", default=["nominal", "mapping"], help="knots the shape part reads")
+    ap.add_argument("--alignment-window", type=int, default=None,
+                    help="WindowIdentifier(alignment_window=): scans the mapping estimate reads (one cache per value)")
+    ap.add_argument("--scale-window", nargs="*", default=[], metavar="PART",
+                    help="parts whose detector is PartDetector(scale='window') (each window's standard errors)")
     ap.add_argument("--option", action="append", default=[], help="a detection option, name=value (as "
                     "MismatchMonitor.set_params takes it, e.g. votes__n_average=2)")
     args = ap.parse_args(argv)
     seeds = range(args.n_seeds)
+    identify = dict(IDENTIFY)
+    if args.alignment_window is not None:
+        identify["alignment_window"] = args.alignment_window
     if not args.cached_only:
         grid.run_grid(args.conditions, args.cases, seeds, cache_dir=args.cache, jobs=args.jobs,
-                      identify_options=IDENTIFY, progress=True, identify=True)
+                      identify_options=identify, progress=True, identify=True)
     table = scenarios.condition_grid()
     extra = {}
     for text in args.option:
@@ -65,6 +72,8 @@ def main(argv=None) -> int:
         extra[name] = ast.literal_eval(value)
     for cond, kind, shape in ((c, k, s) for c in args.conditions for k in args.kinds for s in args.shapes):
         options = {"features": {"alignment": AlignmentFeatures(kind=kind)}, **extra}
+        if args.scale_window:
+            options["detector"] = {part: PartDetector(scale="window") for part in args.scale_window}
         print(f"\n{cond}, kind={kind}, shape={shape}: mean over seeds (worst seed) of the alarm rates, "
               "pre-change / settled")
         print(f"{'case':16s} {'seeds':>5s} " + " ".join(f"{p + ' pre/post':>22s}" for p in
@@ -77,8 +86,9 @@ def main(argv=None) -> int:
                 path = grid.cache_path(args.cache, cond, case, s)
                 if not path.exists():
                     continue
-                rec = grid.load_record(path, identify_options=IDENTIFY)
-                if shape == "mapping":
+                rec = grid.load_record(path, identify_options=identify)
+                if shape == "mapping" and args.alignment_window is None:
+                    # (with a longer span the identifier hands the shape part the nominal knots)
                     rec = _shape_at_mapping(rec)
                 rows.append(grid.score_case(cond, case, rec, options=options))
                 e = _settled_estimates(scen, rec)

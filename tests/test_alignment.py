@@ -229,6 +229,106 @@ def test_the_three_parts_score_as_without_the_fourth_when_the_shape_is_nominal(s
     assert np.all(np.isnan(a.delta0)) and np.all(np.isfinite(b.delta0))
 
 
+# -- a longer span for the mapping estimate -------------------------------------------------------------------------
+
+
+def test_a_longer_span_narrows_the_mapping_and_leaves_the_window_alone():
+    sim = cdmpm.simulate(PROC, 800, controller=None, warmup=200, seed=7, changes=[PlantChange("delta0", 0, value=1)])
+    kw = dict(centres=PROC.centres, bin_width=PROC.bin_width, delay=PROC.delay, alignment=True)
+    own = cdmpm.identify(sim.y[400:], sim.u[400:], **kw)
+    longer = cdmpm.identify(sim.y[400:], sim.u[400:], alignment_history=(sim.y[:400], sim.u[:400]), **kw)
+    # Twice the scans: the standard error about 1/sqrt(2) of the window's, the estimate within it of the truth.
+    assert longer.alignment.delta0_se == pytest.approx(own.alignment.delta0_se / np.sqrt(2), rel=0.15)
+    assert abs(longer.alignment.delta0 - 1.0) < 4 * longer.alignment.delta0_se + 0.01
+    # Every other estimate is the window's, bit for bit; no history is the window alone.
+    np.testing.assert_array_equal(longer.c, own.c)
+    assert longer.f == own.f
+    empty = cdmpm.identify(sim.y[400:], sim.u[400:], alignment_history=(sim.y[:0], sim.u[:0]), **kw)
+    assert empty.alignment.delta0 == own.alignment.delta0
+
+
+def test_the_longer_span_refuses_bad_history_by_name():
+    sim = cdmpm.simulate(PROC, 500, controller=None, seed=1)
+    kw = dict(centres=PROC.centres, bin_width=PROC.bin_width, delay=PROC.delay)
+    y, u = sim.y[100:], sim.u[100:]
+    with pytest.raises(ParameterError, match="alignment_history.*alignment=True"):
+        cdmpm.identify(y, u, alignment_history=(sim.y[:100], sim.u[:100]), **kw)
+    with pytest.raises(cdmpm.errors.DimensionError, match="alignment_history"):
+        cdmpm.identify(y, u, alignment=True, alignment_history=(sim.y[:100, :-1], sim.u[:100]), **kw)
+    with pytest.raises(cdmpm.errors.DimensionError, match="alignment_history"):
+        cdmpm.identify(y, u, alignment=True, alignment_history=(sim.y[:100], sim.u[:99]), **kw)
+    with pytest.raises(ParameterError, match="alignment_history must be a pair"):
+        cdmpm.identify(y, u, alignment=True, alignment_history=sim.y[:100], **kw)
+
+
+def test_usable_times_are_the_cores_rows():
+    from cdmpm import _core
+    from cdmpm.identify import usable_times
+
+    sim = cdmpm.simulate(PROC, 300, controller=None, seed=2)
+    scans = np.ones(300, bool)
+    scans[[0, 40, 41, 150, 299]] = False
+    basis = _core.Basis(PROC.n_bins, PROC.centres, PROC.p)
+    win = _core.Window(np.nan_to_num(sim.y), sim.u, basis, 2, 20, 50, np.ones(PROC.n_bins, bool), scans)
+    np.testing.assert_array_equal(usable_times(scans, 52), np.asarray(win.usable_times))
+
+
+@pytest.fixture(scope="module")
+def long_span_monitor():
+    """A monitor whose mapping reads 800 scans, fitted on 2000 normal closed-loop scans, and a run to score."""
+    noise = cdmpm.scenarios.scenario_matrix()["no_change"].noise
+    proc = PROC.replace(noise=noise)
+    sim = cdmpm.simulate(proc, 3400, warmup=200, seed=12, changes=[PlantChange("delta0", 2000, value=1.5)])
+    mon = MismatchMonitor(centres=proc.centres, bin_width=proc.bin_width, delay=2, n_jobs=1,
+                          identifier=cdmpm.WindowIdentifier(alignment_window=800),
+                          features={"alignment": AlignmentFeatures()}).fit(sim.y[:2000], sim.u[:2000])
+    return mon, sim
+
+
+def test_windows_without_the_longer_span_do_not_vote(long_span_monitor):
+    mon, sim = long_span_monitor
+    rep = mon.score(sim.y[2000:], sim.u[2000:], t0=2000)
+    early = rep.end - 2000 < 800
+    assert np.all(np.isnan(rep.delta0[early])) and np.all(np.isnan(rep.p_alignment[early]))
+    assert np.all(np.isfinite(rep.delta0[~early]))
+    # The other parts score every window, and read the window's own (nominal) knots.
+    assert np.all(np.isfinite(rep.p_spatial))
+    train = mon.training_report_
+    assert np.isnan(train.delta0[:4]).all() and np.isfinite(train.delta0[4:]).all()
+    # The part's windows correlate over 800 scans: fewer independent ones than the window's parts see.
+    assert mon.calibration_["spatial"].n_effective == pytest.approx(len(train.end) * 100 / 400)
+    assert mon.calibration_["alignment"].n_effective < mon.calibration_["spatial"].n_effective / 2
+
+
+def test_a_longer_span_streams_and_resumes_bit_for_bit(long_span_monitor, tmp_path):
+    mon, sim = long_span_monitor
+    y, u = sim.y[2000:], sim.u[2000:]
+    whole = mon.score(y, u, t0=2000)
+    mon.reset(t0=2000)
+    rng = np.random.default_rng(3)
+    parts, i = [], 0
+    while i < 900:
+        k = int(rng.integers(1, 300))
+        parts.append(mon.update(y[i:i + k], u[i:i + k]))
+        i += k
+    assert mon.state_.y.shape[0] == 799  # the span less one, not the window
+    back = MismatchMonitor.load(mon.save(tmp_path / "mid")[0])
+    parts.append(back.update(y[i:], u[i:]))
+    streamed = cdmpm.MonitorReport.concat(parts)
+    for col in ("p_alignment", "delta0", "p_spatial", "s_alignment"):
+        np.testing.assert_array_equal(getattr(streamed, col), getattr(whole, col))
+
+
+def test_the_longer_span_is_checked_by_name():
+    kw = dict(centres=PROC.centres, bin_width=PROC.bin_width)
+    y, u = np.zeros((800, PROC.n_bins)), np.zeros((800, PROC.n_actuators))
+    with pytest.raises(ParameterError, match="alignment_window"):
+        MismatchMonitor(**kw, identifier=cdmpm.WindowIdentifier(alignment_window=300),
+                        features={"alignment": AlignmentFeatures()}).fit(y, u)
+    with pytest.raises(TypeError, match="alignment_window"):
+        MismatchMonitor(**kw, identifier=cdmpm.WindowIdentifier(alignment_window=800.5)).fit(y, u)
+
+
 def test_monitor_errors_name_the_setting():
     kw = dict(centres=PROC.centres, bin_width=PROC.bin_width)
     y = np.zeros((800, PROC.n_bins))

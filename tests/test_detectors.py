@@ -43,6 +43,62 @@ def test_gaussian_model_refuses_inconsistent_arrays():
         GaussianModel.from_arrays(arrays, "noise")
 
 
+def _windows_with_errors(rng, n, d, spread=1.0):
+    """Rows ``[x, se]`` of windows whose errors are Gaussian with their own standard errors (times ``spread``)."""
+    se = rng.uniform(0.5, 2.0, (n, d))
+    return np.hstack([3.0 + spread * se * rng.standard_normal((n, d)), se])
+
+
+def test_the_window_scale_divides_by_each_windows_standard_errors():
+    rng = np.random.default_rng(5)
+    X = _windows_with_errors(rng, 40, 2)
+    model = GaussianModel.fit(X, shrinkage=0.3, by_window=True)
+    x, se = X[:, :2], X[:, 2:]
+    Z = (x - x.mean(0)) / se
+    R = Z.T @ Z / 39
+    R = R / np.sqrt(np.outer(np.diag(R), np.diag(R)))
+    S = 0.7 * R + 0.3 * np.eye(2)
+    new = _windows_with_errors(rng, 6, 2)
+    z = (new[:, :2] - x.mean(0)) / new[:, 2:]
+    np.testing.assert_allclose(model.statistic(new), np.einsum("ij,jk,ik->i", z, np.linalg.inv(S), z) / 2,
+                               rtol=1e-10)
+    # The same feature with twice the standard error is a quarter as far out; a zero one cannot be scaled.
+    wide = new.copy()
+    wide[:, 2:] *= 2
+    np.testing.assert_allclose(model.statistic(wide), model.statistic(new) / 4, rtol=1e-12)
+    wide[0, 2] = 0.0
+    assert np.isnan(model.statistic(wide)[0])
+    buf = io.BytesIO()
+    np.savez(buf, **model.arrays("temporal"))
+    buf.seek(0)
+    back = GaussianModel.from_arrays(np.load(buf, allow_pickle=False), "temporal")
+    assert back.by_window
+    np.testing.assert_array_equal(back.statistic(new), model.statistic(new))
+
+
+def test_the_window_scale_keeps_its_false_alarm_rate_when_the_errors_are_off_by_a_factor():
+    # Standard errors that are 1.5 times too small: the calibration's one scale absorbs the factor.
+    rng = np.random.default_rng(6)
+    rates = []
+    for _ in range(100):
+        X = _windows_with_errors(rng, 40, 2, spread=1.5)
+        model, cal = calibrate(X, lambda Xs: GaussianModel.fit(Xs, shrinkage=0.3, by_window=True), rate=0.05,
+                               guard=0, n_folds=5, window_fraction=1.0)
+        new = _windows_with_errors(rng, 400, 2, spread=1.5)
+        rates.append(np.mean(cal.threshold - model.transform(model.statistic(new)) < 0))
+    assert 0.025 <= np.mean(rates) <= 0.055, np.mean(rates)
+
+
+def test_the_window_scale_is_checked_by_name():
+    from cdmpm import PartDetector
+    from cdmpm.errors import ParameterError
+
+    with pytest.raises(ParameterError, match="scale must be one of"):
+        PartDetector(scale="spread").check()
+    with pytest.raises(ParameterError, match="scale='window'.*gaussian"):
+        PartDetector(kind="svm", scale="window").check()
+
+
 def test_window_rate_matches_the_binomial_vote_for_independent_windows():
     # Independent windows (window_fraction = 1): P(Bin(5, q) >= 3) must equal the alarm rate.
     q = window_rate(0.01, n_recent=5, votes=3, window_fraction=1.0)

@@ -566,3 +566,38 @@ def test_a_registered_part_is_added_without_touching_the_others(example2, tmp_pa
     back = MismatchMonitor.load(four.save(tmp_path / "four")[0])
     np.testing.assert_array_equal(back.score(y, u).p_excitation, rep.p_excitation)
     assert base.parts == ("temporal", "spatial", "noise")
+
+
+def test_a_part_scaled_by_its_windows_standard_errors(example2, tmp_path):
+    scen, sim, mon, rep = example2
+    a, b = scen.training
+    by_window = make_monitor(scen.process, detector={"temporal": PartDetector(scale="window")})
+    by_window.fit(sim.y[a:b], sim.u[a:b])
+    again = by_window.score(sim.y[b:], sim.u[b:], t0=b)
+    # The same windows and features; the temporal part's statistic divides by each window's standard errors.
+    np.testing.assert_array_equal(again.features["temporal"], rep.features["temporal"])
+    np.testing.assert_array_equal(again.p_spatial, rep.p_spatial)
+    assert not np.array_equal(again.p_temporal, rep.p_temporal)
+    assert by_window.detectors_["temporal"].model_.by_window
+    back = MismatchMonitor.load(by_window.save(tmp_path / "se")[0])
+    np.testing.assert_array_equal(back.score(sim.y[b:], sim.u[b:], t0=b).p_temporal, again.p_temporal)
+    # The temporal summary's standard errors: the delta method for logit f, and the share's own.
+    est = _estimate_at(by_window, sim, b)
+    f = est.f
+    np.testing.assert_allclose(TemporalFeatures().standard_errors(est, None),
+                               [est.f_se / (f * (1 - f)), est.first_lag_share_se])
+
+
+def _estimate_at(mon, sim, end):
+    setup = mon._setup()
+    return mon.identifier_.estimate(sim.y[end - 400:end], sim.u[end - 400:end], setup.nominal)
+
+
+def test_the_window_scale_needs_standard_errors_and_single_windows(example2):
+    scen, sim, _, _ = example2
+    a, b = scen.training
+    with pytest.raises(cdmpm.errors.DataError, match="standard errors.*spatial part"):
+        make_monitor(scen.process, detector={"spatial": PartDetector(scale="window")}).fit(sim.y[a:b], sim.u[a:b])
+    with pytest.raises(cdmpm.errors.ParameterError, match="n_average > 1.*scale='training'"):
+        make_monitor(scen.process, detector=PartDetector(scale="window"),
+                     votes=VoteRule(n_average=2)).fit(sim.y[a:b], sim.u[a:b])

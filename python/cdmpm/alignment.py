@@ -375,7 +375,14 @@ class AlignmentFeatures(FeatureMap):
         return 2 if self.kind == "mapping" else 1
 
     def __call__(self, est, nominal) -> np.ndarray:
+        return self._in_bins(est.alignment, nominal)
+
+    def standard_errors(self, est, nominal) -> np.ndarray:
+        """The standard errors of ``delta0`` and of the edge shift, from ``alignment_se``."""
+        return self._in_bins(est.alignment_se, nominal)
+
+    def _in_bins(self, values, nominal) -> np.ndarray:
         centres = np.asarray(nominal.centres, dtype=float)
         half_span = max(0.5 * float(centres[-1] - centres[0]), 1e-12)
-        d0, d1 = np.asarray(est.alignment, dtype=float)
+        d0, d1 = np.asarray(values, dtype=float)
         return np.array([d0, d1 * half_span]) if self.kind == "mapping" else np.array([d0])

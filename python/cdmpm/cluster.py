@@ -3,8 +3,9 @@
 Scoring has two stages (``docs/fleet.md``): identifying the windows, each on its own scans (parallel), and the
 votes, which run through the windows in time order (sequential, milliseconds). Only the first goes to the
 cluster. :func:`score_windows` cuts the window ends into batches of consecutive windows; a task receives one
-batch and the scans it covers, ``batch[0] - window .. batch[-1]`` (neighbouring tasks overlap by
-``window - step`` scans, so a window that straddles a chunk boundary of the store is read whole), and identifies
+batch and the scans it covers, ``batch[0] - span .. batch[-1]`` (``span``: the window, or the identifier's
+longer ``alignment_window``; neighbouring tasks overlap by ``span - step`` scans, so a window that straddles a
+chunk boundary of the store is read whole), and identifies
 its windows with the monitor's own ``_row``, exactly as the serial ``score`` does. The rows come back, are put in
 time order, and the client runs the votes on them a block at a time (the votes carried from block to block), so
 it holds a block of rows, not the record's: the report equals the serial one bit for bit.
@@ -159,14 +160,14 @@ def score_windows(mon, y, u, ts, setup, client, *, progress: bool = False) -> tu
 def _batch_rows(job: tuple, ys, us, local_ends, start: int) -> list:
     """Worker side: the rows of the windows ending at ``start + local_ends`` from their scans ``ys``, ``us``."""
     mon, identifier, setup = job
-    W = setup.window
+    span = setup.span
     stop = start + ys.shape[0]
     try:
         ys = as_float_matrix(ys, "y", allow_nan=True)
         us = as_float_matrix(us, "u", allow_nan=True)
     except ParameterError as exc:
         raise ParameterError(f"{exc} (in scans {start}..{stop - 1})") from None
-    return [mon._row(ys[e - W:e], us[e - W:e], identifier, setup) for e in local_ends]
+    return [mon._row(ys[max(e - span, 0):e], us[max(e - span, 0):e], identifier, setup) for e in local_ends]
 
 
 def _batches(ends: np.ndarray, threads: int) -> list:
@@ -209,14 +210,14 @@ def window_rows(mon, y, u, ends: np.ndarray, identifier, setup, client, *, progr
     if ends.size == 0:
         return
     dask = require("dask", "score(client=)")
-    W = setup.window
+    span = setup.span
     batches = _batches(np.asarray(ends, dtype=np.int64), _threads(client))
     # Sent once to every worker, not once per task.
     [job] = client.scatter([(mon, identifier, setup)], broadcast=True, hash=False)
 
     def submit(i: int):
         e = batches[i]
-        a, b = int(e[0]) - W, int(e[-1])
+        a, b = max(int(e[0]) - span, 0), int(e[-1])
         ys, us = y[a:b], u[a:b]
         local = e - a
         if is_dask_array(ys) or is_dask_array(us):

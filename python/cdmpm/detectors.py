@@ -31,11 +31,13 @@ from ._params import ParamsMixin
 from ._validate import check_int, check_positive
 from .errors import DataError, ParameterError
 
-__all__ = ["DETECTORS", "Calibration", "GaussianModel", "OneClassModel", "PartDetector", "RESAMPLING_KINDS",
+__all__ = ["DETECTORS", "SCALES", "Calibration", "GaussianModel", "OneClassModel", "PartDetector", "RESAMPLING_KINDS",
            "calibrate"]
 
 #: The detectors a part can use.
 DETECTORS = ("gaussian", "svm")
+#: What standardises a part's features (``PartDetector(scale=)``).
+SCALES = ("training", "window")
 
 
 class GaussianModel:
@@ -47,6 +49,12 @@ class GaussianModel:
     windows cannot estimate the small eigenvalues of a 30-dimensional covariance, and a plain inverse would
     make every new window look far out along them.
 
+    With ``by_window`` the scale is each window's own standard errors instead of the training windows' spread: a
+    row is the features followed by their standard errors, ``[x, se]``, and ``z = (x - mean) / se``; ``R`` is
+    the correlation of the training windows' ``z``. An uncertain window then counts for less, and the spread is
+    not estimated from the few independent windows a training period holds (only the mean and the correlation
+    are); the calibration's one scale still absorbs standard errors that are too small or too large.
+
     Attributes
     ----------
     mean, scale : ndarray of shape (n_features,)
@@ -55,6 +63,8 @@ class GaussianModel:
     dof : float
         Satterthwaite degrees of freedom of the statistic (:meth:`bound`).
     shrinkage : float
+    by_window : bool
+        Rows are ``[features, standard errors]``, scaled by the latter (``scale`` is then ones).
     """
 
     kind = "gaussian"
@@ -62,21 +72,33 @@ class GaussianModel:
     # dimension (the logarithm is not: its long lower tail inflates the spread and pushes the bound out).
     transform = staticmethod(np.cbrt)
 
-    def __init__(self, mean, scale, precision, shrinkage, dof):
+    def __init__(self, mean, scale, precision, shrinkage, dof, by_window=False):
         self.mean = np.asarray(mean, dtype=float)
         self.scale = np.asarray(scale, dtype=float)
         self.precision = np.asarray(precision, dtype=float)
         self.shrinkage = float(shrinkage)
         self.dof = float(dof)
+        self.by_window = bool(by_window)
 
     @classmethod
-    def fit(cls, X, *, shrinkage: float = 0.3) -> GaussianModel:
+    def fit(cls, X, *, shrinkage: float = 0.3, by_window: bool = False) -> GaussianModel:
         X = np.asarray(X, dtype=float)
-        mean = X.mean(axis=0)
-        scale = X.std(axis=0, ddof=1)
-        scale[~(scale > 0)] = 1.0
-        Z = (X - mean) / scale
-        R = Z.T @ Z / max(X.shape[0] - 1, 1)
+        if by_window:
+            X, se = _features_and_errors(X)
+            mean = X.mean(axis=0)
+            scale = np.ones_like(mean)
+            Z = (X - mean) / se
+            R = Z.T @ Z / max(X.shape[0] - 1, 1)
+            # A correlation: the scale is the windows' own, the training windows set only how the features co-vary.
+            sd = np.sqrt(np.diag(R))
+            sd[~(sd > 0)] = 1.0
+            R = R / np.outer(sd, sd)
+        else:
+            mean = X.mean(axis=0)
+            scale = X.std(axis=0, ddof=1)
+            scale[~(scale > 0)] = 1.0
+            Z = (X - mean) / scale
+            R = Z.T @ Z / max(X.shape[0] - 1, 1)
         d = R.shape[0]
         S = (1.0 - shrinkage) * R + shrinkage * np.eye(d)
         lam, V = np.linalg.eigh(S)
@@ -86,7 +108,7 @@ class GaussianModel:
         r = np.maximum(np.linalg.eigvalsh(R), 0.0)
         w = r / ((1.0 - shrinkage) * r + shrinkage)
         dof = float(np.sum(w) ** 2 / np.sum(w**2)) if np.sum(w**2) > 0 else float(d)
-        return cls(mean, scale, (V / lam) @ V.T, shrinkage, dof)
+        return cls(mean, scale, (V / lam) @ V.T, shrinkage, dof, by_window)
 
     def bound(self, held: np.ndarray, rate: float, n_eff: float) -> float:
         """Threshold of ``statistic`` from held-out values, on the ``transform`` scale.
@@ -107,14 +129,21 @@ class GaussianModel:
         return np.asarray(g, dtype=float) ** 3
 
     def statistic(self, X) -> np.ndarray:
-        """``z' S^-1 z / d`` of the rows of ``X`` (raw features), shape (n,); NaN rows give NaN."""
-        Z = (np.atleast_2d(np.asarray(X, dtype=float)) - self.mean) / self.scale
+        """``z' S^-1 z / d`` of the rows of ``X`` (raw features, and with ``by_window`` their standard errors),
+        shape (n,); NaN rows give NaN."""
+        X = np.atleast_2d(np.asarray(X, dtype=float))
+        if self.by_window:
+            X, se = _features_and_errors(X)
+            Z = (X - self.mean) / se
+        else:
+            Z = (X - self.mean) / self.scale
         # Row by row (no BLAS blocking across rows), so one window's value does not depend on its batch.
         return np.einsum("ij,jk,ik->i", Z, self.precision, Z, optimize=False) / Z.shape[1]
 
     def arrays(self, prefix: str) -> dict:
         return {f"{prefix}_mean": self.mean, f"{prefix}_scale": self.scale, f"{prefix}_precision": self.precision,
-                f"{prefix}_shrinkage": np.float64(self.shrinkage), f"{prefix}_dof": np.float64(self.dof)}
+                f"{prefix}_shrinkage": np.float64(self.shrinkage), f"{prefix}_dof": np.float64(self.dof),
+                f"{prefix}_by_window": np.bool_(self.by_window)}
 
     @classmethod
     def from_arrays(cls, npz, prefix: str) -> GaussianModel:
@@ -125,7 +154,19 @@ class GaussianModel:
                             f"precision {a['precision'].shape}")
         if not (np.all(a["scale"] > 0) and float(a["dof"].ravel()[0]) > 0):
             raise DataError(f"{prefix}: scale and dof must be > 0")
-        return cls(a["mean"], a["scale"], a["precision"], float(a["shrinkage"].ravel()[0]), float(a["dof"].ravel()[0]))
+        # (files written before the window scale existed have no flag: the training scale)
+        key = f"{prefix}_by_window"
+        by_window = bool(np.asarray(npz[key]).ravel()[0]) if key in getattr(npz, "files", npz) else False
+        return cls(a["mean"], a["scale"], a["precision"], float(a["shrinkage"].ravel()[0]), float(a["dof"].ravel()[0]),
+                   by_window)
+
+
+def _features_and_errors(X: np.ndarray) -> tuple:
+    """``(x, se)`` of rows ``[x, se]`` (``GaussianModel`` with ``by_window``); a standard error that is not
+    positive makes the row NaN (it cannot be scaled)."""
+    d = X.shape[1] // 2
+    x, se = X[:, :d], X[:, d:]
+    return x, np.where(se > 0, se, np.nan)
 
 
 def _finite_arrays(npz, prefix: str, names) -> dict:
@@ -399,6 +440,10 @@ class PartDetector(ParamsMixin):
     ----------
     kind : {"gaussian", "svm"}
         :class:`GaussianModel` (default) or the paper's resampled one-class SVM (:class:`OneClassModel`).
+    scale : {"training", "window"}
+        Gaussian: what standardises the features: the training windows' spread (default), or each window's own
+        standard errors (``GaussianModel(by_window=True)``; the part's feature map must give them,
+        :meth:`cdmpm.FeatureMap.standard_errors`). docs/monitoring.md compares them.
     false_alarm_rate : float or None
         Target rate of alarms on normal windows (default 0.01); None (SVM only) keeps the SVM's own decision
         uncalibrated, as in the paper.
@@ -432,12 +477,13 @@ class PartDetector(ParamsMixin):
     """
 
     _PARAMS = ("kind", "false_alarm_rate", "shrinkage", "n_folds", "inflation", "n_resample", "nu", "rbf_gamma",
-               "resampling", "variance_kept", "variance_floor", "seed")
+               "resampling", "variance_kept", "variance_floor", "seed", "scale")
 
     def __init__(self, kind="gaussian", false_alarm_rate=0.01, shrinkage=0.3, n_folds=5, inflation=None,
                  n_resample=500, nu=0.02, rbf_gamma="scale", resampling="covariance", variance_kept=0.95,
-                 variance_floor=0.1, seed=0):
+                 variance_floor=0.1, seed=0, scale="training"):
         self.kind = kind
+        self.scale = scale
         self.false_alarm_rate = false_alarm_rate
         self.shrinkage = shrinkage
         self.n_folds = n_folds
@@ -454,6 +500,10 @@ class PartDetector(ParamsMixin):
         """Raise :class:`~cdmpm.errors.ParameterError` naming the first bad parameter."""
         if self.kind not in DETECTORS:
             raise ParameterError(f"detector kind must be one of {DETECTORS}, got {self.kind!r}")
+        if self.scale not in SCALES:
+            raise ParameterError(f"detector scale must be one of {SCALES}, got {self.scale!r}")
+        if self.scale == "window" and self.kind != "gaussian":
+            raise ParameterError("detector scale='window' (each window's standard errors) needs kind='gaussian'")
         if self.false_alarm_rate is None:
             if self.kind != "svm":
                 raise ParameterError("false_alarm_rate=None (the paper's uncalibrated decision) needs kind='svm'")
@@ -476,13 +526,18 @@ class PartDetector(ParamsMixin):
         check_int(self.seed, "seed", minimum=0)
 
     @property
+    def by_window(self) -> bool:
+        """Whether the rows this detector reads are ``[features, standard errors]`` (``scale="window"``)."""
+        return self.scale == "window"
+
+    @property
     def model_class(self) -> type:
         return GaussianModel if self.kind == "gaussian" else OneClassModel
 
     def _fit_function(self, part: str, index: int):
         """``fit(X) -> model`` (the same for the final fit and every cross-validation fold)."""
         if self.kind == "gaussian":
-            return lambda X: GaussianModel.fit(X, shrinkage=float(self.shrinkage))
+            return lambda X: GaussianModel.fit(X, shrinkage=float(self.shrinkage), by_window=self.by_window)
         inflation = SVM_INFLATION.get(part, 3.0) if self.inflation is None else float(self.inflation)
         # One random stream per part, so that one part's feature length does not change another's draws.
         return lambda X: OneClassModel.fit(

@@ -329,6 +329,11 @@ class FeatureMap(ParamsMixin, abc.ABC):
     def __call__(self, est: WindowEstimate, nominal) -> np.ndarray:
         """The feature vector of one identifiable window."""
 
+    def standard_errors(self, est: WindowEstimate, nominal) -> np.ndarray:
+        """The window's own standard errors of its feature vector (delta method), shape ``(size,)``; NaN where the
+        part has none (the default). ``PartDetector(scale="window")`` scales the features by them."""
+        return np.full(self.size(nominal), np.nan)
+
     def to_dict(self) -> dict:
         return {"part": self.name, "params": self.get_params()}
 
@@ -376,6 +381,15 @@ class TemporalFeatures(FeatureMap):
 
     def __call__(self, est, nominal) -> np.ndarray:
         return temporal_features(est, int(self.n_lags), self.kind, n_nonparametric=int(self.n_nonparametric))
+
+    def standard_errors(self, est, nominal) -> np.ndarray:
+        """``"summary"`` and ``"pole"``: ``f_se / (f (1 - f))`` (the delta method for ``logit f``) and
+        ``first_lag_share_se``; NaN for the other kinds."""
+        if self.kind not in ("summary", "pole"):
+            return super().standard_errors(est, nominal)
+        f = float(np.clip(est.f, 1e-12, 1 - 1e-12))
+        se = np.array([float(est.f_se) / (f * (1.0 - f)), float(est.first_lag_share_se)])
+        return se[:self.size(nominal)]
 
 
 class SpatialFeatures(FeatureMap):

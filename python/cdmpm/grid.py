@@ -54,7 +54,8 @@ def _fingerprint_of(options: tuple) -> str:
     settings = {"window": mon.window, "step": mon.step, **WindowIdentifier(**dict(options)).get_params()}
     # Settings added later leave the fingerprint of their default unchanged, so existing caches stay valid.
     # (recentre=False is how every window was identified before the setting existed.)
-    for key, default in (("alignment", None), ("shape_at_mapping", True), ("recentre", False)):
+    for key, default in (("alignment", None), ("shape_at_mapping", True), ("recentre", False),
+                         ("alignment_window", None)):
         if settings.get(key) == default:
             settings.pop(key)
     # The estimate's format: 2 keeps the first-lag share, which records of format 1 lack.
@@ -112,7 +113,7 @@ def identify_case(condition: str, case: str, seed: int, cache_dir, *, reuse=None
         if reuse is not None and e <= change:
             rows.append(reuse["score_rows"][int(np.flatnonzero(reuse["score_end"] == e)[0])])
         else:
-            rows.append(mon._row(sim.y[e - W:e], sim.u[e - W:e], ident, setup))
+            rows.append(mon._row(sim.y[max(e - setup.span, 0):e], sim.u[max(e - setup.span, 0):e], ident, setup))
     record = {"train_end": np.asarray(ends_train), "train_rows": rows_train, "score_end": ends, "score_rows": rows,
               "identifier": ident}
     save_record(path, record, identify_options=identify_options)
@@ -177,6 +178,8 @@ def score_case(condition: str, case: str, record: dict, *, options=None) -> dict
                          f"defaults; only detection options can be compared on cached windows")
     scen = _scenarios.condition_grid()[condition][case]
     mon = _monitor(scen).set_params(**options)
+    # The identifier the windows were identified with (its settings set each part's window).
+    mon.identifier = WindowIdentifier(**record["identifier"].get_params())
     setup = mon._setup()
     mon._fit_rows(record["train_end"], record["train_rows"], record["identifier"], setup)
     ends = record["score_end"]

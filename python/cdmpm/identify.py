@@ -393,6 +393,7 @@ def identify(
     backend: str = "rust",
     pole_jackknife: bool | None = None,
     alignment: bool = False,
+    alignment_history=None,
 ) -> IdentificationResult:
     """Identify the CD process from one window of (closed-loop) data.
 
@@ -448,6 +449,12 @@ def identify(
         field is identified with), ``(a, b)`` are held and the mapping is found by variable projection of the
         knots (step 3 at the mapping found) over ``|delta0| <= `` one actuator spacing and an edge shift
         ``|delta1| * half_span <=`` one spacing. Default False (a few ms more per window: docs/alignment.md).
+    alignment_history : (y_before, u_before), optional
+        Scans just before the window, of shapes ``(k, n_bins)`` and ``(k, n_actuators)``, that the mapping estimate
+        reads too (``alignment=True`` only): the mapping is then estimated on the ``k + n_scans`` scans, with
+        ``(a, b)`` and the priors of this window held, its bins and its operating point (with ``detrend=True``,
+        the means of the whole span). Its standard error falls as ``1 / sqrt(scans)``, while every other estimate
+        stays the window's (``WindowIdentifier(alignment_window=)``).
 
     Returns
     -------
@@ -485,6 +492,8 @@ def identify(
         raise TypeError(f"alignment must be True or False, got {type(alignment).__name__}")
     if alignment and centres.size < 2:
         raise ParameterError("alignment=True needs at least 2 actuators (the stretch is about the sheet's centre)")
+    if alignment_history is not None and not alignment:
+        raise ParameterError("alignment_history is read by the mapping estimate only: pass alignment=True with it")
     init = _default_init(centres, bin_width, p) if init_spatial is None else init_spatial
     y_in, u_in = y, u
     win, u, bins, y_scale, u_scale, y_n = _window_for(y, u, centres, p, delay, na, nb, valid_bins, detrend,
@@ -535,8 +544,10 @@ def identify(
     residuals = e_full[np.asarray(win.usable_times)] * y_scale
     mapping = None
     if alignment:
-        mapping = _alignment(win, als, y_n, u, delay, bins, centres, p, covariance["row_correlation"], gain_units,
-                             step6)
+        span = (y_n, u, win.usable_times)
+        if alignment_history is not None and not _empty_history(alignment_history):
+            span = _history_span(alignment_history, y_in, u_in, bins, detrend, y_scale, u_scale, max(na, delay + nb))
+        mapping = _alignment(span, als, delay, bins, centres, p, covariance["row_correlation"], gain_units, step6)
     c_als = c_als * gain_units
     power = y_scale * y_scale
 
@@ -568,12 +579,48 @@ def identify(
     )
 
 
-def _alignment(win, als, y_n, u_n, delay, bins, centres, p, inflation, gain_units, step6) -> AlignmentEstimate:
-    """The mapping error of the window with ``(a, b)`` of the alternating fit held (``identify(alignment=True)``),
-    its knots in the result's units (``step6``: the factor from the window's ``c_als`` to ``c``)."""
+def _history_span(history, y, u, bins, detrend, y_scale, u_scale, maxlag) -> tuple:
+    """``(y, u, usable times)`` of the scans ``history`` followed by the window's, prepared as the window was
+    (its bins and scales; its offsets, or with ``detrend=True`` the span's own means)."""
+    y_before = as_float_matrix(history[0], "alignment_history[0] (y_before)", allow_nan=True)
+    u_before = as_float_matrix(history[1], "alignment_history[1] (u_before)", allow_nan=True)
+    y, u = np.asarray(y, dtype=float), np.asarray(u, dtype=float)
+    if y_before.shape[1:] != y.shape[1:] or u_before.shape[1:] != u.shape[1:]:
+        raise DimensionError(f"alignment_history has shapes {y_before.shape} and {u_before.shape}; its scans must "
+                             f"have the window's {y.shape[1]} bins and {u.shape[1]} actuators")
+    if y_before.shape[0] != u_before.shape[0]:
+        raise DimensionError(f"alignment_history must hold as many scans of y as of u, got {y_before.shape[0]} "
+                             f"and {u_before.shape[0]}")
+    ys, us, _, scans = _prepare(np.vstack([y_before, y]), np.vstack([u_before, u]), np.zeros(u.shape[1]), bins,
+                                detrend)
+    return ys / y_scale, us / u_scale, usable_times(scans, maxlag)
+
+
+def _empty_history(history) -> bool:
+    """Whether ``alignment_history`` holds no scan (a pair of empty arrays reads as no history)."""
+    if not (isinstance(history, (tuple, list)) and len(history) == 2):
+        raise ParameterError("alignment_history must be a pair (y_before, u_before)")
+    return all(np.asarray(h).ndim == 2 and np.asarray(h).shape[0] == 0 for h in history)
+
+
+def usable_times(scans, maxlag: int) -> np.ndarray:
+    """The times whose scan and ``maxlag`` previous scans are all valid (the rows of the core's ``Window``: a run
+    of valid scans ``[r0, r1)`` gives the times ``[r0 + maxlag, r1)``)."""
+    scans = np.asarray(scans, dtype=bool)
+    # The run of valid scans that ends at t is t minus the last invalid scan at or before t long.
+    idx = np.arange(scans.size)
+    last_bad = np.maximum.accumulate(np.where(scans, -1, idx))
+    return np.flatnonzero(idx - last_bad > maxlag).astype(np.int64)
+
+
+def _alignment(span, als, delay, bins, centres, p, inflation, gain_units, step6) -> AlignmentEstimate:
+    """The mapping error with ``(a, b)`` of the alternating fit held (``identify(alignment=True)``) on ``span``,
+    ``(y, u, usable times)`` in the window's normalised units, its knots in the result's units (``step6``: the
+    factor from the window's ``c_als`` to ``c``)."""
     import dataclasses
 
-    problem = AlignmentProblem(y_n, u_n, als["a"], als["b"], delay, win.usable_times, bins, centres, p, als["P3"])
+    y_n, u_n, times = span
+    problem = AlignmentProblem(y_n, u_n, als["a"], als["b"], delay, times, bins, centres, p, als["P3"])
     spacing = float(np.median(np.abs(np.diff(centres))))
     est = estimate_alignment(problem, als["c"], s2=float(als["s2"]), max_shift=spacing, max_edge_shift=spacing,
                              inflation=max(float(inflation), 1.0))

@@ -64,6 +64,15 @@ class _Setup:
         self.parts = tuple(self.features)
         self.needs = tuple(sorted({n for f in self.features.values() for n in getattr(f, "needs", ())}))
         self.identifier.estimates_alignment(self.needs)  # refuses a part whose needs the identifier turns off
+        aw = self.identifier.alignment_window
+        if aw is not None and int(aw) < self.window:
+            raise ParameterError(f"identifier alignment_window ({aw}) must be at least the monitor's window "
+                                 f"({self.window})")
+        # Scans a window's estimates read (the stream keeps span - 1), and each part's own window: the scans its
+        # feature reads, which sets how its windows correlate in the calibration and the vote.
+        self.span = self.identifier.span(self.window, self.needs)
+        self.part_windows = {part: self.span if "alignment" in getattr(f, "needs", ()) else self.window
+                             for part, f in self.features.items()}
         self.process_parts = tuple(part for part, f in self.features.items() if f.process)
         self.detectors = _detectors_of(mon.detector, self.parts)
         for d in self.detectors.values():
@@ -78,13 +87,19 @@ class _Setup:
         if int(self.votes.n_average) > 1 and any(d.kind != "gaussian" for d in self.detectors.values()):
             raise ParameterError("n_average > 1 needs the Gaussian detector (the SVM's decision has no known "
                                  "distribution for a mean of windows)")
+        if int(self.votes.n_average) > 1 and any(d.by_window for d in self.detectors.values()):
+            raise ParameterError("n_average > 1 needs detectors with scale='training' (a mean of windows has no "
+                                 "standard errors of its own)")
+        # The parts whose detector reads each window's standard errors beside its features.
+        self.by_window = tuple(part for part in self.parts if self.detectors[part].by_window)
         self.n_jobs = mon.n_jobs
         effective_n_jobs(self.n_jobs)  # checked here, so a bad value fails before any work
-        self.fraction = min(1.0, self.step / self.window)
+        self.fractions = {part: min(1.0, self.step / w) for part, w in self.part_windows.items()}
         k = int(self.votes.n_average)
         lags = np.arange(k)[:, None] - np.arange(k)[None, :]
-        # Variance of the mean of n_average consecutive windows relative to one window.
-        self.variance_factor = float(window_correlation(lags, self.fraction).mean()) if k > 1 else 1.0
+        # Variance of the mean of n_average consecutive windows relative to one window, per part.
+        self.variance_factors = {part: float(window_correlation(lags, fr).mean()) if k > 1 else 1.0
+                                 for part, fr in self.fractions.items()}
 
     def sizes(self) -> dict:
         return {part: f.size(self.nominal) for part, f in self.features.items()}
@@ -230,23 +245,36 @@ class MismatchMonitor(ParamsMixin):
 
     # -- windows ------------------------------------------------------------------------------------------------------
 
-    def _row(self, yw, uw, identifier: WindowIdentifier, setup: _Setup) -> dict:
-        """One identified window: its estimate and output variance."""
-        vb = identifier.valid_mask()
-        return {"estimate": identifier.estimate(yw, uw, setup.nominal, setup.needs),
-                "variance": _output_variance(yw, vb)}
+    def _row(self, ys, us, identifier: WindowIdentifier, setup: _Setup) -> dict:
+        """One identified window from the scans ``ys``, ``us`` that end with it (its ``window`` scans, and before
+        them up to ``span - window`` that a longer part reads): its estimate and output variance."""
+        W = setup.window
+        yw, uw = ys[-W:], us[-W:]
+        history = (ys[:-W], us[:-W]) if ys.shape[0] > W else None
+        return {"estimate": identifier.estimate(yw, uw, setup.nominal, setup.needs, history),
+                "variance": _output_variance(yw, identifier.valid_mask())}
 
     def _rows(self, y, u, ends, identifier, setup, *, progress=False, desc="windows") -> list:
         """The identified windows ending at ``ends``, in order, on ``n_jobs`` threads."""
-        W = setup.window
-        return map_ordered(lambda e: self._row(y[e - W:e], u[e - W:e], identifier, setup), list(ends),
-                           setup.n_jobs, progress=_progress(progress, desc, len(ends)))
+        span = setup.span
+        return map_ordered(lambda e: self._row(y[max(e - span, 0):e], u[max(e - span, 0):e], identifier, setup),
+                           list(ends), setup.n_jobs, progress=_progress(progress, desc, len(ends)))
 
     def _features(self, est: WindowEstimate, setup: _Setup) -> dict:
         """The feature vector of each part of one window (NaN for a window that is not identifiable)."""
         if not est.identifiable:
             return {part: np.full(n, np.nan) for part, n in setup.sizes().items()}
         return {part: f(est, setup.nominal) for part, f in setup.features.items()}
+
+    def _inputs(self, est: WindowEstimate, feats: dict, setup: _Setup) -> dict:
+        """What each part's detector reads of one window: its features, followed by their standard errors for a
+        detector with ``scale="window"``."""
+        out = dict(feats)
+        for part in setup.by_window:
+            se = (setup.features[part].standard_errors(est, setup.nominal) if est.identifiable
+                  else np.full(feats[part].size, np.nan))
+            out[part] = np.concatenate([feats[part], se])
+        return out
 
     # -- fit ----------------------------------------------------------------------------------------------------------
 
@@ -280,22 +308,32 @@ class MismatchMonitor(ParamsMixin):
         if len(ok) < _MIN_TRAINING_WINDOWS:
             raise DataError(f"y_train gave {len(ok)} identifiable windows of {len(rows)}; the monitor needs at "
                             f"least {_MIN_TRAINING_WINDOWS} (more training data, or data with more excitation)")
-        feats = [self._features(r["estimate"], setup) for r in ok]
+        feats = [self._inputs(r["estimate"], self._features(r["estimate"], setup), setup) for r in ok]
         rule = setup.votes
         self.detectors_ = {}
         for i, part in enumerate(setup.parts):
             det = setup.detectors[part]
+            fraction = setup.fractions[part]
             # The target is the rate of alarms (a vote over the part's n_recent windows); each window may exceed
             # more often.
             own = rule.of(part)
             rate = 0.0 if det.false_alarm_rate is None else window_rate(
-                float(det.false_alarm_rate), n_recent=int(own.n_recent), window_fraction=setup.fraction,
+                float(det.false_alarm_rate), n_recent=int(own.n_recent), window_fraction=fraction,
                 votes=own.votes_needed, n_average=int(rule.n_average))
             X = np.array([f[part] for f in feats])
-            # Windows within ceil(window / step) - 1 of a held-out block share scans with it.
+            # A window without this part's feature (a longer part window not yet filled) is not a training window
+            # of the part.
+            X = X[np.all(np.isfinite(X), axis=1)]
+            if X.shape[0] < _MIN_TRAINING_WINDOWS:
+                hint = (" or standard errors (its feature map gives none: use scale='training')"
+                        if part in setup.by_window else "")
+                raise DataError(f"y_train gave {X.shape[0]} windows with features{hint} of the {part} part; it "
+                                f"needs at least {_MIN_TRAINING_WINDOWS} (more training data, or a shorter part "
+                                f"window)")
+            # Windows within ceil(part window / step) - 1 of a held-out block share scans with it.
             self.detectors_[part] = det.clone().fit(
-                X, part=part, index=i, window_rate=rate, guard=-(-setup.window // setup.step) - 1,
-                window_fraction=setup.fraction)
+                X, part=part, index=i, window_rate=rate, guard=-(-setup.part_windows[part] // setup.step) - 1,
+                window_fraction=fraction)
         variances = np.array([r["variance"] for r in rows])
         if not np.isfinite(variances).any():
             raise DataError("y_train has no bin with readings in any window")
@@ -369,13 +407,14 @@ class MismatchMonitor(ParamsMixin):
         return MonitorReport.concat(reports)
 
     def _decision(self, part: str, x, setup: _Setup) -> float:
-        return float(self.detectors_[part].decision(x[None], variance_factor=setup.variance_factor)[0])
+        return float(self.detectors_[part].decision(x[None], variance_factor=setup.variance_factors[part])[0])
 
     def _report(self, ends, ts, rows, state: VoteState, setup: _Setup) -> tuple:
         """The report of identified windows in time order, and the vote state after them."""
         n = len(rows)
         parts = setup.parts
         per_window = [self._features(r["estimate"], setup) for r in rows]
+        inputs = [self._inputs(r["estimate"], f, setup) for r, f in zip(rows, per_window)]
         sizes = setup.sizes()
         feats = {part: np.array([f[part] for f in per_window]).reshape(n, sizes[part]) for part in parts}
         p = {part: np.full(n, np.nan) for part in parts}
@@ -391,7 +430,7 @@ class MismatchMonitor(ParamsMixin):
         threshold = {part: float(setup.votes.of(part).threshold) for part in parts}
         for i, r in enumerate(rows):
             if ident[i]:
-                state, means = setup.votes.remember(state, {part: feats[part][i] for part in parts})
+                state, means = setup.votes.remember(state, {part: inputs[i][part] for part in parts})
                 for part, x in means.items():
                     if x is not None:  # scored once n_average windows are in
                         p[part][i] = self._decision(part, x, setup)
@@ -471,7 +510,7 @@ class MismatchMonitor(ParamsMixin):
         ends = np.arange(first, st.count + k + 1, setup.step, dtype=np.int64)
         rows = self._rows(ys, us, ends - base, self.identifier_, setup)
         rep, votes = self._report(ends + st.t0, tss[ends - base - 1], rows, st.votes, setup)
-        keep = W - 1
+        keep = setup.span - 1
         self.state_ = StreamState(t0=st.t0, count=st.count + k, y=ys[-keep:].copy() if keep else ys[:0],
                                   u=us[-keep:].copy() if keep else us[:0], ts=tss[-keep:].copy() if keep else tss[:0],
                                   votes=votes)

@@ -137,7 +137,7 @@ def _load_v2(cls, doc, arrays, js, nz):
                 np.asarray(arrays["state_ts"], float))
     n_act = setup.nominal.centres.size
     if (y.ndim != 2 or y.shape[1] != mon.n_bins_ or u.shape != (y.shape[0], n_act) or ts.shape != (y.shape[0],)
-            or y.shape[0] > setup.window - 1):
+            or y.shape[0] > setup.span - 1):
         raise DataError(f"{nz}: the stream buffer has shapes {y.shape}, {u.shape}, {ts.shape}, which do not match "
                         f"the monitor")
     mon.state_ = StreamState(t0=check_int(st["t0"], "state.t0", minimum=0),

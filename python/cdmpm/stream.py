@@ -24,7 +24,8 @@ class StreamState:
     count : int
         Scans accepted so far.
     y, u : ndarray of shape (k, n_bins), (k, n_actuators)
-        The last ``k <= window - 1`` scans (all that a later window can still hold), oldest first.
+        The last ``k <= span - 1`` scans (all that a later window can still read: ``span`` is the monitor's
+        window, or the identifier's longer ``alignment_window``), oldest first.
     ts : ndarray of shape (k,)
         Their timestamps (NaN where none was given).
     votes : VoteState

@@ -110,7 +110,15 @@ class WindowIdentifier(ParamsMixin):
     shape_at_mapping : bool
         When the mapping is estimated, the knots the other parts read are those fitted with the estimated mapping
         (:meth:`cdmpm.features.WindowEstimate.shape_at_mapping`; default True), so that a shifted mapping is not
-        read as a changed shape; False keeps the knots of the nominal mapping (docs/alignment.md).
+        read as a changed shape; False keeps the knots of the nominal mapping (docs/alignment.md). With a longer
+        ``alignment_window`` the knots at the mapping are fitted on that span, not the window: the other parts
+        then read the nominal knots.
+    alignment_window : int, optional
+        Scans the mapping estimate reads, ending with the window's last (at least the monitor's ``window``; default
+        None: the window itself). The other estimates stay those of the window; the mapping is estimated with the
+        window's ``(a, b)`` and priors held (``identify(alignment_history=)``). A window with fewer scans before it
+        gets no mapping estimate (its alignment part does not vote), and the stream keeps ``alignment_window - 1``
+        scans. The mapping's standard error falls as ``1 / sqrt(scans)`` (docs/alignment.md).
 
     Attributes
     ----------
@@ -121,11 +129,11 @@ class WindowIdentifier(ParamsMixin):
     """
 
     _PARAMS = ("na", "nb", "p", "n_iter", "tol", "init_spatial", "priors", "operating_point", "recentre",
-               "valid_bins", "backend", "alignment", "shape_at_mapping")
+               "valid_bins", "backend", "alignment", "shape_at_mapping", "alignment_window")
 
     def __init__(self, na=20, nb=50, p=30, n_iter=5, tol=1e-6, init_spatial=None, priors="window",
                  operating_point="training", recentre=True, valid_bins=None, backend="rust", alignment=None,
-                 shape_at_mapping=True):
+                 shape_at_mapping=True, alignment_window=None):
         self.na = na
         self.nb = nb
         self.p = p
@@ -139,6 +147,7 @@ class WindowIdentifier(ParamsMixin):
         self.backend = backend
         self.alignment = alignment
         self.shape_at_mapping = shape_at_mapping
+        self.alignment_window = alignment_window
 
     # -- checks ---------------------------------------------------------------------------------------------------
 
@@ -170,6 +179,8 @@ class WindowIdentifier(ParamsMixin):
             raise ParameterError(f"alignment must be None, True or False, got {self.alignment!r}")
         if self.shape_at_mapping not in (True, False):
             raise ParameterError(f"shape_at_mapping must be True or False, got {self.shape_at_mapping!r}")
+        if self.alignment_window is not None:
+            check_int(self.alignment_window, "alignment_window", minimum=2)
 
     def estimates_alignment(self, needs=()) -> bool:
         """Whether windows get a mapping estimate, for parts that need ``needs``."""
@@ -177,6 +188,13 @@ class WindowIdentifier(ParamsMixin):
             raise ParameterError("a part of the monitor needs the mapping estimate (alignment), but the identifier "
                                  "has alignment=False")
         return bool(self.alignment) or (self.alignment is None and "alignment" in needs)
+
+    def span(self, window: int, needs=()) -> int:
+        """Scans an estimate reads, ending with the window's last: ``window``, or ``alignment_window`` when the
+        mapping is estimated (for parts that need ``needs``)."""
+        if self.alignment_window is not None and self.estimates_alignment(needs):
+            return max(int(window), int(self.alignment_window))
+        return int(window)
 
     def _given_offsets(self) -> bool:
         return isinstance(self.operating_point, (tuple, list))
@@ -222,7 +240,16 @@ class WindowIdentifier(ParamsMixin):
 
     # -- one window -----------------------------------------------------------------------------------------------
 
-    def _identify(self, yw, uw, nominal: Nominal, regularization, alignment: bool = False):
+    def _identify(self, yw, uw, nominal: Nominal, regularization, alignment: bool = False, history=None):
+        before = None
+        if alignment and self.alignment_window is not None:
+            k = int(self.alignment_window) - np.asarray(yw).shape[0]
+            if k > 0:
+                if history is None or np.asarray(history[0]).shape[0] < k:
+                    alignment = False  # the longer span is not there yet: no mapping estimate for this window
+                else:
+                    before = (np.asarray(history[0])[-k:], np.asarray(history[1])[-k:])
+
         def run(detrend):
             return identify(yw, uw, centres=nominal.centres, bin_width=nominal.bin_width, delay=nominal.delay,
                             na=self.na, nb=self.nb, p=self.p, n_iter=self.n_iter, tol=self.tol,
@@ -230,7 +257,7 @@ class WindowIdentifier(ParamsMixin):
                             valid_bins=self.valid_mask(), detrend=detrend, backend=self.backend,
                             # The monitor compares windows with windows identified alike, so a bias common to
                             # all cancels; the jackknife would only add variance and time.
-                            pole_jackknife=False, alignment=alignment)
+                            pole_jackknife=False, alignment=alignment, alignment_history=before)
 
         detrend = self._detrend()
         try:
@@ -243,18 +270,23 @@ class WindowIdentifier(ParamsMixin):
             return None
         return res if res.diagnostics.identifiable else None
 
-    def identify(self, yw, uw, nominal: Nominal, needs=()):
+    def identify(self, yw, uw, nominal: Nominal, needs=(), history=None):
         """The full :class:`cdmpm.IdentificationResult` of one window, or None if it is not identifiable
-        (``needs``: what the monitor's parts need, see :attr:`cdmpm.FeatureMap.needs`)."""
-        return self._identify(yw, uw, nominal, self._regularization(), self.estimates_alignment(needs))
+        (``needs``: what the monitor's parts need, see :attr:`cdmpm.FeatureMap.needs`; ``history``: the scans
+        ``(y, u)`` before the window, of which the mapping estimate reads the last ``alignment_window - len(yw)``).
+        """
+        return self._identify(yw, uw, nominal, self._regularization(), self.estimates_alignment(needs), history)
 
-    def estimate(self, yw, uw, nominal: Nominal, needs=()) -> WindowEstimate:
-        """What the monitor keeps of one window (``WindowEstimate.missing`` if it is not identifiable)."""
-        res = self.identify(yw, uw, nominal, needs)
+    def estimate(self, yw, uw, nominal: Nominal, needs=(), history=None) -> WindowEstimate:
+        """What the monitor keeps of one window (``WindowEstimate.missing`` if it is not identifiable); ``needs``
+        and ``history`` as in :meth:`identify`."""
+        res = self.identify(yw, uw, nominal, needs, history)
         if res is None:
             return WindowEstimate.missing(int(self.na), int(self.nb), int(self.p), nominal.delay)
         est = WindowEstimate.from_result(res)
-        return est.shape_at_mapping() if self.shape_at_mapping else est
+        # The knots at the estimated mapping are the window's own only when the mapping was estimated on it.
+        own_span = self.alignment_window is None or int(self.alignment_window) <= np.asarray(yw).shape[0]
+        return est.shape_at_mapping() if self.shape_at_mapping and own_span else est
 
     # -- persistence ----------------------------------------------------------------------------------------------
 
