@@ -210,3 +210,21 @@ def test_marginal_likelihood_errors_name_the_argument():
     # not positive definite: +inf, the tuning steps back
     value, grad = _core.neg_log_marginal_likelihood(-10 * np.eye(3), r, 3.0, 10, 1.0, [("tc", 3, 1.0, 0.5, 0.0)])
     assert value == np.inf and grad is None
+
+
+def test_the_temporal_step_is_the_three_calls_from_one_preparation():
+    # temporal_fit, temporal_profile at f -+ delta and temporal_lag_sums at f, bit for bit, on both backends.
+    p = 4
+    core, oracle = _window_and_oracle(8, 90, (30, 31, 60), p)
+    a, c = np.array([0.3, -0.1, 0.05]), np.exp(-np.arange(p))
+    for win in (core, oracle):
+        (h, f, sse), P, Q, sums = win.temporal_step(a, c, 0.01, 0.99, 1e-3)
+        assert (h, f, sse) == tuple(win.temporal_fit(a, c, 0.01, 0.99))
+        P3, Q3, _ = win.temporal_profile(a, c, np.array([f - 1e-3, f, f + 1e-3]))
+        assert list(P) == list(P3) and list(Q) == list(Q3)
+        assert tuple(sums) == tuple(win.temporal_lag_sums(a, c, f))
+    got, want = core.temporal_step(a, c, 0.01, 0.99, 1e-3), oracle.temporal_step(a, c, 0.01, 0.99, 1e-3)
+    np.testing.assert_allclose(got[0], want[0], rtol=1e-7)
+    np.testing.assert_allclose(got[3], want[3], rtol=1e-7)
+    with pytest.raises(errors.DataError, match="delta"):
+        core.temporal_step(a, c, 0.01, 0.99, float("nan"))

@@ -150,6 +150,11 @@ class Window:
         with ``s(t) = (A G(c) u)(t - d)`` and ``x_f`` of ``temporal_fit``; ``P = sum x_f . A y``, ``Q = sum x_f .
         x_f``, ``Ps = sum s . A y``, ``Qxs = sum x_f . s``, ``Qss = sum s . s`` over its rows, ``syt = sum (A
         y)^2``."""
+    def temporal_step(self, a: _F, c: _F, f_min: float, f_max: float, delta: float) -> tuple[
+            tuple[float, float, float], tuple[float, float, float], tuple[float, float, float],
+            tuple[float, float, float, float, float, float]]:
+        """``((h, f, sse), P, Q, lag sums)``: ``temporal_fit``, ``temporal_profile`` at ``f - delta, f, f + delta``
+        and ``temporal_lag_sums`` at ``f``, the same bits from one preparation of the window's data."""
     def temporal_fit(self, a: _F, c: _F, f_min: float, f_max: float) -> tuple[float, float, float]:
         """Pooled first-order output-error fit of ``A y = h / (1 - f q^-1) A G(c) u(t - d)``; returns ``(h, f, sse)``.
 

@@ -498,20 +498,20 @@ def identify(
     y_in, u_in = y, u
     win, u, bins, y_scale, u_scale, y_n = _window_for(y, u, centres, p, delay, na, nb, valid_bins, detrend,
                                                        backend)
-    als, h, f, temporal_sse = _fit_window(win, backend, spatial_knots(init, bin_width, p), na, nb, p, n_iter, tol,
-                                          regularization)
+    als, h, f, temporal_sse, step5 = _fit_window(win, backend, spatial_knots(init, bin_width, p), na, nb, p,
+                                                 n_iter, tol, regularization)
     a, b, c_als = als["a"], als["b"], als["c"]
     gain_units = y_scale / u_scale
     # The residuals and the input mapped to the bins, once: for the feedback test, the rows' correlation and the
     # result.
     e_full, v_full = _residuals_and_mapped_input(win, a, b, c_als, u, centres, bins, backend)
-    covariance = _covariances(win, als, a, c_als, h, f, temporal_sse, gain_units)
+    covariance = _covariances(win, als, a, c_als, h, f, temporal_sse, step5, gain_units)
     # Bins of one scan are not independent rows: inflate the pole's covariance by the effective count (the lag
     # products serve the feedback test too).
     products = uncertainty.lag_products(e_full, v_full)
     covariance["row_correlation"] = uncertainty.row_correlation_factor(e_full, v_full, products=products)
     covariance["h_f"] = covariance["h_f"] * covariance["row_correlation"]
-    first_lag, first_lag_var = uncertainty.first_lag_share(win.temporal_lag_sums(a, c_als, f), int(win.n_rows))
+    first_lag, first_lag_var = uncertainty.first_lag_share(step5["lag_sums"], int(win.n_rows))
     covariance["first_lag_share"] = first_lag_var * covariance["row_correlation"]
     step6 = h / (1.0 - f) * gain_units  # from the normalised c_als to c
     c = c_als * step6
@@ -662,10 +662,11 @@ def _window_for(y, u, centres, p, delay, na, nb, valid_bins, detrend, backend) -
 
 
 def _fit_window(win, backend, c0, na, nb, p, n_iter, tol, regularization) -> tuple:
-    """Steps 1-5: ``(als, h, f, sse)`` of the alternating fit and the first-order temporal fit."""
+    """Steps 1-5: ``(als, h, f, sse, step)`` of the alternating fit and the first-order temporal fit; ``step``
+    holds the fit's profile ``(P, Q)`` at ``f -+ PROFILE_DELTA`` and its first-lag sums at ``f`` (one core call)."""
     als = _alternate(win, _solver(backend), c0, na, nb, p, n_iter, tol, regularization, backend)
-    h, f, sse = win.temporal_fit(als["a"], als["c"], _F_MIN, _F_MAX)
-    return als, h, f, sse
+    (h, f, sse), P, Q, sums = win.temporal_step(als["a"], als["c"], _F_MIN, _F_MAX, uncertainty.PROFILE_DELTA)
+    return als, h, f, sse, {"P": P, "Q": Q, "lag_sums": sums}
 
 
 def _residuals_and_mapped_input(win, a, b, c_als, u, centres, bins, backend) -> tuple:
@@ -692,8 +693,8 @@ def _jackknife_pole(y, u, f: float, kw: dict) -> tuple:
         try:
             win, *_ = _window_for(np.asarray(y)[sl], np.asarray(u)[sl], kw["centres"], kw["p"], kw["delay"],
                                   kw["na"], kw["nb"], kw["valid_bins"], kw["detrend"], kw["backend"])
-            _, _, f_half, _ = _fit_window(win, kw["backend"], kw["c0"], kw["na"], kw["nb"], kw["p"], kw["n_iter"],
-                                          kw["tol"], kw["regularization"])
+            _, _, f_half, _, _ = _fit_window(win, kw["backend"], kw["c0"], kw["na"], kw["nb"], kw["p"],
+                                             kw["n_iter"], kw["tol"], kw["regularization"])
         except (NotIdentifiableError, ParameterError):
             return f, 0.0
         halves.append(f_half)
@@ -713,7 +714,7 @@ def _undetermined(theta: SpatialParams, se: np.ndarray) -> tuple:
     return tuple(out)
 
 
-def _covariances(win, als, a, c_als, h, f, sse, gain_units) -> dict:
+def _covariances(win, als, a, c_als, h, f, sse, step, gain_units) -> dict:
     """Posterior covariances of a, b, c_als and c, and of (h, f) of step 5 (cdmpm.uncertainty), in the units of
     the result (``c_als`` and ``c`` times ``gain_units``)."""
     na = a.size
@@ -721,8 +722,7 @@ def _covariances(win, als, a, c_als, h, f, sse, gain_units) -> dict:
     cov_ab = uncertainty.posterior_covariance(als["G1"], als["P1"], s2)
     cov_c_als = uncertainty.posterior_covariance(als["G3"], als["P3"], s2)
 
-    cov_hf = uncertainty.temporal_covariance(lambda fs: win.temporal_profile(a, c_als, fs), f, h, sse,
-                                             int(win.n_rows), (_F_MIN, _F_MAX))
+    cov_hf = uncertainty.temporal_covariance(step["P"], step["Q"], f, h, sse, int(win.n_rows), (_F_MIN, _F_MAX))
     g = h / (1.0 - f)
     var_g = uncertainty.steady_state_gain_variance(cov_hf, h, f)
     cov_c = g * g * cov_c_als + np.outer(c_als, c_als) * var_g

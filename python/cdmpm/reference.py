@@ -157,6 +157,13 @@ class NumpyWindow:
         return (float(np.sum(x * ytt)), float(np.sum(x * x)), float(np.sum(s * ytt)), float(np.sum(x * s)),
                 float(np.sum(s * s)), float(np.sum(ytt * ytt)))
 
+    def temporal_step(self, a, c, f_min, f_max, delta):
+        """``((h, f, sse), P, Q, lag sums)``: :meth:`temporal_fit`, :meth:`temporal_profile` at ``f - delta, f,
+        f + delta`` and :meth:`temporal_lag_sums` at ``f``."""
+        h, f, sse = self.temporal_fit(a, c, f_min, f_max)
+        P, Q, _ = self.temporal_profile(a, c, np.array([f - delta, f, f + delta]))
+        return (h, f, sse), P, Q, self.temporal_lag_sums(a, c, f)
+
     def _temporal_parts(self, a, c):
         """``x_f(f)`` at the usable times, and the target ``A y`` there."""
         a = np.asarray(a, dtype=float)

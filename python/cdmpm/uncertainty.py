@@ -7,7 +7,7 @@ What :func:`cdmpm.identify` computes, in the window's RMS-normalised units (``id
   normalisation ``b = sign B / |B|``;
 - ``c_als`` given ``(a, b)``: ``s2 (G3 + P3)^-1`` of step 3;
 - ``(h, f)`` of the first-order fit (step 5): ``2 sigma2 H^-1`` with ``H`` the Hessian of its sum of squares in
-  ``(h, f)``, from that sum's terms at ``f`` and ``f +- delta`` (the core's ``temporal_profile``) and
+  ``(h, f)``, from that sum's terms at ``f`` and ``f +- delta`` (the core's ``temporal_step``) and
   ``sigma2 = sse / (n_rows - 2)``;
 - the first-lag share of the temporal response (:func:`first_lag_share`): the least-squares variance of its two
   coefficients at the fitted pole, by the delta method;
@@ -53,18 +53,22 @@ def normalised_covariance(cov: np.ndarray, raw: np.ndarray) -> np.ndarray:
     return J @ cov @ J.T
 
 
-def temporal_covariance(profile, f: float, h: float, sse: float, n_rows: int, f_bounds: tuple,
-                        delta: float = 1e-3) -> np.ndarray:
+#: The step of the central differences of the first-order fit's sum of squares in ``f``.
+PROFILE_DELTA = 1e-3
+
+
+def temporal_covariance(P, Q, f: float, h: float, sse: float, n_rows: int, f_bounds: tuple,
+                        delta: float = PROFILE_DELTA) -> np.ndarray:
     """Covariance of ``(h, f)`` of the first-order fit (module docstring).
 
-    ``profile(fs) -> (P, Q, syt)`` gives the whole sum of squares ``syt - 2 h P(f) + h^2 Q(f)`` at the poles
-    ``fs`` (the core's ``Window.temporal_profile``). Returns NaN entries when the pole lies within ``delta`` of
-    its bounds, or the sum of squares is not a minimum at this resolution.
+    ``P``, ``Q``: the terms of the whole sum of squares ``syt - 2 h P(f) + h^2 Q(f)`` at ``f - delta, f,
+    f + delta`` (the core's ``Window.temporal_step``, or ``temporal_profile`` at those poles). Returns NaN entries
+    when the pole lies within ``delta`` of its bounds, or the sum of squares is not a minimum at this resolution.
     """
     lo, hi = f_bounds
     if not (lo + delta < f < hi - delta):
         return np.full((2, 2), np.nan)
-    P, Q, _ = profile(np.array([f - delta, f, f + delta]))
+    P, Q = np.asarray(P, dtype=float), np.asarray(Q, dtype=float)
     dP, dQ = (P[2] - P[0]) / (2 * delta), (Q[2] - Q[0]) / (2 * delta)
     ddP, ddQ = (P[2] - 2 * P[1] + P[0]) / delta**2, (Q[2] - 2 * Q[1] + Q[0]) / delta**2
     H = np.array([[2 * Q[1], -2 * dP + 2 * h * dQ], [-2 * dP + 2 * h * dQ, -2 * h * ddP + h * h * ddQ]])

@@ -153,6 +153,25 @@ impl Basis {
         check_shape("x", x.len(), t_len, self.n_actuators)?;
         let (m, n) = (self.n_bins, self.n_actuators);
         let mut out = vec![0.0; t_len * m];
+        if let Some(columns) = self.columns(&g) {
+            // Column by column, actuators ascending: each bin sums its pairs in the order of the rows below (the
+            // same bits), but the inner loop runs over contiguous bins and vectorises instead of gathering.
+            for (xt, ot) in x.chunks_exact(n.max(1)).zip(out.chunks_exact_mut(m)) {
+                for (&xj, (lo, vals)) in xt.iter().zip(&columns) {
+                    for (o, &gv) in ot[*lo..*lo + vals.len()].iter_mut().zip(vals) {
+                        *o += gv * xj;
+                    }
+                }
+            }
+            return Ok(out);
+        }
+        self.apply_rows(&g, x, &mut out);
+        Ok(out)
+    }
+
+    /// [`Basis::apply`] bin by bin, gathering each bin's actuators.
+    fn apply_rows(&self, g: &[f64], x: &[f64], out: &mut [f64]) {
+        let (m, n) = (self.n_bins, self.n_actuators);
         for (xt, ot) in x.chunks_exact(n.max(1)).zip(out.chunks_exact_mut(m)) {
             for (i, oi) in ot.iter_mut().enumerate() {
                 let mut s = 0.0;
@@ -162,7 +181,43 @@ impl Basis {
                 *oi = s;
             }
         }
-        Ok(out)
+    }
+
+    /// `G(c)` by columns, `(first bin, values)` per actuator, when every actuator's pairs cover a contiguous run
+    /// of bins (always for the linear interpolation of one mapping); None otherwise.
+    fn columns(&self, g: &[f64]) -> Option<Vec<(usize, Vec<f64>)>> {
+        let n = self.n_actuators;
+        let (mut lo, mut hi) = (vec![usize::MAX; n], vec![0usize; n]);
+        let mut count = vec![0usize; n];
+        for i in 0..self.n_bins {
+            for q in self.row_range(i) {
+                let j = self.pairs[q].actuator;
+                lo[j] = lo[j].min(i);
+                hi[j] = hi[j].max(i + 1);
+                count[j] += 1;
+            }
+        }
+        let mut cols: Vec<(usize, Vec<f64>)> = (0..n)
+            .map(|j| {
+                if count[j] == 0 {
+                    (0, Vec::new())
+                } else {
+                    (lo[j], vec![0.0; hi[j] - lo[j]])
+                }
+            })
+            .collect();
+        for j in 0..n {
+            if count[j] != 0 && count[j] != hi[j] - lo[j] {
+                return None;
+            }
+        }
+        for i in 0..self.n_bins {
+            for q in self.row_range(i) {
+                let j = self.pairs[q].actuator;
+                cols[j].1[i - lo[j]] = g[q];
+            }
+        }
+        Some(cols)
     }
 
     /// Row `t` of the result is `G(c)^T y(t)`; `y` is row-major (t_len, n_bins), the result (t_len, n_actuators).
@@ -232,6 +287,25 @@ mod tests {
         let b = Basis::new(9, &[4.0], 3).unwrap(); // ok: test
         let g = b.dense(&[10.0, 20.0, 30.0]).unwrap(); // ok: test
         assert_eq!(g, vec![0.0, 0.0, 30.0, 20.0, 10.0, 20.0, 30.0, 0.0, 0.0]);
+    }
+
+    #[test]
+    fn apply_by_columns_gives_the_bits_of_apply_by_rows() {
+        // A non-uniform, non-integer mapping, more bins than reach, and knots of mixed signs.
+        let centres = [1.3, 4.9, 5.2, 9.75, 14.0, 20.5];
+        let b = Basis::new(24, &centres, 5).unwrap(); // ok: test
+        let c = [1.0, -0.35, 0.6, 0.125, -1e-3];
+        let x: Vec<f64> = (0..3 * centres.len())
+            .map(|k| ((k * 7919) % 113) as f64 / 17.0 - 3.0)
+            .collect();
+        let by_columns = b.apply(&c, &x, 3).unwrap(); // ok: test
+        let mut by_rows = vec![0.0; 3 * 24];
+        b.apply_rows(&b.pair_values(&c).unwrap(), &x, &mut by_rows); // ok: test
+        assert!(b.columns(&b.pair_values(&c).unwrap()).is_some()); // ok: test
+        assert_eq!(
+            by_columns.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+            by_rows.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
+        );
     }
 
     #[test]

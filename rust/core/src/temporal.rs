@@ -103,6 +103,48 @@ impl Prepared {
 pub(crate) fn fit(w: &Window, a: &[f64], c: &[f64], f_min: f64, f_max: f64) -> Result<TemporalFit> {
     w.check_a_pub(a)?;
     let g = w.basis().pair_values(c)?;
+    check_bounds(f_min, f_max)?;
+    Ok(fit_prepared(&prepare(w, a, &g), f_min, f_max))
+}
+
+/// Everything of step 5 that one window needs, from one preparation of the data: the fit, the profile at
+/// `f - delta, f, f + delta` (its curvature gives the standard errors) and the first-lag sums at `f`. The same
+/// bits as [`fit`], [`profile`] and [`lag_sums`] called one after another.
+pub(crate) fn step(
+    w: &Window,
+    a: &[f64],
+    c: &[f64],
+    f_min: f64,
+    f_max: f64,
+    delta: f64,
+) -> Result<TemporalStep> {
+    w.check_a_pub(a)?;
+    let g = w.basis().pair_values(c)?;
+    check_bounds(f_min, f_max)?;
+    check_finite("delta", &[delta], 1)?;
+    let prep = prepare(w, a, &g);
+    let fit = fit_prepared(&prep, f_min, f_max);
+    let (p, q) = profile_prepared(&prep, &[fit.f - delta, fit.f, fit.f + delta]);
+    Ok(TemporalStep {
+        fit,
+        profile_p: [p[0], p[1], p[2]],
+        profile_q: [q[0], q[1], q[2]],
+        lag_sums: lag_sums_prepared(&prep, fit.f),
+    })
+}
+
+/// What [`step`] returns.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TemporalStep {
+    pub fit: TemporalFit,
+    /// `P` and `Q` of [`profile`] at `f - delta, f, f + delta`.
+    pub profile_p: [f64; 3],
+    pub profile_q: [f64; 3],
+    /// [`lag_sums`] at `f`.
+    pub lag_sums: [f64; 6],
+}
+
+fn check_bounds(f_min: f64, f_max: f64) -> Result<()> {
     check_finite("f_min", &[f_min], 1)?;
     check_finite("f_max", &[f_max], 1)?;
     if f_min > f_max {
@@ -112,8 +154,10 @@ pub(crate) fn fit(w: &Window, a: &[f64], c: &[f64], f_min: f64, f_max: f64) -> R
             reason: "must be <= f_max".into(),
         });
     }
-    let prep = prepare(w, a, &g);
+    Ok(())
+}
 
+fn fit_prepared(prep: &Prepared, f_min: f64, f_max: f64) -> TemporalFit {
     let n_grid = 50;
     let grid: Vec<f64> = (0..n_grid)
         .map(|k| {
@@ -146,7 +190,7 @@ pub(crate) fn fit(w: &Window, a: &[f64], c: &[f64], f_min: f64, f_max: f64) -> R
 
     // sse(h, f) = syt - 2 h P + h^2 Q (= syt - P^2/Q at the optimal h), as the NumPy reference computes it.
     let sse = (prep.syt - 2.0 * h * p + h * h * q).max(0.0);
-    Ok(TemporalFit { h, f, sse })
+    TemporalFit { h, f, sse }
 }
 
 /// `(P(f), Q(f))` at each pole of `fs` and `sum yt^2`: the whole sum of squares `syt - 2 h P(f) + h^2 Q(f)` of
@@ -161,6 +205,11 @@ pub(crate) fn profile(
     let g = w.basis().pair_values(c)?;
     check_finite("fs", fs, fs.len().max(1))?;
     let prep = prepare(w, a, &g);
+    let (p, q) = profile_prepared(&prep, fs);
+    Ok((p, q, prep.syt))
+}
+
+fn profile_prepared(prep: &Prepared, fs: &[f64]) -> (Vec<f64>, Vec<f64>) {
     let (mut p, mut q) = (Vec::with_capacity(fs.len()), Vec::with_capacity(fs.len()));
     for chunk in fs.chunks(2) {
         let mut lanes = [chunk[chunk.len() - 1]; 2];
@@ -170,7 +219,7 @@ pub(crate) fn profile(
             q.push(qk);
         }
     }
-    Ok((p, q, prep.syt))
+    (p, q)
 }
 
 /// The sums of the first-lag fit at the pole `f`: `yt = alpha x_f + gamma s + e`, with `s(t) = ut(t - d)` the
@@ -182,7 +231,10 @@ pub(crate) fn lag_sums(w: &Window, a: &[f64], c: &[f64], f: f64) -> Result<[f64;
     w.check_a_pub(a)?;
     let g = w.basis().pair_values(c)?;
     check_finite("f", &[f], 1)?;
-    let prep = prepare(w, a, &g);
+    Ok(lag_sums_prepared(&prepare(w, a, &g), f))
+}
+
+fn lag_sums_prepared(prep: &Prepared, f: f64) -> [f64; 6] {
     let np = prep.n_pad;
     // Per-lane sums (independent, so the loops vectorise), reduced in a fixed order at the end.
     let mut acc = vec![[0.0f64; 5]; np];
@@ -219,7 +271,7 @@ pub(crate) fn lag_sums(w: &Window, a: &[f64], c: &[f64], f: f64) -> Result<[f64;
         }
     }
     out[5] = prep.syt;
-    Ok(out)
+    out
 }
 
 fn prepare(w: &Window, a: &[f64], g: &[f64]) -> Prepared {

@@ -591,6 +591,19 @@ impl Window {
         crate::temporal::lag_sums(self, a, c, f)
     }
 
+    /// The fit, its profile at `f - delta, f, f + delta` and the first-lag sums at `f`, from one preparation of
+    /// the data (see [`crate::temporal::step`]).
+    pub fn temporal_step(
+        &self,
+        a: &[f64],
+        c: &[f64],
+        f_min: f64,
+        f_max: f64,
+        delta: f64,
+    ) -> Result<crate::temporal::TemporalStep> {
+        crate::temporal::step(self, a, c, f_min, f_max, delta)
+    }
+
     // Accessors used by the temporal fit.
     pub(crate) fn parts(&self) -> WindowParts<'_> {
         WindowParts {

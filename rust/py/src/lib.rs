@@ -478,6 +478,27 @@ impl PyWindow {
         Ok(py.detach(|| self.inner.temporal_lag_sums(&a, &c, f))?)
     }
 
+    /// `((h, f, sse), (P, Q) at f - delta, f, f + delta, lag sums at f)`: `temporal_fit`, `temporal_profile` and
+    /// `temporal_lag_sums` of one window from one preparation of its data.
+    fn temporal_step(
+        &self,
+        py: Python<'_>,
+        a: PyReadonlyArray1<'_, f64>,
+        c: PyReadonlyArray1<'_, f64>,
+        f_min: f64,
+        f_max: f64,
+        delta: f64,
+    ) -> CoreResult<TemporalStepTuple> {
+        let (a, c) = (slice1(&a), slice1(&c));
+        let st = py.detach(|| self.inner.temporal_step(&a, &c, f_min, f_max, delta))?;
+        Ok((
+            (st.fit.h, st.fit.f, st.fit.sse),
+            st.profile_p,
+            st.profile_q,
+            st.lag_sums,
+        ))
+    }
+
     fn __repr__(&self) -> String {
         let o = self.inner.orders();
         format!(
@@ -490,6 +511,9 @@ impl PyWindow {
         )
     }
 }
+
+/// `((h, f, sse), P, Q, lag sums)` of [`PyWindow::temporal_step`].
+type TemporalStepTuple = ((f64, f64, f64), [f64; 3], [f64; 3], [f64; 6]);
 
 /// `(P, Q, syt)` of [`PyWindow::temporal_profile`].
 type Profile<'py> = (Bound<'py, PyArray1<f64>>, Bound<'py, PyArray1<f64>>, f64);
