@@ -261,18 +261,6 @@ def test_the_longer_span_refuses_bad_history_by_name():
         cdmpm.identify(y, u, alignment=True, alignment_history=sim.y[:100], **kw)
 
 
-def test_usable_times_are_the_cores_rows():
-    from cdmpm import _core
-    from cdmpm.identify import usable_times
-
-    sim = cdmpm.simulate(PROC, 300, controller=None, seed=2)
-    scans = np.ones(300, bool)
-    scans[[0, 40, 41, 150, 299]] = False
-    basis = _core.Basis(PROC.n_bins, PROC.centres, PROC.p)
-    win = _core.Window(np.nan_to_num(sim.y), sim.u, basis, 2, 20, 50, np.ones(PROC.n_bins, bool), scans)
-    np.testing.assert_array_equal(usable_times(scans, 52), np.asarray(win.usable_times))
-
-
 @pytest.fixture(scope="module")
 def long_span_monitor():
     """A monitor whose mapping reads 800 scans, fitted on 2000 normal closed-loop scans, and a run to score."""

@@ -228,3 +228,17 @@ def test_the_temporal_step_is_the_three_calls_from_one_preparation():
     np.testing.assert_allclose(got[3], want[3], rtol=1e-7)
     with pytest.raises(errors.DataError, match="delta"):
         core.temporal_step(a, c, 0.01, 0.99, float("nan"))
+
+
+def test_lag_products_and_cross_sums_match_numpy_reference():
+    rng = np.random.default_rng(9)
+    e, v = rng.standard_normal((60, 13)), rng.standard_normal((60, 13))
+    np.testing.assert_allclose(_core.lag_products(e, v, 10), reference.lag_products(e, v, 10), rtol=1e-12)
+    np.testing.assert_allclose(_core.lag_products(e, v, 40), reference.lag_products(e, v, 40), rtol=1e-12)
+    np.testing.assert_allclose(_core.cross_sums(e, v, 5), reference.cross_sums(e, v, 5), rtol=1e-12, atol=1e-12)
+    # Fortran-ordered input reads as its logical values.
+    np.testing.assert_allclose(_core.lag_products(np.asfortranarray(e), v, 3), reference.lag_products(e, v, 3),
+                               rtol=1e-12)
+    with pytest.raises(errors.DimensionError, match="v"):
+        _core.lag_products(e, v[:, :-1], 3)
+    assert _core.lag_products(e[:0], v[:0], 3).size == 0

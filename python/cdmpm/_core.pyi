@@ -11,8 +11,8 @@ from typing import Self, final
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["Basis", "CsrMatrix", "Window", "solve_regularised", "fit_spatial", "lfilter", "neg_log_marginal_likelihood",
-           "tune_kernel_priors"]
+__all__ = ["Basis", "CsrMatrix", "Window", "solve_regularised", "fit_spatial", "lfilter", "lag_products", "cross_sums",
+           "neg_log_marginal_likelihood", "tune_kernel_priors"]
 
 _F = NDArray[np.float64]
 _I = NDArray[np.int64]
@@ -190,6 +190,13 @@ def fit_spatial(knots: _F, bin_width: float, starts: _F, lower: _F, upper: _F) -
 def lfilter(num: _F, den: _F, x: _F) -> _F:
     """``scipy.signal.lfilter(num, den, x, axis=0)``: filter each column of ``x`` (T, k) along time, zero initial
     state, ``den`` normalised by ``den[0]`` (which must be non-zero). Returns shape (T, k)."""
+
+def lag_products(e: _F, v: _F, max_lag: int) -> _F:
+    """``sum_i (sum_t e[t, i] e[t, i+s]) (sum_t v[t, i] v[t, i+s])`` for the bin lags ``s = 0 .. min(max_lag,
+    m - 1)`` of ``e``, ``v`` (T, m) of one shape (empty without a scan or a bin)."""
+
+def cross_sums(e: _F, v: _F, max_shift: int) -> _F:
+    """``sum_{t, i} e[t, i] v[t + k, i]`` for the scan lags ``k = 1 .. max_shift`` of ``e``, ``v`` (T, m)."""
 
 def neg_log_marginal_likelihood(gram: _F, rhs: _F, yty: float, n_rows: float, s2: float,
                                 priors: list[tuple[str, int, float, float, float]],

@@ -593,7 +593,7 @@ def _history_span(history, y, u, bins, detrend, y_scale, u_scale, maxlag) -> tup
                              f"and {u_before.shape[0]}")
     ys, us, _, scans = _prepare(np.vstack([y_before, y]), np.vstack([u_before, u]), np.zeros(u.shape[1]), bins,
                                 detrend)
-    return ys / y_scale, us / u_scale, usable_times(scans, maxlag)
+    return ys / y_scale, us / u_scale, reference.usable_times(scans, maxlag)
 
 
 def _empty_history(history) -> bool:
@@ -601,16 +601,6 @@ def _empty_history(history) -> bool:
     if not (isinstance(history, (tuple, list)) and len(history) == 2):
         raise ParameterError("alignment_history must be a pair (y_before, u_before)")
     return all(np.asarray(h).ndim == 2 and np.asarray(h).shape[0] == 0 for h in history)
-
-
-def usable_times(scans, maxlag: int) -> np.ndarray:
-    """The times whose scan and ``maxlag`` previous scans are all valid (the rows of the core's ``Window``: a run
-    of valid scans ``[r0, r1)`` gives the times ``[r0 + maxlag, r1)``)."""
-    scans = np.asarray(scans, dtype=bool)
-    # The run of valid scans that ends at t is t minus the last invalid scan at or before t long.
-    idx = np.arange(scans.size)
-    last_bad = np.maximum.accumulate(np.where(scans, -1, idx))
-    return np.flatnonzero(idx - last_bad > maxlag).astype(np.int64)
 
 
 def _alignment(span, als, delay, bins, centres, p, inflation, gain_units, step6) -> AlignmentEstimate:

@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 from scipy import optimize, signal
 
-__all__ = ["NumpyWindow", "usable_times", "solve_regularised", "fit_spatial"]
+__all__ = ["NumpyWindow", "usable_times", "solve_regularised", "fit_spatial", "lag_products", "cross_sums"]
 
 
 def usable_times(valid_scans: np.ndarray, maxlag: int) -> np.ndarray:
@@ -25,6 +25,21 @@ def usable_times(valid_scans: np.ndarray, maxlag: int) -> np.ndarray:
     # run[t] = number of consecutive valid scans ending at t
     ok = np.array([valid[t - maxlag : t + 1].all() for t in range(maxlag, n)], dtype=bool)
     return np.nonzero(ok)[0].astype(np.int64) + maxlag
+
+
+def lag_products(e: np.ndarray, v: np.ndarray, max_lag: int = 10) -> np.ndarray:
+    """The oracle of the core's ``lag_products``: ``sum_i (sum_t e_i e_(i+s)) (sum_t v_i v_(i+s))``."""
+    T, m = e.shape
+    if T == 0 or m == 0:
+        return np.zeros(0)
+    return np.array([float(np.einsum("ti,ti->i", e[:, s:], e[:, :m - s]) @ np.einsum("ti,ti->i", v[:, s:],
+                                                                                     v[:, :m - s]))
+                     for s in range(0, min(max_lag, m - 1) + 1)])
+
+
+def cross_sums(e: np.ndarray, v: np.ndarray, max_shift: int) -> np.ndarray:
+    """The oracle of the core's ``cross_sums``: ``sum e[t] v[t + k]`` for ``k = 1 .. max_shift``."""
+    return np.array([float(np.sum(e[:-k] * v[k:])) if k < e.shape[0] else 0.0 for k in range(1, max_shift + 1)])
 
 
 def _lagged(x: np.ndarray, times: np.ndarray, lags) -> np.ndarray:

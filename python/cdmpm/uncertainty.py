@@ -132,12 +132,10 @@ def row_correlation_factor(e: np.ndarray, v: np.ndarray, max_lag: int = 10, prod
 def lag_products(e: np.ndarray, v: np.ndarray, max_lag: int = 10) -> np.ndarray:
     """``sum_i (sum_t e_i e_(i+l)) (sum_t v_i v_(i+l))`` for bin lags ``l = 0 .. max_lag`` (``e``, ``v``:
     ``(T, m)``): the banded ``sum_ij Ce_ij Cv_ij`` that pooled sums over correlated bins need, in O(T m max_lag)."""
-    T, m = e.shape
-    if T == 0 or m == 0:
-        return np.zeros(0)
-    return np.array([float(np.einsum("ti,ti->i", e[:, s:], e[:, :m - s]) @ np.einsum("ti,ti->i", v[:, s:],
-                                                                                     v[:, :m - s]))
-                     for s in range(0, min(max_lag, m - 1) + 1)])
+    from . import _core
+
+    e, v = (np.ascontiguousarray(x, dtype=float) for x in (e, v))
+    return np.asarray(_core.lag_products(e, v, int(max_lag)))  # (the NumPy oracle: reference.lag_products)
 
 
 def steady_state_gain_variance(cov_hf: np.ndarray, h: float, f: float) -> float:

@@ -196,8 +196,10 @@ def feedback_strength(e: np.ndarray, v: np.ndarray, max_lag: int = 5, band: int 
     ee, vv = float(np.sum(e * e)), float(np.sum(v * v))
     if not (ee > 0 and vv > 0 and sigma > 0):
         return float("nan")
-    r = [float(np.sum(e[:-k] * v[k:])) / np.sqrt(ee * vv) for k in range(1, max_lag + 1)]
-    return float(np.max(np.abs(r)) / sigma)
+    from . import _core
+
+    sums = _core.cross_sums(np.ascontiguousarray(e, dtype=float), np.ascontiguousarray(v, dtype=float), max_lag)
+    return float(np.max(np.abs(np.asarray(sums))) / np.sqrt(ee * vv) / sigma)
 
 
 def compare(res, y, u, *, horizon: int | None = 1, detrend=True) -> CompareResult:

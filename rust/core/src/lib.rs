@@ -19,6 +19,7 @@ pub mod error;
 pub mod filter;
 pub mod kernels;
 pub mod lagged;
+pub mod lagsums;
 pub mod marginal;
 pub mod solve;
 pub mod sparse;

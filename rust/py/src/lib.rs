@@ -577,6 +577,51 @@ fn lfilter<'py>(
     matrix(py, y, t, k)
 }
 
+/// The values of two `(T, m)` arrays and their shape.
+type Paired<'a> = (Cow<'a, [f64]>, Cow<'a, [f64]>, usize, usize);
+
+/// `(T, m)` arrays `e` and `v` of the same shape: their values and the shape.
+fn paired<'a>(
+    e: &'a PyReadonlyArray2<'_, f64>,
+    v: &'a PyReadonlyArray2<'_, f64>,
+) -> CoreResult<Paired<'a>> {
+    let ((ed, t, m), (vd, tv, mv)) = (slice2(e), slice2(v));
+    if (tv, mv) != (t, m) {
+        return Err(dim_err(
+            "v",
+            format!("({t}, {m}), as e"),
+            format!("({tv}, {mv})"),
+        ));
+    }
+    Ok((ed, vd, t, m))
+}
+
+/// The bins' lag products of `e` and `v` (see `cdmpm_core::lagsums::lag_products`).
+#[pyfunction]
+fn lag_products<'py>(
+    py: Python<'py>,
+    e: PyReadonlyArray2<'py, f64>,
+    v: PyReadonlyArray2<'py, f64>,
+    max_lag: usize,
+) -> CoreResult<Bound<'py, PyArray1<f64>>> {
+    let (ed, vd, t, m) = paired(&e, &v)?;
+    let out = py.detach(|| core::lagsums::lag_products(&ed, &vd, t, m, max_lag))?;
+    Ok(out.into_pyarray(py))
+}
+
+/// The residuals' sums against the later input (see `cdmpm_core::lagsums::cross_sums`).
+#[pyfunction]
+fn cross_sums<'py>(
+    py: Python<'py>,
+    e: PyReadonlyArray2<'py, f64>,
+    v: PyReadonlyArray2<'py, f64>,
+    max_shift: usize,
+) -> CoreResult<Bound<'py, PyArray1<f64>>> {
+    let (ed, vd, t, m) = paired(&e, &v)?;
+    let out = py.detach(|| core::lagsums::cross_sums(&ed, &vd, t, m, max_shift))?;
+    Ok(out.into_pyarray(py))
+}
+
 /// Row-major `gram` and `rhs` of a system of normal equations.
 type Normals<'a> = (Cow<'a, [f64]>, Cow<'a, [f64]>);
 
@@ -694,6 +739,8 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(solve_regularised, m)?)?;
     m.add_function(wrap_pyfunction!(fit_spatial, m)?)?;
     m.add_function(wrap_pyfunction!(lfilter, m)?)?;
+    m.add_function(wrap_pyfunction!(lag_products, m)?)?;
+    m.add_function(wrap_pyfunction!(cross_sums, m)?)?;
     m.add_function(wrap_pyfunction!(neg_log_marginal_likelihood, m)?)?;
     m.add_function(wrap_pyfunction!(tune_kernel_priors, m)?)?;
     Ok(())
