@@ -242,3 +242,24 @@ def test_lag_products_and_cross_sums_match_numpy_reference():
     with pytest.raises(errors.DimensionError, match="v"):
         _core.lag_products(e, v[:, :-1], 3)
     assert _core.lag_products(e[:0], v[:0], 3).size == 0
+
+
+def test_the_whitened_spatial_fit_matches_numpy_reference():
+    from cdmpm import SpatialParams
+    from cdmpm.uncertainty import knots_jacobian, whitener
+
+    rng = np.random.default_rng(10)
+    p, bw = 30, 20.84
+    truth = np.array([0.0123, 106.0, 0.2, 1.6])
+    lower, upper = np.array([-1.0, 1.0, 0.0, 0.0]), np.array([1.0, 1000.0, 1.0, 10.0])
+    for k in range(4):
+        c = knots_jacobian(truth, bw, p)[0] + 4e-4 * rng.standard_normal(p)
+        L = np.tril(rng.standard_normal((p, p))) * 1e-4 + 1e-3 * np.eye(p)
+        W = whitener(L @ L.T)
+        start = SpatialParams(0.01, 80.0 + 10 * k, 0.1, 1.0)
+        got, cost = _core.fit_spatial_whitened(c, np.ascontiguousarray(W), bw, start.as_array(), lower, upper)
+        want, want_cost = reference.whitened_fit(c, W, bw, start, lower, upper)
+        np.testing.assert_allclose(got, want, rtol=1e-7, atol=1e-9)
+        assert cost == pytest.approx(want_cost, rel=1e-8)
+    with pytest.raises(errors.DimensionError, match="w"):
+        _core.fit_spatial_whitened(c, W[:, :-1].copy(), bw, start.as_array(), lower, upper)

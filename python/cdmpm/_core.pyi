@@ -11,7 +11,7 @@ from typing import Self, final
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["Basis", "CsrMatrix", "Window", "solve_regularised", "fit_spatial", "lfilter", "lag_products", "cross_sums",
+__all__ = ["Basis", "CsrMatrix", "Window", "solve_regularised", "fit_spatial", "fit_spatial_whitened", "lfilter", "lag_products", "cross_sums",
            "neg_log_marginal_likelihood", "tune_kernel_priors"]
 
 _F = NDArray[np.float64]
@@ -176,6 +176,12 @@ def solve_regularised(gram: _F, rhs: _F, penalty: _F, condition: bool = True) ->
     ``L * eps * max|lambda|`` dropped). The condition number is exact: ``lambda_max / lambda_min`` of
     ``gram + penalty`` from its eigenvalues, ``inf`` when ``lambda_min <= 0``.
     """
+
+def fit_spatial_whitened(knots: _F, w: _F, bin_width: float, start: _F, lower: _F, upper: _F,
+                         max_iter: int = 100) -> tuple[_F, float]:
+    """``theta_S`` minimising ``|W (b(theta) - knots)|^2`` within ``[lower, upper]`` from ``start`` (``W`` of
+    shape (p, p)), by the Levenberg-Marquardt rule of ``cdmpm.reference.whitened_fit``; returns ``(theta,
+    cost)``."""
 
 def fit_spatial(knots: _F, bin_width: float, starts: _F, lower: _F, upper: _F) -> tuple[_F, float]:
     """Bounded least-squares fit of ``theta_S = (gamma, xi, beta, alpha)`` to the knots.

@@ -669,6 +669,8 @@ def _residuals_and_mapped_input(win, a, b, c_als, u, centres, bins, backend) -> 
         v = np.asarray(_core.Basis(bins.size, centres, c_als.size).apply(c_als, uu))[:, bins]
     else:
         v = uu @ knots_to_matrix(c_als, bins.size, centres)[bins].T
+    # Row-major (a column selection is Fortran-ordered), as the core's sums over them read it without a copy.
+    v = np.ascontiguousarray(v)
     e = np.zeros_like(v)
     e[np.asarray(win.usable_times)] = np.asarray(win.residuals(a, b, c_als))
     return e, v

@@ -13,7 +13,8 @@ from __future__ import annotations
 import numpy as np
 from scipy import optimize, signal
 
-__all__ = ["NumpyWindow", "usable_times", "solve_regularised", "fit_spatial", "lag_products", "cross_sums"]
+__all__ = ["NumpyWindow", "usable_times", "solve_regularised", "fit_spatial", "lag_products", "cross_sums",
+           "whitened_fit"]
 
 
 def usable_times(valid_scans: np.ndarray, maxlag: int) -> np.ndarray:
@@ -40,6 +41,47 @@ def lag_products(e: np.ndarray, v: np.ndarray, max_lag: int = 10) -> np.ndarray:
 def cross_sums(e: np.ndarray, v: np.ndarray, max_shift: int) -> np.ndarray:
     """The oracle of the core's ``cross_sums``: ``sum e[t] v[t + k]`` for ``k = 1 .. max_shift``."""
     return np.array([float(np.sum(e[:-k] * v[k:])) if k < e.shape[0] else 0.0 for k in range(1, max_shift + 1)])
+
+
+def whitened_fit(c: np.ndarray, W: np.ndarray, bin_width: float, start, lower, upper, max_iter: int = 100) -> tuple:
+    """The oracle of the core's ``fit_spatial_whitened``: ``theta_S`` minimising ``|W (knots(theta_S) - c)|^2``
+    within bounds from ``start`` (a ``SpatialParams``), by Levenberg-Marquardt with the analytic Jacobian and steps
+    projected on the bounds. Returns ``(theta as an array, whitened cost)``."""
+    from .uncertainty import knots_jacobian
+
+    p = c.size
+    lower, upper = np.asarray(lower, float), np.asarray(upper, float)
+    x = np.clip(start.as_array(), lower, upper)
+    x[1] = max(x[1], 1e-12)
+
+    def evaluate(x):
+        b, J = knots_jacobian(x, bin_width, p)
+        r = W @ (b - c)
+        return r, W @ J, float(r @ r)
+
+    r, Jw, cost = evaluate(x)
+    lam = 1e-3
+    for _ in range(max_iter):
+        A, g = Jw.T @ Jw, Jw.T @ r
+        improved = False
+        while lam < 1e10:
+            try:
+                step = np.linalg.solve(A + lam * np.diag(np.maximum(np.diag(A), 1e-300)), -g)
+            except np.linalg.LinAlgError:
+                lam *= 10.0
+                continue
+            xn = np.clip(x + step, lower, upper)
+            xn[1] = max(xn[1], 1e-12)
+            rn, Jn, cn = evaluate(xn)
+            if cn < cost:
+                done = cost - cn <= 1e-12 * max(cost, 1e-300)
+                x, r, Jw, cost, improved = xn, rn, Jn, cn, True
+                lam = max(lam / 3.0, 1e-12)
+                break
+            lam *= 4.0
+        if not improved or done:
+            break
+    return x, cost
 
 
 def _lagged(x: np.ndarray, times: np.ndarray, lags) -> np.ndarray:

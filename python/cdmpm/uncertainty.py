@@ -203,42 +203,16 @@ def knots_jacobian(x: np.ndarray, bin_width: float, p: int) -> tuple:
 def whitened_fit(c: np.ndarray, c_cov: np.ndarray, bin_width: float, start: SpatialParams, lower, upper,
                  max_iter: int = 100) -> tuple:
     """``theta_S`` minimising ``|W (knots(theta_S) - c)|^2`` within bounds, from ``start`` (generalised least
-    squares: knots weighted by their posterior covariance), by Levenberg-Marquardt with the analytic Jacobian
-    and steps projected on the bounds. Returns ``(theta_S, whitened cost)``."""
-    W = whitener(c_cov)
-    p = c.size
-    lower, upper = np.asarray(lower, float), np.asarray(upper, float)
-    x = np.clip(start.as_array(), lower, upper)
-    x[1] = max(x[1], 1e-12)
+    squares: knots weighted by their posterior covariance, ``W = whitener(c_cov)``), by Levenberg-Marquardt with
+    the analytic Jacobian and steps projected on the bounds, in the core (``cdmpm._core.fit_spatial_whitened``;
+    the NumPy oracle is ``cdmpm.reference.whitened_fit``). Returns ``(theta_S, whitened cost)``."""
+    from . import _core
 
-    def evaluate(x):
-        b, J = knots_jacobian(x, bin_width, p)
-        r = W @ (b - c)
-        return r, W @ J, float(r @ r)
-
-    r, Jw, cost = evaluate(x)
-    lam = 1e-3
-    for _ in range(max_iter):
-        A, g = Jw.T @ Jw, Jw.T @ r
-        improved = False
-        while lam < 1e10:
-            try:
-                step = np.linalg.solve(A + lam * np.diag(np.maximum(np.diag(A), 1e-300)), -g)
-            except np.linalg.LinAlgError:
-                lam *= 10.0
-                continue
-            xn = np.clip(x + step, lower, upper)
-            xn[1] = max(xn[1], 1e-12)
-            rn, Jn, cn = evaluate(xn)
-            if cn < cost:
-                done = cost - cn <= 1e-12 * max(cost, 1e-300)
-                x, r, Jw, cost, improved = xn, rn, Jn, cn, True
-                lam = max(lam / 3.0, 1e-12)
-                break
-            lam *= 4.0
-        if not improved or done:
-            break
-    return SpatialParams(*x), cost
+    W = np.ascontiguousarray(whitener(c_cov))
+    theta, cost = _core.fit_spatial_whitened(np.ascontiguousarray(c, dtype=float), W, float(bin_width),
+                                             start.as_array(), np.asarray(lower, float), np.asarray(upper, float),
+                                             int(max_iter))
+    return SpatialParams(*np.asarray(theta)), float(cost)
 
 
 def spatial_profile(c: np.ndarray, c_cov: np.ndarray, bin_width: float, start: SpatialParams,

@@ -38,5 +38,5 @@ pub use marginal::{
 };
 pub use solve::{solve_regularised, solve_regularised_with, Solution};
 pub use sparse::CsrMatrix;
-pub use spatial::fit_spatial;
+pub use spatial::{fit_spatial, fit_spatial_whitened};
 pub use window::{Normal, Orders, TemporalFit, Window};

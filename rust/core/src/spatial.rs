@@ -219,6 +219,108 @@ pub fn fit_spatial(
     Ok(([th[0], th[1], th[2], th[3]], c))
 }
 
+/// The generalised least-squares fit of step 7: `theta_S` minimising `|W (b(theta) - knots)|^2` within the box,
+/// from `start`, by Levenberg-Marquardt with the analytic Jacobian and each trial point clipped to the box (the
+/// width kept at or above 1e-12). `w` is the whitener, row-major `(p, p)`. The rule, step for step, of the NumPy
+/// reference `cdmpm.reference.whitened_fit`: damping `lam` from 1e-3, divided by 3 (at least 1e-12) after a step
+/// that lowers the cost and multiplied by 4 after one that does not (by 10 when the damped system is singular),
+/// until `lam >= 1e10`; at most `max_iter` accepted steps; stop when a step lowers the cost by at most 1e-12 of
+/// it. Returns `(theta, cost)`.
+pub fn fit_spatial_whitened(
+    knots: &[f64],
+    w: &[f64],
+    bin_width: f64,
+    start: &[f64],
+    lower: &[f64],
+    upper: &[f64],
+    max_iter: usize,
+) -> Result<([f64; 4], f64)> {
+    let p = knots.len();
+    check_finite("knots", knots, 1)?;
+    check_shape("w", w.len(), p, p)?;
+    check_finite("w", w, p.max(1))?;
+    check_len("start", start.len(), 4)?;
+    check_len("lower", lower.len(), 4)?;
+    check_len("upper", upper.len(), 4)?;
+    check_finite("start", start, 4)?;
+    if !(bin_width.is_finite() && bin_width > 0.0) {
+        return Err(CoreError::InvalidArgument {
+            name: "bin_width",
+            value: bin_width.to_string(),
+            reason: "must be finite and > 0".into(),
+        });
+    }
+    let (lo, hi) = (
+        Vector4::from_column_slice(lower),
+        Vector4::from_column_slice(upper),
+    );
+    let clip = |x: &Vector4<f64>| {
+        let mut y = Vector4::from_fn(|i, _| x[i].max(lo[i]).min(hi[i]));
+        y[1] = y[1].max(1e-12);
+        y
+    };
+    // r = W (b - knots) and Jw = W J, with J the (p, 4) Jacobian of the knots.
+    let evaluate = |x: &Vector4<f64>| {
+        let mut d = vec![0.0; p];
+        let mut jac = vec![Vector4::zeros(); p];
+        for k in 0..p {
+            let (b, j) = response_jac(k as f64 * bin_width, x);
+            d[k] = b - knots[k];
+            jac[k] = j;
+        }
+        let mut r = vec![0.0; p];
+        let mut jw = vec![Vector4::zeros(); p];
+        for i in 0..p {
+            let row = &w[i * p..(i + 1) * p];
+            let (mut ri, mut ji) = (0.0, Vector4::zeros());
+            for k in 0..p {
+                ri += row[k] * d[k];
+                ji += row[k] * jac[k];
+            }
+            r[i] = ri;
+            jw[i] = ji;
+        }
+        let cost: f64 = r.iter().map(|v| v * v).sum();
+        (r, jw, cost)
+    };
+    let mut x = clip(&Vector4::from_column_slice(start));
+    let (mut r, mut jw, mut cost) = evaluate(&x);
+    let mut lam = 1e-3;
+    for _ in 0..max_iter {
+        let mut a = Matrix4::zeros();
+        let mut g = Vector4::zeros();
+        for (ri, ji) in r.iter().zip(&jw) {
+            a += ji * ji.transpose();
+            g += ji * *ri;
+        }
+        let mut improved = false;
+        let mut done = false;
+        while lam < 1e10 {
+            let mut damped = a;
+            for i in 0..4 {
+                damped[(i, i)] += lam * a[(i, i)].max(1e-300);
+            }
+            let Some(step) = damped.lu().solve(&(-g)) else {
+                lam *= 10.0;
+                continue;
+            };
+            let xn = clip(&(x + step));
+            let (rn, jn, cn) = evaluate(&xn);
+            if cn < cost {
+                done = cost - cn <= 1e-12 * cost.max(1e-300);
+                (x, r, jw, cost, improved) = (xn, rn, jn, cn, true);
+                lam = (lam / 3.0).max(1e-12);
+                break;
+            }
+            lam *= 4.0;
+        }
+        if !improved || done {
+            break;
+        }
+    }
+    Ok(([x[0], x[1], x[2], x[3]], cost))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -564,6 +564,35 @@ fn fit_spatial<'py>(
     Ok((th.to_vec().into_pyarray(py), cost))
 }
 
+/// The whitened (generalised least-squares) fit of step 7 (see `cdmpm_core::fit_spatial_whitened`).
+#[pyfunction]
+#[pyo3(signature = (knots, w, bin_width, start, lower, upper, max_iter = 100))]
+#[allow(clippy::too_many_arguments)]
+fn fit_spatial_whitened<'py>(
+    py: Python<'py>,
+    knots: PyReadonlyArray1<'py, f64>,
+    w: PyReadonlyArray2<'py, f64>,
+    bin_width: f64,
+    start: PyReadonlyArray1<'py, f64>,
+    lower: PyReadonlyArray1<'py, f64>,
+    upper: PyReadonlyArray1<'py, f64>,
+    max_iter: usize,
+) -> CoreResult<(Bound<'py, PyArray1<f64>>, f64)> {
+    let k = slice1(&knots);
+    let (wd, wr, wc) = slice2(&w);
+    if (wr, wc) != (k.len(), k.len()) {
+        return Err(dim_err(
+            "w",
+            format!("({0}, {0}), as the knots", k.len()),
+            format!("({wr}, {wc})"),
+        ));
+    }
+    let (s, lo, hi) = (slice1(&start), slice1(&lower), slice1(&upper));
+    let (th, cost) =
+        py.detach(|| core::fit_spatial_whitened(&k, &wd, bin_width, &s, &lo, &hi, max_iter))?;
+    Ok((th.to_vec().into_pyarray(py), cost))
+}
+
 #[pyfunction]
 fn lfilter<'py>(
     py: Python<'py>,
@@ -738,6 +767,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<PyWindow>()?;
     m.add_function(wrap_pyfunction!(solve_regularised, m)?)?;
     m.add_function(wrap_pyfunction!(fit_spatial, m)?)?;
+    m.add_function(wrap_pyfunction!(fit_spatial_whitened, m)?)?;
     m.add_function(wrap_pyfunction!(lfilter, m)?)?;
     m.add_function(wrap_pyfunction!(lag_products, m)?)?;
     m.add_function(wrap_pyfunction!(cross_sums, m)?)?;
