@@ -11,8 +11,8 @@ from typing import Self, final
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["Basis", "CsrMatrix", "Window", "solve_regularised", "fit_spatial", "fit_spatial_whitened", "lfilter", "lag_products", "cross_sums",
-           "neg_log_marginal_likelihood", "tune_kernel_priors"]
+__all__ = ["Basis", "CsrMatrix", "Window", "solve_regularised", "fit_spatial", "fit_spatial_whitened", "lfilter",
+           "lag_products", "cross_sums", "neg_log_marginal_likelihood", "tune_kernel_priors"]
 
 _F = NDArray[np.float64]
 _I = NDArray[np.int64]
