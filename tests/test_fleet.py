@@ -77,6 +77,21 @@ def test_score_on_the_cluster_equals_the_serial_score_on_example_2(example2, cli
     assert np.any(serial.alarm_spatial)  # Example 2's mismatch is seen: the rows are not trivially equal
 
 
+def test_a_longer_alignment_span_on_the_cluster_equals_the_serial_score(example2, client, monkeypatch):
+    # Tasks of two windows each: every task must read the 800 scans before its first window's end, not 400.
+    _, sim, b = example2
+    proc = scenarios.paper_example_2().process
+    mon = cdmpm.MismatchMonitor(centres=proc.centres, bin_width=proc.bin_width, delay=proc.delay,
+                                identifier=cdmpm.WindowIdentifier(alignment_window=800),
+                                features={"alignment": cdmpm.AlignmentFeatures()})
+    mon.fit(sim.y[b - 2400:b], sim.u[b - 2400:b])
+    monkeypatch.setattr(cluster, "MAX_WINDOWS_PER_TASK", 2)
+    y, u = sim.y[b:b + 1400], sim.u[b:b + 1400]
+    serial = mon.score(y, u, t0=b)
+    assert np.isnan(serial.delta0[:4]).all() and np.isfinite(serial.delta0[4:]).all()
+    _assert_same_report(serial, mon.score(y, u, t0=b, client=client))
+
+
 def test_report_built_in_blocks_as_rows_arrive_equals_the_serial_score(example2, client, monkeypatch):
     from cdmpm import monitor
 
