@@ -184,8 +184,9 @@ def test_tuning_in_the_core_reaches_the_reference_optimum_on_windows(monkeypatch
     for seed in range(4):
         sim = (cdmpm.simulate(proc, 400, warmup=200, seed=seed) if seed % 2 else
                cdmpm.simulate(proc, 400, controller=None, input_std=0.3, seed=seed))
+        # The NumPy backend's loop calls tune_priors (the core's loop tunes inside its one call).
         cdmpm.identify(sim.y, sim.u, centres=proc.centres, bin_width=proc.bin_width, delay=proc.delay,
-                       pole_jackknife=False)
+                       pole_jackknife=False, backend="numpy")
     assert len(problems) == 8  # (a, b) and c of each window
     for args, kw in problems:
         fast, ref = (real(*args, backend=b, **kw) for b in ("rust", "numpy"))
@@ -210,6 +211,84 @@ def test_marginal_likelihood_errors_name_the_argument():
     # not positive definite: +inf, the tuning steps back
     value, grad = _core.neg_log_marginal_likelihood(-10 * np.eye(3), r, 3.0, 10, 1.0, [("tc", 3, 1.0, 0.5, 0.0)])
     assert value == np.inf and grad is None
+
+
+def _closed_and_open_loop_windows():
+    import importlib
+
+    import cdmpm
+
+    ident = importlib.import_module("cdmpm.identify")
+    proc = cdmpm.CDProcess.paper_example()
+    out = []
+    for seed in range(4):
+        sim = (cdmpm.simulate(proc, 400, warmup=200, seed=seed) if seed % 2 else
+               cdmpm.simulate(proc, 400, controller=None, input_std=0.3, seed=seed))
+        na = 0 if seed == 2 else 20  # one window without the noise block
+        win, *_ = ident._window_for(sim.y, sim.u, proc.centres, proc.p, proc.delay, na, 50, None, True, "rust")
+        c0 = cdmpm.spatial_knots(ident._default_init(proc.centres, proc.bin_width, proc.p), proc.bin_width, proc.p)
+        out.append((win, c0, na))
+    return ident, out
+
+
+@pytest.mark.parametrize("priors", ["kernel", "fixed", "none"])
+def test_the_alternating_loop_in_the_core_follows_the_python_loop(priors):
+    """``Window.alternate`` (one core call, the tuning inside) against the Python loop on the same window: the
+    loss to 1e-9 relative, the estimates and the normal equations to the tuning's tolerance."""
+    ident, windows = _closed_and_open_loop_windows()
+    for win, c0, na in windows:
+        reg = priors
+        if priors == "fixed":
+            reg = ident._alternate(win, _core.solve_regularised, c0, na, 50, c0.size, 5, 1e-6, "kernel")[
+                "regularization"]
+        ref = ident._alternate(win, _core.solve_regularised, c0, na, 50, c0.size, 5, 1e-6, reg)
+        got = ident._alternate_core(win, c0, na, 5, 1e-6, reg)
+        assert got["n_iter"] == ref["n_iter"] and got["converged"] == ref["converged"]
+        np.testing.assert_allclose(got["loss"], ref["loss"], rtol=1e-9)
+        np.testing.assert_allclose(got["fit"], ref["fit"], rtol=1e-9)
+        assert got["s2"] == pytest.approx(ref["s2"], rel=1e-12)
+        for key in ("a", "b", "b_raw", "c", "G1", "G3", "P1", "P3"):
+            scale = np.max(np.abs(ref[key])) if ref[key].size else 1.0
+            np.testing.assert_allclose(got[key], ref[key], rtol=0, atol=1e-7 * scale, err_msg=key)
+        for key in ("cond1", "cond3", "excitation"):
+            assert got[key] == pytest.approx(ref[key], rel=1e-6), key
+        assert got["solver_fallbacks"] == ref["solver_fallbacks"]
+        assert got["tuning_success"] == ref["tuning_success"]
+        assert got["tuning_message"] == ref["tuning_message"]
+        if priors == "none":
+            assert got["regularization"] is None and ref["regularization"] is None
+            continue
+        for q, r in zip(got["regularization"].to_dict().values(), ref["regularization"].to_dict().values()):
+            if r is None:
+                assert q is None
+                continue
+            assert (q["kind"], q["size"]) == (r["kind"], r["size"])
+            for k in ("scale", "decay", "corr"):
+                assert q[k] == pytest.approx(r[k], rel=1e-6, abs=1e-9), k
+
+
+def test_the_alternating_loop_in_the_core_refuses_bad_input():
+    rng = np.random.default_rng(5)
+    m, n, N, p = 12, 4, 80, 5
+    basis = _core.Basis(m, 3.0 * np.arange(n) + 1.0, p)
+    y = rng.standard_normal((N, m))
+    win = _core.Window(y, np.zeros((N, n)), basis, 1, 2, 3, np.ones(m, bool), np.ones(N, bool))
+    c0 = np.ones(p)
+    with pytest.raises(errors.NotIdentifiableError, match="B = 0"):
+        win.alternate(c0, 5, 1e-6, "none")
+    win = _core.Window(y, rng.standard_normal((N, n)), basis, 1, 2, 3, np.ones(m, bool), np.ones(N, bool))
+    with pytest.raises(errors.DimensionError, match="c0"):
+        win.alternate(np.ones(p + 1), 5, 1e-6, "none")
+    with pytest.raises(errors.ParameterError, match="priors"):
+        win.alternate(c0, 5, 1e-6, "ridge")
+    good = (("tc", 2, 1.0, 0.5, 0.0), ("tc", 4, 1.0, 0.5, 0.0), ("dc", p, 1.0, 0.5, 0.5))
+    assert win.alternate(c0, 5, 1e-6, good)["priors"] is not None
+    with pytest.raises(errors.ParameterError, match="priors"):
+        win.alternate(c0, 5, 1e-6, (good[0], good[1], ("dc", p, 1.0, 1.5, 0.5)))  # decay out of (0, 1)
+    with pytest.raises(errors.DimensionError, match="priors"):
+        win.alternate(c0, 5, 1e-6, (good[0], ("tc", 3, 1.0, 0.5, 0.0), good[2]))
+    with pytest.raises(errors.ParameterError, match="n_iter"):
+        win.alternate(c0, 0, 1e-6, "none")
 
 
 def test_the_temporal_step_is_the_three_calls_from_one_preparation():

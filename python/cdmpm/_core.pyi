@@ -6,7 +6,7 @@ Conventions: arrays are float64 and time-major (``y`` of shape ``(N, m)``: N sca
 data, unsolvable systems); all subclass ``ValueError``. The GIL is released while the core works.
 """
 
-from typing import Self, final
+from typing import Any, Self, final
 
 import numpy as np
 from numpy.typing import NDArray
@@ -155,6 +155,21 @@ class Window:
             tuple[float, float, float, float, float, float]]:
         """``((h, f, sse), P, Q, lag sums)``: ``temporal_fit``, ``temporal_profile`` at ``f - delta, f, f + delta``
         and ``temporal_lag_sums`` at ``f``, the same bits from one preparation of the window's data."""
+    def alternate(self, c0: _F, n_iter: int, tol: float,
+                  priors: str | tuple[tuple[str, int, float, float, float] | None,
+                                      tuple[str, int, float, float, float], tuple[str, int, float, float, float]],
+                  max_iter: int = 200, ftol: float = 1e-9, gtol: float = 1e-4) -> dict[str, Any]:
+        """Steps 1-3 of Table 1, at most ``n_iter`` times from the knots ``c0``, in one call (the GIL released).
+
+        ``priors``: ``"kernel"`` (tuned by marginal likelihood on the first iteration's steps 1 and 3, with the
+        search's ``max_iter``, ``ftol`` and ``gtol``), ``"none"``, or ``(a or None, b, c)`` prior tuples ``(kind,
+        size, scale, decay, corr)``, held (``b`` for ``|c| = 1``). The loop stops once the loss changes by less
+        than ``tol`` of itself. Returns a dict: ``a``, ``b`` (``|b| = 1``), ``b_raw``, ``c``, ``loss`` and ``fit``
+        per iteration, ``converged``, ``s2``, the last iteration's ``G1``, ``r1``, ``P1``, ``G3``, ``r3``,
+        ``P3``, ``cond1``, ``cond3``, ``excitation``, ``solver_fallbacks``, ``priors`` (the tuples used, or None)
+        and ``tunings`` (``(blocks, success, message)`` per tuning). Raises ``NotIdentifiableError`` when step 1
+        gives ``B = 0``.
+        """
     def temporal_fit(self, a: _F, c: _F, f_min: float, f_max: float) -> tuple[float, float, float]:
         """Pooled first-order output-error fit of ``A y = h / (1 - f q^-1) A G(c) u(t - d)``; returns ``(h, f, sse)``.
 

@@ -30,7 +30,7 @@ from ._validate import as_bool_mask, as_float_matrix, as_float_vector, check_int
 from .alignment import AlignmentEstimate, AlignmentProblem, estimate_alignment
 from .errors import DimensionError, NotIdentifiableError, ParameterError
 from .model import SpatialParams, knots_to_matrix, spatial_knots
-from .regularization import KernelPrior, tune_priors
+from .regularization import _FTOL, _GTOL, _MAX_ITER, KernelPrior, tune_priors
 from .validation import feedback_strength
 
 __all__ = ["identify", "IdentificationResult", "Diagnostics", "Regularization", "ClosedLoopIdentifier"]
@@ -654,7 +654,10 @@ def _window_for(y, u, centres, p, delay, na, nb, valid_bins, detrend, backend) -
 def _fit_window(win, backend, c0, na, nb, p, n_iter, tol, regularization) -> tuple:
     """Steps 1-5: ``(als, h, f, sse, step)`` of the alternating fit and the first-order temporal fit; ``step``
     holds the fit's profile ``(P, Q)`` at ``f -+ PROFILE_DELTA`` and its first-lag sums at ``f`` (one core call)."""
-    als = _alternate(win, _solver(backend), c0, na, nb, p, n_iter, tol, regularization, backend)
+    if backend == "numpy":
+        als = _alternate(win, _solver(backend), c0, na, nb, p, n_iter, tol, regularization, backend)
+    else:
+        als = _alternate_core(win, c0, na, n_iter, tol, regularization)
     (h, f, sse), P, Q, sums = win.temporal_step(als["a"], als["c"], _F_MIN, _F_MAX, uncertainty.PROFILE_DELTA)
     return als, h, f, sse, {"P": P, "Q": Q, "lag_sums": sums}
 
@@ -832,8 +835,32 @@ def _condition(M: np.ndarray) -> float:
     return float(ev[-1] / ev[0]) if ev[0] > 0 else float("inf")
 
 
+def _alternate_core(win, c0, na, n_iter, tol, regularization) -> dict:
+    """Steps 1-3 of Table 1 in one core call (``Window.alternate``, the GIL released), the priors' tuning
+    included; the same rules as :func:`_alternate`, which is its oracle (estimates agree to about 1e-12)."""
+    if isinstance(regularization, Regularization):
+        arg = tuple(None if prior is None else (prior.kind, prior.size, prior.scale, prior.decay, prior.corr)
+                    for prior in (regularization.a if na else None, regularization.b, regularization.c))
+    else:
+        arg = regularization
+    als = win.alternate(np.asarray(c0, dtype=float), n_iter, tol, arg, max_iter=_MAX_ITER, ftol=_FTOL, gtol=_GTOL)
+    priors = als.pop("priors")
+    tunings = als.pop("tunings")
+    if priors is None:
+        als["regularization"] = None
+    else:
+        prior_a, prior_b, prior_c = priors
+        als["regularization"] = Regularization(None if prior_a is None else KernelPrior(*prior_a),
+                                               KernelPrior(*prior_b), KernelPrior(*prior_c))
+    als["n_iter"] = len(als["loss"])
+    als["tuning_success"] = None if not tunings else all(ok for _, ok, _ in tunings)
+    als["tuning_message"] = "; ".join(f"{blocks}: {msg}" for blocks, _, msg in tunings)
+    return als
+
+
 def _alternate(win, solve, c0, na, nb, p, n_iter, tol, regularization, backend="rust"):
-    """Steps 1-3 of Table 1, K times, under the scale-invariant regularised criterion (module docstring)."""
+    """Steps 1-3 of Table 1, K times, under the scale-invariant regularised criterion (module docstring): the
+    NumPy backend's loop, and the oracle of the core's (:func:`_alternate_core`)."""
     L = na + nb + 1
     c = np.array(c0, dtype=float)
     tune = regularization == "kernel"

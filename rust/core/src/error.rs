@@ -30,6 +30,9 @@ pub enum CoreError {
     /// A linear system could not be solved, not even by the pseudo-inverse fall-back.
     #[error("{name} is singular or ill-posed: {reason}")]
     Singular { name: &'static str, reason: String },
+    /// The data hold nothing to estimate from (for example an input without usable excitation).
+    #[error("{reason}")]
+    NotIdentifiable { reason: String },
 }
 
 pub type Result<T> = std::result::Result<T, CoreError>;

@@ -14,6 +14,7 @@
     )
 )]
 
+pub mod alternate;
 pub mod basis;
 pub mod error;
 pub mod filter;
@@ -29,6 +30,7 @@ pub mod temporal;
 pub(crate) mod testutil;
 pub mod window;
 
+pub use alternate::{alternate, Alternated, Priors, Tuning};
 pub use basis::Basis;
 pub use error::{CoreError, Result};
 pub use filter::lfilter;

@@ -54,7 +54,7 @@ impl KernelPrior {
     }
 
     /// The unit-scale kernel, row-major `(size, size)`.
-    fn kernel(&self) -> Vec<f64> {
+    pub(crate) fn kernel(&self) -> Vec<f64> {
         let n = self.size;
         let mut k = vec![0.0; n * n];
         for i in 0..n {

@@ -12,7 +12,7 @@ use numpy::{
 };
 use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
-use pyo3::types::PyType;
+use pyo3::types::{PyDict, PyType};
 
 /// A `CoreError` on its way to Python (the orphan rule forbids `From<CoreError> for PyErr` directly).
 struct CoreErr(CoreError);
@@ -29,6 +29,7 @@ impl From<CoreErr> for PyErr {
             CoreError::Dimension { .. } => "DimensionError",
             CoreError::InvalidArgument { .. } => "ParameterError",
             CoreError::NotFinite { .. } | CoreError::Singular { .. } => "DataError",
+            CoreError::NotIdentifiable { .. } => "NotIdentifiableError",
         };
         let msg = e.0.to_string();
         Python::attach(|py| {
@@ -499,6 +500,75 @@ impl PyWindow {
         ))
     }
 
+    /// Steps 1-3 of Table 1 in one call, the priors' tuning included: `priors` is `"kernel"` (tuned in the
+    /// window), `"none"`, or `(a or None, b, c)` as `(kind, size, scale, decay, corr)` tuples (held). Returns a
+    /// dict of the estimates, the loop's history and the last iteration's normal equations and penalties.
+    #[pyo3(signature = (c0, n_iter, tol, priors, max_iter = 200, ftol = 1e-9, gtol = 1e-4))]
+    #[allow(clippy::too_many_arguments)]
+    fn alternate<'py>(
+        &self,
+        py: Python<'py>,
+        c0: PyReadonlyArray1<'py, f64>,
+        n_iter: usize,
+        tol: f64,
+        priors: &Bound<'py, PyAny>,
+        max_iter: usize,
+        ftol: f64,
+        gtol: f64,
+    ) -> PyResult<Bound<'py, PyDict>> {
+        let mode = priors_arg(
+            priors,
+            core::TuneOptions {
+                max_iter,
+                ftol,
+                gtol,
+            },
+        )?;
+        let c0 = slice1(&c0);
+        let out = py
+            .detach(|| core::alternate(&self.inner, &c0, &mode, n_iter, tol))
+            .map_err(CoreErr)?;
+        let (l, p) = (out.step1.rhs.len(), out.step3.rhs.len());
+        let d = PyDict::new(py);
+        d.set_item("a", out.a.into_pyarray(py))?;
+        d.set_item("b", out.b.into_pyarray(py))?;
+        d.set_item("b_raw", out.b_raw.into_pyarray(py))?;
+        d.set_item("c", out.c.into_pyarray(py))?;
+        d.set_item("loss", out.losses)?;
+        d.set_item("fit", out.fits)?;
+        d.set_item("converged", out.converged)?;
+        d.set_item("s2", out.s2)?;
+        d.set_item("G1", matrix(py, out.step1.gram, l, l)?)?;
+        d.set_item("r1", out.step1.rhs.into_pyarray(py))?;
+        d.set_item("P1", matrix(py, out.penalty1, l, l)?)?;
+        d.set_item("G3", matrix(py, out.step3.gram, p, p)?)?;
+        d.set_item("r3", out.step3.rhs.into_pyarray(py))?;
+        d.set_item("P3", matrix(py, out.penalty3, p, p)?)?;
+        d.set_item("cond1", out.condition1)?;
+        d.set_item("cond3", out.condition3)?;
+        d.set_item("excitation", out.excitation)?;
+        d.set_item("solver_fallbacks", out.fallbacks)?;
+        let tuple = |k: &core::KernelPrior| {
+            let kind = match k.kind {
+                core::KernelKind::Tc => "tc",
+                core::KernelKind::Dc => "dc",
+            };
+            (kind, k.size, k.scale, k.decay, k.corr)
+        };
+        d.set_item(
+            "priors",
+            out.priors
+                .map(|(a, b, c)| (a.as_ref().map(tuple), tuple(&b), tuple(&c))),
+        )?;
+        let tunings: Vec<(&str, bool, String)> = out
+            .tunings
+            .into_iter()
+            .map(|t| (t.blocks, t.success, t.message))
+            .collect();
+        d.set_item("tunings", tunings)?;
+        Ok(d)
+    }
+
     fn __repr__(&self) -> String {
         let o = self.inner.orders();
         format!(
@@ -510,6 +580,49 @@ impl PyWindow {
             o.nb
         )
     }
+}
+
+/// A prior `(kind, size, scale, decay, corr)` as Python passes it.
+type PriorTuple = (String, usize, f64, f64, f64);
+
+fn prior_of(name: &'static str, t: PriorTuple) -> CoreResult<core::KernelPrior> {
+    let (kind, size, scale, decay, corr) = t;
+    Ok(core::KernelPrior {
+        kind: kernel_kind(name, &kind)?,
+        size,
+        scale,
+        decay,
+        corr,
+    })
+}
+
+/// The `priors` argument of [`PyWindow::alternate`].
+fn priors_arg(arg: &Bound<'_, PyAny>, options: core::TuneOptions) -> PyResult<core::Priors> {
+    if let Ok(mode) = arg.extract::<String>() {
+        return match mode.as_str() {
+            "kernel" => Ok(core::Priors::Tuned(options)),
+            "none" => Ok(core::Priors::None),
+            _ => Err(CoreErr(CoreError::InvalidArgument {
+                name: "priors",
+                value: format!("{mode:?}"),
+                reason: "must be 'kernel', 'none' or (a or None, b, c) prior tuples".into(),
+            })
+            .into()),
+        };
+    }
+    let (a, b, c): (Option<PriorTuple>, PriorTuple, PriorTuple) = arg.extract().map_err(|_| {
+        PyErr::from(CoreErr(CoreError::InvalidArgument {
+            name: "priors",
+            value: "an object of another type".into(),
+            reason: "must be 'kernel', 'none' or (a or None, b, c) tuples (kind, size, scale, decay, corr)"
+                .into(),
+        }))
+    })?;
+    Ok(core::Priors::Fixed {
+        a: a.map(|t| prior_of("priors", t)).transpose()?,
+        b: prior_of("priors", b)?,
+        c: prior_of("priors", c)?,
+    })
 }
 
 /// `((h, f, sse), P, Q, lag sums)` of [`PyWindow::temporal_step`].
