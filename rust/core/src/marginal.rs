@@ -56,15 +56,13 @@ impl KernelPrior {
     /// The unit-scale kernel, row-major `(size, size)`.
     pub(crate) fn kernel(&self) -> Vec<f64> {
         let n = self.size;
+        let t = Powers::new(self);
         let mut k = vec![0.0; n * n];
         for i in 0..n {
             for j in 0..n {
                 k[i * n + j] = match self.kind {
-                    KernelKind::Tc => self.decay.powi((i.max(j) + 1) as i32),
-                    KernelKind::Dc => {
-                        self.decay.sqrt().powi((i + j + 2) as i32)
-                            * self.corr.powi(i.abs_diff(j) as i32)
-                    }
+                    KernelKind::Tc => t.decay[i.max(j) + 1],
+                    KernelKind::Dc => t.root[i + j + 2] * t.corr[i.abs_diff(j)],
                 };
             }
         }
@@ -93,13 +91,13 @@ impl KernelPrior {
                 }
             }
             KernelKind::Dc => {
-                let c = self.corr;
-                let root = (1.0 - c * c).max(0.0).sqrt();
+                let t = Powers::new(self);
+                let root = (1.0 - self.corr * self.corr).max(0.0).sqrt();
                 for i in 0..n {
                     let row = self.decay.powf((i as f64 + 1.0) / 2.0);
-                    l[i * n] = c.powi(i as i32) * row;
+                    l[i * n] = t.corr[i] * row;
                     for j in 1..=i {
-                        l[i * n + j] = c.powi((i - j) as i32) * root * row;
+                        l[i * n + j] = t.corr[i - j] * root * row;
                     }
                 }
             }
@@ -107,8 +105,8 @@ impl KernelPrior {
         l
     }
 
-    /// Derivatives of the unit-scale kernel in `logit decay` [and `atanh corr`].
-    fn dkernel(&self) -> Vec<Vec<f64>> {
+    /// The unit-scale kernel and its derivatives in `logit decay` [and `atanh corr`], each row-major.
+    fn kernel_and_derivatives(&self) -> Vec<Vec<f64>> {
         let n = self.size;
         let k = self.kernel();
         let d = self.decay;
@@ -120,9 +118,10 @@ impl KernelPrior {
                         dd[i * n + j] = k[i * n + j] * (i.max(j) + 1) as f64 * (1.0 - d);
                     }
                 }
-                vec![dd]
+                vec![k, dd]
             }
             KernelKind::Dc => {
+                let t = Powers::new(self);
                 let c = self.corr;
                 let (mut dd, mut dc) = (vec![0.0; n * n], vec![0.0; n * n]);
                 for i in 0..n {
@@ -132,15 +131,34 @@ impl KernelPrior {
                         // d corr^l / d atanh(corr) = l corr^(l-1) (1 - corr^2), written without dividing by corr.
                         let lag = i.abs_diff(j);
                         if lag > 0 {
-                            dc[at] = d.sqrt().powi((i + j + 2) as i32)
-                                * lag as f64
-                                * c.powi(lag as i32 - 1)
-                                * (1.0 - c * c);
+                            dc[at] =
+                                t.root[i + j + 2] * lag as f64 * t.corr[lag - 1] * (1.0 - c * c);
                         }
                     }
                 }
-                vec![dd, dc]
+                vec![k, dd, dc]
             }
+        }
+    }
+}
+
+/// The powers a kernel of this prior reads, each `x.powi(k)` as the closed forms write them (so the tables give
+/// the same bits as the elementwise powers, at `O(size)` calls instead of `O(size^2)`): `decay^k` and
+/// `sqrt(decay)^k` for `k <= 2 size + 2`, `corr^k` for `k <= size`.
+struct Powers {
+    decay: Vec<f64>,
+    root: Vec<f64>,
+    corr: Vec<f64>,
+}
+
+impl Powers {
+    fn new(p: &KernelPrior) -> Self {
+        let top = 2 * p.size + 2;
+        let sq = p.decay.sqrt();
+        Powers {
+            decay: (0..=top).map(|k| p.decay.powi(k as i32)).collect(),
+            root: (0..=top).map(|k| sq.powi(k as i32)).collect(),
+            corr: (0..=p.size).map(|k| p.corr.powi(k as i32)).collect(),
         }
     }
 }
@@ -274,8 +292,7 @@ pub fn neg_log_marginal_likelihood(
         let xb = x.as_ref().subcols(s0, m);
         let xx = xb.transpose() * xb;
         let gb = &gvec[s0..s0 + m];
-        let mut dps = vec![p.kernel()];
-        dps.extend(p.dkernel());
+        let dps = p.kernel_and_derivatives();
         for dp in &dps {
             let (mut tr, mut quad) = (0.0, 0.0);
             for i in 0..m {
