@@ -71,6 +71,8 @@ impl KernelPrior {
 
     /// A square root `L` with `L L' = K` (unit scale), row-major: TC is a Brownian motion run backwards
     /// through the times `decay^i` (upper triangular), DC an AR(1) scaled by `decay^(i/2)` (lower triangular).
+    /// The dense form of [`Root`], which the tests check it against.
+    #[cfg(test)]
     fn sqrt_unit(&self) -> Vec<f64> {
         let n = self.size;
         let mut l = vec![0.0; n * n];
@@ -163,6 +165,100 @@ impl Powers {
     }
 }
 
+/// The scaled square root `L` (`L L' = scale K`) of one prior block, kept in its structured form:
+/// TC's `L_ij = r step_j` for `i <= j`; DC's `L = diag(r decay^((i+1)/2)) A` with `A x` the AR(1) recursion
+/// `y_0 = x_0`, `y_i = corr y_(i-1) + sqrt(1 - corr^2) x_i` (the closed forms of [`KernelPrior::sqrt_unit`]).
+enum Root {
+    Tc {
+        steps: Vec<f64>,
+    },
+    Dc {
+        rows: Vec<f64>,
+        corr: f64,
+        root: f64,
+    },
+}
+
+impl Root {
+    fn new(p: &KernelPrior) -> Self {
+        let (n, r) = (p.size, p.scale.sqrt());
+        match p.kind {
+            KernelKind::Tc => {
+                let s = |k: usize| {
+                    if k < n {
+                        p.decay.powi(k as i32 + 1)
+                    } else {
+                        0.0
+                    }
+                };
+                Root::Tc {
+                    steps: (0..n)
+                        .map(|j| r * (s(j) - s(j + 1)).max(0.0).sqrt())
+                        .collect(),
+                }
+            }
+            KernelKind::Dc => Root::Dc {
+                rows: (0..n)
+                    .map(|i| r * p.decay.powf((i as f64 + 1.0) / 2.0))
+                    .collect(),
+                corr: p.corr,
+                root: (1.0 - p.corr * p.corr).max(0.0).sqrt(),
+            },
+        }
+    }
+
+    fn size(&self) -> usize {
+        match self {
+            Root::Tc { steps } => steps.len(),
+            Root::Dc { rows, .. } => rows.len(),
+        }
+    }
+
+    /// `x <- L x`.
+    fn l_mul(&self, x: &mut [f64]) {
+        match self {
+            Root::Tc { steps } => {
+                let mut acc = 0.0;
+                for (xi, &st) in x.iter_mut().zip(steps).rev() {
+                    acc += st * *xi;
+                    *xi = acc;
+                }
+            }
+            Root::Dc { rows, corr, root } => {
+                let mut prev = 0.0;
+                for (i, xi) in x.iter_mut().enumerate() {
+                    prev = if i == 0 {
+                        *xi
+                    } else {
+                        corr * prev + root * *xi
+                    };
+                    *xi = prev * rows[i];
+                }
+            }
+        }
+    }
+
+    /// `x <- L' x`.
+    fn lt_mul(&self, x: &mut [f64]) {
+        match self {
+            Root::Tc { steps } => {
+                let mut acc = 0.0;
+                for (xi, &st) in x.iter_mut().zip(steps) {
+                    acc += *xi;
+                    *xi = st * acc;
+                }
+            }
+            Root::Dc { rows, corr, root } => {
+                let mut next = 0.0;
+                for i in (0..x.len()).rev() {
+                    next = rows[i] * x[i] + corr * next;
+                    x[i] = if i == 0 { next } else { root * next };
+                }
+            }
+        }
+    }
+}
+
 fn invalid(name: &'static str, value: String, reason: &str) -> CoreError {
     CoreError::InvalidArgument {
         name,
@@ -210,54 +306,55 @@ pub fn neg_log_marginal_likelihood(
             ));
         }
     }
-    // The block-diagonal square root of the prior, scaled, one block at a time: every product with L is done
-    // block by block, about half the work of the dense n x n products.
-    let mut roots = Vec::with_capacity(priors.len());
+    // The block-diagonal square root of the prior, scaled, one block at a time. Both kernels' roots are
+    // structured (TC: constant columns of an upper triangle; DC: an AR(1) recursion scaled by rows), so a
+    // product with a block costs O(size) per vector instead of O(size^2).
+    let roots: Vec<Root> = priors.iter().map(Root::new).collect();
     let mut starts = Vec::with_capacity(priors.len());
     let mut at = 0;
     for p in priors {
         starts.push(at);
-        let (m, r) = (p.size, p.scale.sqrt());
-        let root = p.sqrt_unit();
-        roots.push(Mat::from_fn(m, m, |i, j| r * root[i * m + j]));
         at += p.size;
     }
     let g = Mat::from_fn(n, n, |i, j| gram[i * n + j]);
-    let r = Mat::from_fn(n, 1, |i, _| rhs[i]);
-    let mut ltg = Mat::<f64>::zeros(n, n); // L' G
-    for (lb, &s0) in roots.iter().zip(&starts) {
-        let m = lb.nrows();
-        ltg.as_mut()
-            .subrows_mut(s0, m)
-            .copy_from(lb.transpose() * g.as_ref().subrows(s0, m));
-    }
-    let mut s = Mat::<f64>::zeros(n, n); // I + (L' G) L / s2
-    for (lb, &s0) in roots.iter().zip(&starts) {
-        let m = lb.nrows();
-        s.as_mut()
-            .subcols_mut(s0, m)
-            .copy_from(ltg.as_ref().subcols(s0, m) * lb);
-    }
-    for i in 0..n {
+    // L' G, column by column of G: each block of rows gets its L_b'.
+    let mut ltg_rm = gram.to_vec(); // row-major
+    let mut col = Vec::new();
+    for (root, &s0) in roots.iter().zip(&starts) {
+        let m = root.size();
         for j in 0..n {
-            s[(i, j)] /= s2;
+            col.clear();
+            col.extend((0..m).map(|i| ltg_rm[(s0 + i) * n + j]));
+            root.lt_mul(&mut col);
+            for (i, &v) in col.iter().enumerate() {
+                ltg_rm[(s0 + i) * n + j] = v;
+            }
         }
+    }
+    // I + (L' G) L / s2, row by row: each block of columns of a row v gets (L_b' v_b')'.
+    let mut s_rm = ltg_rm.clone();
+    for row in s_rm.chunks_exact_mut(n) {
+        for (root, &s0) in roots.iter().zip(&starts) {
+            root.lt_mul(&mut row[s0..s0 + root.size()]);
+        }
+    }
+    let mut s = Mat::from_fn(n, n, |i, j| s_rm[i * n + j] / s2);
+    for i in 0..n {
         s[(i, i)] += 1.0;
     }
+    let ltg = Mat::from_fn(n, n, |i, j| ltg_rm[i * n + j]);
     // L x and L' x for a column x, block by block.
-    let apply = |x: &Mat<f64>, transpose: bool| {
-        let mut out = Mat::<f64>::zeros(n, 1);
-        for (lb, &s0) in roots.iter().zip(&starts) {
-            let m = lb.nrows();
-            let xb = x.as_ref().subrows(s0, m);
-            let yb = if transpose {
-                lb.transpose() * xb
+    let apply = |x: &[f64], transpose: bool| {
+        let mut out = x.to_vec();
+        for (root, &s0) in roots.iter().zip(&starts) {
+            let seg = &mut out[s0..s0 + root.size()];
+            if transpose {
+                root.lt_mul(seg);
             } else {
-                lb * xb
-            };
-            out.as_mut().subrows_mut(s0, m).copy_from(yb);
+                root.l_mul(seg);
+            }
         }
-        out
+        Mat::from_fn(n, 1, |i, _| out[i])
     };
     let Ok(llt) = s.llt(Side::Lower) else {
         return Ok(MarginalLikelihood {
@@ -266,7 +363,7 @@ pub fn neg_log_marginal_likelihood(
         });
     };
     let ch = llt.L();
-    let mut v = apply(&r, true); // L' r, then ch^-1 L' r
+    let mut v = apply(rhs, true); // L' r, then ch^-1 L' r
     solve_lower_triangular_in_place(ch, v.as_mut(), Par::Seq);
     let vv: f64 = (0..n).map(|i| v[(i, 0)] * v[(i, 0)]).sum();
     let logdet: f64 = (0..n).map(|i| ch[(i, i)].ln()).sum();
@@ -280,7 +377,8 @@ pub fn neg_log_marginal_likelihood(
     // theta = L ch^-T v / s2 and g = (r - G theta) / s2.
     let mut w = v;
     solve_upper_triangular_in_place(ch.transpose(), w.as_mut(), Par::Seq);
-    let theta = apply(&w, false);
+    let wv: Vec<f64> = (0..n).map(|i| w[(i, 0)]).collect();
+    let theta = apply(&wv, false);
     let gt = &g * &theta;
     let gvec: Vec<f64> = (0..n).map(|i| (rhs[i] - gt[(i, 0)] / s2) / s2).collect();
     // X = ch^-1 L' G; the diagonal blocks of W = Phi' Sigma^-1 Phi are G_bb / s2 - X_b' X_b / s2^2.
@@ -604,6 +702,47 @@ mod tests {
             scale: 0.7,
             decay,
             corr,
+        }
+    }
+
+    #[test]
+    fn structured_roots_apply_the_dense_ones() {
+        let mut rng = crate::testutil::Rng::new(11);
+        for (kind, corr) in [
+            (KernelKind::Tc, 0.0),
+            (KernelKind::Dc, 0.9),
+            (KernelKind::Dc, -0.4),
+        ] {
+            for n in [1, 2, 7, 51] {
+                let p = KernelPrior {
+                    kind,
+                    size: n,
+                    scale: 0.3,
+                    decay: 0.85,
+                    corr,
+                };
+                let (dense, root) = (p.sqrt_unit(), Root::new(&p));
+                let x = rng.vec(n);
+                let (mut lx, mut ltx) = (x.clone(), x.clone());
+                root.l_mul(&mut lx);
+                root.lt_mul(&mut ltx);
+                for i in 0..n {
+                    let want: f64 = (0..n)
+                        .map(|j| 0.3f64.sqrt() * dense[i * n + j] * x[j])
+                        .sum();
+                    let want_t: f64 = (0..n)
+                        .map(|j| 0.3f64.sqrt() * dense[j * n + i] * x[j])
+                        .sum();
+                    assert!(
+                        (lx[i] - want).abs() < 1e-13 * (1.0 + want.abs()),
+                        "{kind:?} {n} {i}"
+                    );
+                    assert!(
+                        (ltx[i] - want_t).abs() < 1e-13 * (1.0 + want_t.abs()),
+                        "{kind:?} {n} {i}"
+                    );
+                }
+            }
         }
     }
 
