@@ -5,7 +5,8 @@
 Prints, per problem size, the median wall time of ``cdmpm.identify`` on each backend and their ratio, for the
 default path (priors tuned by marginal likelihood in the window, the window's means removed, so on closed-loop
 data the pole jackknife runs) and for the monitor's path (priors fixed, the operating point given, no jackknife),
-plus the cost per m*N to show how it scales, and ``MismatchMonitor.score`` on 1 and 2 threads (``n_jobs``).
+plus the cost per m*N to show how it scales, where a paper window's time goes stage by stage, and
+``MismatchMonitor.score`` on 1 and 2 threads (``n_jobs``).
 Data are closed-loop simulations (the CD-MPC on); the large case is open loop (the MPC at that size is the
 simulator's business).
 """
@@ -49,6 +50,56 @@ def case(name, proc, data, *, repeat_rust, repeat_numpy, numpy=True):
         print(line)
 
 
+# Stages of a window: (label, file, function, its caller); cProfile's cumulative time of those calls.
+STAGES = (
+    ("preparing the window (checks, scaling, the core's Window)", "identify.py", "_window_for", "identify"),
+    ("steps 1-3, the alternating loop and the priors' tuning (one core call)", "identify.py", "_alternate_core",
+     "_fit_window"),
+    ("step 5, the pole's fit, profile and first-lag sums (one core call)", "", "temporal_step", "_fit_window"),
+    ("residuals and the input mapped to the bins", "identify.py", "_residuals_and_mapped_input", "identify"),
+    ("posterior covariances", "identify.py", "_covariances", "identify"),
+    ("the residuals' bin-lag products (rows' correlation)", "uncertainty.py", "lag_products", "identify"),
+    ("the feedback test", "validation.py", "feedback_strength", "identify"),
+    ("step 7, theta_S (8 starts)", "identify.py", "_fit_spatial", "identify"),
+    ("step 7, the whitened refit", "identify.py", "_refit_spatial", "identify"),
+    ("theta_S's covariance", "uncertainty.py", "spatial_covariance", "identify"),
+)
+
+
+def stages(proc, data, repeat: int) -> None:
+    """Where a window's time goes on the monitor's path (priors tuned, the training operating point): the
+    cumulative time of each stage's function under cProfile, per window, and the share of the whole call."""
+    import cProfile
+    import pstats
+
+    kw = dict(centres=proc.centres, bin_width=proc.bin_width, delay=proc.delay,
+              detrend=(np.nanmean(data.y, axis=0), np.nanmean(data.u, axis=0)))
+    cdmpm.identify(data.y, data.u, **kw)
+    prof = cProfile.Profile()
+    prof.enable()
+    for _ in range(repeat):
+        cdmpm.identify(data.y, data.u, **kw)
+    prof.disable()
+    table = pstats.Stats(prof).stats  # {(file, line, name): (cc, nc, tottime, cumtime, callers)}
+
+    def cumulative(file: str, name: str, caller: str | None) -> float:
+        """Cumulative time per window of ``name``'s calls from ``caller`` (None: every call)."""
+        out = 0.0
+        for k, v in table.items():
+            if (k[2] == name and k[0].endswith(file)) or k[2].startswith(f"<method '{name}' "):  # (core method)
+                out += v[3] if caller is None else sum(ct for c, (_, _, _, ct) in v[4].items() if c[2] == caller)
+        return out / repeat
+    total = cumulative("identify.py", "identify", None)
+    print(f"\nper stage, paper window, monitor's path (cProfile, {repeat} windows): {total * 1e3:.2f} ms a window")
+    shown = 0.0
+    for label, file, name, caller in STAGES:
+        t = cumulative(file, name, caller)
+        shown += t
+        print(f"  {label:72s} {t * 1e3:6.2f} ms  {t / total:6.1%}")
+    print(f"  {'the rest (Python glue, the pole and gain arithmetic)':72s} {(total - shown) * 1e3:6.2f} ms  "
+          f"{(total - shown) / total:6.1%}")
+
+
 def threads(quick: bool) -> None:
     """``MismatchMonitor.score`` of Example 2 on 1 and 2 threads (``n_jobs``): times, ratio, and whether the
     reports are the same bit for bit."""
@@ -83,6 +134,7 @@ def main() -> None:
     proc = cdmpm.CDProcess.paper_example()
     data = cdmpm.simulate(proc, 400, warmup=200, seed=1)
     case("paper size (Example 1, closed loop)", proc, data, repeat_rust=rr, repeat_numpy=rn)
+    stages(proc, data, 10 if args.quick else 40)
 
     long = cdmpm.simulate(proc, 1600, warmup=200, seed=2)
     case("paper width, 4x the scans (linear in m*N?)", proc, long, repeat_rust=max(rr // 2, 3), repeat_numpy=1,

@@ -1,10 +1,15 @@
 //! Criterion benches of the cdmpm-core kernels at the paper's size (m=222, n=74, N=400, na=20, nb=50, p=30) and
 //! at 2000 bins x 300 actuators. `full_window` is the SPEC section 7 unit of work: prepare a window, 5 iterations
-//! of (step1, step3), one temporal fit.
+//! of (step1, step3), one temporal fit. `alternate_tuned` and `alternate_fixed` are the identification's one core
+//! call for steps 1-3 (5 iterations, the priors tuned in the window or held), `window_tuned` that call with the
+//! window's preparation and the temporal step: the core's share of a window on `identify`'s default path.
 
 #![allow(clippy::expect_used)]
 
-use cdmpm_core::{fit_spatial, solve_regularised, solve_regularised_with, Basis, Orders, Window};
+use cdmpm_core::{
+    alternate, fit_spatial, solve_regularised, solve_regularised_with, Basis, Orders, Priors,
+    TuneOptions, Window,
+};
 use criterion::{criterion_group, criterion_main, Criterion};
 use std::hint::black_box;
 
@@ -100,6 +105,30 @@ fn bench_window(cr: &mut Criterion) {
                     black_box(w.step3(&cs.a, &cs.b).expect("step3"));
                 }
                 black_box(w.temporal_fit(&cs.a, &cs.c, 0.01, 0.99).expect("temporal"))
+            })
+        });
+        let tuned = Priors::Tuned(TuneOptions::default());
+        g.bench_function("alternate_tuned", |bch| {
+            bch.iter(|| black_box(alternate(&w, &cs.c, &tuned, 5, 0.0).expect("alternate")))
+        });
+        let fixed = match alternate(&w, &cs.c, &tuned, 5, 0.0)
+            .expect("alternate")
+            .priors
+        {
+            Some((a, b, c)) => Priors::Fixed { a, b, c },
+            None => Priors::None,
+        };
+        g.bench_function("alternate_fixed", |bch| {
+            bch.iter(|| black_box(alternate(&w, &cs.c, &fixed, 5, 0.0).expect("alternate")))
+        });
+        g.bench_function("window_tuned", |bch| {
+            bch.iter(|| {
+                let w = window(&cs);
+                let als = alternate(&w, &cs.c, &tuned, 5, 0.0).expect("alternate");
+                black_box(
+                    w.temporal_step(&als.a, &als.c, 0.01, 0.99, 1e-3)
+                        .expect("temporal"),
+                )
             })
         });
         if cs.name == "paper" {

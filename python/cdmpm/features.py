@@ -277,6 +277,8 @@ def output_variance(y: np.ndarray, valid_bins: np.ndarray | None = None) -> floa
     y = np.asarray(y, dtype=float)
     if valid_bins is not None:
         y = y[:, np.asarray(valid_bins, bool)]
+    if y.shape[0] >= 2 and y.size and not np.isnan(y).any():  # the common case, without nanvar's extra passes
+        return float(np.mean(np.var(y, axis=0, ddof=1)))
     counts = np.sum(~np.isnan(y), axis=0)
     ok = counts >= 2
     if not ok.any():

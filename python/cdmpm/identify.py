@@ -631,13 +631,14 @@ def _window_for(y, u, centres, p, delay, na, nb, valid_bins, detrend, backend) -
         raise ParameterError(
             f"delay + nb = {delay + nb} and na = {na} lags must be shorter than the window's {n_scans} scans"
         )
-    if not _varies(u, scans, None):
-        raise NotIdentifiableError("u is constant over the window: no excitation to identify the process from")
-    if not _varies(y, scans, bins):
-        raise NotIdentifiableError("y is constant over the window: nothing to identify the process from")
     # Work in RMS-normalised units: the priors, floors and tolerances then mean the same whatever the data's units
     # (grams or tonnes, microns or percent), and the result is scaled back by the caller.
-    y_scale, u_scale = _rms(y, scans, bins), _rms(u, scans, None)
+    u_scale = _rms_if_varies(u, scans, None)
+    if u_scale is None:
+        raise NotIdentifiableError("u is constant over the window: no excitation to identify the process from")
+    y_scale = _rms_if_varies(y, scans, bins)
+    if y_scale is None:
+        raise NotIdentifiableError("y is constant over the window: nothing to identify the process from")
     y /= y_scale
     u /= u_scale
     win = _make_window(backend, y, u, centres, p, delay, na, nb, bins, scans)
@@ -746,17 +747,15 @@ def _valid_part(x: np.ndarray, scans: np.ndarray, columns) -> np.ndarray:
     return rows if columns is None or columns.all() else rows[:, columns]
 
 
-def _rms(x: np.ndarray, scans: np.ndarray, columns) -> float:
-    """Root mean square of the valid part of ``x`` (positive: constant data were refused before)."""
+def _rms_if_varies(x: np.ndarray, scans: np.ndarray, columns) -> float | None:
+    """Root mean square of the valid part of ``x``, or None when no (valid) column takes more than one value
+    over the valid scans (the columns' extremes serve both tests)."""
     rows = _valid_part(x, scans, columns)
-    peak = float(np.max(np.abs(rows)))  # divide first: squares of values near 1e308 overflow
+    top, bottom = rows.max(axis=0), rows.min(axis=0)
+    if not np.any(top > bottom):
+        return None
+    peak = float(max(np.max(np.abs(top)), np.max(np.abs(bottom))))  # divide first: squares near 1e308 overflow
     return peak * float(np.sqrt(np.mean(np.square(rows / peak))))
-
-
-def _varies(x: np.ndarray, scans: np.ndarray, columns) -> bool:
-    """Whether any (valid) column of ``x`` takes more than one value over the valid scans."""
-    rows = _valid_part(x, scans, columns)
-    return bool(np.any(rows.max(axis=0) > rows.min(axis=0)))
 
 
 def _make_window(backend, y, u, centres, p, delay, na, nb, bins, scans):
