@@ -2,8 +2,8 @@
 
     python benches/bench_tuning.py [--seed 0] [--every 200]
 
-Collects the tuning problems of Example 2's windows (the monitor's identifier, training operating point,
-a window ending every ``--every`` scans), solves each with both backends of
+Collects the tuning problems of Example 2's windows (the monitor's identifier on the NumPy backend, training
+operating point, a window ending every ``--every`` scans; a few minutes), solves each with both backends of
 :func:`cdmpm.regularization.tune_priors`, and prints how often one reaches a lower ``-2 log p(Y)`` than the
 other, the worst differences, and the time per tuning of each (one BLAS thread).
 """
@@ -38,7 +38,9 @@ def main(argv=None) -> int:
     module = sys.modules["cdmpm.identify"]
     module.tune_priors = spy
     try:
-        ident = cdmpm.WindowIdentifier()
+        # The NumPy backend's loop calls tune_priors, where the spy sees each problem (the core's loop tunes
+        # inside its one call); the problems are the same up to rounding.
+        ident = cdmpm.WindowIdentifier(backend="numpy")
         nominal = cdmpm.features.Nominal(proc.centres, proc.bin_width, proc.delay, ident.p)
         a, b = scen.training
         ident.fit(sim.y[a:b], sim.u[a:b], nominal, window=400, step=100)

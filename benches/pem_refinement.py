@@ -25,7 +25,7 @@ ident = sys.modules["cdmpm.identify"]
 
 def refine(res, y, u, proc, detrend):
     yy, uu, bins, scans = ident._prepare(y, u, proc.centres, None, detrend)
-    ys, us = ident._rms(yy, scans, bins), ident._rms(uu, scans, None)
+    ys, us = ident._rms_if_varies(yy, scans, bins), ident._rms_if_varies(uu, scans, None)
     win = ident._make_window("rust", yy / ys, uu / us, proc.centres, proc.p, proc.delay, res.a.size,
                              res.b.size - 1, bins, scans)
     g = ys / us

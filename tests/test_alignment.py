@@ -81,7 +81,7 @@ def _window_problem(sim, proc=PROC):
     from cdmpm.model import spatial_knots
 
     c0 = spatial_knots(ident._default_init(proc.centres, proc.bin_width, proc.p), proc.bin_width, proc.p)
-    als = ident._alternate(win, ident._solver("rust"), c0, 20, 50, proc.p, 5, 1e-6, "kernel")
+    als = ident._alternate_core(win, c0, 20, 5, 1e-6, "kernel")  # as identify() runs it
     prob = AlignmentProblem(yn, un, als["a"], als["b"], proc.delay, win.usable_times, bins, proc.centres, proc.p,
                             als["P3"])
     return win, als, prob
