@@ -670,10 +670,12 @@ def _residuals_and_mapped_input(win, a, b, c_als, u, centres, bins, backend) -> 
     if backend == "rust":
         from . import _core
 
-        v = np.asarray(_core.Basis(bins.size, centres, c_als.size).apply(c_als, uu))[:, bins]
+        v = np.asarray(_core.Basis(bins.size, centres, c_als.size).apply(c_als, uu))
+        if not bins.all():
+            v = v.take(np.flatnonzero(bins), axis=1)
     else:
         v = uu @ knots_to_matrix(c_als, bins.size, centres)[bins].T
-    # Row-major (a column selection is Fortran-ordered), as the core's sums over them read it without a copy.
+    # Row-major, as the core's sums over them read it without a copy.
     v = np.ascontiguousarray(v)
     e = np.zeros_like(v)
     e[np.asarray(win.usable_times)] = np.asarray(win.residuals(a, b, c_als))

@@ -81,6 +81,22 @@ fn dim_err(name: &'static str, expected: String, got: String) -> CoreErr {
     })
 }
 
+/// `x` row-major `(rows, cols)` transposed to row-major `(cols, rows)`, in cache-sized blocks.
+fn transpose(x: &[f64], rows: usize, cols: usize) -> Vec<f64> {
+    const B: usize = 32;
+    let mut out = vec![0.0; rows * cols];
+    for r0 in (0..rows).step_by(B) {
+        for c0 in (0..cols).step_by(B) {
+            for r in r0..(r0 + B).min(rows) {
+                for c in c0..(c0 + B).min(cols) {
+                    out[c * rows + r] = x[r * cols + c];
+                }
+            }
+        }
+    }
+    out
+}
+
 fn matrix<'py>(
     py: Python<'py>,
     v: Vec<f64>,
@@ -419,15 +435,18 @@ impl PyWindow {
         c: PyReadonlyArray1<'py, f64>,
     ) -> CoreResult<Bound<'py, PyArray2<f64>>> {
         let (a, b, c) = (slice1(&a), slice1(&b), slice1(&c));
-        let e = py.detach(|| self.inner.residuals(&a, &b, &c))?;
         let (mv, tu) = (
             self.inner.valid_bins().len(),
             self.inner.usable_times().len(),
         );
-        // The core's layout is valid-bin-major (m_valid, T): its transpose is the (T, m_valid) result.
-        let arr = Array2::from_shape_vec((mv, tu), e)
-            .map_err(|err| dim_err("result", format!("({mv}, {tu})"), err.to_string()))?;
-        Ok(arr.reversed_axes().into_pyarray(py))
+        // The core's layout is valid-bin-major (m_valid, T); the result is its transpose, row-major (T, m_valid),
+        // so that the caller's rows per scan are contiguous (a transposed view made every later copy a gather).
+        let e = py.detach(|| {
+            self.inner
+                .residuals(&a, &b, &c)
+                .map(|e| transpose(&e, mv, tu))
+        })?;
+        matrix(py, e, tu, mv)
     }
 
     fn residual_covariance<'py>(
