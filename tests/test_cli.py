@@ -54,6 +54,20 @@ def test_monitor_command(data_files, tmp_path, capsys):
     assert "exists" in capsys.readouterr().err
 
 
+def test_monitor_command_with_a_longer_alignment_window(data_files, tmp_path, capsys):
+    out = tmp_path / "rep.csv"
+    args = ["monitor", "--train", str(data_files / "train.npz"), "--data", str(data_files / "test.npz"),
+            "-o", str(out), "--save-monitor", str(tmp_path / "mon"), "--quiet", "--alignment-window", "500"]
+    assert main(args) == 0
+    header = out.read_text().splitlines()[0].split(",")
+    assert "p_alignment" in header  # the part is added
+    mon = cdmpm.MismatchMonitor.load(tmp_path / "mon")
+    assert mon.identifier_.alignment_window == 500
+    short = args[:-1] + ["300"]  # shorter than the window: refused, naming the option
+    assert main(short + ["--overwrite"]) == 2
+    assert "alignment_window" in capsys.readouterr().err
+
+
 def test_monitor_command_bad_file(tmp_path, capsys):
     assert main(["monitor", "--train", str(tmp_path / "no.npz"), "--data", str(tmp_path / "no.npz"),
                  "--out", str(tmp_path)]) == 2

@@ -127,7 +127,8 @@ def cmd_monitor(args) -> int:
         raise CdmpmError(f"--train has {train.y.shape[1]} bins x {train.u.shape[1]} actuators but --data has "
                          f"{data.y.shape[1]} x {data.u.shape[1]}")
     mon = MismatchMonitor(centres=train.centres, bin_width=train.bin_width, delay=args.delay, window=args.window,
-                          step=args.step, identifier=WindowIdentifier(valid_bins=train.valid_bins),
+                          step=args.step, identifier=WindowIdentifier(valid_bins=train.valid_bins,
+                                                                      alignment_window=args.alignment_window),
                           features=_alignment_part(args))
     mon.fit(train.y, train.u, progress=not args.quiet)
     rep = mon.score(data.y, data.u, progress=not args.quiet)
@@ -156,9 +157,9 @@ def _calibration_line(calibration: dict) -> str:
 
 
 def _alignment_part(args):
-    """``features=`` of a monitor with the alignment part when ``--alignment`` is given (else None: the three
-    built-in parts)."""
-    if not getattr(args, "alignment", False):
+    """``features=`` of a monitor with the alignment part when ``--alignment`` (or ``--alignment-window``) is
+    given (else None: the three built-in parts)."""
+    if not (getattr(args, "alignment", False) or getattr(args, "alignment_window", None) is not None):
         return None
     from .alignment import AlignmentFeatures
 
@@ -408,6 +409,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--overwrite", action="store_true")
     p.add_argument("--alignment", action="store_true", help="add the alignment part (the mapping error per "
                    "window: p_alignment, s_alignment, alarm_alignment; a few ms more per window)")
+    p.add_argument("--alignment-window", type=int, metavar="SCANS",
+                   help="scans the mapping estimate reads, ending with each window's last (at least --window; "
+                        "implies --alignment; default: the window itself; docs/alignment.md)")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_monitor)
 
