@@ -24,9 +24,8 @@ ident = sys.modules["cdmpm.identify"]
 
 
 def refine(res, y, u, proc, detrend):
-    yy, uu, bins, scans = ident._prepare(y, u, proc.centres, None, detrend)
-    ys, us = ident._rms_if_varies(yy, scans, bins), ident._rms_if_varies(uu, scans, None)
-    win = ident._make_window("rust", yy / ys, uu / us, proc.centres, proc.p, proc.delay, res.a.size,
+    yy, uu, bins, scans, ys, us = ident._prepare(y, u, proc.centres, None, detrend, scale=True)
+    win = ident._make_window("rust", yy, uu, proc.centres, proc.p, proc.delay, res.a.size,
                              res.b.size - 1, bins, scans)
     g = ys / us
     p = res.c.size

@@ -217,3 +217,45 @@ def test_known_operating_point_can_replace_window_means(proc, closed_loop):
         run(proc, data, detrend=(y_off[:-1], u_off))
     with pytest.raises(TypeError, match="detrend"):
         run(proc, data, detrend="yes")
+
+
+@pytest.mark.parametrize("point", ["none", "window", "given"])
+def test_the_cores_window_preparation_is_numpys_bit_for_bit(point):
+    """``_core.prepare_window`` against its NumPy oracle: missing scans, dead and masked bins, every operating point,
+    the same bits (the core sums in NumPy's orders)."""
+    from cdmpm import _core, reference
+
+    rng = np.random.default_rng(7)
+    for trial in range(30):
+        N, m, n = int(rng.integers(30, 300)), int(rng.integers(3, 250)), int(rng.integers(2, 60))
+        y = rng.standard_normal((N, m)) * rng.uniform(0.01, 100) + rng.uniform(-5, 5, m)
+        u = rng.standard_normal((N, n)) * rng.uniform(0.01, 10)
+        if trial % 3 == 1:
+            y[rng.integers(0, N, 4)] = np.nan  # missing scans
+        if trial % 4 == 2:
+            y[:, rng.integers(0, m, 2)] = np.nan  # dead bins
+            u[rng.integers(0, N, 2)] = np.nan
+        mask = None if trial % 5 else rng.random(m) > 0.2
+        offsets = (rng.standard_normal(m), rng.standard_normal(n)) if point == "given" else (None, None)
+        got = _core.prepare_window(y, u, mask, point, *offsets)
+        want = reference.prepare_window(y, u, mask, point, *offsets)
+        for g, w in zip(got[:4], want[:4]):
+            assert np.array_equal(g, w, equal_nan=True)
+        assert got[4:] == want[4:]
+
+
+def test_the_window_preparation_refuses_what_it_cannot_use():
+    from cdmpm import _core
+
+    y, u = np.full((20, 4), np.nan), np.ones((20, 2))
+    with pytest.raises(cdmpm.NotIdentifiableError, match="no valid bins"):
+        _core.prepare_window(y, u, None, "window")
+    y = np.ones((20, 4))
+    with pytest.raises(cdmpm.ParameterError, match="y_offset"):
+        _core.prepare_window(y, u, None, "given", np.array([np.nan, 0, 0, 0.0]), np.zeros(2))
+    with pytest.raises(cdmpm.ParameterError, match="point"):
+        _core.prepare_window(y, u, None, "given")  # offsets missing
+    with pytest.raises(cdmpm.DimensionError, match="valid_bins"):
+        _core.prepare_window(y, u, np.ones(3, bool), "none")
+    # Constant data: no scale (identify then says which of y and u is constant).
+    assert _core.prepare_window(y, u, None, "none")[4:] == (None, None)

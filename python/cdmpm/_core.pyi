@@ -12,7 +12,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 __all__ = ["Basis", "CsrMatrix", "Window", "solve_regularised", "fit_spatial", "fit_spatial_whitened", "lfilter",
-           "lag_products", "cross_sums", "neg_log_marginal_likelihood", "tune_kernel_priors"]
+           "lag_products", "cross_sums", "neg_log_marginal_likelihood", "tune_kernel_priors", "prepare_window"]
 
 _F = NDArray[np.float64]
 _I = NDArray[np.int64]
@@ -211,6 +211,20 @@ def fit_spatial(knots: _F, bin_width: float, starts: _F, lower: _F, upper: _F) -
 def lfilter(num: _F, den: _F, x: _F) -> _F:
     """``scipy.signal.lfilter(num, den, x, axis=0)``: filter each column of ``x`` (T, k) along time, zero initial
     state, ``den`` normalised by ``den[0]`` (which must be non-zero). Returns shape (T, k)."""
+
+def prepare_window(y: _F, u: _F, valid_bins: NDArray[np.bool_] | None, point: str, y_offset: _F | None = None,
+                   u_offset: _F | None = None, scale: bool = True) -> tuple[
+        _F, _F, NDArray[np.bool_], NDArray[np.bool_], float | None, float | None]:
+    """``(y, u, bins, scans, y_scale, u_scale)`` of a window (shapes (N, m) and (N, n), NaN where missing).
+
+    ``bins``: bins with a reading, within ``valid_bins``; ``scans``: scans complete in those bins and in ``u``.
+    ``point``: ``"none"``, ``"window"`` (the means over the valid scans removed, 0 in unused bins) or ``"given"``
+    (``y_offset`` in the used bins and ``u_offset`` removed). With ``scale``, both divided by the RMS of their valid
+    parts; a scale is None when there is no valid scan or no valid column varies (the data are then unscaled).
+    Every sum is taken in NumPy's order: the same bits as ``cdmpm.reference.prepare_window``. Raises
+    ``NotIdentifiableError`` without a usable bin, ``ParameterError`` for an infinite value or a NaN offset in a
+    used bin.
+    """
 
 def lag_products(e: _F, v: _F, max_lag: int) -> _F:
     """``sum_i (sum_t e[t, i] e[t, i+s]) (sum_t v[t, i] v[t, i+s])`` for the bin lags ``s = 0 .. min(max_lag,

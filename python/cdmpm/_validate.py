@@ -11,7 +11,7 @@ import numpy as np
 from .errors import DimensionError, ParameterError
 
 
-def _as_float_array(value, name: str) -> np.ndarray:
+def _as_float_array(value, name: str, copy: bool = True) -> np.ndarray:
     if isinstance(value, (str, bytes)):
         raise TypeError(f"{name} must be numeric array-like, got {type(value).__name__}")
     try:
@@ -22,8 +22,9 @@ def _as_float_array(value, name: str) -> np.ndarray:
         raise TypeError(f"{name} must hold real numbers, got dtype {arr.dtype}")
     if np.iscomplexobj(arr):
         raise TypeError(f"{name} must be real, got complex dtype {arr.dtype}")
-    # A fresh C-contiguous float64 copy: the caller's array is never modified or aliased.
-    return np.array(arr, dtype=np.float64, order="C", copy=True)
+    # A fresh C-contiguous float64 copy: the caller's array is never modified or aliased (``copy=False``: only
+    # when the array is not already that, for readers that never write to it).
+    return np.array(arr, dtype=np.float64, order="C", copy=True if copy else None)
 
 
 def as_float_vector(value, name: str, *, allow_nan: bool = False) -> np.ndarray:
@@ -38,8 +39,8 @@ def as_float_vector(value, name: str, *, allow_nan: bool = False) -> np.ndarray:
     return arr
 
 
-def as_float_matrix(value, name: str, *, allow_nan: bool = False) -> np.ndarray:
-    arr = _as_float_array(value, name)
+def as_float_matrix(value, name: str, *, allow_nan: bool = False, copy: bool = True) -> np.ndarray:
+    arr = _as_float_array(value, name, copy)
     if arr.ndim != 2:
         raise DimensionError(f"{name} must be two-dimensional (n_scans, n_channels), got shape {arr.shape}")
     if arr.shape[0] == 0 or arr.shape[1] == 0:

@@ -334,43 +334,39 @@ def _default_init(centres: np.ndarray, bin_width: float, p: int) -> SpatialParam
     return SpatialParams(0.3, 3.2 * max(spacing, 1e-3) * bin_width, 0.2, 4.0)
 
 
-def _prepare(y, u, centres, valid_bins, detrend):
-    y = as_float_matrix(y, "y", allow_nan=True)
-    u = as_float_matrix(u, "u", allow_nan=True)
+def _prepare(y, u, centres, valid_bins, detrend, *, scale: bool = False) -> tuple:
+    """``(y, u, bins, scans, y_scale, u_scale)``: the window's data checked, the bins and scans it may use, its
+    operating point removed (``detrend``), and with ``scale`` divided by the RMS of their valid parts (the scales
+    are None when there is no complete scan or nothing varies; the data are then left unscaled).
+
+    The work is one core call (``_core.prepare_window``), with NumPy's summation orders: the same bits as the
+    NumPy expressions it replaced (``benches``-free check in ``tests/test_identify.py``).
+    """
+    from . import _core
+
+    y = as_float_matrix(y, "y", allow_nan=True, copy=False)  # (read only: the core writes new arrays)
+    u = as_float_matrix(u, "u", allow_nan=True, copy=False)
     if y.shape[0] != u.shape[0]:
         raise DimensionError(f"y and u must have the same number of scans, got {y.shape[0]} and {u.shape[0]}")
     if u.shape[1] != centres.size:
         raise DimensionError(f"u has {u.shape[1]} actuator columns but centres has {centres.size} entries")
     m = y.shape[1]
-    nan_y = np.isnan(y)
-    bins = ~nan_y.all(axis=0)
-    if valid_bins is not None:
-        bins &= as_bool_mask(valid_bins, "valid_bins", m)
-    if not bins.any():
-        raise NotIdentifiableError("no valid bins: every bin is NaN or masked out by valid_bins")
-    scans = ~(nan_y if bins.all() else nan_y[:, bins]).any(axis=1) & ~np.isnan(u).any(axis=1)
-    # y and u are private copies (as_float_matrix), so offsets come off in place.
+    mask = None if valid_bins is None else as_bool_mask(valid_bins, "valid_bins", m)
+    y_off = u_off = None
     if isinstance(detrend, (tuple, list)):
         if len(detrend) != 2:
             raise ParameterError("detrend must be True, False or a pair (y_offset, u_offset)")
         y_off = as_float_vector(detrend[0], "detrend[0] (y_offset)", allow_nan=True)
         u_off = as_float_vector(detrend[1], "detrend[1] (u_offset)")
         if y_off.shape != (m,) or u_off.shape != (u.shape[1],):
-            raise DimensionError(
-                f"detrend offsets must have shapes ({m},) and ({u.shape[1]},), got {y_off.shape} and {u_off.shape}"
-            )
-        if np.isnan(y_off[bins]).any():
-            raise ParameterError("detrend[0] (y_offset) is NaN in a bin that is used")
-        y -= np.where(bins, y_off, 0.0)
-        u -= u_off
+            raise DimensionError(f"detrend offsets must have shapes ({m},) and ({u.shape[1]},), got "
+                                 f"{y_off.shape} and {u_off.shape}")
+        point = "given"
     elif not isinstance(detrend, (bool, np.bool_)):
         raise TypeError(f"detrend must be True, False or a pair (y_offset, u_offset), got {type(detrend).__name__}")
-    elif detrend and scans.any():
-        y_mean = (y if scans.all() else y[scans]).mean(axis=0)
-        y_mean[~bins] = 0.0
-        y -= y_mean
-        u -= (u if scans.all() else u[scans]).mean(axis=0)
-    return y, u, bins, scans
+    else:
+        point = "window" if detrend else "none"
+    return _core.prepare_window(y, u, mask, point, y_off, u_off, scale=scale)
 
 
 @single_threaded_blas
@@ -591,8 +587,8 @@ def _history_span(history, y, u, bins, detrend, y_scale, u_scale, maxlag) -> tup
     if y_before.shape[0] != u_before.shape[0]:
         raise DimensionError(f"alignment_history must hold as many scans of y as of u, got {y_before.shape[0]} "
                              f"and {u_before.shape[0]}")
-    ys, us, _, scans = _prepare(np.vstack([y_before, y]), np.vstack([u_before, u]), np.zeros(u.shape[1]), bins,
-                                detrend)
+    ys, us, _, scans, _, _ = _prepare(np.vstack([y_before, y]), np.vstack([u_before, u]), np.zeros(u.shape[1]),
+                                      bins, detrend)
     return ys / y_scale, us / u_scale, reference.usable_times(scans, maxlag)
 
 
@@ -623,7 +619,7 @@ _FEEDBACK = 5.0
 
 def _window_for(y, u, centres, p, delay, na, nb, valid_bins, detrend, backend) -> tuple:
     """The prepared window in RMS-normalised units: ``(win, u, bins, y_scale, u_scale, y)`` (checks its data)."""
-    y, u, bins, scans = _prepare(y, u, centres, valid_bins, detrend)
+    y, u, bins, scans, y_scale, u_scale = _prepare(y, u, centres, valid_bins, detrend, scale=True)
     n_scans = y.shape[0]
     if not scans.any():
         raise NotIdentifiableError("no complete scan: every scan has a NaN in a used bin or in u")
@@ -631,16 +627,12 @@ def _window_for(y, u, centres, p, delay, na, nb, valid_bins, detrend, backend) -
         raise ParameterError(
             f"delay + nb = {delay + nb} and na = {na} lags must be shorter than the window's {n_scans} scans"
         )
-    # Work in RMS-normalised units: the priors, floors and tolerances then mean the same whatever the data's units
-    # (grams or tonnes, microns or percent), and the result is scaled back by the caller.
-    u_scale = _rms_if_varies(u, scans, None)
+    # The window is in RMS-normalised units: the priors, floors and tolerances then mean the same whatever the
+    # data's units (grams or tonnes, microns or percent), and the result is scaled back by the caller.
     if u_scale is None:
         raise NotIdentifiableError("u is constant over the window: no excitation to identify the process from")
-    y_scale = _rms_if_varies(y, scans, bins)
     if y_scale is None:
         raise NotIdentifiableError("y is constant over the window: nothing to identify the process from")
-    y /= y_scale
-    u /= u_scale
     win = _make_window(backend, y, u, centres, p, delay, na, nb, bins, scans)
     n_times = len(win.usable_times)
     if n_times <= na + nb + 1:
@@ -741,23 +733,6 @@ def _scaled(cov: np.ndarray, scale) -> np.ndarray:
     s = np.broadcast_to(np.asarray(scale, dtype=float), cov.shape[:1])
     with np.errstate(over="ignore"):
         return (cov * s[:, None]) * s[None, :]
-
-
-def _valid_part(x: np.ndarray, scans: np.ndarray, columns) -> np.ndarray:
-    """The valid scans (and columns) of ``x``; no copy when everything is valid."""
-    rows = x if scans.all() else x[scans]
-    return rows if columns is None or columns.all() else rows[:, columns]
-
-
-def _rms_if_varies(x: np.ndarray, scans: np.ndarray, columns) -> float | None:
-    """Root mean square of the valid part of ``x``, or None when no (valid) column takes more than one value
-    over the valid scans (the columns' extremes serve both tests)."""
-    rows = _valid_part(x, scans, columns)
-    top, bottom = rows.max(axis=0), rows.min(axis=0)
-    if not np.any(top > bottom):
-        return None
-    peak = float(max(np.max(np.abs(top)), np.max(np.abs(bottom))))  # divide first: squares near 1e308 overflow
-    return peak * float(np.sqrt(np.mean(np.square(rows / peak))))
 
 
 def _make_window(backend, y, u, centres, p, delay, na, nb, bins, scans):

@@ -14,7 +14,7 @@ import numpy as np
 from scipy import optimize, signal
 
 __all__ = ["NumpyWindow", "usable_times", "solve_regularised", "fit_spatial", "lag_products", "cross_sums",
-           "whitened_fit"]
+           "whitened_fit", "prepare_window"]
 
 
 def usable_times(valid_scans: np.ndarray, maxlag: int) -> np.ndarray:
@@ -26,6 +26,47 @@ def usable_times(valid_scans: np.ndarray, maxlag: int) -> np.ndarray:
     # run[t] = number of consecutive valid scans ending at t
     ok = np.array([valid[t - maxlag : t + 1].all() for t in range(maxlag, n)], dtype=bool)
     return np.nonzero(ok)[0].astype(np.int64) + maxlag
+
+
+def prepare_window(y, u, valid_bins, point: str, y_offset=None, u_offset=None, scale: bool = True) -> tuple:
+    """The oracle of the core's ``prepare_window``: ``(y, u, bins, scans, y_scale, u_scale)`` in NumPy.
+
+    Bins with a reading (within ``valid_bins``), scans complete in them and in ``u``; the operating point removed
+    (``point``: ``"none"``, ``"window"`` for the window's means over its valid scans, ``"given"``); with ``scale``,
+    both divided by the RMS of their valid part (the peak of the columns' extremes divided out first), a scale
+    being None when no valid column varies.
+    """
+    y, u = np.array(y, dtype=float), np.array(u, dtype=float)
+    nan_y = np.isnan(y)
+    bins = ~nan_y.all(axis=0)
+    if valid_bins is not None:
+        bins &= np.asarray(valid_bins, dtype=bool)
+    scans = ~(nan_y if bins.all() else nan_y[:, bins]).any(axis=1) & ~np.isnan(u).any(axis=1)
+    if point == "given":
+        y -= np.where(bins, y_offset, 0.0)
+        u -= u_offset
+    elif point == "window" and scans.any():
+        y_mean = (y if scans.all() else y[scans]).mean(axis=0)
+        y_mean[~bins] = 0.0
+        y -= y_mean
+        u -= (u if scans.all() else u[scans]).mean(axis=0)
+    y_scale = u_scale = None
+    if scale and scans.any():
+        u_scale, y_scale = _rms_if_varies(u, scans, None), _rms_if_varies(y, scans, bins)
+        if y_scale is not None and u_scale is not None:
+            y /= y_scale
+            u /= u_scale
+    return y, u, bins, scans, y_scale, u_scale
+
+
+def _rms_if_varies(x: np.ndarray, scans: np.ndarray, columns) -> float | None:
+    rows = x if scans.all() else x[scans]
+    rows = rows if columns is None or columns.all() else rows[:, columns]
+    top, bottom = rows.max(axis=0), rows.min(axis=0)
+    if not np.any(top > bottom):
+        return None
+    peak = float(max(np.max(np.abs(top)), np.max(np.abs(bottom))))  # divide first: squares near 1e308 overflow
+    return peak * float(np.sqrt(np.mean(np.square(rows / peak))))
 
 
 def lag_products(e: np.ndarray, v: np.ndarray, max_lag: int = 10) -> np.ndarray:

@@ -650,6 +650,65 @@ type TemporalStepTuple = ((f64, f64, f64), [f64; 3], [f64; 3], [f64; 6]);
 /// `(P, Q, syt)` of [`PyWindow::temporal_profile`].
 type Profile<'py> = (Bound<'py, PyArray1<f64>>, Bound<'py, PyArray1<f64>>, f64);
 
+/// `(y, u, bins, scans, y_scale, u_scale)` of [`prepare_window`].
+type PreparedTuple<'py> = (
+    Bound<'py, PyArray2<f64>>,
+    Bound<'py, PyArray2<f64>>,
+    Bound<'py, PyArray1<bool>>,
+    Bound<'py, PyArray1<bool>>,
+    Option<f64>,
+    Option<f64>,
+);
+
+/// A window's data prepared for identification ([`core::prepare`]): `point` is `"none"`, `"window"` (its own
+/// means) or `"given"` (`y_offset`, `u_offset`).
+#[pyfunction]
+#[pyo3(signature = (y, u, valid_bins, point, y_offset = None, u_offset = None, scale = true))]
+#[allow(clippy::too_many_arguments)]
+fn prepare_window<'py>(
+    py: Python<'py>,
+    y: PyReadonlyArray2<'py, f64>,
+    u: PyReadonlyArray2<'py, f64>,
+    valid_bins: Option<PyReadonlyArray1<'py, bool>>,
+    point: &str,
+    y_offset: Option<PyReadonlyArray1<'py, f64>>,
+    u_offset: Option<PyReadonlyArray1<'py, f64>>,
+    scale: bool,
+) -> CoreResult<PreparedTuple<'py>> {
+    let (yd, ny, m) = slice2(&y);
+    let (ud, nu, n) = slice2(&u);
+    if nu != ny {
+        return Err(dim_err(
+            "u",
+            format!("({ny}, n) (the scans of y)"),
+            format!("({nu}, {n})"),
+        ));
+    }
+    let vb = valid_bins.as_ref().map(bools);
+    let (yo, uo) = (y_offset.as_ref().map(slice1), u_offset.as_ref().map(slice1));
+    let mode = match (point, &yo, &uo) {
+        ("none", _, _) => core::OperatingPoint::None,
+        ("window", _, _) => core::OperatingPoint::WindowMeans,
+        ("given", Some(a), Some(b)) => core::OperatingPoint::Given { y: a, u: b },
+        _ => {
+            return Err(CoreErr(CoreError::InvalidArgument {
+                name: "point",
+                value: format!("{point:?}"),
+                reason: "must be 'none', 'window', or 'given' with both offsets".into(),
+            }))
+        }
+    };
+    let out = py.detach(|| core::prepare(&yd, &ud, ny, m, n, vb.as_deref(), mode, scale))?;
+    Ok((
+        matrix(py, out.y, ny, m)?,
+        matrix(py, out.u, ny, n)?,
+        out.bins.into_pyarray(py),
+        out.scans.into_pyarray(py),
+        out.y_scale,
+        out.u_scale,
+    ))
+}
+
 #[pyfunction]
 #[pyo3(signature = (gram, rhs, penalty, condition = true))]
 fn solve_regularised<'py>(
@@ -897,6 +956,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<PyBasis>()?;
     m.add_class::<PyCsrMatrix>()?;
     m.add_class::<PyWindow>()?;
+    m.add_function(wrap_pyfunction!(prepare_window, m)?)?;
     m.add_function(wrap_pyfunction!(solve_regularised, m)?)?;
     m.add_function(wrap_pyfunction!(fit_spatial, m)?)?;
     m.add_function(wrap_pyfunction!(fit_spatial_whitened, m)?)?;
