@@ -102,27 +102,33 @@ def stages(proc, data, repeat: int) -> None:
 
 def threads(quick: bool) -> None:
     """``MismatchMonitor.score`` of Example 2 on 1 and 2 threads (``n_jobs``): times, ratio, and whether the
-    reports are the same bit for bit."""
+    reports are the same bit for bit. The two are timed in turn, repeat after repeat, so that a slow spell of the
+    machine falls on both; the ratio is that of the medians, with the range of the repeats' own ratios."""
     scen = cdmpm.scenarios.paper_example_2()
     sim = scen.run(0)
     a, b = scen.training
     end = b + (3000 if quick else sim.y.shape[0] - b)
     proc = scen.process
-    out = {}
-    for n_jobs in (1, 2):
-        mon = cdmpm.MismatchMonitor(centres=proc.centres, bin_width=proc.bin_width, delay=proc.delay,
-                                    n_jobs=n_jobs).fit(sim.y[a:b], sim.u[a:b])
-        reports = []
-        t = median_time(lambda mon=mon, reports=reports: reports.append(mon.score(sim.y[b:end], sim.u[b:end])),
-                        1 if quick else 3)
-        out[n_jobs] = (t, reports[-1])
-    rep1, rep2 = out[1][1], out[2][1]
+    mons = {n_jobs: cdmpm.MismatchMonitor(centres=proc.centres, bin_width=proc.bin_width, delay=proc.delay,
+                                          n_jobs=n_jobs).fit(sim.y[a:b], sim.u[a:b]) for n_jobs in (1, 2)}
+    times: dict = {1: [], 2: []}
+    reports = {}
+    for n_jobs in (1, 2):  # warm-up
+        reports[n_jobs] = mons[n_jobs].score(sim.y[b:end], sim.u[b:end])
+    for _ in range(2 if quick else 7):
+        for n_jobs in (1, 2):
+            t0 = time.perf_counter()
+            mons[n_jobs].score(sim.y[b:end], sim.u[b:end])
+            times[n_jobs].append(time.perf_counter() - t0)
+    rep1, rep2 = reports[1], reports[2]
     same = list(rep1.verdict) == list(rep2.verdict) and all(
         np.array_equal(getattr(rep1, k), getattr(rep2, k), equal_nan=True)
         for k in ("end", "f", "gain", "width", "f_se", "output_variance")) and all(
         np.array_equal(rep1.p[q], rep2.p[q], equal_nan=True) for q in rep1.p)
-    print(f"\nMismatchMonitor.score, Example 2 ({len(rep1)} windows): 1 thread {out[1][0]:.2f} s, "
-          f"2 threads {out[2][0]:.2f} s, ratio {out[1][0] / out[2][0]:.2f}x, same report bit for bit: {same}")
+    t1, t2 = statistics.median(times[1]), statistics.median(times[2])
+    pairs = [x / y for x, y in zip(times[1], times[2])]
+    print(f"\nMismatchMonitor.score, Example 2 ({len(rep1)} windows): 1 thread {t1:.2f} s, 2 threads {t2:.2f} s, "
+          f"ratio {t1 / t2:.2f}x (repeats {min(pairs):.2f}-{max(pairs):.2f}x), same report bit for bit: {same}")
 
 
 def main() -> None:
