@@ -69,44 +69,6 @@ impl KernelPrior {
         k
     }
 
-    /// A square root `L` with `L L' = K` (unit scale), row-major: TC is a Brownian motion run backwards
-    /// through the times `decay^i` (upper triangular), DC an AR(1) scaled by `decay^(i/2)` (lower triangular).
-    /// The dense form of [`Root`], which the tests check it against.
-    #[cfg(test)]
-    fn sqrt_unit(&self) -> Vec<f64> {
-        let n = self.size;
-        let mut l = vec![0.0; n * n];
-        match self.kind {
-            KernelKind::Tc => {
-                let s = |k: usize| {
-                    if k < n {
-                        self.decay.powi(k as i32 + 1)
-                    } else {
-                        0.0
-                    }
-                };
-                for j in 0..n {
-                    let step = (s(j) - s(j + 1)).max(0.0).sqrt();
-                    for i in 0..=j {
-                        l[i * n + j] = step;
-                    }
-                }
-            }
-            KernelKind::Dc => {
-                let t = Powers::new(self);
-                let root = (1.0 - self.corr * self.corr).max(0.0).sqrt();
-                for i in 0..n {
-                    let row = self.decay.powf((i as f64 + 1.0) / 2.0);
-                    l[i * n] = t.corr[i] * row;
-                    for j in 1..=i {
-                        l[i * n + j] = t.corr[i - j] * root * row;
-                    }
-                }
-            }
-        }
-        l
-    }
-
     /// The unit-scale kernel and its derivatives in `logit decay` [and `atanh corr`], each row-major.
     fn kernel_and_derivatives(&self) -> Vec<Vec<f64>> {
         let n = self.size;
@@ -167,7 +129,8 @@ impl Powers {
 
 /// The scaled square root `L` (`L L' = scale K`) of one prior block, kept in its structured form:
 /// TC's `L_ij = r step_j` for `i <= j`; DC's `L = diag(r decay^((i+1)/2)) A` with `A x` the AR(1) recursion
-/// `y_0 = x_0`, `y_i = corr y_(i-1) + sqrt(1 - corr^2) x_i` (the closed forms of [`KernelPrior::sqrt_unit`]).
+/// `y_0 = x_0`, `y_i = corr y_(i-1) + sqrt(1 - corr^2) x_i`: TC is a Brownian motion run backwards through
+/// the times `decay^i`, DC an AR(1) scaled by `decay^(i/2)`.
 enum Root {
     Tc {
         steps: Vec<f64>,
@@ -705,45 +668,19 @@ mod tests {
         }
     }
 
-    #[test]
-    fn structured_roots_apply_the_dense_ones() {
-        let mut rng = crate::testutil::Rng::new(11);
-        for (kind, corr) in [
-            (KernelKind::Tc, 0.0),
-            (KernelKind::Dc, 0.9),
-            (KernelKind::Dc, -0.4),
-        ] {
-            for n in [1, 2, 7, 51] {
-                let p = KernelPrior {
-                    kind,
-                    size: n,
-                    scale: 0.3,
-                    decay: 0.85,
-                    corr,
-                };
-                let (dense, root) = (p.sqrt_unit(), Root::new(&p));
-                let x = rng.vec(n);
-                let (mut lx, mut ltx) = (x.clone(), x.clone());
-                root.l_mul(&mut lx);
-                root.lt_mul(&mut ltx);
-                for i in 0..n {
-                    let want: f64 = (0..n)
-                        .map(|j| 0.3f64.sqrt() * dense[i * n + j] * x[j])
-                        .sum();
-                    let want_t: f64 = (0..n)
-                        .map(|j| 0.3f64.sqrt() * dense[j * n + i] * x[j])
-                        .sum();
-                    assert!(
-                        (lx[i] - want).abs() < 1e-13 * (1.0 + want.abs()),
-                        "{kind:?} {n} {i}"
-                    );
-                    assert!(
-                        (ltx[i] - want_t).abs() < 1e-13 * (1.0 + want_t.abs()),
-                        "{kind:?} {n} {i}"
-                    );
-                }
+    /// The dense `L` of a root, column by column (`L e_j`), row-major.
+    fn dense(root: &Root) -> Vec<f64> {
+        let n = root.size();
+        let mut l = vec![0.0; n * n];
+        for j in 0..n {
+            let mut e = vec![0.0; n];
+            e[j] = 1.0;
+            root.l_mul(&mut e);
+            for i in 0..n {
+                l[i * n + j] = e[i];
             }
         }
+        l
     }
 
     #[test]
@@ -753,13 +690,42 @@ mod tests {
             prior(KernelKind::Dc, 6, 0.7, 0.6),
             prior(KernelKind::Dc, 5, 0.9, -0.4),
             prior(KernelKind::Dc, 4, 0.9, 0.0),
+            prior(KernelKind::Tc, 51, 0.95, 0.0),
+            prior(KernelKind::Dc, 30, 0.8, 0.9),
         ] {
-            let (n, l, k) = (p.size, p.sqrt_unit(), p.kernel());
+            let (n, l, k) = (p.size, dense(&Root::new(&p)), p.kernel());
             for i in 0..n {
                 for j in 0..n {
                     let llt: f64 = (0..n).map(|q| l[i * n + q] * l[j * n + q]).sum();
-                    assert!((llt - k[i * n + j]).abs() < 1e-12, "{p:?} ({i}, {j})");
+                    assert!(
+                        (llt - p.scale * k[i * n + j]).abs() < 1e-12,
+                        "{p:?} ({i}, {j})"
+                    );
                 }
+            }
+        }
+    }
+
+    #[test]
+    fn the_transposed_root_is_the_adjoint() {
+        let mut rng = crate::testutil::Rng::new(11);
+        for (kind, corr) in [
+            (KernelKind::Tc, 0.0),
+            (KernelKind::Dc, 0.9),
+            (KernelKind::Dc, -0.4),
+        ] {
+            for n in [1, 2, 7, 51] {
+                let root = Root::new(&prior(kind, n, 0.85, corr));
+                let (x, z) = (rng.vec(n), rng.vec(n));
+                let (mut lz, mut ltx) = (z.clone(), x.clone());
+                root.l_mul(&mut lz);
+                root.lt_mul(&mut ltx);
+                // <L' x, z> = <x, L z>
+                let (a, b) = (dot(&ltx, &z), dot(&x, &lz));
+                assert!(
+                    (a - b).abs() < 1e-12 * (1.0 + a.abs()),
+                    "{kind:?} {n}: {a} {b}"
+                );
             }
         }
     }
