@@ -165,7 +165,7 @@ class Window:
         search's ``max_iter``, ``ftol`` and ``gtol``), ``"none"``, or ``(a or None, b, c)`` prior tuples ``(kind,
         size, scale, decay, corr)``, held (``b`` for ``|c| = 1``). The loop stops once the loss changes by less
         than ``tol`` of itself. Returns a dict: ``a``, ``b`` (``|b| = 1``), ``b_raw``, ``c``, ``loss`` and ``fit``
-        per iteration, ``converged``, ``s2``, the last iteration's ``G1``, ``r1``, ``P1``, ``G3``, ``r3``,
+        per iteration, ``converged``, ``s2``, the last iteration's ``G1``, ``P1``, ``G3``,
         ``P3``, ``cond1``, ``cond3``, ``excitation``, ``solver_fallbacks``, ``priors`` (the tuples used, or None)
         and ``tunings`` (``(blocks, success, message)`` per tuning). Raises ``NotIdentifiableError`` when step 1
         gives ``B = 0``.

@@ -558,10 +558,8 @@ impl PyWindow {
         d.set_item("converged", out.converged)?;
         d.set_item("s2", out.s2)?;
         d.set_item("G1", matrix(py, out.step1.gram, l, l)?)?;
-        d.set_item("r1", out.step1.rhs.into_pyarray(py))?;
         d.set_item("P1", matrix(py, out.penalty1, l, l)?)?;
         d.set_item("G3", matrix(py, out.step3.gram, p, p)?)?;
-        d.set_item("r3", out.step3.rhs.into_pyarray(py))?;
         d.set_item("P3", matrix(py, out.penalty3, p, p)?)?;
         d.set_item("cond1", out.condition1)?;
         d.set_item("cond3", out.condition3)?;
