@@ -601,3 +601,29 @@ def test_the_window_scale_needs_standard_errors_and_single_windows(example2):
     with pytest.raises(cdmpm.errors.ParameterError, match="n_average > 1.*scale='training'"):
         make_monitor(scen.process, detector=PartDetector(scale="window"),
                      votes=VoteRule(n_average=2)).fit(sim.y[a:b], sim.u[a:b])
+
+
+def test_the_window_statistics_from_the_core_are_numpys():
+    """``features.output_variance`` and the recentring test read the core's column statistics; against the NumPy
+    expressions they replaced (missing scans and bins, a bin mask), to rounding."""
+    from cdmpm import _core
+    from cdmpm.features import output_variance
+
+    rng = np.random.default_rng(3)
+    for trial in range(20):
+        y = rng.standard_normal((int(rng.integers(2, 300)), int(rng.integers(1, 120)))) * 3.0 + 1.0
+        if trial % 2:
+            y[rng.random(y.shape) < 0.1] = np.nan
+            y[:, rng.integers(0, y.shape[1])] = np.nan
+        mask = None if trial % 3 else rng.random(y.shape[1]) > 0.3
+        sel = y if mask is None else y[:, mask]
+        counts = np.sum(~np.isnan(sel), axis=0)
+        ok = counts >= 2
+        want = float(np.mean(np.nanvar(sel[:, ok], axis=0, ddof=1))) if ok.any() else np.nan
+        assert output_variance(y, mask) == pytest.approx(want, rel=1e-12, nan_ok=True)
+        bins = np.ones(y.shape[1], bool) if mask is None else mask
+        means, _, _, n = _core.column_stats(y, bins)
+        np.testing.assert_allclose(means, cdmpm.windows.column_means(y[:, bins]), rtol=1e-12, atol=1e-14)
+        assert n == int(np.sum(np.all(np.isfinite(y[:, bins]), axis=1)))
+    with pytest.raises(cdmpm.DimensionError, match="two-dimensional"):
+        output_variance(np.ones(5))

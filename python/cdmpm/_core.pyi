@@ -12,7 +12,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 __all__ = ["Basis", "CsrMatrix", "Window", "solve_regularised", "fit_spatial", "fit_spatial_whitened", "lfilter",
-           "lag_products", "cross_sums", "neg_log_marginal_likelihood", "tune_kernel_priors", "prepare_window"]
+           "lag_products", "cross_sums", "neg_log_marginal_likelihood", "tune_kernel_priors", "prepare_window",
+           "column_stats"]
 
 _F = NDArray[np.float64]
 _I = NDArray[np.int64]
@@ -225,6 +226,11 @@ def prepare_window(y: _F, u: _F, valid_bins: NDArray[np.bool_] | None, point: st
     ``NotIdentifiableError`` without a usable bin, ``ParameterError`` for an infinite value or a NaN offset in a
     used bin.
     """
+
+def column_stats(x: _F, columns: NDArray[np.bool_] | None = None) -> tuple[_F, _I, _F, int]:
+    """``(mean, count, variance, complete_rows)`` of the ``columns`` (all when None) of ``x`` (N, m): per column
+    the mean over the finite entries (0 without any), their number and their variance (``ddof = 1``, NaN with
+    fewer than 2), and the rows finite in every selected column."""
 
 def lag_products(e: _F, v: _F, max_lag: int) -> _F:
     """``sum_i (sum_t e[t, i] e[t, i+s]) (sum_t v[t, i] v[t, i+s])`` for the bin lags ``s = 0 .. min(max_lag,

@@ -26,7 +26,7 @@ import numpy as np
 
 from ._params import ParamsMixin
 from ._validate import check_int
-from .errors import DataError, ParameterError
+from .errors import DataError, DimensionError, ParameterError
 
 __all__ = [
     "FEATURE_PARTS",
@@ -274,16 +274,17 @@ def output_variance(y: np.ndarray, valid_bins: np.ndarray | None = None) -> floa
 
     Returns NaN when no bin holds two readings.
     """
-    y = np.asarray(y, dtype=float)
-    if valid_bins is not None:
-        y = y[:, np.asarray(valid_bins, bool)]
-    if y.shape[0] >= 2 and y.size and not np.isnan(y).any():  # the common case, without nanvar's extra passes
-        return float(np.mean(np.var(y, axis=0, ddof=1)))
-    counts = np.sum(~np.isnan(y), axis=0)
-    ok = counts >= 2
+    from . import _core
+
+    y = np.ascontiguousarray(y, dtype=float)
+    if y.ndim != 2:
+        raise DimensionError(f"y must be two-dimensional (n_scans, n_bins), got shape {y.shape}")
+    mask = None if valid_bins is None else np.ascontiguousarray(valid_bins, dtype=bool)
+    _, count, variance, _ = _core.column_stats(y, mask)  # one pass each for the means and the squares
+    ok = count >= 2
     if not ok.any():
         return float("nan")
-    return float(np.mean(np.nanvar(y[:, ok], axis=0, ddof=1)))
+    return float(np.mean(variance[ok]))
 
 
 # -- the feature map of each model part -------------------------------------------------------------------------------

@@ -52,11 +52,12 @@ def recentring(yw, y_offset, res) -> float:
     ``delta^2`` to every bin. Modelling that error as a per-bin intercept with variance ``tau^2 = obs - pred``,
     its posterior mean is the share ``tau^2 / obs`` of the window's offsets.
     """
-    bins = np.asarray(res.diagnostics.valid_bins, dtype=bool)
-    y = np.asarray(yw, dtype=float)[:, bins]
-    n = int(np.sum(np.all(np.isfinite(y), axis=1)))
+    from . import _core
+
+    bins = np.ascontiguousarray(res.diagnostics.valid_bins, dtype=bool)
+    means, _, _, n = _core.column_stats(np.ascontiguousarray(yw, dtype=float), bins)  # (the fit's bins)
     off = np.asarray(y_offset, dtype=float)[bins]
-    d = column_means(y) - off
+    d = means - off
     d = d[np.isfinite(d)]
     a1 = 1.0 + float(np.sum(res.a))
     if n == 0 or d.size == 0 or not a1 != 0.0:

@@ -39,7 +39,7 @@ pub use marginal::{
     neg_log_marginal_likelihood, tune, KernelKind, KernelPrior, MarginalLikelihood, TuneOptions,
     Tuned,
 };
-pub use prepare::{prepare, OperatingPoint, Prepared};
+pub use prepare::{column_stats, prepare, ColumnStats, OperatingPoint, Prepared};
 pub use solve::{solve_regularised, solve_regularised_with, Solution};
 pub use sparse::CsrMatrix;
 pub use spatial::{fit_spatial, fit_spatial_whitened};

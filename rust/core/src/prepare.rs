@@ -296,6 +296,21 @@ mod tests {
     }
 
     #[test]
+    fn column_stats_skip_missing_readings() {
+        let nan = f64::NAN;
+        // 3 rows x 3 columns; column 1 has one reading, column 2 none.
+        let x = vec![1.0, nan, nan, 2.0, 5.0, nan, 4.0, nan, nan];
+        let st = column_stats(&x, 3, None).expect("stats");
+        assert_eq!(st.count, vec![3, 1, 0]);
+        assert!((st.mean[0] - 7.0 / 3.0).abs() < 1e-15 && st.mean[1] == 5.0 && st.mean[2] == 0.0);
+        assert!((st.variance[0] - 7.0 / 3.0).abs() < 1e-14 && st.variance[1].is_nan());
+        assert_eq!(st.complete_rows, 0);
+        let st = column_stats(&x, 3, Some(&[true, false, false])).expect("stats");
+        assert_eq!((st.count.len(), st.complete_rows), (1, 3));
+        assert!(column_stats(&x, 2, None).is_err() && column_stats(&x, 3, Some(&[true])).is_err());
+    }
+
+    #[test]
     fn refuses_windows_without_bins_and_nan_offsets() {
         let y = vec![f64::NAN; 6];
         let u = vec![1.0, 2.0, 3.0];
@@ -319,4 +334,96 @@ mod tests {
         let rms = (p.y.iter().map(|v| v * v).sum::<f64>() / 6.0).sqrt();
         assert!((rms - 1.0).abs() < 1e-12);
     }
+}
+
+/// Per-column statistics of the selected columns of a row-major `(rows, cols)` array with NaN where a reading is
+/// missing: what the monitor reads of a raw window besides its identification (its output variance, and the
+/// recentring test's offsets).
+#[derive(Debug, Clone)]
+pub struct ColumnStats {
+    /// Mean over the finite entries (0 for a column without any).
+    pub mean: Vec<f64>,
+    /// Number of finite entries.
+    pub count: Vec<usize>,
+    /// Variance over the finite entries, `ddof = 1` (NaN with fewer than 2).
+    pub variance: Vec<f64>,
+    /// Rows finite in every selected column.
+    pub complete_rows: usize,
+}
+
+/// [`ColumnStats`] of the `columns` (all when None) of `x`.
+///
+/// # Errors
+/// `Dimension` when the shapes do not agree.
+pub fn column_stats(x: &[f64], cols: usize, columns: Option<&[bool]>) -> Result<ColumnStats> {
+    if cols == 0 || x.len() % cols != 0 {
+        return Err(CoreError::Dimension {
+            name: "x",
+            expected: "a (rows, cols) array with cols > 0".into(),
+            got: format!("{} values for {cols} columns", x.len()),
+        });
+    }
+    let keep: Vec<usize> = match columns {
+        Some(mask) if mask.len() != cols => {
+            return Err(CoreError::Dimension {
+                name: "columns",
+                expected: format!("({cols},)"),
+                got: format!("({},)", mask.len()),
+            })
+        }
+        Some(mask) => (0..cols).filter(|&c| mask[c]).collect(),
+        None => (0..cols).collect(),
+    };
+    let k = keep.len();
+    // The selected columns, row-major (a copy only when some columns are left out).
+    let sel: std::borrow::Cow<'_, [f64]> = if k == cols {
+        std::borrow::Cow::Borrowed(x)
+    } else {
+        x.chunks_exact(cols)
+            .flat_map(|row| keep.iter().map(move |&c| row[c]))
+            .collect()
+    };
+    if k == 0 {
+        return Ok(ColumnStats {
+            mean: Vec::new(),
+            count: Vec::new(),
+            variance: Vec::new(),
+            complete_rows: x.len() / cols,
+        });
+    }
+    let (mut sum, mut count) = (vec![0.0; k], vec![0usize; k]);
+    let mut complete_rows = 0;
+    for row in sel.chunks_exact(k) {
+        let mut finite = 0;
+        for ((s, n), &v) in sum.iter_mut().zip(count.iter_mut()).zip(row) {
+            let ok = v.is_finite();
+            *s += if ok { v } else { 0.0 };
+            *n += usize::from(ok);
+            finite += usize::from(ok);
+        }
+        complete_rows += usize::from(finite == k);
+    }
+    let mean: Vec<f64> = sum
+        .iter()
+        .zip(&count)
+        .map(|(&s, &n)| if n > 0 { s / n as f64 } else { 0.0 })
+        .collect();
+    let mut squares = vec![0.0; k];
+    for row in sel.chunks_exact(k) {
+        for ((q, &m), &v) in squares.iter_mut().zip(&mean).zip(row) {
+            let d = if v.is_finite() { v - m } else { 0.0 };
+            *q += d * d;
+        }
+    }
+    let variance = squares
+        .iter()
+        .zip(&count)
+        .map(|(&s, &n)| if n >= 2 { s / (n - 1) as f64 } else { f64::NAN })
+        .collect();
+    Ok(ColumnStats {
+        mean,
+        count,
+        variance,
+        complete_rows,
+    })
 }

@@ -648,6 +648,35 @@ type TemporalStepTuple = ((f64, f64, f64), [f64; 3], [f64; 3], [f64; 6]);
 /// `(P, Q, syt)` of [`PyWindow::temporal_profile`].
 type Profile<'py> = (Bound<'py, PyArray1<f64>>, Bound<'py, PyArray1<f64>>, f64);
 
+/// `(mean, count, variance, complete rows)` of [`column_stats`].
+type StatsTuple<'py> = (
+    Bound<'py, PyArray1<f64>>,
+    Bound<'py, PyArray1<i64>>,
+    Bound<'py, PyArray1<f64>>,
+    usize,
+);
+
+/// Per-column mean, count and variance (`ddof = 1`) over the finite entries of the selected columns of `x`, and
+/// the rows finite in all of them ([`core::column_stats`]).
+#[pyfunction]
+#[pyo3(signature = (x, columns = None))]
+fn column_stats<'py>(
+    py: Python<'py>,
+    x: PyReadonlyArray2<'py, f64>,
+    columns: Option<PyReadonlyArray1<'py, bool>>,
+) -> CoreResult<StatsTuple<'py>> {
+    let (xd, _, cols) = slice2(&x);
+    let mask = columns.as_ref().map(bools);
+    let st = py.detach(|| core::column_stats(&xd, cols, mask.as_deref()))?;
+    let count: Vec<i64> = st.count.iter().map(|&c| c as i64).collect();
+    Ok((
+        st.mean.into_pyarray(py),
+        count.into_pyarray(py),
+        st.variance.into_pyarray(py),
+        st.complete_rows,
+    ))
+}
+
 /// `(y, u, bins, scans, y_scale, u_scale)` of [`prepare_window`].
 type PreparedTuple<'py> = (
     Bound<'py, PyArray2<f64>>,
@@ -955,6 +984,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<PyCsrMatrix>()?;
     m.add_class::<PyWindow>()?;
     m.add_function(wrap_pyfunction!(prepare_window, m)?)?;
+    m.add_function(wrap_pyfunction!(column_stats, m)?)?;
     m.add_function(wrap_pyfunction!(solve_regularised, m)?)?;
     m.add_function(wrap_pyfunction!(fit_spatial, m)?)?;
     m.add_function(wrap_pyfunction!(fit_spatial_whitened, m)?)?;
