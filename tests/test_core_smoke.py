@@ -247,7 +247,7 @@ def test_the_alternating_loop_in_the_core_follows_the_python_loop(priors):
         np.testing.assert_allclose(got["loss"], ref["loss"], rtol=1e-9)
         np.testing.assert_allclose(got["fit"], ref["fit"], rtol=1e-9)
         assert got["s2"] == pytest.approx(ref["s2"], rel=1e-12)
-        for key in ("a", "b", "b_raw", "c", "G1", "G3", "P1", "P3"):
+        for key in ("a", "b", "b_raw", "c", "G1", "G3", "P1", "P3", "cov1", "cov3"):
             scale = np.max(np.abs(ref[key])) if ref[key].size else 1.0
             np.testing.assert_allclose(got[key], ref[key], rtol=0, atol=1e-7 * scale, err_msg=key)
         for key in ("cond1", "cond3", "excitation"):

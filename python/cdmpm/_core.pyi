@@ -166,8 +166,10 @@ class Window:
         search's ``max_iter``, ``ftol`` and ``gtol``), ``"none"``, or ``(a or None, b, c)`` prior tuples ``(kind,
         size, scale, decay, corr)``, held (``b`` for ``|c| = 1``). The loop stops once the loss changes by less
         than ``tol`` of itself. Returns a dict: ``a``, ``b`` (``|b| = 1``), ``b_raw``, ``c``, ``loss`` and ``fit``
-        per iteration, ``converged``, ``s2``, the last iteration's ``G1``, ``P1``, ``G3``,
-        ``P3``, ``cond1``, ``cond3``, ``excitation``, ``solver_fallbacks``, ``priors`` (the tuples used, or None)
+        per iteration, ``converged``, ``s2``, the last iteration's ``G1``, ``P1``, ``G3``, ``P3`` and the
+        posterior covariances ``cov1``, ``cov3`` (``s2 (G + P)^-1``, symmetrised; the pseudo-inverse when ``G + P``
+        is not positive definite), ``cond1``, ``cond3``, ``excitation``, ``solver_fallbacks``, ``priors`` (the
+        tuples used, or None)
         and ``tunings`` (``(blocks, success, message)`` per tuning). Raises ``NotIdentifiableError`` when step 1
         gives ``B = 0``.
         """

@@ -708,9 +708,7 @@ def _covariances(win, als, a, c_als, h, f, sse, step, gain_units) -> dict:
     """Posterior covariances of a, b, c_als and c, and of (h, f) of step 5 (cdmpm.uncertainty), in the units of
     the result (``c_als`` and ``c`` times ``gain_units``)."""
     na = a.size
-    s2 = als["s2"]
-    cov_ab = uncertainty.posterior_covariance(als["G1"], als["P1"], s2)
-    cov_c_als = uncertainty.posterior_covariance(als["G3"], als["P3"], s2)
+    cov_ab, cov_c_als = als["cov1"], als["cov3"]
 
     cov_hf = uncertainty.temporal_covariance(step["P"], step["Q"], f, h, sse, int(win.n_rows), (_F_MIN, _F_MAX))
     g = h / (1.0 - f)
@@ -927,8 +925,9 @@ def _alternate(win, solve, c0, na, nb, p, n_iter, tol, regularization, backend="
         "a": a, "b": b, "c": c, "loss": losses, "fit": fits, "n_iter": len(losses), "converged": converged,
         "cond1": float(cond1), "cond3": float(cond3), "s2": s2, "excitation": excitation,
         "regularization": regularization_used, "solver_fallbacks": fallbacks,
-        # The last iteration's normal equations, for the posterior covariances (cdmpm.uncertainty).
+        # The last iteration's normal equations and the posterior covariances they give (cdmpm.uncertainty).
         "G1": G1, "P1": P1, "G3": G3, "P3": P3, "b_raw": b_raw,
+        "cov1": uncertainty.posterior_covariance(G1, P1, s2), "cov3": uncertainty.posterior_covariance(G3, P3, s2),
         "tuning_success": None if not tuning else all(ok for ok, _ in tuning),
         "tuning_message": "; ".join(msg for _, msg in tuning),
     }

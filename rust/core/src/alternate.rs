@@ -76,6 +76,10 @@ pub struct Alternated {
     pub condition3: f64,
     /// `c' G3 c / (s2 (nb + 1 + p))`.
     pub excitation: f64,
+    /// The posterior covariances `s2 (gram + penalty)^-1` of `(a, b)` (step 1, `b` before its normalisation) and
+    /// of `c` (step 3) at the last iteration, row-major, symmetric.
+    pub covariance1: Vec<f64>,
+    pub covariance3: Vec<f64>,
     /// Solves that fell back to the pseudo-inverse.
     pub fallbacks: usize,
     /// The priors used (`a`, `b` for `|c| = 1`, `c`); None without regularisation.
@@ -224,6 +228,39 @@ fn condition(gram: &[f64], penalty: &[f64], l: usize) -> f64 {
         Ok(ev) if !ev.is_empty() && ev[0] > 0.0 => ev[ev.len() - 1] / ev[0],
         _ => f64::INFINITY,
     }
+}
+
+/// `s2 M^-1` with `M` the symmetric part of `gram + penalty`, symmetrised: by Cholesky, or when `M` is not
+/// numerically positive definite by the pseudo-inverse of its eigendecomposition (eigenvalues below `1e-15` of
+/// the largest in magnitude dropped), as `cdmpm.uncertainty.posterior_covariance` does with NumPy.
+fn posterior_covariance(gram: &[f64], penalty: &[f64], l: usize, s2: f64) -> Vec<f64> {
+    let m = Mat::from_fn(l, l, |r, c| {
+        0.5 * ((gram[r * l + c] + penalty[r * l + c]) + (gram[c * l + r] + penalty[c * l + r]))
+    });
+    let inverse = match m.llt(Side::Lower) {
+        Ok(llt) => Some(llt.solve(Mat::<f64>::identity(l, l))),
+        Err(_) => None,
+    }
+    .filter(|inv| (0..l).all(|r| (0..l).all(|c| inv[(r, c)].is_finite())))
+    .or_else(|| {
+        let eig = m.self_adjoint_eigen(Side::Lower).ok()?;
+        let (w, v) = (eig.S(), eig.U());
+        let top = (0..l).map(|k| w[k].abs()).fold(0.0f64, f64::max);
+        let keep: Vec<usize> = (0..l).filter(|&k| w[k].abs() > 1e-15 * top).collect();
+        Some(Mat::from_fn(l, l, |r, c| {
+            keep.iter().map(|&k| v[(r, k)] * v[(c, k)] / w[k]).sum()
+        }))
+    });
+    let Some(inv) = inverse else {
+        return vec![f64::NAN; l * l];
+    };
+    let mut out = vec![0.0; l * l];
+    for r in 0..l {
+        for c in 0..l {
+            out[r * l + c] = 0.5 * (s2 * inv[(r, c)] + s2 * inv[(c, r)]);
+        }
+    }
+    out
 }
 
 /// `s2 (scale K)^-1` of a prior.
@@ -453,6 +490,8 @@ pub fn alternate(
     let condition1 = condition(&step1.gram, &penalty1, l);
     let condition3 = condition(&step3.gram, &penalty3, p);
     let excitation = quad(&step3.gram, &c) / (s2 * (nw + p) as f64);
+    let covariance1 = posterior_covariance(&step1.gram, &penalty1, l, s2);
+    let covariance3 = posterior_covariance(&step3.gram, &penalty3, p, s2);
     let priors_used = match (plain, used) {
         (false, [pa, Some(pb), Some(pc)]) => Some((pa, pb, pc)),
         _ => None,
@@ -473,6 +512,8 @@ pub fn alternate(
         condition1,
         condition3,
         excitation,
+        covariance1,
+        covariance3,
         fallbacks,
         priors: priors_used,
         tunings,
@@ -482,6 +523,32 @@ pub fn alternate(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn posterior_covariance_inverts_or_pseudo_inverts() {
+        // Positive definite: s2 M^-1 M = s2 I.
+        let g = [4.0, 1.0, 0.0, 1.0, 3.0, 0.5, 0.0, 0.5, 2.0];
+        let z = [0.0; 9];
+        let cov = posterior_covariance(&g, &z, 3, 2.0);
+        for i in 0..3 {
+            for j in 0..3 {
+                let v: f64 = (0..3).map(|k| cov[i * 3 + k] * g[k * 3 + j]).sum();
+                assert!((v - if i == j { 2.0 } else { 0.0 }).abs() < 1e-12);
+            }
+        }
+        // Singular (rank 1): the pseudo-inverse, M X M = M with X = cov / s2.
+        let g = [1.0, 2.0, 2.0, 4.0];
+        let cov = posterior_covariance(&g, &[0.0; 4], 2, 1.0);
+        assert!(cov.iter().all(|v| v.is_finite()));
+        let mx =
+            |i: usize, j: usize| -> f64 { (0..2).map(|k| g[i * 2 + k] * cov[k * 2 + j]).sum() };
+        for i in 0..2 {
+            for j in 0..2 {
+                let mxm: f64 = (0..2).map(|k| mx(i, k) * g[k * 2 + j]).sum();
+                assert!((mxm - g[i * 2 + j]).abs() < 1e-10, "{i} {j} {mxm}");
+            }
+        }
+    }
 
     #[test]
     fn precisions_invert_the_kernels() {

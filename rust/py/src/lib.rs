@@ -564,6 +564,8 @@ impl PyWindow {
         d.set_item("cond1", out.condition1)?;
         d.set_item("cond3", out.condition3)?;
         d.set_item("excitation", out.excitation)?;
+        d.set_item("cov1", matrix(py, out.covariance1, l, l)?)?;
+        d.set_item("cov3", matrix(py, out.covariance3, p, p)?)?;
         d.set_item("solver_fallbacks", out.fallbacks)?;
         let tuple = |k: &core::KernelPrior| {
             let kind = match k.kind {
