@@ -300,12 +300,12 @@ mod tests {
         let nan = f64::NAN;
         // 3 rows x 3 columns; column 1 has one reading, column 2 none.
         let x = vec![1.0, nan, nan, 2.0, 5.0, nan, 4.0, nan, nan];
-        let st = column_stats(&x, 3, None).expect("stats");
+        let st = column_stats(&x, 3, None).expect("stats"); // ok: test
         assert_eq!(st.count, vec![3, 1, 0]);
         assert!((st.mean[0] - 7.0 / 3.0).abs() < 1e-15 && st.mean[1] == 5.0 && st.mean[2] == 0.0);
         assert!((st.variance[0] - 7.0 / 3.0).abs() < 1e-14 && st.variance[1].is_nan());
         assert_eq!(st.complete_rows, 0);
-        let st = column_stats(&x, 3, Some(&[true, false, false])).expect("stats");
+        let st = column_stats(&x, 3, Some(&[true, false, false])).expect("stats"); // ok: test
         assert_eq!((st.count.len(), st.complete_rows), (1, 3));
         assert!(column_stats(&x, 2, None).is_err() && column_stats(&x, 3, Some(&[true])).is_err());
     }
@@ -328,7 +328,7 @@ mod tests {
             Err(CoreError::InvalidArgument { .. })
         ));
         let p =
-            prepare(&y, &u, 3, 2, 1, None, OperatingPoint::WindowMeans, true).expect("prepared");
+            prepare(&y, &u, 3, 2, 1, None, OperatingPoint::WindowMeans, true).expect("prepared"); // ok: test
         assert!(p.y_scale.is_some() && p.u_scale.is_some());
         // Means removed, then the RMS is 1.
         let rms = (p.y.iter().map(|v| v * v).sum::<f64>() / 6.0).sqrt();
