@@ -623,7 +623,14 @@ def test_the_window_statistics_from_the_core_are_numpys():
         assert output_variance(y, mask) == pytest.approx(want, rel=1e-12, nan_ok=True)
         bins = np.ones(y.shape[1], bool) if mask is None else mask
         means, _, _, n = _core.column_stats(y, bins)
-        np.testing.assert_allclose(means, cdmpm.windows.column_means(y[:, bins]), rtol=1e-12, atol=1e-14)
+        sel = y[:, bins]
+        finite = np.isfinite(sel)
+        want_means = np.where(finite.sum(0) > 0, np.where(finite, sel, 0.0).sum(0) / np.maximum(finite.sum(0), 1),
+                              0.0)
+        np.testing.assert_allclose(means, want_means, rtol=1e-12, atol=1e-14)
+        assert np.array_equal(cdmpm.windows.column_means(y), np.where(
+            np.isfinite(y).sum(0) > 0, np.where(np.isfinite(y), y, 0.0).sum(0) / np.maximum(np.isfinite(y).sum(0), 1),
+            0.0))  # row-major input: NumPy's bits
         assert n == int(np.sum(np.all(np.isfinite(y[:, bins]), axis=1)))
     with pytest.raises(cdmpm.DimensionError, match="two-dimensional"):
         output_variance(np.ones(5))

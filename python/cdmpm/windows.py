@@ -30,11 +30,11 @@ def window_ends(n_scans: int, window: int, step: int) -> np.ndarray:
 
 
 def column_means(x: np.ndarray) -> np.ndarray:
-    """Per-column mean over the finite entries (0 for a column without any), without NaN warnings."""
-    finite = np.isfinite(x)
-    count = finite.sum(axis=0)
-    total = np.where(finite, x, 0.0).sum(axis=0)
-    return np.where(count > 0, total / np.maximum(count, 1), 0.0)
+    """Per-column mean over the finite entries (0 for a column without any), without NaN warnings
+    (:func:`cdmpm._core.column_stats`, which sums the rows in turn as NumPy's ``sum(axis=0)`` does)."""
+    from . import _core
+
+    return np.asarray(_core.column_stats(np.ascontiguousarray(x, dtype=float))[0])
 
 
 #: A window's offsets from the operating point count as evidence that it is off when their energy is at least
