@@ -171,3 +171,85 @@ def test_a_longer_vote_lets_each_window_exceed_more_often_for_the_same_alarm_rat
     short = window_rate(0.01, n_recent=5, votes=3, window_fraction=0.25)
     long = window_rate(0.01, n_recent=10, votes=5, window_fraction=0.25)
     assert 0.01 < short < long < 0.2
+
+
+def _gain_and_pole(rng, n, shift_gain=0.0, shift_pole=0.0):
+    """Rows ``[log g_near, log g_far, pole, share]`` whose gains share the pole's estimation error (correlation
+    about 0.85, as a closed-loop window's do), with a true change of the gains or of the pole added."""
+    pole = rng.standard_normal(n)
+    share = rng.standard_normal(n)
+    own = rng.standard_normal((n, 2)) @ np.array([[0.5, 0.0], [0.3, 0.45]]).T
+    gains = 0.85 * pole[:, None] + own + shift_gain
+    return np.column_stack([gains, pole + shift_pole, share])
+
+
+def _rate(model, cal, rows):
+    return float(np.mean(cal.threshold - model.transform(model.statistic(rows)) < 0))
+
+
+def test_conditioning_on_the_pole_keeps_the_false_alarm_rate_and_finds_a_gain_change_more_often():
+    rng = np.random.default_rng(11)
+    fit_conditional = lambda Xs: GaussianModel.fit(Xs, shrinkage=0.3, n_covariates=2)  # noqa: E731
+    fit_marginal = lambda Xs: GaussianModel.fit(Xs[:, :2], shrinkage=0.3)  # noqa: E731
+    normal, gain, pole_moved, marginal_gain = [], [], [], []
+    for _ in range(100):
+        X = _gain_and_pole(rng, 40)
+        model, cal = calibrate(X, fit_conditional, rate=0.05, guard=0, n_folds=5, window_fraction=1.0)
+        plain, plain_cal = calibrate(X[:, :2], fit_marginal, rate=0.05, guard=0, n_folds=5, window_fraction=1.0)
+        normal.append(_rate(model, cal, _gain_and_pole(rng, 400)))
+        gain.append(_rate(model, cal, _gain_and_pole(rng, 400, shift_gain=1.5)))
+        marginal_gain.append(_rate(plain, plain_cal, _gain_and_pole(rng, 400, shift_gain=1.5)[:, :2]))
+        # A pole that really moved (a temporal change) with the gains where they were: beyond the taper the
+        # statistic is the marginal one, which stays near its target instead of alarming.
+        pole_moved.append(_rate(model, cal, _gain_and_pole(rng, 400, shift_pole=6.0)))
+    assert 0.025 <= np.mean(normal) <= 0.06, np.mean(normal)
+    assert np.mean(gain) > 1.5 * np.mean(marginal_gain), (np.mean(gain), np.mean(marginal_gain))
+    assert np.mean(pole_moved) <= 0.08, np.mean(pole_moved)
+
+
+def test_the_covariate_weight_falls_from_one_to_zero_over_the_taper():
+    from cdmpm.detectors import COVARIATE_TAPER, covariate_taper
+
+    lo, hi = COVARIATE_TAPER
+    w = covariate_taper(np.array([0.0, lo, (lo + hi) / 2, hi, 2 * hi, np.nan]))
+    np.testing.assert_allclose(w[:5], [1.0, 1.0, 0.5, 0.0, 0.0], atol=1e-15)
+    assert np.isnan(w[5])
+    # At weight 0 the statistic is the marginal one of the tested features.
+    rng = np.random.default_rng(12)
+    X = _gain_and_pole(rng, 60)
+    model = GaussianModel.fit(X, shrinkage=0.3, n_covariates=2)
+    far = _gain_and_pole(rng, 5, shift_pole=10.0)
+    marginal = GaussianModel.fit(X[:, :2], shrinkage=0.3)
+    np.testing.assert_allclose(model.covariate_weight(far), 0.0)
+    np.testing.assert_allclose(model.statistic(far), marginal.statistic(far[:, :2]), rtol=1e-12)
+
+
+def test_a_conditional_model_round_trips_and_refuses_arrays_that_do_not_fit():
+    X = _gain_and_pole(np.random.default_rng(13), 40)
+    model = GaussianModel.fit(X, shrinkage=0.3, n_covariates=2)
+    assert model.n_covariates == 2 and model.precision.shape == (2, 2)
+    buf = io.BytesIO()
+    np.savez(buf, **model.arrays("spatial"))
+    buf.seek(0)
+    back = GaussianModel.from_arrays(np.load(buf, allow_pickle=False), "spatial")
+    np.testing.assert_array_equal(back.statistic(X), model.statistic(X))
+    arrays = model.arrays("spatial")
+    arrays["spatial_coef"] = np.zeros((1, 2))
+    with pytest.raises(DataError, match="inconsistent shapes"):
+        GaussianModel.from_arrays(arrays, "spatial")
+    arrays = model.arrays("spatial")
+    del arrays["spatial_coef"]  # four columns, two tested, and nothing to condition with
+    with pytest.raises(DataError, match="inconsistent shapes"):
+        GaussianModel.from_arrays(arrays, "spatial")
+
+
+def test_the_svm_tests_a_parts_own_features_without_its_covariates():
+    from cdmpm import PartDetector
+
+    X = _gain_and_pole(np.random.default_rng(14), 40)
+    det = PartDetector(kind="svm").fit(X, part="spatial", index=1, window_rate=0.05, guard=0, window_fraction=1.0,
+                                       n_covariates=2)
+    assert det.model_.mean.size == 2
+    alone = PartDetector(kind="svm").fit(X[:, :2], part="spatial", index=1, window_rate=0.05, guard=0,
+                                         window_fraction=1.0)
+    np.testing.assert_array_equal(det.decision(X), alone.decision(X[:, :2]))

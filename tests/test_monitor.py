@@ -7,7 +7,15 @@ import pathlib
 import cdmpm
 import numpy as np
 import pytest
-from cdmpm import MismatchMonitor, PartDetector, TemporalFeatures, VoteRule, WindowIdentifier, scenarios
+from cdmpm import (
+    MismatchMonitor,
+    PartDetector,
+    SpatialFeatures,
+    TemporalFeatures,
+    VoteRule,
+    WindowIdentifier,
+    scenarios,
+)
 from cdmpm.detectors import OneClassModel
 from cdmpm.study import evaluate
 
@@ -318,7 +326,7 @@ def test_a_format_2_summary_monitor_loads_with_the_features_it_was_fitted_on(exa
     assert mon._setup().features["temporal"].kind == "summary"  # the default
     js, _ = mon.save(tmp_path / "m")
     doc = json.loads(js.read_text())
-    assert doc["version"] == 3
+    assert doc["version"] == 4
     doc["version"] = 2
     js.write_text(json.dumps(doc))
     back = MismatchMonitor.load(tmp_path / "m")
@@ -596,8 +604,11 @@ def _estimate_at(mon, sim, end):
 def test_the_window_scale_needs_standard_errors_and_single_windows(example2):
     scen, sim, _, _ = example2
     a, b = scen.training
+    with pytest.raises(cdmpm.errors.ParameterError, match=r"detector\['spatial'\] has scale='window'.*covariates"):
+        make_monitor(scen.process, detector={"spatial": PartDetector(scale="window")})._setup()
     with pytest.raises(cdmpm.errors.DataError, match="standard errors.*spatial part"):
-        make_monitor(scen.process, detector={"spatial": PartDetector(scale="window")}).fit(sim.y[a:b], sim.u[a:b])
+        make_monitor(scen.process, features={"spatial": SpatialFeatures(given_temporal=False)},
+                     detector={"spatial": PartDetector(scale="window")}).fit(sim.y[a:b], sim.u[a:b])
     with pytest.raises(cdmpm.errors.ParameterError, match="n_average > 1.*scale='training'"):
         make_monitor(scen.process, detector=PartDetector(scale="window"),
                      votes=VoteRule(n_average=2)).fit(sim.y[a:b], sim.u[a:b])

@@ -1,7 +1,7 @@
 """Monitors saved by earlier releases, upgraded so that one loader reads them all and scores as they did: format 1
-(the first release: flat parameters, no stream state) to the document and arrays of format 2, and format 2 to 3
+(the first release: flat parameters, no stream state) to the document and arrays of format 2, format 2 to 3
 (the temporal features saved as ``"summary"`` were the nonparametric lag ratio, ``"lag_ratio"`` since format 3;
-the windows were identified without recentring)."""
+the windows were identified without recentring), and format 3 to 4 (the spatial part had no covariates)."""
 
 from __future__ import annotations
 
@@ -44,7 +44,8 @@ def upgrade_v1(cls, doc: dict, arrays: dict) -> tuple:
     ident_doc, ident_arrays = ident.to_dict()
     new_doc = {
         "params": {"bin_width": params["bin_width"], "delay": params["delay"], "window": params["window"],
-                   "step": params["step"], "features": [f.to_dict() for f in setup.features.values()],
+                   "step": params["step"],
+                   "features": [_format_2_features(f.to_dict()) for f in setup.features.values()],
                    "detector": {part: d.get_params() for part, d in setup.detectors.items()},
                    "votes": setup.votes.get_params()},
         "identifier": ident_doc,
@@ -59,6 +60,13 @@ def upgrade_v1(cls, doc: dict, arrays: dict) -> tuple:
     return new_doc, new_arrays
 
 
+def _format_2_features(d: dict) -> dict:
+    """A feature map's saved form as format 2 wrote it (without the settings added since)."""
+    if d["part"] == "spatial":
+        d["params"].pop("given_temporal", None)
+    return d
+
+
 def upgrade_v2(doc: dict) -> dict:
     """The document of format 3 for one of format 2 (or 1, upgraded): a temporal part saved with ``kind="summary"``
     was fitted on ``[logit f, ir_d / ir_(d+1)]``, which format 3 calls ``"lag_ratio"``; and its windows were
@@ -68,4 +76,14 @@ def upgrade_v2(doc: dict) -> dict:
     for f in doc["params"]["features"]:
         if f.get("part") == "temporal" and f.get("params", {}).get("kind") == "summary":
             f["params"]["kind"] = "lag_ratio"
+    return doc
+
+
+def upgrade_v3(doc: dict) -> dict:
+    """The document of format 4 for one of format 3 (or earlier, upgraded): its spatial part was fitted on the
+    spatial features alone, which format 4 calls ``SpatialFeatures(given_temporal=False)``."""
+    doc = copy.deepcopy(doc)
+    for f in doc["params"]["features"]:
+        if f.get("part") == "spatial":
+            f.setdefault("params", {}).setdefault("given_temporal", False)
     return doc

@@ -55,16 +55,32 @@ class GaussianModel:
     not estimated from the few independent windows a training period holds (only the mean and the correlation
     are); the calibration's one scale still absorbs standard errors that are too small or too large.
 
+    With ``k`` covariates (``n_covariates``), the last ``k`` columns of a row are not tested but conditioned on:
+    the statistic reads the residuals of the other ``d`` from their regression on the covariates,
+    ``e = z_s - w B' z_c``, with ``B = R_cc^-1 R_cs`` and the weight ``w`` of :func:`covariate_taper` (1 while the
+    covariates are within their normal spread, 0 once they have moved far). ``e`` has the correlation
+    ``R_ss - (2 w - w^2) B' R_cs``: the conditional one at ``w = 1``, the marginal one at ``w = 0``, each
+    normalised and shrunk as above before it is inverted.
+
     Attributes
     ----------
-    mean, scale : ndarray of shape (n_features,)
-    precision : ndarray of shape (n_features, n_features)
-        ``S^-1``.
+    mean, scale : ndarray of shape (n_columns,)
+        ``n_columns = d + k``.
+    precision : ndarray of shape (d, d)
+        ``S^-1`` (with covariates, the conditional one: ``w = 1``).
     dof : float
         Satterthwaite degrees of freedom of the statistic (:meth:`bound`).
     shrinkage : float
     by_window : bool
         Rows are ``[features, standard errors]``, scaled by the latter (``scale`` is then ones).
+    coef : ndarray of shape (k, d)
+        ``B``; ``(0, d)`` without covariates.
+    tested_correlation : ndarray of shape (d, d)
+        ``R_ss``, the tested features' marginal correlation (covariates only).
+    explained : ndarray of shape (d, d)
+        ``B' R_cs``, the part of ``R_ss`` the covariates explain (covariates only).
+    covariate_precision : ndarray of shape (k, k)
+        ``R_cc^-1``, which measures how far a window's covariates are from normal (the taper's radius).
     """
 
     kind = "gaussian"
@@ -72,17 +88,34 @@ class GaussianModel:
     # dimension (the logarithm is not: its long lower tail inflates the spread and pushes the bound out).
     transform = staticmethod(np.cbrt)
 
-    def __init__(self, mean, scale, precision, shrinkage, dof, by_window=False):
+    def __init__(self, mean, scale, precision, shrinkage, dof, by_window=False, coef=None, tested_correlation=None,
+                 explained=None, covariate_precision=None):
         self.mean = np.asarray(mean, dtype=float)
         self.scale = np.asarray(scale, dtype=float)
         self.precision = np.asarray(precision, dtype=float)
         self.shrinkage = float(shrinkage)
         self.dof = float(dof)
         self.by_window = bool(by_window)
+        d = self.precision.shape[0]
+        self.coef = np.zeros((0, d)) if coef is None else np.asarray(coef, dtype=float)
+        k = self.coef.shape[0]
+        empty = np.zeros((d, d)) if k == 0 else None
+        self.tested_correlation = empty if tested_correlation is None else np.asarray(tested_correlation, float)
+        self.explained = empty if explained is None else np.asarray(explained, dtype=float)
+        self.covariate_precision = (np.zeros((k, k)) if covariate_precision is None
+                                    else np.asarray(covariate_precision, dtype=float))
+
+    @property
+    def n_covariates(self) -> int:
+        """Trailing columns of a row that the statistic conditions on instead of testing."""
+        return int(self.coef.shape[0])
 
     @classmethod
-    def fit(cls, X, *, shrinkage: float = 0.3, by_window: bool = False) -> GaussianModel:
+    def fit(cls, X, *, shrinkage: float = 0.3, by_window: bool = False, n_covariates: int = 0) -> GaussianModel:
         X = np.asarray(X, dtype=float)
+        k = int(n_covariates)
+        if k and by_window:
+            raise ParameterError("covariates need the training scale (by_window=False)")
         if by_window:
             X, se = _features_and_errors(X)
             mean = X.mean(axis=0)
@@ -99,16 +132,22 @@ class GaussianModel:
             scale[~(scale > 0)] = 1.0
             Z = (X - mean) / scale
             R = Z.T @ Z / max(X.shape[0] - 1, 1)
-        d = R.shape[0]
-        S = (1.0 - shrinkage) * R + shrinkage * np.eye(d)
-        lam, V = np.linalg.eigh(S)
-        lam = np.maximum(lam, shrinkage * 1e-3)
-        # With the precision shrunk, T2 is a weighted sum of chi2(1) terms, weights r / ((1 - s) r + s) for the
-        # eigenvalues r of R; its tail is that of chi2 with Satterthwaite's degrees of freedom, not with d.
-        r = np.maximum(np.linalg.eigvalsh(R), 0.0)
-        w = r / ((1.0 - shrinkage) * r + shrinkage)
-        dof = float(np.sum(w) ** 2 / np.sum(w**2)) if np.sum(w**2) > 0 else float(d)
-        return cls(mean, scale, (V / lam) @ V.T, shrinkage, dof, by_window)
+        extra = {}
+        if k:
+            # The tested features' regression on the covariates: over normal windows, the estimation errors they
+            # share. The statistic's correlation at w = 1 is the conditional one. Its residual variance has
+            # n - 1 - k degrees of freedom; with fewer than 2 there is nothing to condition with (B = 0).
+            n = X.shape[0]
+            R_ss, R_cs, R_cc = R[:-k, :-k], R[-k:, :-k], R[-k:, -k:]
+            cov_precision = np.linalg.pinv(R_cc)
+            coef = cov_precision @ R_cs if n - 1 - k >= 2 else np.zeros_like(R_cs)
+            # explained is what conditioning removes, so that R_ss - explained is the unbiased residual covariance.
+            residual = (R_ss - R_cs.T @ coef) * ((n - 1) / (n - 1 - k) if coef.any() else 1.0)
+            extra = dict(coef=coef, tested_correlation=R_ss, explained=R_ss - residual,
+                         covariate_precision=cov_precision)
+            R = _correlation(residual)
+        precision, dof = _shrunk_precision(R, shrinkage)
+        return cls(mean, scale, precision, shrinkage, dof, by_window, **extra)
 
     def bound(self, held: np.ndarray, rate: float, n_eff: float) -> float:
         """Threshold of ``statistic`` from held-out values, on the ``transform`` scale.
@@ -129,36 +168,113 @@ class GaussianModel:
         return np.asarray(g, dtype=float) ** 3
 
     def statistic(self, X) -> np.ndarray:
-        """``z' S^-1 z / d`` of the rows of ``X`` (raw features, and with ``by_window`` their standard errors),
-        shape (n,); NaN rows give NaN."""
+        """``z' S^-1 z / d`` of the rows of ``X`` (raw features, and with ``by_window`` their standard errors;
+        with covariates, of the residuals ``e``), shape (n,); NaN rows give NaN."""
         X = np.atleast_2d(np.asarray(X, dtype=float))
         if self.by_window:
             X, se = _features_and_errors(X)
             Z = (X - self.mean) / se
         else:
             Z = (X - self.mean) / self.scale
+        if self.n_covariates:
+            return self._conditional_statistic(Z)
         # Row by row (no BLAS blocking across rows), so one window's value does not depend on its batch.
         return np.einsum("ij,jk,ik->i", Z, self.precision, Z, optimize=False) / Z.shape[1]
 
+    def covariate_weight(self, X) -> np.ndarray:
+        """The weight ``w`` of the covariates in the statistic of each row of ``X`` (:func:`covariate_taper`)."""
+        Zc = ((np.atleast_2d(np.asarray(X, dtype=float)) - self.mean) / self.scale)[:, -self.n_covariates:]
+        q = np.einsum("ij,jk,ik->i", Zc, self.covariate_precision, Zc, optimize=False)
+        return covariate_taper(np.sqrt(np.where(q > 0, q, np.where(np.isnan(q), np.nan, 0.0))))
+
+    def _conditional_statistic(self, Z: np.ndarray) -> np.ndarray:
+        k = self.n_covariates
+        w = self.covariate_weight(Z * self.scale + self.mean)
+        E = Z[:, :-k] - w[:, None] * (Z[:, -k:] @ self.coef)
+        out = np.full(Z.shape[0], np.nan)
+        t = 2.0 * w - w * w  # the share of the explained correlation that the residual no longer has
+        for ti in np.unique(t[np.isfinite(t)]):
+            rows = t == ti
+            cov = self.tested_correlation - ti * self.explained
+            sd = np.sqrt(np.maximum(np.diag(cov), 1e-12))
+            P = self.precision if ti == 1.0 else _shrunk_precision(_correlation(cov), self.shrinkage)[0]
+            Ei = E[rows] / sd
+            out[rows] = np.einsum("ij,jk,ik->i", Ei, P, Ei, optimize=False) / Ei.shape[1]
+        return out
+
     def arrays(self, prefix: str) -> dict:
-        return {f"{prefix}_mean": self.mean, f"{prefix}_scale": self.scale, f"{prefix}_precision": self.precision,
-                f"{prefix}_shrinkage": np.float64(self.shrinkage), f"{prefix}_dof": np.float64(self.dof),
-                f"{prefix}_by_window": np.bool_(self.by_window)}
+        out = {f"{prefix}_mean": self.mean, f"{prefix}_scale": self.scale, f"{prefix}_precision": self.precision,
+               f"{prefix}_shrinkage": np.float64(self.shrinkage), f"{prefix}_dof": np.float64(self.dof),
+               f"{prefix}_by_window": np.bool_(self.by_window)}
+        if self.n_covariates:
+            out.update({f"{prefix}_{key}": getattr(self, key) for key in _COVARIATE_ARRAYS})
+        return out
 
     @classmethod
     def from_arrays(cls, npz, prefix: str) -> GaussianModel:
         a = _finite_arrays(npz, prefix, ("mean", "scale", "precision", "shrinkage", "dof"))
-        d = a["mean"].size
-        if a["mean"].ndim != 1 or d == 0 or a["scale"].shape != (d,) or a["precision"].shape != (d, d):
+        files = getattr(npz, "files", npz)
+        n = a["mean"].size
+        d = a["precision"].shape[0] if a["precision"].ndim == 2 else -1
+        # (a model without covariates, and files written before they existed, have no covariate arrays)
+        extra = _finite_arrays(npz, prefix, _COVARIATE_ARRAYS) if f"{prefix}_coef" in files else {}
+        k = n - d
+        shapes = {"coef": (k, d), "tested_correlation": (d, d), "explained": (d, d), "covariate_precision": (k, k)}
+        if (a["mean"].ndim != 1 or d <= 0 or a["scale"].shape != (n,) or a["precision"].shape != (d, d)
+                or (k != 0 and not extra) or any(v.shape != shapes[key] for key, v in extra.items())):
             raise DataError(f"{prefix}: inconsistent shapes mean {a['mean'].shape}, scale {a['scale'].shape}, "
-                            f"precision {a['precision'].shape}")
+                            f"precision {a['precision'].shape}"
+                            + "".join(f", {key} {v.shape}" for key, v in extra.items()))
         if not (np.all(a["scale"] > 0) and float(a["dof"].ravel()[0]) > 0):
             raise DataError(f"{prefix}: scale and dof must be > 0")
         # (files written before the window scale existed have no flag: the training scale)
         key = f"{prefix}_by_window"
-        by_window = bool(np.asarray(npz[key]).ravel()[0]) if key in getattr(npz, "files", npz) else False
+        by_window = bool(np.asarray(npz[key]).ravel()[0]) if key in files else False
         return cls(a["mean"], a["scale"], a["precision"], float(a["shrinkage"].ravel()[0]), float(a["dof"].ravel()[0]),
-                   by_window)
+                   by_window, **extra)
+
+
+_COVARIATE_ARRAYS = ("coef", "tested_correlation", "explained", "covariate_precision")
+
+
+def _correlation(cov: np.ndarray) -> np.ndarray:
+    sd = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    sd[~(sd > 0)] = 1.0
+    return cov / np.outer(sd, sd)
+
+
+def _shrunk_precision(R: np.ndarray, shrinkage: float) -> tuple:
+    """``(S^-1, dof)`` of a correlation matrix ``R`` shrunk toward the identity (:class:`GaussianModel`)."""
+    d = R.shape[0]
+    S = (1.0 - shrinkage) * R + shrinkage * np.eye(d)
+    lam, V = np.linalg.eigh(S)
+    lam = np.maximum(lam, shrinkage * 1e-3)
+    # With the precision shrunk, T2 is a weighted sum of chi2(1) terms, weights r / ((1 - s) r + s) for the
+    # eigenvalues r of R; its tail is that of chi2 with Satterthwaite's degrees of freedom, not with d.
+    r = np.maximum(np.linalg.eigvalsh(R), 0.0)
+    w = r / ((1.0 - shrinkage) * r + shrinkage)
+    dof = float(np.sum(w) ** 2 / np.sum(w**2)) if np.sum(w**2) > 0 else float(d)
+    return (V / lam) @ V.T, dof
+
+
+#: Where the covariates' weight falls from 1 to 0: their Mahalanobis radius in training spreads
+#: (:func:`covariate_taper`).
+COVARIATE_TAPER = (2.5, 3.5)
+
+
+def covariate_taper(radius: np.ndarray) -> np.ndarray:
+    """The weight of the covariates in the conditional statistic, by their Mahalanobis radius from the training
+    windows: 1 within ``COVARIATE_TAPER[0]``, 0 beyond ``COVARIATE_TAPER[1]``, a cosine step between.
+
+    Within the spread of normal windows the covariates' deviation is estimation error, which the tested features
+    share and the conditioning removes; far beyond it the covariates have really moved (their own part has
+    changed), and conditioning on them would carry that change into the tested part, so the statistic falls back
+    to the marginal one.
+    """
+    lo, hi = COVARIATE_TAPER
+    r = np.asarray(radius, dtype=float)
+    a = np.clip((r - lo) / (hi - lo), 0.0, 1.0)
+    return np.where(np.isfinite(r), 0.5 * (1.0 + np.cos(np.pi * a)), np.nan)
 
 
 def _features_and_errors(X: np.ndarray) -> tuple:
@@ -474,6 +590,9 @@ class PartDetector(ParamsMixin):
     model_ : GaussianModel or OneClassModel
     calibration_ : Calibration or None
         None for the SVM's own decision (``false_alarm_rate=None``).
+    n_covariates_ : int
+        Trailing covariates of the part's feature rows (:meth:`cdmpm.FeatureMap.n_covariates`): the Gaussian
+        model conditions on them, the SVM leaves them out (:attr:`conditions`).
     """
 
     _PARAMS = ("kind", "false_alarm_rate", "shrinkage", "n_folds", "inflation", "n_resample", "nu", "rbf_gamma",
@@ -534,10 +653,17 @@ class PartDetector(ParamsMixin):
     def model_class(self) -> type:
         return GaussianModel if self.kind == "gaussian" else OneClassModel
 
-    def _fit_function(self, part: str, index: int):
+    @property
+    def conditions(self) -> bool:
+        """Whether this detector conditions on a part's covariates (:meth:`cdmpm.FeatureMap.n_covariates`): the
+        Gaussian model does; the SVM tests the part's own features only, without them."""
+        return self.kind == "gaussian"
+
+    def _fit_function(self, part: str, index: int, n_covariates: int = 0):
         """``fit(X) -> model`` (the same for the final fit and every cross-validation fold)."""
         if self.kind == "gaussian":
-            return lambda X: GaussianModel.fit(X, shrinkage=float(self.shrinkage), by_window=self.by_window)
+            return lambda X: GaussianModel.fit(X, shrinkage=float(self.shrinkage), by_window=self.by_window,
+                                               n_covariates=n_covariates)
         inflation = SVM_INFLATION.get(part, 3.0) if self.inflation is None else float(self.inflation)
         # One random stream per part, so that one part's feature length does not change another's draws.
         return lambda X: OneClassModel.fit(
@@ -546,14 +672,17 @@ class PartDetector(ParamsMixin):
             variance_kept=float(self.variance_kept), variance_floor=float(self.variance_floor))
 
     def fit(self, X, *, part: str, index: int, window_rate: float, guard: int,
-            window_fraction: float) -> PartDetector:
+            window_fraction: float, n_covariates: int = 0) -> PartDetector:
         """Fit the model on the training windows' features ``X`` (time order) and calibrate its threshold.
 
         ``window_rate`` is the per-window rate the vote turns into ``false_alarm_rate`` (:func:`window_rate`);
         ``guard`` and ``window_fraction`` as in :func:`calibrate`; ``part`` and ``index`` select the SVM's
-        inflation and random stream.
+        inflation and random stream; ``n_covariates``: trailing columns of ``X`` the statistic conditions on
+        (:meth:`cdmpm.FeatureMap.n_covariates`).
         """
-        fit = self._fit_function(part, index)
+        self.n_covariates_ = int(n_covariates)
+        X = self._tested_input(X)
+        fit = self._fit_function(part, index, self.n_covariates_ if self.conditions else 0)
         if self.false_alarm_rate is None:
             self.model_, self.calibration_ = fit(X), None
         else:
@@ -568,12 +697,20 @@ class PartDetector(ParamsMixin):
         ``variance_factor``: the rows are means of windows whose covariance is this times a window's (the Gaussian
         statistic is divided by it, so the calibration holds).
         """
+        X = self._tested_input(X)
         if self.calibration_ is None:
             return self.model_.decision(X)
         stat = self.model_.statistic(X)
         if variance_factor != 1.0:
             stat = stat / variance_factor
         return self.calibration_.threshold - self.model_.transform(stat)
+
+    def _tested_input(self, X) -> np.ndarray:
+        """The columns of feature rows ``X`` that the model reads: all, or without the covariates for a detector
+        that does not condition on them."""
+        X = np.atleast_2d(np.asarray(X, dtype=float))
+        k = getattr(self, "n_covariates_", 0)
+        return X[:, :-k] if k and not self.conditions else X
 
     def clone(self) -> PartDetector:
         """An unfitted copy with the same parameters."""

@@ -337,6 +337,10 @@ class FeatureMap(ParamsMixin, abc.ABC):
         part has none (the default). ``PartDetector(scale="window")`` scales the features by them."""
         return np.full(self.size(nominal), np.nan)
 
+    def n_covariates(self, nominal) -> int:
+        """Trailing entries of the feature vector that the detector conditions on instead of testing (0)."""
+        return 0
+
     def to_dict(self) -> dict:
         return {"part": self.name, "params": self.get_params()}
 
@@ -403,23 +407,37 @@ class SpatialFeatures(FeatureMap):
     kind : {"summary", "nonparametric", "rescaled"}
         Default ``"summary"``: the log gains within about two and four zones of a centre (``n_local`` of the
         nominal model, twice the actuator spacing in bins).
+    given_temporal : bool
+        Append the temporal summary ``[logit f, first-lag share]`` (:func:`temporal_summary`) as covariates that
+        the detector conditions on (:meth:`n_covariates`). A window's steady-state gains are its step-5 gain
+        ``h / (1 - f)`` times the knots, so an error of the pole moves them with it: over normal windows they
+        correlate with ``logit f`` by 0.7-0.9. Conditioning removes that share of their spread while the temporal
+        summary is within its normal range, and does not condition on one that really moved (a temporal change;
+        :func:`cdmpm.detectors.covariate_taper`).
     """
 
     name = "spatial"
-    _PARAMS = ("kind",)
+    _PARAMS = ("kind", "given_temporal")
 
-    def __init__(self, kind="summary"):
+    def __init__(self, kind="summary", given_temporal=True):
         self.kind = kind
+        self.given_temporal = given_temporal
 
     def check(self, nominal) -> None:
         if self.kind not in SPATIAL_KINDS:
             raise ParameterError(f"spatial features kind must be one of {SPATIAL_KINDS}, got {self.kind!r}")
+        if not isinstance(self.given_temporal, (bool, np.bool_)):
+            raise ParameterError(f"spatial features given_temporal must be True or False, got {self.given_temporal!r}")
 
     def size(self, nominal) -> int:
-        return 2 if self.kind == "summary" else int(nominal.p)
+        return (2 if self.kind == "summary" else int(nominal.p)) + self.n_covariates(nominal)
+
+    def n_covariates(self, nominal) -> int:
+        return 2 if self.given_temporal else 0
 
     def __call__(self, est, nominal) -> np.ndarray:
-        return spatial_features(est, self.kind, n_local=nominal.n_local)
+        x = spatial_features(est, self.kind, n_local=nominal.n_local)
+        return np.concatenate([x, temporal_summary(est)]) if self.given_temporal else x
 
 
 class NoiseFeatures(FeatureMap):

@@ -92,6 +92,12 @@ class _Setup:
                                  "standard errors of its own)")
         # The parts whose detector reads each window's standard errors beside its features.
         self.by_window = tuple(part for part in self.parts if self.detectors[part].by_window)
+        for part in self.by_window:
+            if self.features[part].n_covariates(self.nominal):
+                raise ParameterError(f"detector[{part!r}] has scale='window', which reads the standard errors of "
+                                     f"the part's own features, but features[{part!r}] ends with covariates: use "
+                                     f"scale='training' or a feature map without them (e.g. "
+                                     f"SpatialFeatures(given_temporal=False))")
         self.n_jobs = mon.n_jobs
         effective_n_jobs(self.n_jobs)  # checked here, so a bad value fails before any work
         self.fractions = {part: min(1.0, self.step / w) for part, w in self.part_windows.items()}
@@ -333,7 +339,7 @@ class MismatchMonitor(ParamsMixin):
             # Windows within ceil(part window / step) - 1 of a held-out block share scans with it.
             self.detectors_[part] = det.clone().fit(
                 X, part=part, index=i, window_rate=rate, guard=-(-setup.part_windows[part] // setup.step) - 1,
-                window_fraction=fraction)
+                window_fraction=fraction, n_covariates=setup.features[part].n_covariates(setup.nominal))
         variances = np.array([r["variance"] for r in rows])
         if not np.isfinite(variances).any():
             raise DataError("y_train has no bin with readings in any window")

@@ -23,10 +23,12 @@ from .votes import VoteRule, VoteState
 from .windows import WindowIdentifier
 
 FORMAT = "cdmpm.MismatchMonitor"
-FORMAT_VERSION = 3
+FORMAT_VERSION = 4
 # Version 3: the temporal kind "summary" is [logit f, first-lag share]; what versions 1 and 2 saved as "summary"
-# (and fitted their detectors on) is now "lag_ratio", and they load as that.
-_READS = (1, 2, FORMAT_VERSION)
+# (and fitted their detectors on) is now "lag_ratio", and they load as that. Version 4: the spatial part's features
+# end with the temporal summary as covariates by default (SpatialFeatures(given_temporal=True)); earlier versions'
+# spatial parts had none, and load with given_temporal=False.
+_READS = (1, 2, 3, FORMAT_VERSION)
 
 
 def save(mon, path, *, overwrite: bool = False) -> tuple:
@@ -94,6 +96,8 @@ def load(cls, path):
             raise DataError(f"{js} does not record the SHA-256 of its NPZ file")
         if version < 3:
             doc = _legacy.upgrade_v2(doc)
+        if version < 4:
+            doc = _legacy.upgrade_v3(doc)
         return _load_v2(cls, doc, arrays, js, nz)
     except (KeyError, TypeError, ValueError, AttributeError, IndexError) as exc:
         if isinstance(exc, (DataError, ParameterError, DimensionError)):
@@ -154,9 +158,14 @@ def _attach_detectors(mon, setup, arrays, calibration, js, nz) -> None:
         det.model_ = det.model_class.from_arrays(arrays, part)
         cal = calibration[part]
         det.calibration_ = None if cal is None else Calibration.from_dict(cal)
-        if det.model_.mean.size != sizes[part]:
+        det.n_covariates_ = setup.features[part].n_covariates(setup.nominal)
+        read = sizes[part] - (0 if det.conditions else det.n_covariates_)
+        if det.model_.mean.size != read:
             raise DataError(f"{nz}: the {part} model has {det.model_.mean.size} features but the settings in {js} "
-                            f"give {sizes[part]}")
+                            f"give {read}")
+        if det.conditions and det.model_.n_covariates != det.n_covariates_:
+            raise DataError(f"{nz}: the {part} model conditions on {det.model_.n_covariates} covariates but the "
+                            f"settings in {js} give {det.n_covariates_}")
         mon.detectors_[part] = det
 
 
