@@ -334,6 +334,33 @@ def test_a_format_2_summary_monitor_loads_with_the_features_it_was_fitted_on(exa
     assert back.identifier.recentre is False and back.identifier_.recentre is False  # as format 2 identified
 
 
+def test_a_format_3_monitor_loads_without_covariates_and_scores_as_it_did(example2, tmp_path):
+    """Format 3's spatial part was fitted on the spatial summary alone; it loads as
+    ``SpatialFeatures(given_temporal=False)`` and scores the same bits."""
+    scen, sim, fitted, _ = example2
+    mon = make_monitor(scen.process, features={"spatial": SpatialFeatures(given_temporal=False)})
+    mon.fit(sim.y[:1600], sim.u[:1600])
+    want = mon.score(sim.y[5600:6800], sim.u[5600:6800])
+    js, _ = mon.save(tmp_path / "old")
+    doc = json.loads(js.read_text())
+    spatial = next(f for f in doc["params"]["features"] if f["part"] == "spatial")
+    del spatial["params"]["given_temporal"]
+    doc["version"] = 3
+    js.write_text(json.dumps(doc))
+    back = MismatchMonitor.load(tmp_path / "old")
+    assert back.features["spatial"].given_temporal is False
+    got = back.score(sim.y[5600:6800], sim.u[5600:6800])
+    for name in ("p_spatial", "alarm_spatial", "verdict"):
+        np.testing.assert_array_equal(getattr(got, name), getattr(want, name), err_msg=name)
+    # A spatial model fitted with covariates under settings that have none is refused, not misread.
+    js, _ = fitted.save(tmp_path / "new")
+    doc = json.loads(js.read_text())
+    next(f for f in doc["params"]["features"] if f["part"] == "spatial")["params"]["given_temporal"] = False
+    js.write_text(json.dumps(doc))
+    with pytest.raises(cdmpm.errors.DataError, match="spatial model has 4 features but the settings"):
+        MismatchMonitor.load(tmp_path / "new")
+
+
 def test_a_monitor_saved_by_the_first_release_loads_and_scores_as_it_did(example2):
     _, sim, _, _ = example2
     here = pathlib.Path(__file__).parent / "data"  # written by cdmpm 0.1.0 (format version 1)

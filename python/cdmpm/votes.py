@@ -89,8 +89,12 @@ class VoteRule(ParamsMixin):
         Alarm when ``s >= threshold``, in (0, 1] (default 0.6: 3 of the last 5 windows outside).
     noise_holdoff : int, optional
         Windows whose process votes are held after a noise-model change starts (module docstring); default
-        ``ceil(window / step) + 2 + n_average - 1``, the windows that straddle a change and its ramp and the means
-        that still hold one of them; 0 disables.
+        ``ceil(window / step) + 2 + n_average - 1 - (votes_needed - 1)``: the windows that straddle a change and
+        its ramp and the means that still hold one of them, less the ``votes_needed - 1`` of them that the vote
+        absorbs (an alarm needs ``votes_needed`` negative windows, so the straddle's last ``votes_needed - 1``
+        cannot raise one alone). 0 disables. Until format 4 the default held those ``votes_needed - 1`` windows
+        too (6 windows instead of 4 at the defaults; docs/monitoring.md measures both), and monitors saved so
+        load with that number.
     n_average : int
         Windows whose mean features are scored (default 1: each window alone). Windows before ``n_average``
         identifiable ones are in do not vote.
@@ -146,7 +150,8 @@ class VoteRule(ParamsMixin):
     def holdoff(self, window: int, step: int) -> int:
         if self.noise_holdoff is not None:
             return int(self.noise_holdoff)
-        return -(-int(window) // int(step)) + 2 + int(self.n_average) - 1
+        straddle = -(-int(window) // int(step)) + 2 + int(self.n_average) - 1
+        return max(straddle - (self.votes_needed - 1), 0)
 
     def start(self, parts) -> VoteState:
         """The state before the first window."""
