@@ -334,6 +334,25 @@ def test_a_format_2_summary_monitor_loads_with_the_features_it_was_fitted_on(exa
     assert back.identifier.recentre is False and back.identifier_.recentre is False  # as format 2 identified
 
 
+def test_the_spatial_part_is_tested_given_the_temporal_summary(example2):
+    """By default the spatial features end with the temporal summary, which the spatial model conditions on; the
+    SVM tests the spatial features alone; the temporal part can be given the spatial summary the same way."""
+    scen, sim, mon, _ = example2
+    setup = mon._setup()
+    assert setup.sizes()["spatial"] == 4 and setup.features["spatial"].n_covariates(setup.nominal) == 2
+    model = mon.detectors_["spatial"].model_
+    assert model.n_covariates == 2 and model.precision.shape == (2, 2)
+    # The gains share the pole's estimation error over normal windows: conditioning explains part of their spread.
+    assert model.explained[0, 0] > 0.3, np.diag(model.explained)  # log g_near: about half of its variance
+    both = make_monitor(scen.process, features={"temporal": TemporalFeatures(given_spatial=True)})._setup()
+    assert both.sizes() == {"temporal": 4, "spatial": 4, "noise": 5}
+    with pytest.raises(cdmpm.errors.ParameterError, match="given_temporal must be True or False"):
+        make_monitor(scen.process, features={"spatial": SpatialFeatures(given_temporal="yes")})._setup()
+    a, b = scen.training
+    svm = make_monitor(scen.process, detector=PartDetector(kind="svm")).fit(sim.y[a:b], sim.u[a:b])
+    assert svm.detectors_["spatial"].model_.mean.size == 2
+
+
 def test_a_format_3_monitor_loads_without_covariates_and_scores_as_it_did(example2, tmp_path):
     """Format 3's spatial part was fitted on the spatial summary alone; it loads as
     ``SpatialFeatures(given_temporal=False)`` and scores the same bits."""

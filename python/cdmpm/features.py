@@ -366,28 +366,41 @@ class TemporalFeatures(FeatureMap):
         Impulse-response length of the IR kinds (lag 0 first, default 50, at least ``delay + 1``).
     n_nonparametric : int
         Lags of the nonparametric IR in ``"combined"`` (default 10).
+    given_spatial : bool
+        Append the spatial summary ``[log g_near, log g_far]`` (:func:`spatial_summary`) as covariates that the
+        detector conditions on (:meth:`n_covariates`): the pole's estimation error moves the window's gains
+        with it, so the gains tell how much of a pole's deviation is error (:class:`SpatialFeatures`,
+        ``given_temporal``, the other way round).
     """
 
     name = "temporal"
-    _PARAMS = ("kind", "n_lags", "n_nonparametric")
+    _PARAMS = ("kind", "n_lags", "n_nonparametric", "given_spatial")
 
-    def __init__(self, kind="summary", n_lags=50, n_nonparametric=10):
+    def __init__(self, kind="summary", n_lags=50, n_nonparametric=10, given_spatial=False):
         self.kind = kind
         self.n_lags = n_lags
         self.n_nonparametric = n_nonparametric
+        self.given_spatial = given_spatial
 
     def check(self, nominal) -> None:
         if self.kind not in TEMPORAL_KINDS:
             raise ParameterError(f"temporal features kind must be one of {TEMPORAL_KINDS}, got {self.kind!r}")
         check_int(self.n_lags, "n_lags", minimum=nominal.delay + 1)
         check_int(self.n_nonparametric, "n_nonparametric", minimum=nominal.delay + 1)
+        if not isinstance(self.given_spatial, (bool, np.bool_)):
+            raise ParameterError(f"temporal features given_spatial must be True or False, got {self.given_spatial!r}")
 
     def size(self, nominal) -> int:
         return {"summary": 2, "lag_ratio": 2, "pole": 1, "parametric": int(self.n_lags),
-                "nonparametric": int(self.n_lags), "combined": int(self.n_lags) + int(self.n_nonparametric)}[self.kind]
+                "nonparametric": int(self.n_lags),
+                "combined": int(self.n_lags) + int(self.n_nonparametric)}[self.kind] + self.n_covariates(nominal)
+
+    def n_covariates(self, nominal) -> int:
+        return 2 if self.given_spatial else 0
 
     def __call__(self, est, nominal) -> np.ndarray:
-        return temporal_features(est, int(self.n_lags), self.kind, n_nonparametric=int(self.n_nonparametric))
+        x = temporal_features(est, int(self.n_lags), self.kind, n_nonparametric=int(self.n_nonparametric))
+        return np.concatenate([x, spatial_summary(est, nominal.n_local)]) if self.given_spatial else x
 
     def standard_errors(self, est, nominal) -> np.ndarray:
         """``"summary"`` and ``"pole"``: ``f_se / (f (1 - f))`` (the delta method for ``logit f``) and
@@ -396,7 +409,7 @@ class TemporalFeatures(FeatureMap):
             return super().standard_errors(est, nominal)
         f = float(np.clip(est.f, 1e-12, 1 - 1e-12))
         se = np.array([float(est.f_se) / (f * (1.0 - f)), float(est.first_lag_share_se)])
-        return se[:self.size(nominal)]
+        return se[:self.size(nominal) - self.n_covariates(nominal)]
 
 
 class SpatialFeatures(FeatureMap):
