@@ -6,7 +6,7 @@ import io
 import numpy as np
 import pytest
 from cdmpm.detectors import GaussianModel, OneClassModel, calibrate, window_correlation, window_rate
-from cdmpm.errors import DataError
+from cdmpm.errors import DataError, ParameterError
 from scipy import stats
 
 
@@ -165,6 +165,36 @@ def test_a_part_votes_over_its_own_windows_and_its_state_round_trips():
         state = VoteState.from_dict(state.to_dict())
     assert len(state.votes["alignment"]) == 10 and len(state.votes["spatial"]) == 5
     assert s["alignment"] == 0.5 and s["spatial"] == 1.0 and s["noise"] == 0.0
+
+
+def test_the_noise_hold_off_holds_a_new_process_alarm_but_not_one_already_raised():
+    from cdmpm.votes import VoteRule, VoteState
+
+    def run(rule):
+        # The spatial part is outside from window 0, the temporal part from window 6; the noise part turns
+        # outside at window 5 and stays (a noise change while the spatial mismatch is already alarmed).
+        state, alarms = rule.start(("temporal", "spatial", "noise")), []
+        for k in range(14):
+            p = {"temporal": -1.0 if k >= 6 else 1.0, "spatial": -1.0, "noise": -1.0 if k >= 5 else 1.0}
+            state, s, held = rule.push(state, p, window=400, step=100)
+            state = VoteState.from_dict(state.to_dict())  # the exempt parts survive a save
+            alarms.append((s["temporal"] >= 0.6, s["spatial"] >= 0.6, held))
+        return alarms
+
+    rule = VoteRule()
+    assert rule.holdoff(400, 100) == 4
+    alarms = run(rule)
+    # Held: windows 5-8. The spatial alarm, raised at window 2, stays raised through the hold.
+    assert [h for _, _, h in alarms] == [k in range(5, 9) for k in range(14)]
+    assert all(sp for _, sp, _ in alarms[2:])
+    # The temporal part turns outside during the hold: its votes there are held, so its alarm waits for three
+    # votes after the hold (windows 9, 10, 11).
+    assert [t for t, _, _ in alarms].index(True) == 11
+    # holdoff_raised=True (the rule saved monitors of format 3 or earlier keep) holds the raised alarm too.
+    old = run(VoteRule(holdoff_raised=True))
+    assert not any(sp for _, sp, _ in old[7:11]) and old[12][1]
+    with pytest.raises(ParameterError, match="holdoff_raised"):
+        VoteRule(holdoff_raised=1).check()
 
 
 def test_a_longer_vote_lets_each_window_exceed_more_often_for_the_same_alarm_rate():

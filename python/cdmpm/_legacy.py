@@ -81,14 +81,16 @@ def upgrade_v2(doc: dict) -> dict:
 
 def upgrade_v3(doc: dict) -> dict:
     """The document of format 4 for one of format 3 (or earlier, upgraded): its spatial part was fitted on the
-    spatial features alone, which format 4 calls ``SpatialFeatures(given_temporal=False)``; and its default
-    noise-onset hold-off was ``ceil(window / step) + 2 + n_average - 1`` windows, which it keeps."""
+    spatial features alone, which format 4 calls ``SpatialFeatures(given_temporal=False)``; its default
+    noise-onset hold-off was ``ceil(window / step) + 2 + n_average - 1`` windows, which it keeps; and the hold
+    held a part whose alarm was raised too (``VoteRule(holdoff_raised=True)``)."""
     doc = copy.deepcopy(doc)
     for f in doc["params"]["features"]:
         if f.get("part") == "spatial":
             f.setdefault("params", {}).setdefault("given_temporal", False)
     params = doc["params"]
     votes = params["votes"]
+    votes["holdoff_raised"] = True  # the hold held every process part then
     if votes.get("noise_holdoff") is None:
         window, step = int(params["window"]), int(params["step"])
         votes["noise_holdoff"] = -(-window // step) + 2 + int(votes.get("n_average", 1)) - 1

@@ -9,7 +9,9 @@ Noise-onset hold-off: a window that straddles a change of the noise model holds 
 ``A(q)`` cannot fit; in closed loop the coloured residual then biases the process estimates for as long as the
 window overlaps the change. So when the noise part turns negative after a window inside, the votes of the process
 parts in that window and the next ``noise_holdoff - 1`` are counted as not negative (the report's ``noise_hold``);
-if the noise part returns inside during the hold, the held votes count again.
+if the noise part returns inside during the hold, the held votes count again. A part whose alarm is already
+raised when the hold begins is not held (``VoteRule(holdoff_raised=False)``): its mismatch predates the noise
+onset, which cannot have caused it.
 """
 
 from __future__ import annotations
@@ -40,12 +42,15 @@ class VoteState:
         Windows of the hold-off still to come.
     noise_was_negative : bool
         The noise part's decision in the last window.
+    exempt : tuple of str
+        Parts whose alarm was raised when the current hold began: their votes are not held.
     """
 
     votes: dict = field(default_factory=dict)
     history: dict = field(default_factory=dict)
     hold: int = 0
     noise_was_negative: bool = False
+    exempt: tuple = ()
 
     def to_dict(self) -> dict:
         """JSON-ready (floats are written by ``repr``, so a round trip is exact)."""
@@ -54,6 +59,7 @@ class VoteState:
             "history": {k: [np.asarray(x, float).tolist() for x in v] for k, v in self.history.items()},
             "hold": int(self.hold),
             "noise_was_negative": bool(self.noise_was_negative),
+            "exempt": list(self.exempt),
         }
 
     @classmethod
@@ -64,6 +70,7 @@ class VoteState:
                 history={str(k): tuple(np.asarray(x, dtype=float) for x in v) for k, v in d["history"].items()},
                 hold=check_int(d["hold"], "votes.hold", minimum=0),
                 noise_was_negative=bool(d["noise_was_negative"]),
+                exempt=tuple(str(p) for p in d.get("exempt", ())),  # (states saved before format 4: none)
             )
         except (KeyError, TypeError, ValueError, AttributeError) as exc:
             raise DataError(f"not a saved vote state: {type(exc).__name__}: {exc}") from None
@@ -95,6 +102,10 @@ class VoteRule(ParamsMixin):
         cannot raise one alone). 0 disables. Until format 4 the default held those ``votes_needed - 1`` windows
         too (6 windows instead of 4 at the defaults; docs/monitoring.md measures both), and monitors saved so
         load with that number.
+    holdoff_raised : bool
+        Whether the hold-off also holds a part whose alarm is already raised when it begins (default False: such
+        a part keeps voting, since its mismatch predates the noise onset). Monitors saved before format 4 held
+        it, and load with True.
     n_average : int
         Windows whose mean features are scored (default 1: each window alone). Windows before ``n_average``
         identifiable ones are in do not vote.
@@ -109,15 +120,17 @@ class VoteRule(ParamsMixin):
         part votes by.
     """
 
-    _PARAMS = ("n_recent", "threshold", "noise_holdoff", "n_average", "parts")
+    _PARAMS = ("n_recent", "threshold", "noise_holdoff", "n_average", "parts", "holdoff_raised")
     _OWN = ("n_recent", "threshold")
 
-    def __init__(self, n_recent=5, threshold=0.6, noise_holdoff=None, n_average=1, parts=None):
+    def __init__(self, n_recent=5, threshold=0.6, noise_holdoff=None, n_average=1, parts=None,
+                 holdoff_raised=False):
         self.n_recent = n_recent
         self.threshold = threshold
         self.noise_holdoff = noise_holdoff
         self.n_average = n_average
         self.parts = parts
+        self.holdoff_raised = holdoff_raised
 
     def check(self) -> None:
         """Raise :class:`~cdmpm.errors.ParameterError` naming the first bad parameter."""
@@ -125,6 +138,8 @@ class VoteRule(ParamsMixin):
         if self.noise_holdoff is not None:
             check_int(self.noise_holdoff, "noise_holdoff", minimum=0)
         check_int(self.n_average, "n_average", minimum=1)
+        if not isinstance(self.holdoff_raised, (bool, np.bool_)):
+            raise ParameterError(f"holdoff_raised must be True or False, got {self.holdoff_raised!r}")
         if self.parts is None:
             return
         if not isinstance(self.parts, dict):
@@ -167,7 +182,7 @@ class VoteRule(ParamsMixin):
             history[part] = h
             means[part] = (h[0] if k == 1 else np.mean(h, axis=0)) if len(h) == k else None
         return VoteState(votes=state.votes, history=history, hold=state.hold,
-                         noise_was_negative=state.noise_was_negative), means
+                         noise_was_negative=state.noise_was_negative, exempt=state.exempt), means
 
     def push(self, state: VoteState, p: dict, *, window: int, step: int, holds=None) -> tuple:
         """One window's decision values (``p[part]``, NaN = does not vote): returns ``(state, s, held)``.
@@ -177,22 +192,28 @@ class VoteRule(ParamsMixin):
         holds = tuple(q for q in p if q != NOISE_PART) if holds is None else tuple(holds)
         noise_neg = bool(p.get(NOISE_PART, np.nan) < 0)
         votes: dict = dict(state.votes)
-        hold = state.hold
+        hold, exempt = state.hold, state.exempt
         if hold and not noise_neg:
             # The noise part is back inside: the onset was a blip, not a change. Count the held votes again.
-            hold = 0
+            hold, exempt = 0, ()
             votes = {part: tuple((n, False) for n, _ in v) for part, v in votes.items()}
         elif noise_neg and not state.noise_was_negative:
             hold = self.holdoff(window, step)
+            exempt = () if self.holdoff_raised else tuple(q for q in holds if self._raised(q, votes.get(q, ())))
         held = hold > 0
         hold = max(hold - 1, 0)
         s = {}
         for part, value in p.items():
             n = int(self.of(part).n_recent)
             negative = bool(value < 0)  # NaN (not identifiable) is not negative
-            v = (*votes.get(part, ()), (negative, held and part in holds))[-n:]
+            v = (*votes.get(part, ()), (negative, held and part in holds and part not in exempt))[-n:]
             votes[part] = v
             s[part] = sum(neg and not h for neg, h in v) / n
         new = VoteState(votes={k: tuple(v) for k, v in votes.items()}, history=state.history, hold=hold,
-                        noise_was_negative=noise_neg)
+                        noise_was_negative=noise_neg, exempt=exempt if hold else ())
         return new, s, held
+
+    def _raised(self, part: str, votes) -> bool:
+        """Whether ``part``'s alarm is raised by its last votes ``((negative, held), ...)``."""
+        own = self.of(part)
+        return sum(neg and not h for neg, h in votes) / int(own.n_recent) >= float(own.threshold)
