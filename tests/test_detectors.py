@@ -252,6 +252,11 @@ def test_the_covariate_weight_falls_from_one_to_zero_over_the_taper():
     marginal = GaussianModel.fit(X[:, :2], shrinkage=0.3)
     np.testing.assert_allclose(model.covariate_weight(far), 0.0)
     np.testing.assert_allclose(model.statistic(far), marginal.statistic(far[:, :2]), rtol=1e-12)
+    # So it is for a window without covariates (the part still votes), and without tested features it is NaN.
+    gap = _gain_and_pole(rng, 3)
+    gap[0, 2], gap[1, 3], gap[2, 0] = np.nan, np.inf, np.nan
+    np.testing.assert_allclose(model.statistic(gap[:2]), marginal.statistic(gap[:2, :2]), rtol=1e-12)
+    assert np.isnan(model.statistic(gap[2:])[0])
 
 
 def test_a_conditional_model_round_trips_and_refuses_arrays_that_do_not_fit():

@@ -182,15 +182,17 @@ class GaussianModel:
         return np.einsum("ij,jk,ik->i", Z, self.precision, Z, optimize=False) / Z.shape[1]
 
     def covariate_weight(self, X) -> np.ndarray:
-        """The weight ``w`` of the covariates in the statistic of each row of ``X`` (:func:`covariate_taper`)."""
+        """The weight ``w`` of the covariates in the statistic of each row of ``X`` (:func:`covariate_taper`); 0
+        for a row whose covariates are not all finite (its statistic is then the marginal one)."""
         Zc = ((np.atleast_2d(np.asarray(X, dtype=float)) - self.mean) / self.scale)[:, -self.n_covariates:]
         q = np.einsum("ij,jk,ik->i", Zc, self.covariate_precision, Zc, optimize=False)
-        return covariate_taper(np.sqrt(np.where(q > 0, q, np.where(np.isnan(q), np.nan, 0.0))))
+        return np.where(np.isfinite(q), covariate_taper(np.sqrt(np.maximum(q, 0.0))), 0.0)
 
     def _conditional_statistic(self, Z: np.ndarray) -> np.ndarray:
         k = self.n_covariates
         w = self.covariate_weight(Z * self.scale + self.mean)
-        E = Z[:, :-k] - w[:, None] * (Z[:, -k:] @ self.coef)
+        Zc = np.where(np.isfinite(Z[:, -k:]), Z[:, -k:], 0.0)  # (weight 0 where a covariate is missing)
+        E = Z[:, :-k] - w[:, None] * (Zc @ self.coef)
         out = np.full(Z.shape[0], np.nan)
         t = 2.0 * w - w * w  # the share of the explained correlation that the residual no longer has
         for ti in np.unique(t[np.isfinite(t)]):
