@@ -288,3 +288,12 @@ def test_the_svm_tests_a_parts_own_features_without_its_covariates():
     alone = PartDetector(kind="svm").fit(X[:, :2], part="spatial", index=1, window_rate=0.05, guard=0,
                                          window_fraction=1.0)
     np.testing.assert_array_equal(det.decision(X), alone.decision(X[:, :2]))
+
+
+def test_a_conditional_statistic_is_the_same_bits_alone_or_in_a_batch():
+    rng = np.random.default_rng(15)
+    model = GaussianModel.fit(_gain_and_pole(rng, 40), shrinkage=0.3, n_covariates=2)
+    rows = _gain_and_pole(rng, 50, shift_pole=2.5)  # weights across the taper
+    assert len(np.unique(model.covariate_weight(rows))) > 10
+    batch = model.statistic(rows)
+    assert all(model.statistic(rows[i:i + 1])[0] == batch[i] for i in range(50))

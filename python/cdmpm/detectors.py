@@ -59,7 +59,7 @@ class GaussianModel:
     the statistic reads the residuals of the other ``d`` from their regression on the covariates,
     ``e = z_s - w B' z_c``, with ``B = R_cc^-1 R_cs`` and the weight ``w`` of :func:`covariate_taper` (1 while the
     covariates are within their normal spread, 0 once they have moved far). ``e`` has the correlation
-    ``R_ss - (2 w - w^2) B' R_cs``: the conditional one at ``w = 1``, the marginal one at ``w = 0``, each
+    ``R_ss - (2 w - w^2) explained``: the conditional one at ``w = 1``, the marginal one at ``w = 0``, each
     normalised and shrunk as above before it is inverted.
 
     Attributes
@@ -78,7 +78,9 @@ class GaussianModel:
     tested_correlation : ndarray of shape (d, d)
         ``R_ss``, the tested features' marginal correlation (covariates only).
     explained : ndarray of shape (d, d)
-        ``B' R_cs``, the part of ``R_ss`` the covariates explain (covariates only).
+        The part of ``R_ss`` the covariates explain: ``R_ss`` less the residual covariance, which is
+        ``R_ss - B' R_cs`` scaled by ``(n - 1) / (n - 1 - k)`` for the regression's degrees of freedom
+        (covariates only).
     covariate_precision : ndarray of shape (k, k)
         ``R_cc^-1``, which measures how far a window's covariates are from normal (the taper's radius).
     """
@@ -184,15 +186,19 @@ class GaussianModel:
     def covariate_weight(self, X) -> np.ndarray:
         """The weight ``w`` of the covariates in the statistic of each row of ``X`` (:func:`covariate_taper`); 0
         for a row whose covariates are not all finite (its statistic is then the marginal one)."""
-        Zc = ((np.atleast_2d(np.asarray(X, dtype=float)) - self.mean) / self.scale)[:, -self.n_covariates:]
+        Z = (np.atleast_2d(np.asarray(X, dtype=float)) - self.mean) / self.scale
+        return self._weight(Z[:, -self.n_covariates:])
+
+    def _weight(self, Zc: np.ndarray) -> np.ndarray:
         q = np.einsum("ij,jk,ik->i", Zc, self.covariate_precision, Zc, optimize=False)
         return np.where(np.isfinite(q), covariate_taper(np.sqrt(np.maximum(q, 0.0))), 0.0)
 
     def _conditional_statistic(self, Z: np.ndarray) -> np.ndarray:
         k = self.n_covariates
-        w = self.covariate_weight(Z * self.scale + self.mean)
+        w = self._weight(Z[:, -k:])
         Zc = np.where(np.isfinite(Z[:, -k:]), Z[:, -k:], 0.0)  # (weight 0 where a covariate is missing)
-        E = Z[:, :-k] - w[:, None] * (Zc @ self.coef)
+        # Row by row here too (einsum without BLAS), so that a window scores the same bits alone or in a batch.
+        E = Z[:, :-k] - w[:, None] * np.einsum("ij,jk->ik", Zc, self.coef, optimize=False)
         out = np.full(Z.shape[0], np.nan)
         t = 2.0 * w - w * w  # the share of the explained correlation that the residual no longer has
         for ti in np.unique(t[np.isfinite(t)]):

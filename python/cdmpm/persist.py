@@ -26,8 +26,9 @@ FORMAT = "cdmpm.MismatchMonitor"
 FORMAT_VERSION = 4
 # Version 3: the temporal kind "summary" is [logit f, first-lag share]; what versions 1 and 2 saved as "summary"
 # (and fitted their detectors on) is now "lag_ratio", and they load as that. Version 4: the spatial part's features
-# end with the temporal summary as covariates by default (SpatialFeatures(given_temporal=True)); earlier versions'
-# spatial parts had none, and load with given_temporal=False.
+# end with the temporal summary as covariates by default (SpatialFeatures(given_temporal=True)), the default
+# noise hold-off is 2 windows shorter and does not hold a raised alarm; earlier versions load with
+# given_temporal=False, their hold-off's length and holdoff_raised=True (cdmpm._legacy.upgrade_v3).
 _READS = (1, 2, 3, FORMAT_VERSION)
 
 
