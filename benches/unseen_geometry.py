@@ -1,0 +1,103 @@
+"""The monitor on a geometry the condition grid does not hold: a real machine's non-integer mapping.
+
+    python benches/unseen_geometry.py --n-seeds 10 --jobs 2
+
+466 bins of 15 mm, 91 zones of 78 mm, the sheet 1.5 % narrower at the scanner (benches/alignment_real_machine.py's
+plant: Example 1's gain, divergence, attenuation and pole with a 180 mm width), the reference condition's noise
+(rho = 0.3), the Table 2 MPC, the scenario matrix's changes from scan 5000, training on 0-4000. Each run is
+identified once and scored by each monitor variant below (the detection stage only, as `cdmpm study --grid
+--cached-only` does), so the variants see the same windows. Prints, per case and variant, the mean over seeds of
+the false process alarms before the change, the changed part's alarm rate in the settled windows (lowest seed),
+and the alarms on process parts that did not change.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import multiprocessing as mp
+
+import cdmpm
+import numpy as np
+from cdmpm import MismatchMonitor, SpatialFeatures, VoteRule, scenarios
+from cdmpm.scenarios import Scenario
+from cdmpm.study import evaluate
+from cdmpm.windows import window_ends
+
+CASES = ("no_change", "noise_change", "gain_x1.5", "width_x1.5", "time_constant_x2", "delay_plus_1")
+VARIANTS = {
+    "default": {},
+    "0.3 (no covariates, hold-off 6)": {"features": {"spatial": SpatialFeatures(given_temporal=False)},
+                                        "votes": VoteRule(noise_holdoff=6, holdoff_raised=True)},
+}
+
+
+def process() -> cdmpm.CDProcess:
+    base = cdmpm.CDProcess.paper_example()
+    s = base.spatial
+    return cdmpm.CDProcess(n_bins=466, centres=cdmpm.zone_centres(91, 78.0, 15.0, shrinkage=0.015), bin_width=15.0,
+                           spatial=cdmpm.SpatialParams(s.gain, 180.0, s.divergence, s.attenuation), pole=base.pole,
+                           delay=2, p=30, noise=scenarios.scenario_matrix()["no_change"].noise)
+
+
+def scenario(case: str) -> Scenario:
+    matrix = scenarios.scenario_matrix()[case]
+    return Scenario(name=case, description=f"{matrix.description} on a 466-bin, 91-zone machine", process=process(),
+                    n_samples=matrix.n_samples, warmup=matrix.warmup, controller=matrix.controller,
+                    changes=matrix.changes, training=matrix.training)
+
+
+def one(job: tuple) -> list:
+    case, seed = job
+    scen = scenario(case)
+    sim = scen.run(seed)
+    proc = scen.process
+    base = MismatchMonitor(centres=proc.centres, bin_width=proc.bin_width, delay=proc.delay, n_jobs=1)
+    setup = base._setup()
+    a, b = scen.training
+    y, u = base._arrays(sim.y[a:b], sim.u[a:b], setup, "y_train", "u_train")
+    ident = copy.deepcopy(setup.identifier).fit(y, u, setup.nominal, window=setup.window, step=setup.step)
+    ends_train = window_ends(y.shape[0], setup.window, setup.step)
+    rows_train = base._rows(y, u, ends_train, ident, setup)
+    ends = window_ends(sim.y.shape[0] - b, setup.window, setup.step) + b
+    rows = [base._row(sim.y[max(e - setup.span, 0):e], sim.u[max(e - setup.span, 0):e], ident, setup) for e in ends]
+    out = []
+    for name, options in VARIANTS.items():
+        mon = MismatchMonitor(centres=proc.centres, bin_width=proc.bin_width, delay=proc.delay, n_jobs=1,
+                              **copy.deepcopy(options))
+        mon.n_bins_ = proc.n_bins
+        vs = mon._setup()
+        mon._fit_rows(ends_train, rows_train, ident, vs)
+        rep, _ = mon._report(ends, np.full(len(ends), np.nan), rows, vs.votes.start(vs.parts), vs)
+        out.append({**evaluate(scen, rep), "variant": name, "seed": seed})
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--n-seeds", type=int, default=10)
+    ap.add_argument("--cases", nargs="+", default=list(CASES), choices=list(CASES))
+    ap.add_argument("--jobs", type=int, default=2)
+    args = ap.parse_args(argv)
+    jobs = [(c, s) for c in args.cases for s in range(args.n_seeds)]
+    with mp.get_context("forkserver").Pool(args.jobs) as pool:
+        res = [r for rs in pool.map(one, jobs, chunksize=1) for r in rs]
+    print("case             variant                            false proc   detected (lowest)   wrong part")
+    for case in args.cases:
+        for name in VARIANTS:
+            rs = [r for r in res if r["scenario"] == case and r["variant"] == name]
+            process_parts = [p for p in rs[0]["parts"] if p != "noise"]
+            false = np.mean([max(r["parts"][p]["alarm_pre"] for p in process_parts) for r in rs])
+            changed = [p for p, d in rs[0]["parts"].items() if d["changed"]]
+            line = f"{case:16s} {name:34s} {false:10.3f}"
+            if changed:
+                det = [min(r["parts"][p]["alarm_post"] for p in changed) for r in rs]
+                wrong = [max([r["parts"][p]["alarm_post"] for p in process_parts if p not in changed] or [0.0])
+                         for r in rs]
+                line += f"   {np.mean(det):8.3f} ({np.min(det):.2f})   {np.mean(wrong):10.3f}"
+            print(line)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
