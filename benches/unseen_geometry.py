@@ -1,6 +1,6 @@
 """The monitor on a geometry the condition grid does not hold: a real machine's non-integer mapping.
 
-    python benches/unseen_geometry.py --n-seeds 10 --jobs 2
+    python benches/unseen_geometry.py --n-seeds 10 --jobs 2 [--first-seed 20] [--cases no_change gain_x1.5]
 
 466 bins of 15 mm, 91 zones of 78 mm, the sheet 1.5 % narrower at the scanner (benches/alignment_real_machine.py's
 plant: Example 1's gain, divergence, attenuation and pole with a 180 mm width), the reference condition's noise
@@ -76,10 +76,12 @@ def one(job: tuple) -> list:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n-seeds", type=int, default=10)
+    ap.add_argument("--first-seed", type=int, default=0)
     ap.add_argument("--cases", nargs="+", default=list(CASES), choices=list(CASES))
     ap.add_argument("--jobs", type=int, default=2)
     args = ap.parse_args(argv)
-    jobs = [(c, s) for c in args.cases for s in range(args.n_seeds)]
+    seeds = range(args.first_seed, args.first_seed + args.n_seeds)
+    jobs = [(c, s) for c in args.cases for s in seeds]
     with mp.get_context("forkserver").Pool(args.jobs) as pool:
         res = [r for rs in pool.map(one, jobs, chunksize=1) for r in rs]
     print("case             variant                            false proc   detected (lowest)   wrong part")
