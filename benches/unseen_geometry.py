@@ -17,8 +17,8 @@ import argparse
 import copy
 import multiprocessing as mp
 
-import cdmpm
 import numpy as np
+from alignment_real_machine import process  # the same machine (benches/ is on the path)
 from cdmpm import MismatchMonitor, SpatialFeatures, VoteRule, scenarios
 from cdmpm.scenarios import Scenario
 from cdmpm.study import evaluate
@@ -30,14 +30,6 @@ VARIANTS = {
     "0.3 (no covariates, hold-off 6)": {"features": {"spatial": SpatialFeatures(given_temporal=False)},
                                         "votes": VoteRule(noise_holdoff=6, holdoff_raised=True)},
 }
-
-
-def process() -> cdmpm.CDProcess:
-    base = cdmpm.CDProcess.paper_example()
-    s = base.spatial
-    return cdmpm.CDProcess(n_bins=466, centres=cdmpm.zone_centres(91, 78.0, 15.0, shrinkage=0.015), bin_width=15.0,
-                           spatial=cdmpm.SpatialParams(s.gain, 180.0, s.divergence, s.attenuation), pole=base.pole,
-                           delay=2, p=30, noise=scenarios.scenario_matrix()["no_change"].noise)
 
 
 def scenario(case: str) -> Scenario:
