@@ -208,7 +208,7 @@ class VoteRule(ParamsMixin):
             negative = bool(value < 0)  # NaN (not identifiable) is not negative
             v = (*votes.get(part, ()), (negative, held and part in holds and part not in exempt))[-n:]
             votes[part] = v
-            s[part] = sum(neg and not h for neg, h in v) / n
+            s[part] = _score(v, n)
         new = VoteState(votes={k: tuple(v) for k, v in votes.items()}, history=state.history, hold=hold,
                         noise_was_negative=noise_neg, exempt=exempt if hold else ())
         return new, s, held
@@ -216,4 +216,9 @@ class VoteRule(ParamsMixin):
     def _raised(self, part: str, votes) -> bool:
         """Whether ``part``'s alarm is raised by its last votes ``((negative, held), ...)``."""
         own = self.of(part)
-        return sum(neg and not h for neg, h in votes) / int(own.n_recent) >= float(own.threshold)
+        return _score(votes, int(own.n_recent)) >= float(own.threshold)
+
+
+def _score(votes, n_recent: int) -> float:
+    """``s``: the share of the last ``n_recent`` windows that are negative and not held."""
+    return sum(neg and not h for neg, h in votes) / n_recent
