@@ -22,7 +22,6 @@ from __future__ import annotations
 import argparse
 
 import numpy as np
-
 from cdmpm.detectors import window_rate
 
 OVERLAP = 4  # window / step
