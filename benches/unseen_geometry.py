@@ -19,7 +19,7 @@ import multiprocessing as mp
 
 import numpy as np
 from alignment_real_machine import process  # the same machine (benches/ is on the path)
-from cdmpm import MismatchMonitor, SpatialFeatures, VoteRule, scenarios
+from cdmpm import MismatchMonitor, PartDetector, SpatialFeatures, VoteRule, scenarios
 from cdmpm.scenarios import Scenario
 from cdmpm.study import evaluate
 from cdmpm.windows import window_ends
@@ -27,8 +27,10 @@ from cdmpm.windows import window_ends
 CASES = ("no_change", "noise_change", "gain_x1.5", "width_x1.5", "time_constant_x2", "delay_plus_1")
 VARIANTS = {
     "default": {},
+    "0.4 (five calibration blocks)": {"detector": PartDetector(n_folds=5)},
     "0.3 (no covariates, hold-off 6)": {"features": {"spatial": SpatialFeatures(given_temporal=False)},
-                                        "votes": VoteRule(noise_holdoff=6, holdoff_raised=True)},
+                                        "votes": VoteRule(noise_holdoff=6, holdoff_raised=True),
+                                        "detector": PartDetector(n_folds=5)},
 }
 
 

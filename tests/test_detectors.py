@@ -89,6 +89,24 @@ def test_the_window_scale_keeps_its_false_alarm_rate_when_the_errors_are_off_by_
     assert 0.025 <= np.mean(rates) <= 0.055, np.mean(rates)
 
 
+def test_leaving_one_window_out_keeps_the_rate_and_is_closer_to_it_than_five_blocks():
+    # Overlapping windows (lag correlation 1 - l/4, as the monitor's): the folds' fits are smaller than the final
+    # one, so their held-out statistics overstate its spread; one window per block (the default) overstates least.
+    rng = np.random.default_rng(7)
+    rates: dict = {None: [], 5: []}
+    for _ in range(200):
+        blocks = rng.standard_normal((23, 2))
+        X = (blocks[:-3] + blocks[1:-2] + blocks[2:-1] + blocks[3:]) / 2.0
+        new = rng.standard_normal((400, 2))
+        for n_folds in rates:
+            model, cal = calibrate(X, lambda Xs: GaussianModel.fit(Xs, shrinkage=0.3), rate=0.05, guard=3,
+                                   n_folds=n_folds, window_fraction=0.25)
+            rates[n_folds].append(np.mean(cal.threshold - model.transform(model.statistic(new)) < 0))
+    one, five = np.mean(rates[None]), np.mean(rates[5])
+    assert 0.025 <= one <= 0.055, one
+    assert one > five, (one, five)
+
+
 def test_the_window_scale_is_checked_by_name():
     from cdmpm import PartDetector
     from cdmpm.errors import ParameterError

@@ -496,7 +496,7 @@ def window_rate(alarm_rate: float, *, n_recent: int, votes: int, window_fraction
     return float(max(stats.norm.sf(z), alarm_rate))
 
 
-def calibrate(X, fit, *, rate: float, guard: int, n_folds: int, window_fraction: float, alarm_rate=None):
+def calibrate(X, fit, *, rate: float, guard: int, n_folds: int | None, window_fraction: float, alarm_rate=None):
     """Fit a detector on all rows of ``X`` and set its threshold from blocked cross-validation.
 
     Parameters
@@ -511,8 +511,8 @@ def calibrate(X, fit, *, rate: float, guard: int, n_folds: int, window_fraction:
         The alarm rate ``rate`` stands for (recorded in the calibration; default ``rate``).
     guard : int
         Windows on each side of a held-out block left out of its fold's fit (those that share scans with it).
-    n_folds : int
-        Contiguous blocks in time.
+    n_folds : int or None
+        Contiguous blocks in time; None: one block per window (leave one window out, with its guard).
     window_fraction : float
         ``step / window``: independent windows per window.
 
@@ -524,7 +524,9 @@ def calibrate(X, fit, *, rate: float, guard: int, n_folds: int, window_fraction:
     n = X.shape[0]
     model = fit(X)
     g_in = model.transform(model.statistic(X))
-    folds = np.array_split(np.arange(n), min(n_folds, n))
+    # The folds' fits have fewer windows than the final one, so their held-out statistics overstate its
+    # out-of-sample spread, the more so the larger the block: one window per block keeps each fit closest to all.
+    folds = np.array_split(np.arange(n), n if n_folds is None else min(n_folds, n))
     held = np.full(n, np.nan)
     for block in folds:
         keep = np.ones(n, bool)
@@ -573,8 +575,10 @@ class PartDetector(ParamsMixin):
         uncalibrated, as in the paper.
     shrinkage : float
         Gaussian: weight of the identity in the correlation matrix, in (0, 1] (default 0.3).
-    n_folds : int
-        Blocks of the cross-validation that calibrates the threshold (default 5).
+    n_folds : int or None
+        Blocks of the cross-validation that calibrates the threshold: None (default) one per training window, with
+        the windows that share scans with it left out of its fit (leave one window out); an int >= 2, that many
+        contiguous blocks (5 before 0.5; docs/monitoring.md compares them).
     inflation : float, optional
         SVM: variance inflation of the resampling (default the paper's 3 temporal, 1.5 spatial, 3 noise).
     n_resample : int
@@ -606,7 +610,7 @@ class PartDetector(ParamsMixin):
     _PARAMS = ("kind", "false_alarm_rate", "shrinkage", "n_folds", "inflation", "n_resample", "nu", "rbf_gamma",
                "resampling", "variance_kept", "variance_floor", "seed", "scale")
 
-    def __init__(self, kind="gaussian", false_alarm_rate=0.01, shrinkage=0.3, n_folds=5, inflation=None,
+    def __init__(self, kind="gaussian", false_alarm_rate=0.01, shrinkage=0.3, n_folds=None, inflation=None,
                  n_resample=500, nu=0.02, rbf_gamma="scale", resampling="covariance", variance_kept=0.95,
                  variance_floor=0.1, seed=0, scale="training"):
         self.kind = kind
@@ -637,7 +641,8 @@ class PartDetector(ParamsMixin):
         else:
             _fraction(self.false_alarm_rate, "false_alarm_rate", 0.0, 0.5, closed_hi=False)
         _fraction(self.shrinkage, "shrinkage", 0.0, 1.0)
-        check_int(self.n_folds, "n_folds", minimum=2)
+        if self.n_folds is not None:
+            check_int(self.n_folds, "n_folds", minimum=2)
         if self.inflation is not None:
             check_positive(self.inflation, "inflation")
         check_int(self.n_resample, "n_resample", minimum=10)
@@ -694,8 +699,9 @@ class PartDetector(ParamsMixin):
         if self.false_alarm_rate is None:
             self.model_, self.calibration_ = fit(X), None
         else:
+            n_folds = None if self.n_folds is None else int(self.n_folds)
             self.model_, self.calibration_ = calibrate(
-                X, fit, rate=window_rate, guard=guard, n_folds=int(self.n_folds), window_fraction=window_fraction,
+                X, fit, rate=window_rate, guard=guard, n_folds=n_folds, window_fraction=window_fraction,
                 alarm_rate=float(self.false_alarm_rate))
         return self
 
