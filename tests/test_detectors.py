@@ -91,7 +91,7 @@ def test_the_window_scale_keeps_its_false_alarm_rate_when_the_errors_are_off_by_
 
 def test_leaving_one_window_out_keeps_the_rate_and_is_closer_to_it_than_five_blocks():
     # Overlapping windows (lag correlation 1 - l/4, as the monitor's): the folds' fits are smaller than the final
-    # one, so their held-out statistics overstate its spread; one window per block (the default) overstates least.
+    # one, so their held-out statistics overstate its spread; one window per block (n_folds=None) overstates least.
     rng = np.random.default_rng(7)
     rates: dict = {None: [], 5: []}
     for _ in range(200):

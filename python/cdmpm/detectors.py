@@ -525,7 +525,7 @@ def calibrate(X, fit, *, rate: float, guard: int, n_folds: int | None, window_fr
     model = fit(X)
     g_in = model.transform(model.statistic(X))
     # The folds' fits have fewer windows than the final one, so their held-out statistics overstate its
-    # out-of-sample spread, the more so the larger the block: one window per block keeps each fit closest to all.
+    # out-of-sample spread, the more so the larger the block (n_folds=None: one window per block overstates least).
     folds = np.array_split(np.arange(n), n if n_folds is None else min(n_folds, n))
     held = np.full(n, np.nan)
     for block in folds:
@@ -576,9 +576,9 @@ class PartDetector(ParamsMixin):
     shrinkage : float
         Gaussian: weight of the identity in the correlation matrix, in (0, 1] (default 0.3).
     n_folds : int or None
-        Blocks of the cross-validation that calibrates the threshold: None (default) one per training window, with
-        the windows that share scans with it left out of its fit (leave one window out); an int >= 2, that many
-        contiguous blocks (5 before 0.5; docs/monitoring.md compares them).
+        Contiguous blocks of the cross-validation that calibrates the threshold (default 5); None: one per training
+        window, with the windows that share scans with it left out of its fit (leave one window out: tighter
+        thresholds, measured and not the default in docs/monitoring.md).
     inflation : float, optional
         SVM: variance inflation of the resampling (default the paper's 3 temporal, 1.5 spatial, 3 noise).
     n_resample : int
@@ -610,7 +610,7 @@ class PartDetector(ParamsMixin):
     _PARAMS = ("kind", "false_alarm_rate", "shrinkage", "n_folds", "inflation", "n_resample", "nu", "rbf_gamma",
                "resampling", "variance_kept", "variance_floor", "seed", "scale")
 
-    def __init__(self, kind="gaussian", false_alarm_rate=0.01, shrinkage=0.3, n_folds=None, inflation=None,
+    def __init__(self, kind="gaussian", false_alarm_rate=0.01, shrinkage=0.3, n_folds=5, inflation=None,
                  n_resample=500, nu=0.02, rbf_gamma="scale", resampling="covariance", variance_kept=0.95,
                  variance_floor=0.1, seed=0, scale="training"):
         self.kind = kind
