@@ -30,7 +30,10 @@ VARIANTS = {
     "default with 0.2's temporal features (the nonparametric lag ratio)": dict(features__temporal__kind="lag_ratio"),
     "default, features averaged over 3 windows": dict(votes__n_average=3),
     "0.3's spatial part and hold-off (no covariates, 6 windows, raised alarms held)": dict(
-        features__spatial__given_temporal=False, votes__noise_holdoff=6, votes__holdoff_raised=True),
+        features__spatial__given_temporal=False, votes__noise_holdoff=6, votes__holdoff_raised=True,
+        votes__holdoff_started=True),
+    "0.4's hold-off (a part one vote short held)": dict(votes__holdoff_started=True),
+    "default, the calibration leaving one window out": dict(detector__n_folds=None),
     "default, the temporal part given the spatial summary too": dict(features__temporal__given_spatial=True),
 }
 PROCESS = ("gain_x1.5", "width_x1.5", "time_constant_x2", "delay_plus_1", "noise_and_width")

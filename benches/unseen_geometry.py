@@ -27,9 +27,11 @@ from cdmpm.windows import window_ends
 CASES = ("no_change", "noise_change", "gain_x1.5", "width_x1.5", "time_constant_x2", "delay_plus_1")
 VARIANTS = {
     "default": {},
+    "0.4 (a part one vote short held)": {"votes": VoteRule(holdoff_started=True)},
     "leave one window out": {"detector": PartDetector(n_folds=None)},
     "0.3 (no covariates, hold-off 6)": {"features": {"spatial": SpatialFeatures(given_temporal=False)},
-                                        "votes": VoteRule(noise_holdoff=6, holdoff_raised=True)},
+                                        "votes": VoteRule(noise_holdoff=6, holdoff_raised=True,
+                                                          holdoff_started=True)},
 }
 
 

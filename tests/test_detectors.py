@@ -208,11 +208,41 @@ def test_the_noise_hold_off_holds_a_new_process_alarm_but_not_one_already_raised
     # The temporal part turns outside during the hold: its votes there are held, so its alarm waits for three
     # votes after the hold (windows 9, 10, 11).
     assert [t for t, _, _ in alarms].index(True) == 11
-    # holdoff_raised=True (the rule saved monitors of format 3 or earlier keep) holds the raised alarm too.
-    old = run(VoteRule(holdoff_raised=True))
+    # holdoff_raised=True (the rule saved monitors of format 3 or earlier keep, with holdoff_started=True) holds
+    # the raised alarm too.
+    old = run(VoteRule(holdoff_raised=True, holdoff_started=True))
     assert not any(sp for _, sp, _ in old[7:11]) and old[12][1]
     with pytest.raises(ParameterError, match="holdoff_raised"):
         VoteRule(holdoff_raised=1).check()
+
+
+def test_a_part_one_vote_short_when_the_hold_begins_keeps_voting_unless_started_parts_are_held():
+    from cdmpm.votes import VoteRule, VoteState
+
+    def run(rule):
+        # The temporal part is outside from window 3 (a process change); at window 5, two negative votes in, the
+        # change moves the noise part outside too. The spatial part turns outside at window 6, during the hold.
+        state, out = rule.start(("temporal", "spatial", "noise")), []
+        for k in range(14):
+            p = {"temporal": -1.0 if k >= 3 else 1.0, "spatial": -1.0 if k >= 6 else 1.0,
+                 "noise": -1.0 if k >= 5 else 1.0}
+            state, s, held = rule.push(state, p, window=400, step=100)
+            state = VoteState.from_dict(state.to_dict())
+            out.append((s["temporal"] >= 0.6, s["spatial"] >= 0.6, held))
+        return out
+
+    held_all = run(VoteRule(holdoff_started=True))
+    assert [h for _, _, h in held_all] == [k in range(5, 9) for k in range(14)]
+    # Held (format 4 and earlier): the temporal alarm waits for three votes after the hold, like the spatial one.
+    assert [t for t, _, _ in held_all].index(True) == 11
+    assert [sp for _, sp, _ in held_all].index(True) == 11
+    started = run(VoteRule())
+    # Not held (the default): its third vote, at window 5, raises it; the spatial part, which had no vote in, is
+    # still held.
+    assert [t for t, _, _ in started].index(True) == 5 and all(t for t, _, _ in started[5:])
+    assert [sp for _, sp, _ in started].index(True) == 11
+    with pytest.raises(ParameterError, match="holdoff_started"):
+        VoteRule(holdoff_started="no").check()
 
 
 def test_a_longer_vote_lets_each_window_exceed_more_often_for_the_same_alarm_rate():

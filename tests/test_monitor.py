@@ -326,12 +326,28 @@ def test_a_format_2_summary_monitor_loads_with_the_features_it_was_fitted_on(exa
     assert mon._setup().features["temporal"].kind == "summary"  # the default
     js, _ = mon.save(tmp_path / "m")
     doc = json.loads(js.read_text())
-    assert doc["version"] == 4
+    assert doc["version"] == 5
     doc["version"] = 2
     js.write_text(json.dumps(doc))
     back = MismatchMonitor.load(tmp_path / "m")
     assert back.features["temporal"].kind == "lag_ratio" and back.features["spatial"].kind == "summary"
     assert back.identifier.recentre is False and back.identifier_.recentre is False  # as format 2 identified
+
+
+def test_a_format_4_monitor_loads_with_the_hold_off_it_was_saved_with(example2, tmp_path):
+    """Format 4's noise-onset hold-off held a part one vote short of its alarm; it loads with
+    ``holdoff_started=True``, and a monitor saved now keeps the default it was saved with."""
+    _, _, mon, _ = example2
+    assert mon._setup().votes.holdoff_started is False  # the default since format 5
+    js, _ = mon.save(tmp_path / "m")
+    assert MismatchMonitor.load(tmp_path / "m")._setup().votes.holdoff_started is False
+    doc = json.loads(js.read_text())
+    del doc["params"]["votes"]["holdoff_started"]
+    doc["version"] = 4
+    js.write_text(json.dumps(doc))
+    back = MismatchMonitor.load(tmp_path / "m")
+    rule = back._setup().votes
+    assert rule.holdoff_started is True and rule.holdoff_raised is False
 
 
 def test_the_spatial_part_is_tested_given_the_temporal_summary(example2):

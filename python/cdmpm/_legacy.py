@@ -95,3 +95,11 @@ def upgrade_v3(doc: dict) -> dict:
         window, step = int(params["window"]), int(params["step"])
         votes["noise_holdoff"] = -(-window // step) + 2 + int(votes.get("n_average", 1)) - 1
     return doc
+
+
+def upgrade_v4(doc: dict) -> dict:
+    """The document of format 5 for one of format 4 (or earlier, upgraded): its noise-onset hold-off held a part
+    one vote short of its alarm too (``VoteRule(holdoff_started=True)``)."""
+    doc = copy.deepcopy(doc)
+    doc["params"]["votes"]["holdoff_started"] = True
+    return doc

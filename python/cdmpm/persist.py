@@ -23,13 +23,15 @@ from .votes import VoteRule, VoteState
 from .windows import WindowIdentifier
 
 FORMAT = "cdmpm.MismatchMonitor"
-FORMAT_VERSION = 4
+FORMAT_VERSION = 5
 # Version 3: the temporal kind "summary" is [logit f, first-lag share]; what versions 1 and 2 saved as "summary"
 # (and fitted their detectors on) is now "lag_ratio", and they load as that. Version 4: the spatial part's features
 # end with the temporal summary as covariates by default (SpatialFeatures(given_temporal=True)), the default
 # noise hold-off is 2 windows shorter and does not hold a raised alarm; earlier versions load with
-# given_temporal=False, their hold-off's length and holdoff_raised=True (cdmpm._legacy.upgrade_v3).
-_READS = (1, 2, 3, FORMAT_VERSION)
+# given_temporal=False, their hold-off's length and holdoff_raised=True (cdmpm._legacy.upgrade_v3). Version 5: the
+# hold-off leaves a part one vote short of its alarm voting; earlier versions load with holdoff_started=True
+# (cdmpm._legacy.upgrade_v4).
+_READS = (1, 2, 3, 4, FORMAT_VERSION)
 
 
 def save(mon, path, *, overwrite: bool = False) -> tuple:
@@ -99,6 +101,8 @@ def load(cls, path):
             doc = _legacy.upgrade_v2(doc)
         if version < 4:
             doc = _legacy.upgrade_v3(doc)
+        if version < 5:
+            doc = _legacy.upgrade_v4(doc)
         return _load_v2(cls, doc, arrays, js, nz)
     except (KeyError, TypeError, ValueError, AttributeError, IndexError) as exc:
         if isinstance(exc, (DataError, ParameterError, DimensionError)):

@@ -106,6 +106,11 @@ class VoteRule(ParamsMixin):
         Whether the hold-off also holds a part whose alarm is already raised when it begins (default False: such
         a part keeps voting, since its mismatch predates the noise onset). Monitors saved before format 4 held
         it, and load with True.
+    holdoff_started : bool
+        Whether the hold-off also holds a part that already had ``votes_needed - 1`` negative votes among its last
+        ``n_recent`` when it begins (default False: such a part keeps voting, so a process change that itself
+        moves the noise part a little does not hold its own alarm back; docs/monitoring.md). Monitors saved
+        before format 5 held it, and load with True.
     n_average : int
         Windows whose mean features are scored (default 1: each window alone). Windows before ``n_average``
         identifiable ones are in do not vote.
@@ -120,17 +125,18 @@ class VoteRule(ParamsMixin):
         part votes by.
     """
 
-    _PARAMS = ("n_recent", "threshold", "noise_holdoff", "n_average", "parts", "holdoff_raised")
+    _PARAMS = ("n_recent", "threshold", "noise_holdoff", "n_average", "parts", "holdoff_raised", "holdoff_started")
     _OWN = ("n_recent", "threshold")
 
     def __init__(self, n_recent=5, threshold=0.6, noise_holdoff=None, n_average=1, parts=None,
-                 holdoff_raised=False):
+                 holdoff_raised=False, holdoff_started=False):
         self.n_recent = n_recent
         self.threshold = threshold
         self.noise_holdoff = noise_holdoff
         self.n_average = n_average
         self.parts = parts
         self.holdoff_raised = holdoff_raised
+        self.holdoff_started = holdoff_started
 
     def check(self) -> None:
         """Raise :class:`~cdmpm.errors.ParameterError` naming the first bad parameter."""
@@ -138,8 +144,9 @@ class VoteRule(ParamsMixin):
         if self.noise_holdoff is not None:
             check_int(self.noise_holdoff, "noise_holdoff", minimum=0)
         check_int(self.n_average, "n_average", minimum=1)
-        if not isinstance(self.holdoff_raised, (bool, np.bool_)):
-            raise ParameterError(f"holdoff_raised must be True or False, got {self.holdoff_raised!r}")
+        for name in ("holdoff_raised", "holdoff_started"):
+            if not isinstance(getattr(self, name), (bool, np.bool_)):
+                raise ParameterError(f"{name} must be True or False, got {getattr(self, name)!r}")
         if self.parts is None:
             return
         if not isinstance(self.parts, dict):
@@ -199,7 +206,7 @@ class VoteRule(ParamsMixin):
             votes = {part: tuple((n, False) for n, _ in v) for part, v in votes.items()}
         elif noise_neg and not state.noise_was_negative:
             hold = self.holdoff(window, step)
-            exempt = () if self.holdoff_raised else tuple(q for q in holds if self._raised(q, votes.get(q, ())))
+            exempt = tuple(q for q in holds if self._exempt(q, votes.get(q, ())))
         held = hold > 0
         hold = max(hold - 1, 0)
         s = {}
@@ -213,10 +220,14 @@ class VoteRule(ParamsMixin):
                         noise_was_negative=noise_neg, exempt=exempt if hold else ())
         return new, s, held
 
-    def _raised(self, part: str, votes) -> bool:
-        """Whether ``part``'s alarm is raised by its last votes ``((negative, held), ...)``."""
+    def _exempt(self, part: str, votes) -> bool:
+        """Whether a hold-off that begins now leaves ``part`` voting, by its last votes ``((negative, held), ...)``:
+        its alarm is raised (unless ``holdoff_raised``), or it is one vote short (unless ``holdoff_started``)."""
         own = self.of(part)
-        return _score(votes, int(own.n_recent)) >= float(own.threshold)
+        negatives = sum(neg and not h for neg, h in votes[-int(own.n_recent):])
+        if not self.holdoff_started and own.votes_needed > 1 and negatives >= own.votes_needed - 1:
+            return True
+        return not self.holdoff_raised and _score(votes, int(own.n_recent)) >= float(own.threshold)
 
 
 def _score(votes, n_recent: int) -> float:
