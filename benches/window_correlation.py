@@ -14,22 +14,16 @@ from __future__ import annotations
 import argparse
 
 import numpy as np
-from cdmpm import grid, scenarios
+from cdmpm import grid
 from cdmpm.detectors import window_correlation
-from cdmpm.windows import WindowIdentifier
 
 PARTS = ("temporal", "spatial", "noise")
 
 
 def part_features(cond: str, seed: int, cache: str) -> dict:
     """Each part's tested features over all windows of a cached no-change run, in time order."""
-    rec = grid.load_record(grid.cache_path(cache, cond, "no_change", seed))
-    mon = grid._monitor(scenarios.condition_grid()[cond]["no_change"])
-    mon.identifier = WindowIdentifier(**rec["identifier"].get_params())
+    mon, rep = grid.replay(cond, "no_change", grid.load_record(grid.cache_path(cache, cond, "no_change", seed)))
     setup = mon._setup()
-    mon._fit_rows(rec["train_end"], rec["train_rows"], rec["identifier"], setup)
-    rep, _ = mon._report(rec["score_end"], np.full(len(rec["score_end"]), np.nan), rec["score_rows"],
-                         setup.votes.start(setup.parts), setup)
     out = {}
     for part in PARTS:
         X = np.vstack([mon.training_report_.features[part], rep.features[part]])

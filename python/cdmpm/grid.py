@@ -36,7 +36,7 @@ from .monitor import MismatchMonitor
 from .study import evaluate
 from .windows import WindowIdentifier, window_ends
 
-__all__ = ["cache_path", "format_summary", "identify_case", "load_record", "run_grid",
+__all__ = ["cache_path", "format_summary", "identify_case", "load_record", "replay", "run_grid",
            "save_record", "score_case", "summarise", "write_csv"]
 
 def _fingerprint(identify_options=None) -> str:
@@ -163,8 +163,8 @@ def load_record(path, *, identify_options=None) -> dict:
                 "score_rows": _rows_from(npz, "score"), "identifier": ident}
 
 
-def score_case(condition: str, case: str, record: dict, *, options=None) -> dict:
-    """Fit the detectors on a cached run's training windows, score the rest, evaluate against the truth.
+def replay(condition: str, case: str, record: dict, *, options=None) -> tuple:
+    """The monitor fitted on a cached run's training windows and its report of the rest: ``(monitor, report)``.
 
     ``options`` are monitor parameters of the detection stage, as :meth:`cdmpm.MismatchMonitor.set_params` takes
     them (``detector__false_alarm_rate``, ``votes__n_recent``, ``features__temporal__kind``, ...); the
@@ -185,6 +185,14 @@ def score_case(condition: str, case: str, record: dict, *, options=None) -> dict
     ends = record["score_end"]
     rep, _ = mon._report(ends, np.full(len(ends), np.nan), record["score_rows"], setup.votes.start(setup.parts),
                          setup)
+    return mon, rep
+
+
+def score_case(condition: str, case: str, record: dict, *, options=None) -> dict:
+    """Fit the detectors on a cached run's training windows, score the rest, evaluate against the truth
+    (:func:`replay`, then :func:`cdmpm.study.evaluate`)."""
+    _, rep = replay(condition, case, record, options=options)
+    scen = _scenarios.condition_grid()[condition][case]
     out = evaluate(scen, rep)
     out["condition"] = condition
     truth = scen.truth
