@@ -1,12 +1,14 @@
 """The monitor on a geometry the condition grid does not hold: a real machine's non-integer mapping.
 
-    python benches/unseen_geometry.py --n-seeds 10 --jobs 2 [--first-seed 20] [--cases no_change gain_x1.5]
+    python benches/unseen_geometry.py --n-seeds 10 --jobs 2 [--first-seed 20] [--cases no_change gain_x1.5] \
+        [--cache .cache/unseen_geometry]
 
 466 bins of 15 mm, 91 zones of 78 mm, the sheet 1.5 % narrower at the scanner (benches/alignment_real_machine.py's
 plant: Example 1's gain, divergence, attenuation and pole with a 180 mm width), the reference condition's noise
 (rho = 0.3), the Table 2 MPC, the scenario matrix's changes from scan 5000, training on 0-4000. Each run is
-identified once and scored by each monitor variant below (the detection stage only, as `cdmpm study --grid
---cached-only` does), so the variants see the same windows. Prints, per case and variant, the mean over seeds of
+identified once (and kept in the cache folder, as the grid's runs are: :func:`cdmpm.grid.identify_run`) and
+scored by each monitor variant below (the detection stage only, as `cdmpm study --grid --cached-only` does), so
+the variants see the same windows. Prints, per case and variant, the mean over seeds of
 the false process alarms before the change, the changed part's alarm rate in the settled windows (lowest seed),
 and the alarms on process parts that did not change.
 """
@@ -16,13 +18,13 @@ from __future__ import annotations
 import argparse
 import copy
 import multiprocessing as mp
+import pathlib
 
 import numpy as np
 from alignment_real_machine import process  # the same machine (benches/ is on the path)
-from cdmpm import MismatchMonitor, PartDetector, SpatialFeatures, VoteRule, scenarios
+from cdmpm import PartDetector, SpatialFeatures, VoteRule, grid, scenarios
 from cdmpm.scenarios import Scenario
 from cdmpm.study import evaluate
-from cdmpm.windows import window_ends
 
 CASES = ("no_change", "noise_change", "gain_x1.5", "width_x1.5", "time_constant_x2", "delay_plus_1")
 VARIANTS = {
@@ -43,28 +45,18 @@ def scenario(case: str) -> Scenario:
 
 
 def one(job: tuple) -> list:
-    case, seed = job
-    scen = scenario(case)
-    sim = scen.run(seed)
-    proc = scen.process
-    base = MismatchMonitor(centres=proc.centres, bin_width=proc.bin_width, delay=proc.delay, n_jobs=1)
-    setup = base._setup()
-    a, b = scen.training
-    y, u = base._arrays(sim.y[a:b], sim.u[a:b], setup, "y_train", "u_train")
-    ident = copy.deepcopy(setup.identifier).fit(y, u, setup.nominal, window=setup.window, step=setup.step)
-    ends_train = window_ends(y.shape[0], setup.window, setup.step)
-    rows_train = base._rows(y, u, ends_train, ident, setup)
-    ends = window_ends(sim.y.shape[0] - b, setup.window, setup.step) + b
-    rows = [base._row(sim.y[max(e - setup.span, 0):e], sim.u[max(e - setup.span, 0):e], ident, setup) for e in ends]
+    """Every case of one seed: identified (the cache's windows, or identified now: ``no_change`` first, whose
+    windows before the change the other cases reuse), then scored by each variant."""
+    seed, cases, cache = job
+    path = lambda c: pathlib.Path(cache) / c / f"seed{seed:03d}.npz"  # noqa: E731
+    base = grid.identify_run(scenario("no_change"), seed, path("no_change"), n_jobs=1)
     out = []
-    for name, options in VARIANTS.items():
-        mon = MismatchMonitor(centres=proc.centres, bin_width=proc.bin_width, delay=proc.delay, n_jobs=1,
-                              **copy.deepcopy(options))
-        mon.n_bins_ = proc.n_bins
-        vs = mon._setup()
-        mon._fit_rows(ends_train, rows_train, ident, vs)
-        rep, _ = mon._report(ends, np.full(len(ends), np.nan), rows, vs.votes.start(vs.parts), vs)
-        out.append({**evaluate(scen, rep), "variant": name, "seed": seed})
+    for case in cases:
+        scen = scenario(case)
+        rec = base if case == "no_change" else grid.identify_run(scen, seed, path(case), reuse=base, n_jobs=1)
+        for name, options in VARIANTS.items():
+            _, rep = grid.replay_run(scen, rec, options=copy.deepcopy(options))
+            out.append({**evaluate(scen, rep), "variant": name, "seed": seed})
     return out
 
 
@@ -74,9 +66,10 @@ def main(argv=None) -> int:
     ap.add_argument("--first-seed", type=int, default=0)
     ap.add_argument("--cases", nargs="+", default=list(CASES), choices=list(CASES))
     ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--cache", default=".cache/unseen_geometry", help="folder of the identified runs")
     args = ap.parse_args(argv)
     seeds = range(args.first_seed, args.first_seed + args.n_seeds)
-    jobs = [(c, s) for c in args.cases for s in seeds]
+    jobs = [(s, args.cases, args.cache) for s in seeds]
     with mp.get_context("forkserver").Pool(args.jobs) as pool:
         res = [r for rs in pool.map(one, jobs, chunksize=1) for r in rs]
     print("case             variant                            false proc   detected (lowest)   wrong part")

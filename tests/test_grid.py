@@ -127,3 +127,32 @@ def test_identification_options_get_their_own_fingerprint(tmp_path):
     assert grid.load_record(path, identify_options=opts)["identifier"].offsets_ is None
     with pytest.raises(ValueError, match="other settings"):
         grid.load_record(path)  # the defaults identify otherwise: never mixed up
+
+
+def test_a_run_of_any_scenario_is_cached_and_replayed_as_the_monitor_scores_it(tmp_path):
+    # A scenario the grid does not hold (its change at 4600, not the matrix's 5000): the cached windows before the
+    # change come from its no-change run, and the replay is the monitor's own report bit for bit.
+    import dataclasses
+
+    from cdmpm.simulate import PlantChange
+
+    ref = scenarios.condition_grid()["reference"]["no_change"]
+    base = dataclasses.replace(ref, name="short", n_samples=5600)
+    changed = dataclasses.replace(base, name="short_gain", changes=(PlantChange("gain", 4600, factor=1.5, ramp=300),))
+    rec0 = grid.identify_run(base, 0, tmp_path / "base.npz")
+    rec = grid.identify_run(changed, 0, tmp_path / "gain.npz", reuse=rec0)
+    assert (tmp_path / "gain.npz").exists()
+    sim = changed.run(0)
+    proc = changed.process
+    mon = MismatchMonitor(centres=proc.centres, bin_width=proc.bin_width, delay=proc.delay).fit(sim.y[:4000],
+                                                                                             sim.u[:4000])
+    direct = mon.score(sim.y[4000:], sim.u[4000:], t0=4000)
+    _, replay = grid.replay_run(changed, grid.load_record(tmp_path / "gain.npz"))
+    np.testing.assert_array_equal(direct.end, replay.end)
+    for name in ("p_temporal", "p_spatial", "p_noise", "alarm_spatial"):
+        np.testing.assert_array_equal(getattr(direct, name), getattr(replay, name), err_msg=name)
+    # Windows that end after the change were identified on the changed run, not copied from the base.
+    after = rec["score_end"] > 4600
+    assert after.any() and not np.array_equal(
+        np.array([r["estimate"].f for r, a in zip(rec["score_rows"], after) if a]),
+        np.array([r["estimate"].f for r, a in zip(rec0["score_rows"], after) if a]))

@@ -36,8 +36,8 @@ from .monitor import MismatchMonitor
 from .study import evaluate
 from .windows import WindowIdentifier, window_ends
 
-__all__ = ["cache_path", "format_summary", "identify_case", "load_record", "replay", "run_grid",
-           "save_record", "score_case", "summarise", "write_csv"]
+__all__ = ["cache_path", "format_summary", "identify_case", "identify_run", "load_record", "replay", "replay_run",
+           "run_grid", "save_record", "score_case", "summarise", "write_csv"]
 
 def _fingerprint(identify_options=None) -> str:
     """The identification settings and version a cached run is valid for."""
@@ -77,7 +77,7 @@ def _monitor(scenario) -> MismatchMonitor:
 
 def identify_case(condition: str, case: str, seed: int, cache_dir, *, reuse=None, identify_options=None,
                   n_jobs: int | None = None) -> dict:
-    """Simulate one run, identify all its windows (training and scoring), and cache the estimates.
+    """Simulate one run of the grid, identify all its windows (training and scoring), and cache the estimates.
 
     ``reuse``: the cached record of ``no_change`` for the same condition and seed; its windows that end at or
     before the change are taken from it. ``identify_options``: :class:`cdmpm.WindowIdentifier` parameters other
@@ -86,19 +86,26 @@ def identify_case(condition: str, case: str, seed: int, cache_dir, *, reuse=None
     Returns the record (also written to ``cache_path``).
     """
     scen = _scenarios.condition_grid()[condition][case]
-    path = cache_path(cache_dir, condition, case, seed)
+    return identify_run(scen, seed, cache_path(cache_dir, condition, case, seed), reuse=reuse,
+                        identify_options=identify_options, n_jobs=n_jobs)
+
+
+def identify_run(scenario, seed: int, path, *, reuse=None, identify_options=None, n_jobs: int | None = None) -> dict:
+    """:func:`identify_case` for any :class:`cdmpm.scenarios.Scenario` (a machine the grid does not hold, say),
+    cached at ``path``; ``reuse`` must then be a record of the same plant and noise without the change."""
+    path = pathlib.Path(path)
     if path.exists():
         try:
             return load_record(path, identify_options=identify_options)
         except ValueError:  # made with other settings: identify again
             pass
-    sim = scen.run(seed)
-    mon = _monitor(scen)
+    sim = scenario.run(seed)
+    mon = _monitor(scenario)
     mon.n_jobs = n_jobs
     mon.identifier = WindowIdentifier(**(identify_options or {}))
     setup = mon._setup()
     W, S = setup.window, setup.step
-    a, b = scen.training
+    a, b = scenario.training
     if reuse is None:
         y, u = mon._arrays(sim.y[a:b], sim.u[a:b], setup, "y_train", "u_train")
         ident = copy.deepcopy(setup.identifier).fit(y, u, setup.nominal, window=W, step=S)
@@ -107,7 +114,7 @@ def identify_case(condition: str, case: str, seed: int, cache_dir, *, reuse=None
     else:
         ident, ends_train, rows_train = reuse["identifier"], reuse["train_end"], reuse["train_rows"]
     ends = window_ends(sim.y.shape[0] - b, W, S) + b
-    change = _scenarios.MATRIX_CHANGE
+    change = min((ev.start for ev in scenario.truth), default=sim.y.shape[0])
     rows = []
     for e in ends:
         if reuse is not None and e <= change:
@@ -170,14 +177,18 @@ def replay(condition: str, case: str, record: dict, *, options=None) -> tuple:
     them (``detector__false_alarm_rate``, ``votes__n_recent``, ``features__temporal__kind``, ...); the
     identifier's and the window's are refused, because the cached windows were identified with their defaults.
     """
+    return replay_run(_scenarios.condition_grid()[condition][case], record, options=options)
+
+
+def replay_run(scenario, record: dict, *, options=None) -> tuple:
+    """:func:`replay` of a run of any :class:`cdmpm.scenarios.Scenario` (:func:`identify_run`'s record)."""
     options = dict(options or {})
     fixed = sorted(k for k in options if k.split("__")[0] in ("identifier", "window", "step", "centres",
                                                              "bin_width", "delay"))
     if fixed:
         raise ValueError(f"options {fixed} change the identification, which the cache holds at the monitor's "
                          f"defaults; only detection options can be compared on cached windows")
-    scen = _scenarios.condition_grid()[condition][case]
-    mon = _monitor(scen).set_params(**options)
+    mon = _monitor(scenario).set_params(**options)
     # The identifier the windows were identified with (its settings set each part's window).
     mon.identifier = WindowIdentifier(**record["identifier"].get_params())
     setup = mon._setup()
