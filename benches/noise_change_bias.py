@@ -2,7 +2,8 @@
 
     python benches/noise_change_bias.py --seeds 20 21 22 23 24 25 26 27 28 [--machine grid]
 
-The 466-bin, 91-zone machine of benches/unseen_geometry.py (``--machine grid``: the grid's reference condition),
+The 466-bin, 91-zone machine of benches/unseen_geometry.py (``--machine grid``: the grid's reference condition;
+``--machine uniform``: 91 zones of exactly 5 bins, 455 bins of 15.6 mm, the same response in mm),
 its ``noise_change`` case: Example 2's noise filter swapped for the low-pass one at scan 5000 over 300 scans, no
 process change. Every 200 scans a 400-scan window is identified in four ways:
 
@@ -12,7 +13,8 @@ process change. Every 200 scans a 400-scan window is identified in four ways:
 - ``plain LS``: the same without the priors (``regularization="none"``);
 - ``nb = 100``: the same with twice the temporal FIR.
 
-Printed per seed and way: the mean pole ``f`` and gain ``g_near`` (:func:`cdmpm.features.spatial_summary`) over the
+Printed per seed and way: the mean pole ``f`` and gain ``g_near`` (:func:`cdmpm.features.spatial_summary` at the
+radius a fitted monitor reads, :func:`cdmpm.features.response_radius` of the true response) over the
 training windows (ends up to 4000) and the settled ones (starting from 5300), and the gain's shift in training
 standard deviations; the truth is printed first.
 """
@@ -20,17 +22,25 @@ standard deviations; the truth is printed first.
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import types
 
 import numpy as np
-from cdmpm import WindowIdentifier, identify, scenarios
-from cdmpm.features import Nominal, spatial_summary
+from cdmpm import CDProcess, WindowIdentifier, identify, scenarios, uniform_centres
+from cdmpm.features import Nominal, response_radius, spatial_summary
 from unseen_geometry import scenario  # the same machine (benches/ is on the path)
 
 WAYS = ("monitor", "window means", "plain LS", "nb = 100")
 
 
+def nominal_of(proc) -> Nominal:
+    """The nominal model with the spatial radius a fitted monitor reads by default (the true response's)."""
+    radius = response_radius([proc.spatial.as_array()], proc.bin_width, proc.p)
+    return Nominal(np.asarray(proc.centres), proc.bin_width, proc.delay, proc.p, radius)
+
+
 def fits(sim, proc, way: str):
-    nominal = Nominal(np.asarray(proc.centres), proc.bin_width, proc.delay, proc.p)
+    nominal = nominal_of(proc)
     kw = dict(centres=proc.centres, bin_width=proc.bin_width, delay=proc.delay, p=proc.p)
     ident = WindowIdentifier(p=proc.p).fit(sim.y[:4000], sim.u[:4000], nominal, window=400, step=100)
     for end in range(400, sim.y.shape[0] + 1, 200):
@@ -43,20 +53,25 @@ def fits(sim, proc, way: str):
             res = identify(y, u, regularization="none", **kw)
         else:
             res = identify(y, u, nb=100, **kw)
-        yield end, res.f, float(np.exp(spatial_summary(res, nominal.n_local)[0]))
+        yield end, res.f, float(np.exp(spatial_summary(res, nominal.local_radius)[0]))
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=list(range(20, 29)))
-    ap.add_argument("--machine", choices=("91-zone", "grid"), default="91-zone")
+    ap.add_argument("--machine", choices=("91-zone", "uniform", "grid"), default="91-zone")
     args = ap.parse_args(argv)
-    scen = (scenario("noise_change") if args.machine == "91-zone"
+    scen = (scenario("noise_change") if args.machine != "grid"
             else scenarios.condition_grid()["reference"]["noise_change"])
+    if args.machine == "uniform":
+        p = scen.process
+        scen = dataclasses.replace(scen, process=CDProcess(
+            n_bins=455, centres=uniform_centres(91, 5), bin_width=15.6, spatial=p.spatial, pole=p.pole, delay=p.delay,
+            p=p.p, noise=p.noise))
     proc = scen.process
-    c = proc.knots
-    n_local = Nominal(np.asarray(proc.centres), proc.bin_width, proc.delay, proc.p).n_local
-    print(f"truth: f {proc.pole:.4f}, g_near {c[0] + 2 * np.sum(c[1:n_local]):.3f}")
+    radius = nominal_of(proc).local_radius
+    g_true = np.exp(spatial_summary(types.SimpleNamespace(c=proc.knots), radius)[0])
+    print(f"truth: f {proc.pole:.4f}, g_near {g_true:.3f} (radius {radius:g} bins)")
     print("seed  way            f train  f after   g train  g after  shift (training sds)")
     shifts = {w: [] for w in WAYS}
     for seed in args.seeds:

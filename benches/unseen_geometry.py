@@ -29,11 +29,13 @@ from cdmpm.study import evaluate
 CASES = ("no_change", "noise_change", "gain_x1.5", "width_x1.5", "time_constant_x2", "delay_plus_1")
 VARIANTS = {
     "default": {},
-    "0.4 (a part one vote short held)": {"votes": VoteRule(holdoff_started=True)},
+    "0.5 (radius of twice the spacing)": {"local_radius": "zones"},
+    "0.4 (a part one vote short held)": {"votes": VoteRule(holdoff_started=True), "local_radius": "zones"},
     "leave one window out": {"detector": PartDetector(n_folds=None)},
     "0.3 (no covariates, hold-off 6)": {"features": {"spatial": SpatialFeatures(given_temporal=False)},
                                         "votes": VoteRule(noise_holdoff=6, holdoff_raised=True,
-                                                          holdoff_started=True)},
+                                                          holdoff_started=True),
+                                        "local_radius": "zones"},
 }
 
 

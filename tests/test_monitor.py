@@ -326,7 +326,7 @@ def test_a_format_2_summary_monitor_loads_with_the_features_it_was_fitted_on(exa
     assert mon._setup().features["temporal"].kind == "summary"  # the default
     js, _ = mon.save(tmp_path / "m")
     doc = json.loads(js.read_text())
-    assert doc["version"] == 5
+    assert doc["version"] == cdmpm.persist.FORMAT_VERSION
     doc["version"] = 2
     js.write_text(json.dumps(doc))
     back = MismatchMonitor.load(tmp_path / "m")
@@ -707,3 +707,66 @@ def test_the_window_statistics_from_the_core_are_numpys():
         assert n == int(np.sum(np.all(np.isfinite(y[:, bins]), axis=1)))
     with pytest.raises(cdmpm.DimensionError, match="two-dimensional"):
         output_variance(np.ones(5))
+
+
+def test_the_spatial_summary_moves_smoothly_with_its_radius():
+    """An integer radius sums the knots 0 .. r - 1 (twice each but the centre's); a fractional one weights the
+    boundary knot by the fraction of it within the radius, so the sums move continuously with it."""
+    from types import SimpleNamespace
+
+    from cdmpm.features import spatial_summary
+
+    c = np.linspace(1.0, 0.1, 30)
+    est = SimpleNamespace(c=c)
+    near, far = np.exp(spatial_summary(est, 6))
+    assert near == pytest.approx(c[0] + 2 * c[1:6].sum(), rel=1e-15)
+    assert far == pytest.approx(c[0] + 2 * c[1:12].sum(), rel=1e-15)
+    near_half = np.exp(spatial_summary(est, 6.5)[0])
+    assert near_half == pytest.approx(c[0] + 2 * c[1:6].sum() + c[6], rel=1e-15)  # half of 2 c_6
+    sums = [np.exp(spatial_summary(est, r)[0]) for r in np.linspace(5.0, 7.0, 41)]
+    assert np.all(np.diff(sums) > 0) and np.max(np.diff(sums)) < 2 * c[5] * 0.05 + 1e-12
+    assert np.exp(spatial_summary(est, 100.0)[0]) == pytest.approx(c[0] + 2 * c[1:].sum(), rel=1e-15)
+
+
+def test_the_response_radius_is_set_by_the_response_not_the_actuator_spacing():
+    """1.5 half-widths at half maximum of the response, in whole bins: Example 2's response gives 6 bins, the
+    same response on bins half as wide 12, a response 1.5 times wider 9; the 91-zone machine's narrower response
+    (180 mm on 15 mm bins, 5.1 bins per zone, so twice the spacing is 10) gives 6."""
+    from cdmpm.features import response_radius
+
+    s = cdmpm.CDProcess.paper_example().spatial
+    bw = cdmpm.CDProcess.paper_example().bin_width
+    assert response_radius([s.as_array()], bw, 30) == 6.0
+    assert response_radius([s.as_array()], bw / 2, 60) == 12.0
+    assert response_radius([s.replace(width=s.width * 1.5).as_array()], bw, 30) == 9.0
+    narrow = cdmpm.SpatialParams(s.gain, 180.0, s.divergence, s.attenuation)
+    assert response_radius([narrow.as_array()], 15.0, 30) == 6.0
+    # The median of the windows' fits; rows that are not finite are left out; none at all gives NaN.
+    rows = np.array([s.as_array(), s.replace(width=s.width * 1.5).as_array(), s.as_array(), np.full(4, np.nan)])
+    assert response_radius(rows, bw, 30) == 6.0
+    assert np.isnan(response_radius(np.full((3, 4), np.nan), bw, 30))
+
+
+def test_the_monitor_fits_its_spatial_radius_and_a_format_5_file_keeps_the_zone_rule(example2, tmp_path):
+    """``local_radius="response"`` (default) is fitted from the training windows' response and saved; a number is
+    used as given; a file of format 5 or earlier loads with ``"zones"``, the actuator-spacing rule it was fitted
+    with."""
+    scen, sim, mon, _ = example2
+    assert mon.local_radius == "response" and mon.local_radius_ == 6.0  # Example 2: as the zone rule
+    js, _ = mon.save(tmp_path / "m")
+    back = MismatchMonitor.load(tmp_path / "m")
+    assert back.local_radius == "response" and back.local_radius_ == mon.local_radius_
+    assert back._setup().nominal.local_radius == 6.0
+    doc = json.loads(js.read_text())
+    del doc["params"]["local_radius"], doc["fitted"]["local_radius"]
+    doc["version"] = 5
+    js.write_text(json.dumps(doc))
+    old = MismatchMonitor.load(tmp_path / "m")
+    assert old.local_radius == "zones" and old.local_radius_ == 6.0
+    a, b = scen.training
+    fixed = make_monitor(scen.process, local_radius=4.5).fit(sim.y[a:b], sim.u[a:b])
+    assert fixed.local_radius_ == 4.5 and fixed.detectors_["spatial"].model_.mean[0] < mon.detectors_[
+        "spatial"].model_.mean[0]  # a smaller radius sums fewer knots of the main lobe
+    for bad, exc in (("wide", cdmpm.errors.ParameterError), (0, cdmpm.errors.ParameterError), (None, TypeError)):
+        with pytest.raises(exc, match="local_radius"):
+            make_monitor(scen.process, local_radius=bad).fit(sim.y[a:b], sim.u[a:b])

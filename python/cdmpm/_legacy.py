@@ -103,3 +103,12 @@ def upgrade_v4(doc: dict) -> dict:
     doc = copy.deepcopy(doc)
     doc["params"]["votes"]["holdoff_started"] = True
     return doc
+
+
+def upgrade_v5(doc: dict) -> dict:
+    """The document of format 6 for one of format 5 (or earlier, upgraded): its spatial summary's radius was twice
+    the actuator spacing (``MismatchMonitor(local_radius="zones")``), which the loaded monitor keeps."""
+    doc = copy.deepcopy(doc)
+    doc["params"]["local_radius"] = "zones"
+    doc["fitted"]["local_radius"] = None
+    return doc

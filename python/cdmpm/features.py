@@ -27,6 +27,7 @@ import numpy as np
 from ._params import ParamsMixin
 from ._validate import check_int
 from .errors import DataError, DimensionError, ParameterError
+from .model import SpatialParams, spatial_response
 
 __all__ = [
     "FEATURE_PARTS",
@@ -228,10 +229,11 @@ def temporal_lag_ratio(res) -> np.ndarray:
     return np.array([_logit_pole(res), ir[d] / ir[d + 1] if ir[d + 1] != 0 else np.nan])
 
 
-def spatial_summary(res, n_local: int) -> np.ndarray:
-    """``[log g_near, log g_far]``: the logarithms of the steady-state response summed over the bins within
-    ``n_local - 1`` and within ``2 n_local - 1`` of an actuator's centre (``c_0 + 2 (c_1 + ... + c_(k-1))``,
-    SPEC's knots ``c`` after step 6).
+def spatial_summary(res, radius: float) -> np.ndarray:
+    """``[log g_near, log g_far]``: the logarithms of the steady-state response summed over the bins closer than
+    ``radius`` and ``2 radius`` to an actuator's centre, SPEC's knots ``c`` after step 6: ``c_0 + 2 (c_1 + ... +
+    c_(K-1)) + 2 (r - K) c_K`` with ``K = floor(r)`` (the knot at the boundary weighted by the fraction of it
+    within ``r``, so the sums move smoothly with the radius; an integer ``r`` sums the knots ``0 .. r - 1``).
 
     A gain change moves both alike; a wider (or narrower) response moves the far sum against the near one. Sums
     of knots average out the knot-to-knot noise of a closed-loop window, and neither leans on the four-parameter
@@ -239,14 +241,51 @@ def spatial_summary(res, n_local: int) -> np.ndarray:
     """
     c = np.asarray(res.c, dtype=float)
     out = []
-    for k in (n_local, 2 * n_local):
-        k = int(min(max(k, 1), c.size))
+    for r in (float(radius), 2.0 * float(radius)):
+        k = int(min(max(np.floor(r), 1), c.size))
         total = c[0] + 2.0 * np.sum(c[1:k])
+        frac = r - k
+        if 0.0 < frac and k < c.size:
+            total += 2.0 * frac * c[k]
         out.append(np.log(total) if total > 0 else np.nan)
     return np.array(out)
 
 
-def spatial_features(res, kind: str = "nonparametric", *, n_local: int = 6) -> np.ndarray:
+#: The near sum's radius in half-widths at half maximum of the response (``MismatchMonitor(local_radius=
+#: "response")``; the far sum's is twice it): about where the main lobe has fallen to a fifth of its peak.
+RADIUS_PER_HALF_WIDTH = 1.5
+
+
+def response_radius(spatial, bin_width: float, p: int) -> float:
+    """The spatial summary's radius (bins) for the response of the training windows: ``RADIUS_PER_HALF_WIDTH``
+    half-widths at half maximum of the step-7 response at the median of their ``theta_S`` (rows of ``spatial``,
+    shape ``(n, 4)``; rows that are not finite are left out), rounded to whole bins and at least 2.
+
+    The response's own extent, not the actuator spacing, is what separates the knots that carry its gain from
+    those that are mostly noise; the parametric fit's median reads the half-width to about 3 % on the condition
+    grid. Whole bins, because the median's error then moves the radius of few runs, and those by a whole knot
+    (measured against the unrounded radius in docs/monitoring.md). NaN when no row is finite or the response has
+    no half maximum within its ``p`` knots.
+    """
+    S = np.asarray(spatial, dtype=float).reshape(-1, 4)
+    S = S[np.all(np.isfinite(S), axis=1)]
+    if S.shape[0] == 0:
+        return float("nan")
+    med = np.median(S, axis=0)
+    if not (med[0] != 0 and med[1] > 0):
+        return float("nan")
+    params = SpatialParams(abs(float(med[0])), float(med[1]), float(med[2]), float(med[3]))
+    x = np.linspace(0.0, (int(p) - 1) * float(bin_width), 40 * int(p))
+    b = spatial_response(x, params) / spatial_response(0.0, params)
+    below = np.flatnonzero(b < 0.5)
+    if below.size == 0 or below[0] == 0:
+        return float("nan")
+    i = int(below[0])
+    half = x[i - 1] + (b[i - 1] - 0.5) / (b[i - 1] - b[i]) * (x[i] - x[i - 1])  # (linear between grid points)
+    return float(max(2, round(RADIUS_PER_HALF_WIDTH * half / float(bin_width))))
+
+
+def spatial_features(res, kind: str = "nonparametric", *, radius: float = 6) -> np.ndarray:
     """Spatial feature vector: ``"summary"``, :func:`spatial_summary` (2 values), or the steady-state response at
     the knots, shape (p,).
 
@@ -255,7 +294,7 @@ def spatial_features(res, kind: str = "nonparametric", *, n_local: int = 6) -> n
     not lean on the first-order fit (so a temporal mismatch moves it less).
     """
     if kind == "summary":
-        return spatial_summary(res, n_local)
+        return spatial_summary(res, radius)
     if kind == "rescaled":
         return np.asarray(res.c, dtype=float).copy()
     if kind == "nonparametric":
@@ -299,13 +338,18 @@ class Nominal:
     bin_width: float
     delay: int
     p: int
+    radius: float | None = None
 
     @property
-    def n_local(self) -> int:
-        """Bins within about two zones of a centre (twice the median actuator spacing, at least 2)."""
+    def local_radius(self) -> float:
+        """The spatial summary's radius in bins (:func:`spatial_summary`): ``radius`` (the training windows'
+        response, :func:`response_radius`) or, when None, twice the median actuator spacing rounded to whole bins
+        (at least 2; about two zones of a centre: the rule of saved formats up to 5)."""
+        if self.radius is not None:
+            return float(self.radius)
         c = np.asarray(self.centres, dtype=float)
         spacing = float(np.median(np.abs(np.diff(c)))) if c.size > 1 else 1.0
-        return max(2, int(round(2.0 * spacing)))
+        return float(max(2, int(round(2.0 * spacing))))
 
 
 class FeatureMap(ParamsMixin, abc.ABC):
@@ -400,7 +444,7 @@ class TemporalFeatures(FeatureMap):
 
     def __call__(self, est, nominal) -> np.ndarray:
         x = temporal_features(est, int(self.n_lags), self.kind, n_nonparametric=int(self.n_nonparametric))
-        return np.concatenate([x, spatial_summary(est, nominal.n_local)]) if self.given_spatial else x
+        return np.concatenate([x, spatial_summary(est, nominal.local_radius)]) if self.given_spatial else x
 
     def standard_errors(self, est, nominal) -> np.ndarray:
         """``"summary"`` and ``"pole"``: ``f_se / (f (1 - f))`` (the delta method for ``logit f``) and
@@ -418,8 +462,8 @@ class SpatialFeatures(FeatureMap):
     Parameters
     ----------
     kind : {"summary", "nonparametric", "rescaled"}
-        Default ``"summary"``: the log gains within about two and four zones of a centre (``n_local`` of the
-        nominal model, twice the actuator spacing in bins).
+        Default ``"summary"``: the log gains within the monitor's ``local_radius`` of a centre and within twice it
+        (:attr:`Nominal.local_radius`; by default 1.5 half-widths of the training windows' response).
     given_temporal : bool
         Append the temporal summary ``[logit f, first-lag share]`` (:func:`temporal_summary`) as covariates that
         the detector conditions on (:meth:`n_covariates`). A window's steady-state gains are its step-5 gain
@@ -449,7 +493,7 @@ class SpatialFeatures(FeatureMap):
         return 2 if self.given_temporal else 0
 
     def __call__(self, est, nominal) -> np.ndarray:
-        x = spatial_features(est, self.kind, n_local=nominal.n_local)
+        x = spatial_features(est, self.kind, radius=nominal.local_radius)
         return np.concatenate([x, temporal_summary(est)]) if self.given_temporal else x
 
 

@@ -18,6 +18,7 @@ The measurements behind each default, on the condition grid of SPEC section 5, a
 from __future__ import annotations
 
 import copy
+import dataclasses
 import itertools
 import warnings
 
@@ -29,7 +30,7 @@ from ._params import ParamsMixin
 from ._validate import as_float_vector, check_int, check_positive, scan_pair
 from .detectors import PartDetector, window_correlation, window_rate
 from .errors import DataError, DimensionError, ParameterError
-from .features import FEATURE_PARTS, FeatureMap, Nominal, WindowEstimate, default_features
+from .features import FEATURE_PARTS, FeatureMap, Nominal, WindowEstimate, default_features, response_radius
 from .features import output_variance as _output_variance
 from .report import MonitorReport, verdict_of
 from .stream import StreamState, as_block, timestamps
@@ -41,8 +42,22 @@ __all__ = ["MismatchMonitor", "StreamState"]
 _FORMAT = "cdmpm.MismatchMonitor"
 _FORMAT_VERSION = 2
 _MIN_TRAINING_WINDOWS = 3
+#: What sets the spatial summary's radius (``MismatchMonitor(local_radius=)``), besides a number of bins.
+LOCAL_RADII = ("response", "zones")
 #: Windows per block of a report built as the rows arrive (``score(client=)``).
 _REPORT_BLOCK = 1024
+
+
+def _radius_of(mon) -> float | None:
+    """The spatial summary's radius of a monitor's setup: its fitted one, or the one ``local_radius`` sets (None:
+    the actuator-spacing rule, which ``"response"`` also uses until the monitor is fitted)."""
+    r = mon.local_radius
+    if isinstance(r, str):
+        if r not in LOCAL_RADII:
+            raise ParameterError(f"local_radius must be one of {LOCAL_RADII} or a number of bins > 0, got {r!r}")
+        fitted = getattr(mon, "local_radius_", None)
+        return float(fitted) if (r == "response" and fitted is not None) else None
+    return check_positive(r, "local_radius")
 
 
 class _Setup:
@@ -57,7 +72,8 @@ class _Setup:
             raise ParameterError(f"identifier must be a cdmpm.WindowIdentifier, got {type(mon.identifier).__name__}")
         self.identifier.check()
         self.nominal = Nominal(centres, check_positive(mon.bin_width, "bin_width"),
-                               check_int(mon.delay, "delay", minimum=1), int(self.identifier.p))
+                               check_int(mon.delay, "delay", minimum=1), int(self.identifier.p),
+                               _radius_of(mon))
         self.features = _features_of(mon.features)
         for f in self.features.values():
             f.check(self.nominal)
@@ -171,6 +187,14 @@ class MismatchMonitor(ParamsMixin):
         Threads that identify the windows of :meth:`fit` and :meth:`score` (and of a block given to
         :meth:`update`): None or -1 for every core, 1 for serial, -2 for all but one. The windows are
         independent and the rest runs in time order, so the report is the same bit for bit for any value.
+    local_radius : {"response", "zones"} or float
+        The radius (bins) of the spatial summary's near sum; the far sum's is twice it
+        (:func:`cdmpm.features.spatial_summary`). ``"response"`` (default): 1.5 half-widths at half maximum of
+        the response the training windows identify (:func:`cdmpm.features.response_radius`, fitted as
+        ``local_radius_``; twice the actuator spacing if it has no half maximum); ``"zones"``: twice the median
+        actuator spacing rounded to whole bins (the rule of saved formats up to 5); a number: that radius. The
+        response's extent, not the actuator spacing, separates the knots that carry its gain from those that
+        are mostly noise (docs/monitoring.md).
     **deprecated
         The first release's flat keyword arguments (``na``, ``n_recent``, ``alpha``, ...), mapped to the parts
         with a DeprecationWarning (:data:`DEPRECATED`).
@@ -188,6 +212,8 @@ class MismatchMonitor(ParamsMixin):
     n_train_windows_ : int
         Identifiable training windows.
     n_bins_ : int
+    local_radius_ : float
+        The spatial summary's radius the monitor was fitted with (bins).
     training_report_ : MonitorReport
         The training windows scored by the fitted monitor.
     state_ : StreamState
@@ -195,7 +221,7 @@ class MismatchMonitor(ParamsMixin):
     """
 
     _PARAMS = ("centres", "bin_width", "delay", "window", "step", "identifier", "features", "detector", "votes",
-               "n_jobs")
+               "n_jobs", "local_radius")
     # The parts that get_params(deep=True) and set_params reach, and what None stands for.
     _PARTS = {
         "identifier": lambda v: WindowIdentifier() if v is None else v,
@@ -205,7 +231,7 @@ class MismatchMonitor(ParamsMixin):
     }
 
     def __init__(self, *, centres, bin_width, delay=2, window=400, step=100, identifier=None, features=None,
-                 detector=None, votes=None, n_jobs=None, **deprecated):
+                 detector=None, votes=None, n_jobs=None, local_radius="response", **deprecated):
         self.centres = centres
         self.bin_width = bin_width
         self.delay = delay
@@ -216,6 +242,7 @@ class MismatchMonitor(ParamsMixin):
         self.detector = detector
         self.votes = votes
         self.n_jobs = n_jobs
+        self.local_radius = local_radius
         if isinstance(detector, str):  # the first release's detector="gaussian" | "svm"
             self.detector = None
             deprecated = {**deprecated, "detector": detector}
@@ -314,6 +341,10 @@ class MismatchMonitor(ParamsMixin):
         if len(ok) < _MIN_TRAINING_WINDOWS:
             raise DataError(f"y_train gave {len(ok)} identifiable windows of {len(rows)}; the monitor needs at "
                             f"least {_MIN_TRAINING_WINDOWS} (more training data, or data with more excitation)")
+        if self.local_radius == "response":
+            radius = response_radius([r["estimate"].spatial for r in ok], setup.nominal.bin_width, setup.nominal.p)
+            setup.nominal = dataclasses.replace(setup.nominal, radius=radius if np.isfinite(radius) else None)
+        self.local_radius_ = setup.nominal.local_radius
         feats = [self._inputs(r["estimate"], self._features(r["estimate"], setup), setup) for r in ok]
         rule = setup.votes
         self.detectors_ = {}

@@ -23,15 +23,17 @@ from .votes import VoteRule, VoteState
 from .windows import WindowIdentifier
 
 FORMAT = "cdmpm.MismatchMonitor"
-FORMAT_VERSION = 5
+FORMAT_VERSION = 6
 # Version 3: the temporal kind "summary" is [logit f, first-lag share]; what versions 1 and 2 saved as "summary"
 # (and fitted their detectors on) is now "lag_ratio", and they load as that. Version 4: the spatial part's features
 # end with the temporal summary as covariates by default (SpatialFeatures(given_temporal=True)), the default
 # noise hold-off is 2 windows shorter and does not hold a raised alarm; earlier versions load with
 # given_temporal=False, their hold-off's length and holdoff_raised=True (cdmpm._legacy.upgrade_v3). Version 5: the
 # hold-off leaves a part one vote short of its alarm voting; earlier versions load with holdoff_started=True
-# (cdmpm._legacy.upgrade_v4).
-_READS = (1, 2, 3, 4, FORMAT_VERSION)
+# (cdmpm._legacy.upgrade_v4). Version 6: the spatial summary's radius follows the training windows' response
+# (MismatchMonitor(local_radius="response"), the fitted radius saved); earlier versions load with "zones", the
+# actuator-spacing rule they were fitted with (cdmpm._legacy.upgrade_v5).
+_READS = (1, 2, 3, 4, 5, FORMAT_VERSION)
 
 
 def save(mon, path, *, overwrite: bool = False) -> tuple:
@@ -53,12 +55,14 @@ def save(mon, path, *, overwrite: bool = False) -> tuple:
             "detector": {part: d.get_params() for part, d in setup.detectors.items()},
             "votes": setup.votes.get_params(),
             "n_jobs": None if mon.n_jobs is None else int(mon.n_jobs),
+            "local_radius": mon.local_radius if isinstance(mon.local_radius, str) else float(mon.local_radius),
         },
         "identifier": ident_doc,
         "fitted": {
             "variance_train": mon.variance_train_,
             "n_train_windows": mon.n_train_windows_,
             "n_bins": mon.n_bins_,
+            "local_radius": float(mon.local_radius_),
             "calibration": {part: None if d.calibration_ is None else d.calibration_.to_dict()
                             for part, d in mon.detectors_.items()},
         },
@@ -103,6 +107,8 @@ def load(cls, path):
             doc = _legacy.upgrade_v3(doc)
         if version < 5:
             doc = _legacy.upgrade_v4(doc)
+        if version < 6:
+            doc = _legacy.upgrade_v5(doc)
         return _load_v2(cls, doc, arrays, js, nz)
     except (KeyError, TypeError, ValueError, AttributeError, IndexError) as exc:
         if isinstance(exc, (DataError, ParameterError, DimensionError)):
@@ -113,7 +119,7 @@ def load(cls, path):
 def _load_v2(cls, doc, arrays, js, nz):
     params = doc["params"]
     unknown = set(params) - {"bin_width", "delay", "window", "step", "features", "detector", "votes",
-                           "n_jobs"}
+                           "n_jobs", "local_radius"}
     if unknown:
         raise DataError(f"unknown parameters {sorted(unknown)}")
     features = {}
@@ -129,9 +135,13 @@ def _load_v2(cls, doc, arrays, js, nz):
     mon = cls(centres=arrays["centres"], bin_width=params["bin_width"], delay=params["delay"],
               window=params["window"], step=params["step"], identifier=copy.deepcopy(identifier),
               features=features, detector=detector, votes=VoteRule(**params["votes"]),
-              n_jobs=params.get("n_jobs"))  # files of 0.2.0 have no n_jobs
-    setup = mon._setup()
+              n_jobs=params.get("n_jobs"),  # files of 0.2.0 have no n_jobs
+              local_radius=params["local_radius"])
     fitted = doc["fitted"]
+    if fitted["local_radius"] is not None:
+        mon.local_radius_ = check_positive(fitted["local_radius"], "fitted.local_radius")
+    setup = mon._setup()  # (with the fitted radius)
+    mon.local_radius_ = setup.nominal.local_radius
     mon.identifier_ = identifier
     mon.variance_train_ = check_positive(fitted["variance_train"], "fitted.variance_train")
     mon.n_train_windows_ = check_int(fitted["n_train_windows"], "fitted.n_train_windows", minimum=1)
