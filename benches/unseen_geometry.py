@@ -1,7 +1,7 @@
 """The monitor on a geometry the condition grid does not hold: a real machine's non-integer mapping.
 
     python benches/unseen_geometry.py --n-seeds 10 --jobs 2 [--first-seed 20] [--cases no_change gain_x1.5] \
-        [--cache .cache/unseen_geometry]
+        [--cache .cache/unseen_geometry] [--local-radius 5 6 7]
 
 466 bins of 15 mm, 91 zones of 78 mm, the sheet 1.5 % narrower at the scanner (benches/alignment_real_machine.py's
 plant: Example 1's gain, divergence, attenuation and pole with a 180 mm width), the reference condition's noise
@@ -49,14 +49,14 @@ def scenario(case: str) -> Scenario:
 def one(job: tuple) -> list:
     """Every case of one seed: identified (the cache's windows, or identified now: ``no_change`` first, whose
     windows before the change the other cases reuse), then scored by each variant."""
-    seed, cases, cache = job
+    seed, cases, cache, variants = job
     path = lambda c: pathlib.Path(cache) / c / f"seed{seed:03d}.npz"  # noqa: E731
     base = grid.identify_run(scenario("no_change"), seed, path("no_change"), n_jobs=1)
     out = []
     for case in cases:
         scen = scenario(case)
         rec = base if case == "no_change" else grid.identify_run(scen, seed, path(case), reuse=base, n_jobs=1)
-        for name, options in VARIANTS.items():
+        for name, options in variants.items():
             _, rep = grid.replay_run(scen, rec, options=copy.deepcopy(options))
             out.append({**evaluate(scen, rep), "variant": name, "seed": seed})
     return out
@@ -69,14 +69,17 @@ def main(argv=None) -> int:
     ap.add_argument("--cases", nargs="+", default=list(CASES), choices=list(CASES))
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--cache", default=".cache/unseen_geometry", help="folder of the identified runs")
+    ap.add_argument("--local-radius", type=float, nargs="+", default=[], metavar="BINS",
+                    help="also score the default with each of these fixed spatial radii")
     args = ap.parse_args(argv)
     seeds = range(args.first_seed, args.first_seed + args.n_seeds)
-    jobs = [(s, args.cases, args.cache) for s in seeds]
+    variants = {**VARIANTS, **{f"radius {r:g} bins": {"local_radius": r} for r in args.local_radius}}
+    jobs = [(s, args.cases, args.cache, variants) for s in seeds]
     with mp.get_context("forkserver").Pool(args.jobs) as pool:
         res = [r for rs in pool.map(one, jobs, chunksize=1) for r in rs]
     print("case             variant                            false proc   detected (lowest)   wrong part")
     for case in args.cases:
-        for name in VARIANTS:
+        for name in variants:
             rs = [r for r in res if r["scenario"] == case and r["variant"] == name]
             process_parts = [p for p in rs[0]["parts"] if p != "noise"]
             false = np.mean([max(r["parts"][p]["alarm_pre"] for p in process_parts) for r in rs])

@@ -68,6 +68,21 @@ def test_monitor_command_with_a_longer_alignment_window(data_files, tmp_path, ca
     assert "alignment_window" in capsys.readouterr().err
 
 
+def test_monitor_command_sets_the_spatial_radius(data_files, tmp_path, capsys):
+    base = ["monitor", "--train", str(data_files / "train.npz"), "--data", str(data_files / "test.npz"),
+            "-o", str(tmp_path / "rep.csv"), "--quiet", "--overwrite"]
+    assert main(base + ["--save-monitor", str(tmp_path / "mon"), "--local-radius", "4.5"]) == 0
+    mon = cdmpm.MismatchMonitor.load(tmp_path / "mon")
+    assert mon.local_radius == 4.5 and mon.local_radius_ == 4.5
+    assert main(base + ["--save-monitor", str(tmp_path / "zones"), "--local-radius", "zones"]) == 0
+    assert cdmpm.MismatchMonitor.load(tmp_path / "zones").local_radius_ == 6.0  # twice Example 1's 3-bin spacing
+    with pytest.raises(SystemExit):
+        main(base + ["--local-radius", "wide"])
+    assert "--local-radius" in capsys.readouterr().err
+    assert main(base + ["--local-radius", "-1"]) == 2
+    assert "local_radius" in capsys.readouterr().err
+
+
 def test_monitor_command_bad_file(tmp_path, capsys):
     assert main(["monitor", "--train", str(tmp_path / "no.npz"), "--data", str(tmp_path / "no.npz"),
                  "--out", str(tmp_path)]) == 2

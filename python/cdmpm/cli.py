@@ -129,7 +129,7 @@ def cmd_monitor(args) -> int:
     mon = MismatchMonitor(centres=train.centres, bin_width=train.bin_width, delay=args.delay, window=args.window,
                           step=args.step, identifier=WindowIdentifier(valid_bins=train.valid_bins,
                                                                       alignment_window=args.alignment_window),
-                          features=_alignment_part(args))
+                          features=_alignment_part(args), local_radius=args.local_radius)
     mon.fit(train.y, train.u, progress=not args.quiet)
     rep = mon.score(data.y, data.u, progress=not args.quiet)
     csv_path.parent.mkdir(parents=True, exist_ok=True)
@@ -154,6 +154,16 @@ def _calibration_line(calibration: dict) -> str:
     windows = ", ".join(f"{part} {c['target_rate']:.3f}" for part, c in calibration.items() if c is not None)
     return (f"alarm thresholds calibrated for {cals[0]['alarm_rate']:.1%} false alarms per part on normal windows "
             f"(per-window rate {windows})")
+
+
+def _local_radius(text: str):
+    """``--local-radius``: a rule's name or a number of bins (the monitor checks it)."""
+    if text in ("response", "zones"):
+        return text
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected 'response', 'zones' or a number of bins, got {text!r}") from None
 
 
 def _alignment_part(args):
@@ -412,6 +422,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--alignment-window", type=int, metavar="SCANS",
                    help="scans the mapping estimate reads, ending with each window's last (at least --window; "
                         "implies --alignment; default: the window itself; docs/alignment.md)")
+    p.add_argument("--local-radius", type=_local_radius, default="response", metavar="RADIUS",
+                   help="the spatial summary's radius: 'response' (default: 1.5 half-widths of the training "
+                        "windows' response), 'zones' (twice the actuator spacing) or a number of bins")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_monitor)
 
