@@ -1,7 +1,7 @@
 """The monitor on a geometry the condition grid does not hold: a real machine's non-integer mapping.
 
     python benches/unseen_geometry.py --n-seeds 10 --jobs 2 [--first-seed 20] [--cases no_change gain_x1.5] \
-        [--cache .cache/unseen_geometry] [--local-radius 5 6 7]
+        [--cache .cache/unseen_geometry] [--local-radius 5 6 7] [--machine wide-zone]
 
 466 bins of 15 mm, 91 zones of 78 mm, the sheet 1.5 % narrower at the scanner (benches/alignment_real_machine.py's
 plant: Example 1's gain, divergence, attenuation and pole with a 180 mm width), the reference condition's noise
@@ -10,7 +10,8 @@ identified once (and kept in the cache folder, as the grid's runs are: :func:`cd
 scored by each monitor variant below (the detection stage only, as `cdmpm study --grid --cached-only` does), so
 the variants see the same windows. Prints, per case and variant, the mean over seeds of
 the false process alarms before the change, the changed part's alarm rate in the settled windows (lowest seed),
-and the alarms on process parts that did not change.
+and the alarms on process parts that did not change. ``--machine wide-zone``: a second geometry, 600 bins of 10 mm
+and 60 zones of 100 mm with a 200 mm response (:func:`wide_zones`).
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ import copy
 import multiprocessing as mp
 import pathlib
 
+import cdmpm
 import numpy as np
 from alignment_real_machine import process  # the same machine (benches/ is on the path)
 from cdmpm import PartDetector, SpatialFeatures, VoteRule, grid, scenarios
@@ -39,9 +41,23 @@ VARIANTS = {
 }
 
 
-def scenario(case: str) -> Scenario:
+def wide_zones() -> cdmpm.CDProcess:
+    """600 bins of 10 mm, 60 zones of 100 mm with 1 % shrinkage, a 200 mm response: 10 bins per zone and a
+    response of half maximum at about 6 bins, where twice the spacing (20 bins) reaches past its first zero."""
+    base = cdmpm.CDProcess.paper_example()
+    s = base.spatial
+    return cdmpm.CDProcess(n_bins=600, centres=cdmpm.zone_centres(60, 100.0, 10.0, shrinkage=0.01), bin_width=10.0,
+                           spatial=cdmpm.SpatialParams(s.gain, 200.0, s.divergence, s.attenuation), pole=base.pole,
+                           delay=2, p=30, noise=scenarios.scenario_matrix()["no_change"].noise)
+
+
+MACHINES = {"91-zone": (process, "a 466-bin, 91-zone machine"), "wide-zone": (wide_zones, "a 600-bin, 60-zone machine")}
+
+
+def scenario(case: str, machine: str = "91-zone") -> Scenario:
     matrix = scenarios.scenario_matrix()[case]
-    return Scenario(name=case, description=f"{matrix.description} on a 466-bin, 91-zone machine", process=process(),
+    make, text = MACHINES[machine]
+    return Scenario(name=case, description=f"{matrix.description} on {text}", process=make(),
                     n_samples=matrix.n_samples, warmup=matrix.warmup, controller=matrix.controller,
                     changes=matrix.changes, training=matrix.training)
 
@@ -49,12 +65,12 @@ def scenario(case: str) -> Scenario:
 def one(job: tuple) -> list:
     """Every case of one seed: identified (the cache's windows, or identified now: ``no_change`` first, whose
     windows before the change the other cases reuse), then scored by each variant."""
-    seed, cases, cache, variants = job
+    seed, cases, cache, variants, machine = job
     path = lambda c: pathlib.Path(cache) / c / f"seed{seed:03d}.npz"  # noqa: E731
-    base = grid.identify_run(scenario("no_change"), seed, path("no_change"), n_jobs=1)
+    base = grid.identify_run(scenario("no_change", machine), seed, path("no_change"), n_jobs=1)
     out = []
     for case in cases:
-        scen = scenario(case)
+        scen = scenario(case, machine)
         rec = base if case == "no_change" else grid.identify_run(scen, seed, path(case), reuse=base, n_jobs=1)
         for name, options in variants.items():
             _, rep = grid.replay_run(scen, rec, options=copy.deepcopy(options))
@@ -68,13 +84,16 @@ def main(argv=None) -> int:
     ap.add_argument("--first-seed", type=int, default=0)
     ap.add_argument("--cases", nargs="+", default=list(CASES), choices=list(CASES))
     ap.add_argument("--jobs", type=int, default=2)
-    ap.add_argument("--cache", default=".cache/unseen_geometry", help="folder of the identified runs")
+    ap.add_argument("--machine", choices=list(MACHINES), default="91-zone")
+    ap.add_argument("--cache", help="folder of the identified runs (default .cache/unseen_geometry, with the machine "
+                                    "appended for another than the 91-zone one)")
     ap.add_argument("--local-radius", type=float, nargs="+", default=[], metavar="BINS",
                     help="also score the default with each of these fixed spatial radii")
     args = ap.parse_args(argv)
     seeds = range(args.first_seed, args.first_seed + args.n_seeds)
     variants = {**VARIANTS, **{f"radius {r:g} bins": {"local_radius": r} for r in args.local_radius}}
-    jobs = [(s, args.cases, args.cache, variants) for s in seeds]
+    cache = args.cache or ".cache/unseen_geometry" + ("" if args.machine == "91-zone" else f"_{args.machine}")
+    jobs = [(s, args.cases, cache, variants, args.machine) for s in seeds]
     with mp.get_context("forkserver").Pool(args.jobs) as pool:
         res = [r for rs in pool.map(one, jobs, chunksize=1) for r in rs]
     print("case             variant                            false proc   detected (lowest)   wrong part")

@@ -767,6 +767,10 @@ def test_the_monitor_fits_its_spatial_radius_and_a_format_5_file_keeps_the_zone_
     fixed = make_monitor(scen.process, local_radius=4.5).fit(sim.y[a:b], sim.u[a:b])
     assert fixed.local_radius_ == 4.5 and fixed.detectors_["spatial"].model_.mean[0] < mon.detectors_[
         "spatial"].model_.mean[0]  # a smaller radius sums fewer knots of the main lobe
+    # The detectors read features at the radius they were fitted with until the monitor is fitted again.
+    fixed.set_params(local_radius="zones")
+    assert fixed._setup().nominal.local_radius == 4.5
+    assert fixed.fit(sim.y[a:b], sim.u[a:b]).local_radius_ == 6.0
     for bad, exc in (("wide", cdmpm.errors.ParameterError), (0, cdmpm.errors.ParameterError), (None, TypeError)):
         with pytest.raises(exc, match="local_radius"):
             make_monitor(scen.process, local_radius=bad).fit(sim.y[a:b], sim.u[a:b])

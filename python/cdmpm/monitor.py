@@ -48,16 +48,22 @@ LOCAL_RADII = ("response", "zones")
 _REPORT_BLOCK = 1024
 
 
-def _radius_of(mon) -> float | None:
-    """The spatial summary's radius of a monitor's setup: its fitted one, or the one ``local_radius`` sets (None:
-    the actuator-spacing rule, which ``"response"`` also uses until the monitor is fitted)."""
-    r = mon.local_radius
+def _radius_rule(r) -> float | None:
+    """``local_radius`` checked: the number of bins it gives, or None for a rule's name."""
     if isinstance(r, str):
         if r not in LOCAL_RADII:
             raise ParameterError(f"local_radius must be one of {LOCAL_RADII} or a number of bins > 0, got {r!r}")
-        fitted = getattr(mon, "local_radius_", None)
-        return float(fitted) if (r == "response" and fitted is not None) else None
+        return None
     return check_positive(r, "local_radius")
+
+
+def _radius_of(mon) -> float | None:
+    """The spatial summary's radius of a monitor's setup: the one it was fitted with (the detectors read features
+    at that radius, whatever ``local_radius`` has been set to since), else the number ``local_radius`` gives
+    (None: the actuator-spacing rule)."""
+    rule = _radius_rule(mon.local_radius)
+    fitted = getattr(mon, "local_radius_", None)
+    return float(fitted) if fitted is not None else rule
 
 
 class _Setup:
@@ -194,7 +200,7 @@ class MismatchMonitor(ParamsMixin):
         ``local_radius_``; twice the actuator spacing if it has no half maximum); ``"zones"``: twice the median
         actuator spacing rounded to whole bins (the rule of saved formats up to 5); a number: that radius. The
         response's extent, not the actuator spacing, separates the knots that carry its gain from those that
-        are mostly noise (docs/monitoring.md).
+        are mostly noise (docs/monitoring.md). A change takes effect at the next :meth:`fit`.
     **deprecated
         The first release's flat keyword arguments (``na``, ``n_recent``, ``alpha``, ...), mapped to the parts
         with a DeprecationWarning (:data:`DEPRECATED`).
@@ -341,9 +347,11 @@ class MismatchMonitor(ParamsMixin):
         if len(ok) < _MIN_TRAINING_WINDOWS:
             raise DataError(f"y_train gave {len(ok)} identifiable windows of {len(rows)}; the monitor needs at "
                             f"least {_MIN_TRAINING_WINDOWS} (more training data, or data with more excitation)")
+        radius = _radius_rule(self.local_radius)
         if self.local_radius == "response":
-            radius = response_radius([r["estimate"].spatial for r in ok], setup.nominal.bin_width, setup.nominal.p)
-            setup.nominal = dataclasses.replace(setup.nominal, radius=radius if np.isfinite(radius) else None)
+            fitted = response_radius([r["estimate"].spatial for r in ok], setup.nominal.bin_width, setup.nominal.p)
+            radius = fitted if np.isfinite(fitted) else None
+        setup.nominal = dataclasses.replace(setup.nominal, radius=radius)
         self.local_radius_ = setup.nominal.local_radius
         feats = [self._inputs(r["estimate"], self._features(r["estimate"], setup), setup) for r in ok]
         rule = setup.votes
