@@ -2,13 +2,15 @@
 
     python benches/noise_change_bias.py --seeds 20 21 22 23 24 25 26 27 28 [--machine grid]
 
-The 466-bin, 91-zone machine of benches/unseen_geometry.py (``--machine grid``: the grid's reference condition;
+The 466-bin, 91-zone machine of benches/unseen_geometry.py (``--machine wide-zone``: its 600-bin, 60-zone one;
+``--machine grid``: the grid's reference condition;
 ``--machine uniform``: 91 zones of exactly 5 bins, 455 bins of 15.6 mm, the same response in mm),
 its ``noise_change`` case: Example 2's noise filter swapped for the low-pass one at scan 5000 over 300 scans, no
 process change. Every 200 scans a 400-scan window is identified in four ways:
 
 - ``monitor``: the monitor's default (:class:`cdmpm.WindowIdentifier`: the training period's operating point,
-  recentring, priors tuned per window, no pole jackknife);
+  recentring, priors tuned per window, no pole jackknife); ``monitor, plain LS`` and ``monitor, held priors``: the
+  same with ``priors="none"`` and ``priors="training"``;
 - ``window means``: :func:`cdmpm.identify`'s default (each window's own means removed, the pole jackknifed);
 - ``plain LS``: the same without the priors (``regularization="none"``);
 - ``nb = 100``: the same with twice the temporal FIR.
@@ -30,7 +32,7 @@ from cdmpm import CDProcess, WindowIdentifier, identify, scenarios, uniform_cent
 from cdmpm.features import Nominal, response_radius, spatial_summary
 from unseen_geometry import scenario  # the same machine (benches/ is on the path)
 
-WAYS = ("monitor", "window means", "plain LS", "nb = 100")
+WAYS = ("monitor", "monitor, plain LS", "monitor, held priors", "window means", "plain LS", "nb = 100")
 
 
 def nominal_of(proc) -> Nominal:
@@ -42,10 +44,11 @@ def nominal_of(proc) -> Nominal:
 def fits(sim, proc, way: str):
     nominal = nominal_of(proc)
     kw = dict(centres=proc.centres, bin_width=proc.bin_width, delay=proc.delay, p=proc.p)
-    ident = WindowIdentifier(p=proc.p).fit(sim.y[:4000], sim.u[:4000], nominal, window=400, step=100)
+    priors = {"monitor, plain LS": "none", "monitor, held priors": "training"}.get(way, "window")
+    ident = WindowIdentifier(p=proc.p, priors=priors).fit(sim.y[:4000], sim.u[:4000], nominal, window=400, step=100)
     for end in range(400, sim.y.shape[0] + 1, 200):
         y, u = sim.y[end - 400:end], sim.u[end - 400:end]
-        if way == "monitor":
+        if way.startswith("monitor"):
             res = ident.identify(y, u, nominal)
         elif way == "window means":
             res = identify(y, u, **kw)
@@ -59,10 +62,12 @@ def fits(sim, proc, way: str):
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=list(range(20, 29)))
-    ap.add_argument("--machine", choices=("91-zone", "uniform", "grid"), default="91-zone")
+    ap.add_argument("--machine", choices=("91-zone", "wide-zone", "uniform", "grid"), default="91-zone")
     args = ap.parse_args(argv)
-    scen = (scenario("noise_change") if args.machine != "grid"
-            else scenarios.condition_grid()["reference"]["noise_change"])
+    if args.machine == "grid":
+        scen = scenarios.condition_grid()["reference"]["noise_change"]
+    else:
+        scen = scenario("noise_change", "wide-zone" if args.machine == "wide-zone" else "91-zone")
     if args.machine == "uniform":
         p = scen.process
         scen = dataclasses.replace(scen, process=CDProcess(
@@ -82,10 +87,10 @@ def main(argv=None) -> int:
             lg = np.log(g)
             shift = (lg[after].mean() - lg[train].mean()) / lg[train].std(ddof=1)
             shifts[way].append(shift)
-            print(f"{seed:4d}  {way:13s}  {f[train].mean():7.4f}  {f[after].mean():7.4f}   {g[train].mean():7.3f}  "
+            print(f"{seed:4d}  {way:20s}  {f[train].mean():7.4f}  {f[after].mean():7.4f}   {g[train].mean():7.3f}  "
                   f"{g[after].mean():7.3f}  {shift:+6.2f}", flush=True)
     for way in WAYS:
-        print(f"median shift, {way:13s} {np.median(shifts[way]):+.2f} sds (from {min(shifts[way]):+.2f} to "
+        print(f"median shift, {way:20s} {np.median(shifts[way]):+.2f} sds (from {min(shifts[way]):+.2f} to "
               f"{max(shifts[way]):+.2f})")
     return 0
 
