@@ -1,7 +1,7 @@
 """The monitor on a geometry the condition grid does not hold: a real machine's non-integer mapping.
 
     python benches/unseen_geometry.py --n-seeds 10 --jobs 2 [--first-seed 20] [--cases no_change gain_x1.5] \
-        [--cache .cache/unseen_geometry] [--local-radius 5 6 7] [--machine wide-zone]
+        [--cache .cache/unseen_geometry] [--local-radius 5 6 7] [--machine wide-zone] [--priors none]
 
 466 bins of 15 mm, 91 zones of 78 mm, the sheet 1.5 % narrower at the scanner (benches/alignment_real_machine.py's
 plant: Example 1's gain, divergence, attenuation and pole with a 180 mm width), the reference condition's noise
@@ -65,13 +65,14 @@ def scenario(case: str, machine: str = "91-zone") -> Scenario:
 def one(job: tuple) -> list:
     """Every case of one seed: identified (the cache's windows, or identified now: ``no_change`` first, whose
     windows before the change the other cases reuse), then scored by each variant."""
-    seed, cases, cache, variants, machine = job
+    seed, cases, cache, variants, machine, opts = job
     path = lambda c: pathlib.Path(cache) / c / f"seed{seed:03d}.npz"  # noqa: E731
-    base = grid.identify_run(scenario("no_change", machine), seed, path("no_change"), n_jobs=1)
+    base = grid.identify_run(scenario("no_change", machine), seed, path("no_change"), n_jobs=1, identify_options=opts)
     out = []
     for case in cases:
         scen = scenario(case, machine)
-        rec = base if case == "no_change" else grid.identify_run(scen, seed, path(case), reuse=base, n_jobs=1)
+        rec = base if case == "no_change" else grid.identify_run(scen, seed, path(case), reuse=base, n_jobs=1,
+                                                                 identify_options=opts)
         for name, options in variants.items():
             _, rep = grid.replay_run(scen, rec, options=copy.deepcopy(options))
             out.append({**evaluate(scen, rep), "variant": name, "seed": seed})
@@ -87,13 +88,18 @@ def main(argv=None) -> int:
     ap.add_argument("--machine", choices=list(MACHINES), default="91-zone")
     ap.add_argument("--cache", help="folder of the identified runs (default .cache/unseen_geometry, with the machine "
                                     "appended for another than the 91-zone one)")
+    ap.add_argument("--priors", choices=("window", "training", "none"), default="window",
+                    help="WindowIdentifier(priors=) of the identification (another than the default gets its own "
+                         "cache folder)")
     ap.add_argument("--local-radius", type=float, nargs="+", default=[], metavar="BINS",
                     help="also score the default with each of these fixed spatial radii")
     args = ap.parse_args(argv)
     seeds = range(args.first_seed, args.first_seed + args.n_seeds)
     variants = {**VARIANTS, **{f"radius {r:g} bins": {"local_radius": r} for r in args.local_radius}}
-    cache = args.cache or ".cache/unseen_geometry" + ("" if args.machine == "91-zone" else f"_{args.machine}")
-    jobs = [(s, args.cases, cache, variants, args.machine) for s in seeds]
+    cache = args.cache or (".cache/unseen_geometry" + ("" if args.machine == "91-zone" else f"_{args.machine}")
+                           + ("" if args.priors == "window" else f"_priors-{args.priors}"))
+    opts = None if args.priors == "window" else {"priors": args.priors}
+    jobs = [(s, args.cases, cache, variants, args.machine, opts) for s in seeds]
     with mp.get_context("forkserver").Pool(args.jobs) as pool:
         res = [r for rs in pool.map(one, jobs, chunksize=1) for r in rs]
     print("case             variant                            false proc   detected (lowest)   wrong part")
