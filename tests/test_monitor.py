@@ -726,6 +726,11 @@ def test_the_spatial_summary_moves_smoothly_with_its_radius():
     sums = [np.exp(spatial_summary(est, r)[0]) for r in np.linspace(5.0, 7.0, 41)]
     assert np.all(np.diff(sums) > 0) and np.max(np.diff(sums)) < 2 * c[5] * 0.05 + 1e-12
     assert np.exp(spatial_summary(est, 100.0)[0]) == pytest.approx(c[0] + 2 * c[1:].sum(), rel=1e-15)
+    from cdmpm.features import spatial_features
+
+    with pytest.warns(DeprecationWarning, match="radius"):
+        old = spatial_features(est, "summary", n_local=6)  # the keyword's name before 0.6
+    np.testing.assert_array_equal(old, spatial_summary(est, 6))
 
 
 def test_the_response_radius_is_set_by_the_response_not_the_actuator_spacing():

@@ -285,14 +285,19 @@ def response_radius(spatial, bin_width: float, p: int) -> float:
     return float(max(2, round(RADIUS_PER_HALF_WIDTH * half / float(bin_width))))
 
 
-def spatial_features(res, kind: str = "nonparametric", *, radius: float = 6) -> np.ndarray:
-    """Spatial feature vector: ``"summary"``, :func:`spatial_summary` (2 values), or the steady-state response at
-    the knots, shape (p,).
+def spatial_features(res, kind: str = "nonparametric", *, radius: float = 6, n_local: int | None = None) -> np.ndarray:
+    """Spatial feature vector: ``"summary"``, :func:`spatial_summary` at ``radius`` bins (2 values), or the
+    steady-state response at the knots, shape (p,). (``n_local``: the name of ``radius`` before 0.6, deprecated.)
 
     ``"rescaled"``: ``c`` after step 6 (gain from the first-order fit of step 5); ``"nonparametric"``: the knots of
     the identified ARX-Hammerstein model times its steady-state temporal gain, ``c_als * B(1) / A(1)``, which does
     not lean on the first-order fit (so a temporal mismatch moves it less).
     """
+    if n_local is not None:
+        import warnings
+
+        warnings.warn("spatial_features(n_local=) is deprecated: use radius=", DeprecationWarning, stacklevel=2)
+        radius = n_local
     if kind == "summary":
         return spatial_summary(res, radius)
     if kind == "rescaled":
