@@ -107,7 +107,10 @@ fn bench_window(cr: &mut Criterion) {
                 black_box(w.temporal_fit(&cs.a, &cs.c, 0.01, 0.99).expect("temporal"))
             })
         });
-        let tuned = Priors::Tuned(TuneOptions::default());
+        let tuned = Priors::Tuned {
+            options: TuneOptions::default(),
+            noise: true,
+        };
         g.bench_function("alternate_tuned", |bch| {
             bch.iter(|| black_box(alternate(&w, &cs.c, &tuned, 5, 0.0).expect("alternate")))
         });

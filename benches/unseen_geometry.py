@@ -1,7 +1,7 @@
 """The monitor on a geometry the condition grid does not hold: a real machine's non-integer mapping.
 
     python benches/unseen_geometry.py --n-seeds 10 --jobs 2 [--first-seed 20] [--cases no_change gain_x1.5] \
-        [--cache .cache/unseen_geometry] [--local-radius 5 6 7] [--machine wide-zone] [--priors none]
+        [--cache .cache/unseen_geometry] [--local-radius 5 6 7] [--machine wide-zone] [--priors none] [--no-noise-prior]
 
 466 bins of 15 mm, 91 zones of 78 mm, the sheet 1.5 % narrower at the scanner (benches/alignment_real_machine.py's
 plant: Example 1's gain, divergence, attenuation and pole with a 180 mm width), the reference condition's noise
@@ -91,14 +91,18 @@ def main(argv=None) -> int:
     ap.add_argument("--priors", choices=("window", "training", "none"), default="window",
                     help="WindowIdentifier(priors=) of the identification (another than the default gets its own "
                          "cache folder)")
+    ap.add_argument("--no-noise-prior", action="store_true",
+                    help="WindowIdentifier(noise_prior=False): A unpenalised (its own cache folder)")
     ap.add_argument("--local-radius", type=float, nargs="+", default=[], metavar="BINS",
                     help="also score the default with each of these fixed spatial radii")
     args = ap.parse_args(argv)
     seeds = range(args.first_seed, args.first_seed + args.n_seeds)
     variants = {**VARIANTS, **{f"radius {r:g} bins": {"local_radius": r} for r in args.local_radius}}
     cache = args.cache or (".cache/unseen_geometry" + ("" if args.machine == "91-zone" else f"_{args.machine}")
-                           + ("" if args.priors == "window" else f"_priors-{args.priors}"))
-    opts = None if args.priors == "window" else {"priors": args.priors}
+                           + ("" if args.priors == "window" else f"_priors-{args.priors}")
+                           + ("_no-noise-prior" if args.no_noise_prior else ""))
+    opts = {**({} if args.priors == "window" else {"priors": args.priors}),
+            **({"noise_prior": False} if args.no_noise_prior else {})} or None
     jobs = [(s, args.cases, cache, variants, args.machine, opts) for s in seeds]
     with mp.get_context("forkserver").Pool(args.jobs) as pool:
         res = [r for rs in pool.map(one, jobs, chunksize=1) for r in rs]

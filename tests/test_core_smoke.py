@@ -231,7 +231,7 @@ def _closed_and_open_loop_windows():
     return ident, out
 
 
-@pytest.mark.parametrize("priors", ["kernel", "fixed", "none"])
+@pytest.mark.parametrize("priors", ["kernel", "kernel_process", "fixed", "none"])
 def test_the_alternating_loop_in_the_core_follows_the_python_loop(priors):
     """``Window.alternate`` (one core call, the tuning inside) against the Python loop on the same window: the
     loss to 1e-9 relative, the estimates and the normal equations to the tuning's tolerance."""

@@ -167,6 +167,7 @@ def test_inputs_are_not_modified(proc, open_loop):
         (dict(na=-1), cdmpm.ParameterError, "na"),
         (dict(bin_width=0.0), cdmpm.ParameterError, "bin_width"),
         (dict(regularization="ridge"), cdmpm.ParameterError, "regularization"),
+        (dict(noise_prior="no"), cdmpm.ParameterError, "noise_prior"),
         (dict(backend="fortran"), cdmpm.ParameterError, "backend"),
         (dict(y=np.random.default_rng(1).normal(size=(60, 222)), u=np.random.default_rng(0).normal(size=(60, 74))),
          cdmpm.NotIdentifiableError,
@@ -202,6 +203,33 @@ def test_dead_bins_and_missing_scans_are_left_out(proc, open_loop):
     assert res.diagnostics.n_usable_times < 348  # rows whose lags reach a missing scan are dropped
     assert knot_error(res, proc) <= 0.08
     assert np.isnan(res.noise_cov[0]).all() and np.isfinite(res.noise_cov[np.ix_(used, used)]).all()
+
+
+def test_noise_prior_false_leaves_the_noise_model_unpenalised(proc, closed_loop):
+    """``noise_prior=False``: no prior on A (its block of step 1 is plain least squares given B and C), B and C
+    tuned as before; both backends agree, and the plant and noise model are recovered as well as with it."""
+    data = closed_loop[0]
+    res = run(proc, data, noise_prior=False)
+    assert res.regularization.a is None and res.regularization.b is not None and res.regularization.c is not None
+    assert res.diagnostics.tuning_message.startswith("b: ")
+    # Each backend's own optimiser of the priors (test_rust_and_numpy_backends_agree): the tuning's tolerance.
+    ref = run(proc, data, noise_prior=False, backend="numpy")
+    assert ref.regularization.a is None
+    np.testing.assert_allclose(res.loss_history, ref.loss_history, rtol=1e-5)
+    for name in ("a", "b", "c"):
+        got, want = getattr(res, name), getattr(ref, name)
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-3 * np.max(np.abs(want)), err_msg=name)
+    assert res.f == pytest.approx(ref.f, abs=1e-4)
+    with_prior = run(proc, data)
+    assert with_prior.regularization.a is not None
+    assert knot_error(res, proc) <= knot_error(with_prior, proc) + 0.02
+    true = proc.noise.impulse_response(31)[1:]
+    assert np.linalg.norm(res.noise_impulse_response(30) - true) / np.linalg.norm(true) <= 0.1
+    # Given priors decide for themselves: a Regularization with an A prior contradicts noise_prior=False.
+    with pytest.raises(cdmpm.ParameterError, match="noise_prior"):
+        run(proc, data, noise_prior=False, regularization=with_prior.regularization)
+    held = run(proc, data, noise_prior=False, regularization=res.regularization)
+    assert held.regularization.a is None
 
 
 def test_known_operating_point_can_replace_window_means(proc, closed_loop):

@@ -467,6 +467,7 @@ def test_not_identifiable_windows_are_never_mismatch(example2):
     ({"identifier": WindowIdentifier(priors="never")}, "priors"),
     ({"identifier": WindowIdentifier(operating_point="median")}, "operating_point"),
     ({"identifier": WindowIdentifier(recentre="yes")}, "recentre"),
+    ({"identifier": WindowIdentifier(noise_prior=None)}, "noise_prior"),
     ({"identifier": {"na": 3}}, "identifier"),
     ({"n_jobs": 0}, "n_jobs"),
     ({"n_jobs": 1.5}, "n_jobs"),
@@ -515,6 +516,20 @@ def test_operating_point_comes_from_the_training_period(example2):
     window = make_monitor(proc, identifier=WindowIdentifier(operating_point="window"))
     window.fit(sim.y[a:a + 1500], sim.u[a:a + 1500])
     assert window.identifier_.offsets_ is None and window.identifier.operating_point == "window"
+
+
+def test_training_priors_without_the_noise_prior_are_held_without_it(example2, tmp_path):
+    scen, sim, _, _ = example2
+    a, b = scen.training
+    mon = make_monitor(scen.process, identifier=WindowIdentifier(priors="training", noise_prior=False))
+    mon.fit(sim.y[a:a + 1500], sim.u[a:a + 1500])
+    held = mon.identifier_.regularization_
+    assert held.a is None and held.b is not None and held.c is not None
+    mon.save(tmp_path / "m")
+    back = MismatchMonitor.load(tmp_path / "m")
+    assert back.identifier_.noise_prior is False and back.identifier_.regularization_.a is None
+    rep, again = mon.score(sim.y[b:b + 800], sim.u[b:b + 800]), back.score(sim.y[b:b + 800], sim.u[b:b + 800])
+    np.testing.assert_array_equal(rep.p_spatial, again.p_spatial)
 
 
 def test_an_operating_point_the_window_contradicts_is_moved_toward_its_means(example2):

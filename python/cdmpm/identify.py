@@ -46,7 +46,8 @@ _MIN_EXCITATION = 1.0
 class Regularization:
     """Fixed kernel priors for the three FIR blocks, in the scale-free form used by :func:`identify`.
 
-    ``a`` is the prior of the noise part; ``b``'s scale is for ``|c| = 1`` and ``c``'s for ``|b| = 1`` (the
+    ``a`` is the prior of the noise part (None: the noise model unpenalised, ``identify(noise_prior=False)``);
+    ``b``'s scale is for ``|c| = 1`` and ``c``'s for ``|b| = 1`` (the
     normalisation of step 2), in units of the window's RMS-normalised ``y`` and ``u`` (identify works in those),
     so priors tuned on one window apply to another. The noise variance is estimated
     per window. Pass ``result.regularization`` to later calls (the monitor does) to identify every window under
@@ -384,6 +385,7 @@ def identify(
     tol: float = 1e-6,
     init_spatial: SpatialParams | None = None,
     regularization: str | Regularization = "kernel",
+    noise_prior: bool = True,
     valid_bins=None,
     detrend: bool | tuple = True,
     backend: str = "rust",
@@ -419,6 +421,14 @@ def identify(
     regularization : {"kernel", "none"} or Regularization
         ``"kernel"`` (default): stable-spline priors tuned by marginal likelihood in the first iteration;
         ``"none"``: plain least squares; a :class:`Regularization`: these priors, fixed.
+    noise_prior : bool
+        With ``regularization="kernel"``: whether the noise model ``A`` carries a tuned TC prior (default True,
+        the paper's choice). False leaves ``A`` unpenalised, its coefficients plain least squares, and tunes
+        ``B``'s prior on the marginal likelihood with ``A`` integrated out under a flat prior (``C``'s as
+        before); ``result.regularization.a`` is then None. A TC prior shrinks ``A`` toward a smooth decaying
+        inverse noise filter, so how much it shrinks depends on the noise spectrum, and a noise change alone
+        then moves the process estimates (docs/monitoring.md). With a :class:`Regularization` its ``a`` decides
+        (None: unpenalised).
     valid_bins : array_like of bool, shape (n_bins,), optional
         Bins to use (default: every bin that is not all NaN).
     detrend : bool or (y_offset, u_offset)
@@ -477,10 +487,15 @@ def identify(
         raise ParameterError(f"backend must be 'rust' or 'numpy', got {backend!r}")
     if not (isinstance(regularization, Regularization) or regularization in ("kernel", "none")):
         raise ParameterError(f"regularization must be 'kernel', 'none' or a Regularization, got {regularization!r}")
+    if not isinstance(noise_prior, (bool, np.bool_)):
+        raise ParameterError(f"noise_prior must be True or False, got {noise_prior!r}")
     if isinstance(regularization, Regularization):
+        if not noise_prior and regularization.a is not None:
+            raise ParameterError("noise_prior=False contradicts the given regularization, whose a prior is set: "
+                                 "pass a Regularization with a=None instead")
         sizes = (None if regularization.a is None else regularization.a.size, regularization.b.size,
                  regularization.c.size)
-        if sizes[1:] != (nb + 1, p) or (na > 0 and sizes[0] != na):
+        if sizes[1:] != (nb + 1, p) or (na > 0 and sizes[0] not in (None, na)):
             raise ParameterError(f"regularization priors have sizes {sizes}, expected ({na}, {nb + 1}, {p})")
     if init_spatial is not None and not isinstance(init_spatial, SpatialParams):
         raise TypeError(f"init_spatial must be a cdmpm.SpatialParams, got {type(init_spatial).__name__}")
@@ -494,6 +509,8 @@ def identify(
     y_in, u_in = y, u
     win, u, bins, y_scale, u_scale, y_n = _window_for(y, u, centres, p, delay, na, nb, valid_bins, detrend,
                                                        backend)
+    if regularization == "kernel" and not noise_prior:
+        regularization = _KERNEL_PROCESS
     als, h, f, temporal_sse, step5 = _fit_window(win, backend, spatial_knots(init, bin_width, p), na, nb, p,
                                                  n_iter, tol, regularization)
     a, b, c_als = als["a"], als["b"], als["c"]
@@ -642,6 +659,10 @@ def _window_for(y, u, centres, p, delay, na, nb, valid_bins, detrend, backend) -
             f"are missing; usable regression rows: {win.n_rows}"
         )
     return win, u, bins, y_scale, u_scale, y
+
+
+# The internal mode of ``regularization="kernel", noise_prior=False`` (the core's name for it too).
+_KERNEL_PROCESS = "kernel_process"
 
 
 def _fit_window(win, backend, c0, na, nb, p, n_iter, tol, regularization) -> tuple:
@@ -832,12 +853,22 @@ def _alternate_core(win, c0, na, n_iter, tol, regularization) -> dict:
     return als
 
 
+def _profile_out(gram, rhs, yy, k) -> tuple:
+    """The normal equations of the columns after the first ``k`` with those integrated out under a flat prior
+    (the Schur complement; the same ridge as the loop's least-squares start on ``G_aa``)."""
+    gaa = gram[:k, :k] + 1e-8 * max(np.trace(gram[:k, :k]) / max(k, 1), 1e-300) * np.eye(k)
+    x = np.linalg.solve(gaa, np.column_stack([gram[:k, k:], rhs[:k]]))
+    reduced = gram[k:, k:] - gram[k:, :k] @ x[:, :-1]
+    return 0.5 * (reduced + reduced.T), rhs[k:] - gram[k:, :k] @ x[:, -1], float(yy - rhs[:k] @ x[:, -1])
+
+
 def _alternate(win, solve, c0, na, nb, p, n_iter, tol, regularization, backend="rust"):
     """Steps 1-3 of Table 1, K times, under the scale-invariant regularised criterion (module docstring): the
     NumPy backend's loop, and the oracle of the core's (:func:`_alternate_core`)."""
     L = na + nb + 1
     c = np.array(c0, dtype=float)
-    tune = regularization == "kernel"
+    tune = regularization in ("kernel", _KERNEL_PROCESS)
+    tune_a = regularization == "kernel" and na > 0
     plain = regularization == "none"
     reg = regularization if isinstance(regularization, Regularization) else None
     prec_a = prec_b = prec_c = None
@@ -857,10 +888,16 @@ def _alternate(win, solve, c0, na, nb, p, n_iter, tol, regularization, backend="
             s2 = float(max((yy1 - r1 @ theta_ls) / max(win.n_rows - L, 1), 1e-12 * yy1 / win.n_rows, 1e-300))
         cc = float(c @ c)
         if tune and prec_b is None:
-            blocks = ([("tc", na)] if na else []) + [("tc", nb + 1)]
-            tuned = tune_priors(G1, r1, yy1, win.n_rows, blocks, s2=s2, backend=backend)
-            tuning.append((tuned.success, f"a, b: {tuned.message}"))
-            prior_a = tuned.priors[0] if na else None
+            if tune_a or na == 0:
+                blocks = ([("tc", na)] if na else []) + [("tc", nb + 1)]
+                tuned = tune_priors(G1, r1, yy1, win.n_rows, blocks, s2=s2, backend=backend)
+                tuning.append((tuned.success, f"a, b: {tuned.message}"))
+            else:
+                # A unpenalised: b's prior from the marginal likelihood with a integrated out (flat prior).
+                Gb, rb, yyb = _profile_out(G1, r1, yy1, na)
+                tuned = tune_priors(Gb, rb, yyb, win.n_rows, [("tc", nb + 1)], s2=s2, backend=backend)
+                tuning.append((tuned.success, f"b: {tuned.message}"))
+            prior_a = tuned.priors[0] if tune_a else None
             pb = tuned.priors[-1]
             # Store b's prior for |c| = 1 (module docstring) so the penalty follows the scale of c.
             prior_b = KernelPrior(pb.kind, pb.size, pb.scale * cc, pb.decay, pb.corr)
@@ -940,7 +977,7 @@ class ClosedLoopIdentifier(ParamsMixin):
     """
 
     def __init__(self, *, centres=None, bin_width=None, delay=2, na=20, nb=50, p=30, n_iter=5, tol=1e-6,
-                 init_spatial=None, regularization="kernel", detrend=True, backend="rust"):
+                 init_spatial=None, regularization="kernel", noise_prior=True, detrend=True, backend="rust"):
         self.centres = centres
         self.bin_width = bin_width
         self.delay = delay
@@ -951,11 +988,12 @@ class ClosedLoopIdentifier(ParamsMixin):
         self.tol = tol
         self.init_spatial = init_spatial
         self.regularization = regularization
+        self.noise_prior = noise_prior
         self.detrend = detrend
         self.backend = backend
 
     _PARAMS = ("centres", "bin_width", "delay", "na", "nb", "p", "n_iter", "tol", "init_spatial",
-               "regularization", "detrend", "backend")
+               "regularization", "noise_prior", "detrend", "backend")
 
     def fit(self, y, u, valid_bins=None) -> ClosedLoopIdentifier:
         if self.centres is None or self.bin_width is None:

@@ -88,6 +88,10 @@ class WindowIdentifier(ParamsMixin):
         Kernel priors tuned by marginal likelihood in every window (default); tuned once on the first
         identifiable training window and then held (about 30 % faster, but not invariant to a change of the
         noise model: docs/monitoring.md); no regularisation; or these priors, fixed.
+    noise_prior : bool
+        Whether tuned priors include the noise model ``A``'s (default True; :func:`cdmpm.identify`'s
+        ``noise_prior``). False leaves ``A`` unpenalised in every window (with ``priors="training"`` the held
+        priors then have none either); a given Regularization's ``a`` must then be None.
     operating_point : {"training", "window", "none"} or (y_offset, u_offset)
         What every window has removed before it is identified: the per-bin and per-actuator means of the whole
         training period (default), each window's own means (SPEC's convention: use it when the operating point
@@ -129,12 +133,12 @@ class WindowIdentifier(ParamsMixin):
         The fixed priors (``priors="training"`` or a Regularization given), else None.
     """
 
-    _PARAMS = ("na", "nb", "p", "n_iter", "tol", "init_spatial", "priors", "operating_point", "recentre",
-               "valid_bins", "backend", "alignment", "shape_at_mapping", "alignment_window")
+    _PARAMS = ("na", "nb", "p", "n_iter", "tol", "init_spatial", "priors", "noise_prior", "operating_point",
+               "recentre", "valid_bins", "backend", "alignment", "shape_at_mapping", "alignment_window")
 
     def __init__(self, na=20, nb=50, p=30, n_iter=5, tol=1e-6, init_spatial=None, priors="window",
-                 operating_point="training", recentre=True, valid_bins=None, backend="rust", alignment=None,
-                 shape_at_mapping=True, alignment_window=None):
+                 noise_prior=True, operating_point="training", recentre=True, valid_bins=None, backend="rust",
+                 alignment=None, shape_at_mapping=True, alignment_window=None):
         self.na = na
         self.nb = nb
         self.p = p
@@ -142,6 +146,7 @@ class WindowIdentifier(ParamsMixin):
         self.tol = tol
         self.init_spatial = init_spatial
         self.priors = priors
+        self.noise_prior = noise_prior
         self.operating_point = operating_point
         self.recentre = recentre
         self.valid_bins = valid_bins
@@ -164,6 +169,11 @@ class WindowIdentifier(ParamsMixin):
             raise ParameterError(f"init_spatial must be a SpatialParams or None, got {self.init_spatial!r}")
         if not (isinstance(self.priors, Regularization) or self.priors in PRIORS):
             raise ParameterError(f"priors must be one of {PRIORS} or a Regularization, got {self.priors!r}")
+        if self.noise_prior not in (True, False):
+            raise ParameterError(f"noise_prior must be True or False, got {self.noise_prior!r}")
+        if not self.noise_prior and isinstance(self.priors, Regularization) and self.priors.a is not None:
+            raise ParameterError("noise_prior=False contradicts priors, a Regularization whose a prior is set: "
+                                 "pass one with a=None")
         if not (self._given_offsets() or self.operating_point in OPERATING_POINTS):
             raise ParameterError(f"operating_point must be one of {OPERATING_POINTS} or a pair (y_offset, "
                                  f"u_offset), got {self.operating_point!r}")
@@ -255,6 +265,7 @@ class WindowIdentifier(ParamsMixin):
             return identify(yw, uw, centres=nominal.centres, bin_width=nominal.bin_width, delay=nominal.delay,
                             na=self.na, nb=self.nb, p=self.p, n_iter=self.n_iter, tol=self.tol,
                             init_spatial=self.init_spatial, regularization=regularization,
+                            noise_prior=bool(self.noise_prior) or isinstance(regularization, Regularization),
                             valid_bins=self.valid_mask(), detrend=detrend, backend=self.backend,
                             # The monitor compares windows with windows identified alike, so a bias common to
                             # all cancels; the jackknife would only add variance and time.

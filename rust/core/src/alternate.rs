@@ -31,8 +31,11 @@ pub enum Priors {
     /// No penalty: plain alternating least squares.
     None,
     /// Tuned by marginal likelihood in the window: `(a, b)` on step 1 of the first iteration, `c` on its step 3.
-    Tuned(TuneOptions),
-    /// Held fixed: `a` (None when `na = 0`), `b` for `|c| = 1`, and `c`.
+    /// With `noise` false, `a` (the noise model) gets no prior: it is left unpenalised, and `b`'s prior is tuned
+    /// on the marginal likelihood with `a` integrated out under a flat prior (the normal equations' Schur
+    /// complement, [`profile_out`]).
+    Tuned { options: TuneOptions, noise: bool },
+    /// Held fixed: `a` (None when `na = 0`, or to leave the noise model unpenalised), `b` for `|c| = 1`, and `c`.
     Fixed {
         a: Option<KernelPrior>,
         b: KernelPrior,
@@ -216,6 +219,59 @@ fn tune_blocks(
     Ok((unpack(blocks, &t.x), t.success, t.message))
 }
 
+/// The normal equations of the trailing coefficients with the first `k` integrated out under a flat prior: the
+/// Schur complement `G_bb - G_ba G_aa^-1 G_ab`, `r_b - G_ba G_aa^-1 r_a`, `y'y - r_a' G_aa^-1 r_a` (the
+/// regression of the data projected off the first `k` columns). Its marginal likelihood differs from the full
+/// one with `a ~ N(0, K_a)`, `K_a -> inf`, by a constant, so tuning the trailing priors on it is that limit.
+/// `G_aa` is solved with the same tiny ridge as [`least_squares`] so that a singular block does not fail.
+fn profile_out(nm: &Normal, k: usize) -> Normal {
+    let l = nm.rhs.len();
+    let n = l - k;
+    let trace: f64 = (0..k).map(|i| nm.gram[i * l + i]).sum();
+    let ridge = 1e-8 * (trace / k.max(1) as f64).max(1e-300);
+    let gaa = Mat::from_fn(k, k, |r, c| {
+        nm.gram[r * l + c] + if r == c { ridge } else { 0.0 }
+    });
+    // [G_aa^-1 G_ab | G_aa^-1 r_a] in one solve.
+    let rhs = Mat::from_fn(k, n + 1, |r, c| {
+        if c < n {
+            nm.gram[r * l + k + c]
+        } else {
+            nm.rhs[r]
+        }
+    });
+    let x = gaa.partial_piv_lu().solve(&rhs);
+    let mut gram = vec![0.0; n * n];
+    for i in 0..n {
+        for j in 0..n {
+            let cross: f64 = (0..k).map(|t| nm.gram[(k + i) * l + t] * x[(t, j)]).sum();
+            gram[i * n + j] = nm.gram[(k + i) * l + k + j] - cross;
+        }
+    }
+    // Symmetrise: the two triangles differ by rounding only.
+    for i in 0..n {
+        for j in 0..i {
+            let v = 0.5 * (gram[i * n + j] + gram[j * n + i]);
+            gram[i * n + j] = v;
+            gram[j * n + i] = v;
+        }
+    }
+    let rhs_b: Vec<f64> = (0..n)
+        .map(|i| {
+            nm.rhs[k + i]
+                - (0..k)
+                    .map(|t| nm.gram[(k + i) * l + t] * x[(t, n)])
+                    .sum::<f64>()
+        })
+        .collect();
+    let yty = nm.yty - (0..k).map(|t| nm.rhs[t] * x[(t, n)]).sum::<f64>();
+    Normal {
+        gram,
+        rhs: rhs_b,
+        yty,
+    }
+}
+
 /// `lambda_max / lambda_min` of the symmetric part of `gram + penalty` (inf when not positive definite).
 fn condition(gram: &[f64], penalty: &[f64], l: usize) -> f64 {
     if l == 0 {
@@ -308,8 +364,9 @@ pub fn alternate(
                 });
             }
         }
-        let a_size = if na == 0 { 0 } else { a.map_or(0, |a| a.size) };
-        if (na > 0 && a_size != na) || b.size != nw || c.size != p {
+        // `a` None: the noise model unpenalised (any `na`).
+        let a_size = if na == 0 { 0 } else { a.map_or(na, |a| a.size) };
+        if a_size != na || b.size != nw || c.size != p {
             return Err(CoreError::Dimension {
                 name: "priors",
                 expected: format!("sizes ({na}, {nw}, {p})"),
@@ -341,16 +398,28 @@ pub fn alternate(
                     .max(1e-12 * nm1.yty / n_rows)
                     .max(1e-300);
                 s2 = Some(v);
-                if let Priors::Tuned(options) = priors {
-                    let mut blocks = Vec::with_capacity(2);
-                    if na > 0 {
-                        blocks.push((KernelKind::Tc, na));
-                    }
-                    blocks.push((KernelKind::Tc, nw));
-                    let (tuned, success, message) =
-                        tune_blocks(&nm1, &ls, n_rows, v, &blocks, *options)?;
+                if let Priors::Tuned { options, noise } = priors {
+                    let tune_a = *noise && na > 0;
+                    let (tuned, success, message) = if tune_a || na == 0 {
+                        let mut blocks = Vec::with_capacity(2);
+                        if na > 0 {
+                            blocks.push((KernelKind::Tc, na));
+                        }
+                        blocks.push((KernelKind::Tc, nw));
+                        tune_blocks(&nm1, &ls, n_rows, v, &blocks, *options)?
+                    } else {
+                        let reduced = profile_out(&nm1, na);
+                        tune_blocks(
+                            &reduced,
+                            &ls[na..],
+                            n_rows,
+                            v,
+                            &[(KernelKind::Tc, nw)],
+                            *options,
+                        )?
+                    };
                     tunings.push(Tuning {
-                        blocks: "a, b",
+                        blocks: if tune_a || na == 0 { "a, b" } else { "b" },
                         success,
                         message,
                     });
@@ -360,7 +429,7 @@ pub fn alternate(
                         scale: pb.scale * dot(&c, &c),
                         ..pb
                     };
-                    let prior_a = if na > 0 { Some(tuned[0]) } else { None };
+                    let prior_a = if tune_a { Some(tuned[0]) } else { None };
                     prec_a = prior_a.map(|pa| scaled_precision(&pa, v));
                     prec_b = Some(scaled_precision(&prior_b, v));
                     used[0] = prior_a;
@@ -425,7 +494,7 @@ pub fn alternate(
         b.iter_mut().for_each(|v| *v *= sign / norm);
 
         let nm3 = win.step3(&a, &b)?;
-        if let (Priors::Tuned(options), None) = (priors, &prec_c) {
+        if let (Priors::Tuned { options, .. }, None) = (priors, &prec_c) {
             let ls = least_squares(&nm3);
             let (tuned, success, message) =
                 tune_blocks(&nm3, &ls, n_rows, noise, &[(KernelKind::Dc, p)], *options)?;
@@ -548,6 +617,51 @@ mod tests {
                 assert!((mxm - g[i * 2 + j]).abs() < 1e-10, "{i} {j} {mxm}");
             }
         }
+    }
+
+    #[test]
+    fn profiling_out_keeps_the_trailing_least_squares_solution() {
+        // G = X'X of a 5-column X; the reduced equations of the last 3 give the full solution's last 3 (the
+        // Frisch-Waugh-Lovell theorem) and the full fit's residual sum of squares.
+        let (rows, l, k) = (12, 5, 2);
+        let x: Vec<f64> = (0..rows * l)
+            .map(|i| {
+                ((i * 7919 % 97) as f64 / 97.0 - 0.5) + if i % l == i / l % l { 1.0 } else { 0.0 }
+            })
+            .collect();
+        let y: Vec<f64> = (0..rows).map(|i| (i as f64 * 0.37).sin()).collect();
+        let mut gram = vec![0.0; l * l];
+        let mut rhs = vec![0.0; l];
+        for r in 0..rows {
+            for i in 0..l {
+                rhs[i] += x[r * l + i] * y[r];
+                for j in 0..l {
+                    gram[i * l + j] += x[r * l + i] * x[r * l + j];
+                }
+            }
+        }
+        let nm = Normal {
+            gram,
+            rhs,
+            yty: dot(&y, &y),
+        };
+        let full = least_squares(&nm);
+        let reduced = profile_out(&nm, k);
+        let part = least_squares(&reduced);
+        for i in 0..l - k {
+            assert!(
+                (part[i] - full[k + i]).abs() < 1e-6,
+                "{i}: {} {}",
+                part[i],
+                full[k + i]
+            );
+        }
+        let sse_full = nm.yty - dot(&nm.rhs, &full);
+        let sse_reduced = reduced.yty - dot(&reduced.rhs, &part);
+        assert!(
+            (sse_full - sse_reduced).abs() < 1e-6 * nm.yty,
+            "{sse_full} {sse_reduced}"
+        );
     }
 
     #[test]

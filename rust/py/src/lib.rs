@@ -619,12 +619,21 @@ fn prior_of(name: &'static str, t: PriorTuple) -> CoreResult<core::KernelPrior> 
 fn priors_arg(arg: &Bound<'_, PyAny>, options: core::TuneOptions) -> PyResult<core::Priors> {
     if let Ok(mode) = arg.extract::<String>() {
         return match mode.as_str() {
-            "kernel" => Ok(core::Priors::Tuned(options)),
+            "kernel" => Ok(core::Priors::Tuned {
+                options,
+                noise: true,
+            }),
+            "kernel_process" => Ok(core::Priors::Tuned {
+                options,
+                noise: false,
+            }),
             "none" => Ok(core::Priors::None),
             _ => Err(CoreErr(CoreError::InvalidArgument {
                 name: "priors",
                 value: format!("{mode:?}"),
-                reason: "must be 'kernel', 'none' or (a or None, b, c) prior tuples".into(),
+                reason:
+                    "must be 'kernel', 'kernel_process', 'none' or (a or None, b, c) prior tuples"
+                        .into(),
             })
             .into()),
         };
