@@ -4,7 +4,7 @@ import cdmpm
 import numpy as np
 import pytest
 from cdmpm import MismatchMonitor, PlantChange
-from cdmpm.alignment import AlignmentFeatures, AlignmentProblem
+from cdmpm.alignment import AlignmentFeatures, AlignmentProblem, estimate_alignment
 from cdmpm.errors import ParameterError
 from cdmpm.features import WindowEstimate
 from cdmpm.model import mapped_centres
@@ -85,6 +85,38 @@ def _window_problem(sim, proc=PROC):
     prob = AlignmentProblem(yn, un, als["a"], als["b"], proc.delay, win.usable_times, bins, proc.centres, proc.p,
                             als["P3"])
     return win, als, prob
+
+
+def test_the_cores_criterion_is_the_numpy_oracles():
+    """backend="rust" (``cdmpm_core::mapping``) against this module's NumPy: the products, the criterion with its
+    derivatives at a shifted and stretched mapping, and step 3's normal equations (the core's linear basis at the
+    moved centres), each to rounding; and the whole estimate, within a thousandth of its standard error."""
+    sim = cdmpm.simulate(PROC, 500, controller=None, seed=2, changes=[PlantChange("delta0", 0, value=0.4)])
+    win, als, prob = _window_problem(sim)
+    y, u = sim.y[-400:], sim.u[-400:]
+    import importlib
+
+    ident = importlib.import_module("cdmpm.identify")
+    _, un, bins, _, _, yn = ident._window_for(y, u, PROC.centres, PROC.p, PROC.delay, 20, 50, None, True, "rust")
+    ref = AlignmentProblem(yn, un, als["a"], als["b"], PROC.delay, win.usable_times, bins, PROC.centres, PROC.p,
+                           als["P3"], backend="numpy")
+    for got, want in ((prob.Z, ref.Z), (prob.C, ref.C)):
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-11 * np.abs(want).max())
+    assert prob.yy == pytest.approx(ref.yy, rel=1e-12)
+    theta, c = np.array([0.3, -0.45]), als["c"] * 1.01
+    for got, want in zip(prob.loss(theta, c, derivatives=True), ref.loss(theta, c, derivatives=True)):
+        np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-9 * np.abs(want).max())
+    assert prob.loss(theta, c) == pytest.approx(ref.loss(theta, c), rel=1e-12)
+    for got, want in zip(prob._step3(theta), ref._step3(theta)):
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-10 * np.abs(want).max())
+    kw = dict(s2=float(als["s2"]), max_shift=3.0, max_edge_shift=3.0)
+    est, est_ref = estimate_alignment(prob, als["c"], **kw), estimate_alignment(ref, als["c"], **kw)
+    assert est.delta0 == pytest.approx(est_ref.delta0, abs=1e-3 * est_ref.delta0_se)
+    assert est.edge_shift == pytest.approx(est_ref.edge_shift, abs=1e-3 * est_ref.delta1_se * prob.half_span)
+    assert est.delta0_se == pytest.approx(est_ref.delta0_se, rel=1e-6)
+    with pytest.raises(cdmpm.ParameterError, match="backend"):
+        AlignmentProblem(yn, un, als["a"], als["b"], PROC.delay, win.usable_times, bins, PROC.centres, PROC.p,
+                         als["P3"], backend="fortran")
 
 
 def test_the_criterion_at_the_nominal_mapping_is_the_identifications_loss():

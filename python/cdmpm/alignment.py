@@ -132,9 +132,17 @@ class AlignmentProblem:
         Number of knots.
     penalty : ndarray of shape (p, p)
         The regularisation of step 3 (``P3`` of the alternating fit; zeros without priors).
+    backend : {"rust", "numpy"}
+        ``"rust"`` (default): the products, the criterion with its derivatives and step 3's normal equations in
+        the core (``cdmpm_core::mapping``, the GIL released); ``"numpy"``: this module's NumPy, their oracle
+        (the same values to rounding).
     """
 
-    def __init__(self, y, u, a, b, delay: int, usable_times, valid_bins, centres, p: int, penalty) -> None:
+    def __init__(self, y, u, a, b, delay: int, usable_times, valid_bins, centres, p: int, penalty,
+                 backend: str = "rust") -> None:
+        if backend not in ("rust", "numpy"):
+            raise ParameterError(f"backend must be 'rust' or 'numpy', got {backend!r}")
+        self.backend = backend
         t = np.asarray(usable_times, dtype=np.intp)
         bins = np.asarray(valid_bins, dtype=bool)
         self.a = np.asarray(a, dtype=float)
@@ -145,16 +153,22 @@ class AlignmentProblem:
         self._scans = ~np.isnan(y[:, bins]).any(axis=1) & ~np.isnan(u).any(axis=1)
         # The core reads only the valid part; zeros elsewhere, once (every knot refit builds a window on them).
         self._y, self._u, self._valid_bins = np.nan_to_num(y), np.nan_to_num(u), bins
-        yv = np.nan_to_num(y[:, bins])
-        uu = np.nan_to_num(u)
-        Ay = yv[t].copy()
-        for k, ak in enumerate(self.a, start=1):
-            Ay += ak * yv[t - k]
-        z = signal.lfilter(self.b, [1.0], uu, axis=0)[t - self.delay]
-        self.Z = z.T @ z
-        self.C = Ay.T @ z  # (valid bins, n)
-        self.yy = float(np.sum(Ay * Ay))
-        self.bins = np.flatnonzero(bins).astype(float)
+        if backend == "rust":
+            from . import _core
+
+            self.Z, self.C, self.yy = _core.mapping_products(self._y, self._u, self.a, self.b, self.delay,
+                                                             t.astype(np.int64), bins)
+        else:
+            yv = self._y[:, bins]
+            Ay = yv[t].copy()
+            for k, ak in enumerate(self.a, start=1):
+                Ay += ak * yv[t - k]
+            z = signal.lfilter(self.b, [1.0], self._u, axis=0)[t - self.delay]
+            self.Z = z.T @ z
+            self.C = Ay.T @ z  # (valid bins, n)
+            self.yy = float(np.sum(Ay * Ay))
+        self._used = np.flatnonzero(bins)
+        self.bins = self._used.astype(float)
         self.centres = np.asarray(centres, dtype=float)
         self.p = int(p)
         self.penalty = np.asarray(penalty, dtype=float)
@@ -181,6 +195,11 @@ class AlignmentProblem:
         self.n_evaluations += 1
         p = self.p
         centres = self.centres_at(theta)
+        if self.backend == "rust":
+            from . import _core
+
+            return _core.mapping_loss(self.bins, centres, self._lever, np.asarray(c, dtype=float), self.Z, self.C,
+                                      self.yy, self.penalty, derivatives)
         x = self.bins[:, None] - centres[None, :]
         rows, cols = np.nonzero(np.abs(x) < p)
         signed = x[rows, cols]
@@ -224,6 +243,9 @@ class AlignmentProblem:
     def _step3(self, theta) -> tuple:
         from . import _core
 
+        if self.backend == "rust":  # from Z and C: sum_i E_i' Z E_i + P and <E_k, C>
+            return _core.mapping_normal(self._y.shape[1], self._used.astype(np.int64), self.centres_at(theta),
+                                        self.p, self.Z, self.C, self.penalty)
         basis = _core.Basis(self._y.shape[1], self.centres_at(theta), self.p)
         win = _core.Window(self._y, self._u, basis, self.delay, self.a.size, self.b.size - 1, self._valid_bins,
                            self._scans)

@@ -21,6 +21,7 @@ pub mod filter;
 pub mod kernels;
 pub mod lagged;
 pub mod lagsums;
+pub mod mapping;
 pub mod marginal;
 pub mod prepare;
 pub mod solve;

@@ -835,6 +835,128 @@ fn lfilter<'py>(
     matrix(py, y, t, k)
 }
 
+/// `(Z, C, y'y)` of the mapping's criterion (see `cdmpm_core::mapping::mapping_products`): `y` `(n_scans,
+/// n_bins)` with zeros where unused, `u` `(n_scans, n)`, the usable times and the bins used.
+#[pyfunction]
+#[allow(clippy::too_many_arguments)]
+fn mapping_products<'py>(
+    py: Python<'py>,
+    y: PyReadonlyArray2<'py, f64>,
+    u: PyReadonlyArray2<'py, f64>,
+    a: PyReadonlyArray1<'py, f64>,
+    b: PyReadonlyArray1<'py, f64>,
+    delay: usize,
+    times: PyReadonlyArray1<'py, i64>,
+    valid_bins: PyReadonlyArray1<'py, bool>,
+) -> CoreResult<(Bound<'py, PyArray2<f64>>, Bound<'py, PyArray2<f64>>, f64)> {
+    let ((yd, t, m), (ud, tu, n)) = (slice2(&y), slice2(&u));
+    if tu != t {
+        return Err(dim_err(
+            "u",
+            format!("({t}, n_actuators), as y"),
+            format!("({tu}, {n})"),
+        ));
+    }
+    let mask = bools(&valid_bins);
+    if mask.len() != m {
+        return Err(dim_err(
+            "valid_bins",
+            format!("({m},), as y's bins"),
+            format!("({},)", mask.len()),
+        ));
+    }
+    let times: Vec<usize> = times
+        .as_array()
+        .iter()
+        .map(|&v| usize::try_from(v))
+        .collect::<Result<_, _>>()
+        .map_err(|_| {
+            CoreErr(CoreError::InvalidArgument {
+                name: "times",
+                value: "a negative time".into(),
+                reason: "usable times are scan indices".into(),
+            })
+        })?;
+    let (a, b) = (slice1(&a), slice1(&b));
+    let out =
+        py.detach(|| core::mapping::mapping_products(&yd, &ud, t, &a, &b, delay, &times, &mask))?;
+    let mv = mask.iter().filter(|&&v| v).count();
+    Ok((matrix(py, out.z, n, n)?, matrix(py, out.c, mv, n)?, out.yty))
+}
+
+/// The criterion `F` of the mapping (see `cdmpm_core::mapping::mapping_loss`), or with `derivatives`
+/// `(F, gradient (2 + p,), JJ (2, 2), JK (2, p))`.
+#[pyfunction]
+#[pyo3(signature = (bins, centres, lever, c, z, cm, yty, penalty, derivatives = false))]
+#[allow(clippy::too_many_arguments)]
+fn mapping_loss<'py>(
+    py: Python<'py>,
+    bins: PyReadonlyArray1<'py, f64>,
+    centres: PyReadonlyArray1<'py, f64>,
+    lever: PyReadonlyArray1<'py, f64>,
+    c: PyReadonlyArray1<'py, f64>,
+    z: PyReadonlyArray2<'py, f64>,
+    cm: PyReadonlyArray2<'py, f64>,
+    yty: f64,
+    penalty: PyReadonlyArray2<'py, f64>,
+    derivatives: bool,
+) -> CoreResult<Py<PyAny>> {
+    let (bins, centres, lever, c) = (slice1(&bins), slice1(&centres), slice1(&lever), slice1(&c));
+    let ((zd, _, _), (cd, _, _), (pd, _, _)) = (slice2(&z), slice2(&cm), slice2(&penalty));
+    let p = c.len();
+    let out = py.detach(|| {
+        core::mapping::mapping_loss(&bins, &centres, &lever, &c, &zd, &cd, yty, &pd, derivatives)
+    })?;
+    if !derivatives {
+        return Ok(out
+            .value
+            .into_pyobject(py)
+            .map_err(|e| dim_err("F", String::new(), e.to_string()))?
+            .into_any()
+            .unbind());
+    }
+    let grad = out.grad.into_pyarray(py);
+    let jj = matrix(py, out.jj.to_vec(), 2, 2)?;
+    let jk = matrix(py, out.jk, 2, p)?;
+    let tuple = (out.value, grad, jj, jk)
+        .into_pyobject(py)
+        .map_err(|e| dim_err("result", String::new(), e.to_string()))?;
+    Ok(tuple.into_any().unbind())
+}
+
+/// Step 3's regularised normal equations at a mapping, `(M + P, r)` (see
+/// `cdmpm_core::mapping::mapping_normal`).
+#[pyfunction]
+#[allow(clippy::too_many_arguments)]
+fn mapping_normal<'py>(
+    py: Python<'py>,
+    n_bins: usize,
+    used: PyReadonlyArray1<'py, i64>,
+    centres: PyReadonlyArray1<'py, f64>,
+    p: usize,
+    z: PyReadonlyArray2<'py, f64>,
+    cm: PyReadonlyArray2<'py, f64>,
+    penalty: PyReadonlyArray2<'py, f64>,
+) -> CoreResult<(Bound<'py, PyArray2<f64>>, Bound<'py, PyArray1<f64>>)> {
+    let used: Vec<usize> = used
+        .as_array()
+        .iter()
+        .map(|&v| usize::try_from(v))
+        .collect::<Result<_, _>>()
+        .map_err(|_| {
+            CoreErr(CoreError::InvalidArgument {
+                name: "used",
+                value: "a negative bin".into(),
+                reason: "bins are indices".into(),
+            })
+        })?;
+    let centres = slice1(&centres);
+    let ((zd, _, _), (cd, _, _), (pd, _, _)) = (slice2(&z), slice2(&cm), slice2(&penalty));
+    let (gram, rhs) =
+        py.detach(|| core::mapping::mapping_normal(n_bins, &used, &centres, p, &zd, &cd, &pd))?;
+    Ok((matrix(py, gram, p, p)?, rhs.into_pyarray(py)))
+}
+
 /// The values of two `(T, m)` arrays and their shape.
 type Paired<'a> = (Cow<'a, [f64]>, Cow<'a, [f64]>, usize, usize);
 
@@ -1000,6 +1122,9 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(fit_spatial, m)?)?;
     m.add_function(wrap_pyfunction!(fit_spatial_whitened, m)?)?;
     m.add_function(wrap_pyfunction!(lfilter, m)?)?;
+    m.add_function(wrap_pyfunction!(mapping_products, m)?)?;
+    m.add_function(wrap_pyfunction!(mapping_loss, m)?)?;
+    m.add_function(wrap_pyfunction!(mapping_normal, m)?)?;
     m.add_function(wrap_pyfunction!(lag_products, m)?)?;
     m.add_function(wrap_pyfunction!(cross_sums, m)?)?;
     m.add_function(wrap_pyfunction!(neg_log_marginal_likelihood, m)?)?;
