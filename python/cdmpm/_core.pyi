@@ -6,7 +6,7 @@ Conventions: arrays are float64 and time-major (``y`` of shape ``(N, m)``: N sca
 data, unsolvable systems); all subclass ``ValueError``. The GIL is released while the core works.
 """
 
-from typing import Any, Self, final
+from typing import Any, Literal, Self, final, overload
 
 import numpy as np
 from numpy.typing import NDArray
@@ -214,6 +214,25 @@ def fit_spatial(knots: _F, bin_width: float, starts: _F, lower: _F, upper: _F) -
 def lfilter(num: _F, den: _F, x: _F) -> _F:
     """``scipy.signal.lfilter(num, den, x, axis=0)``: filter each column of ``x`` (T, k) along time, zero initial
     state, ``den`` normalised by ``den[0]`` (which must be non-zero). Returns shape (T, k)."""
+
+def mapping_products(y: _F, u: _F, a: _F, b: _F, delay: int, times: NDArray[np.int64],
+                     valid_bins: NDArray[np.bool_]) -> tuple[_F, _F, float]:
+    """``(Z, C, y'y)`` of the mapping's criterion (``cdmpm.alignment``): ``z = B(q) u(t - delay)`` and ``A(q) y``
+    at the usable ``times`` over the ``valid_bins``; ``Z = z' z`` (n, n), ``C = (A y)' z`` (bins used, n)."""
+
+@overload
+def mapping_loss(bins: _F, centres: _F, lever: _F, c: _F, z: _F, cm: _F, yty: float, penalty: _F,
+                 derivatives: Literal[False] = False) -> float: ...
+@overload
+def mapping_loss(bins: _F, centres: _F, lever: _F, c: _F, z: _F, cm: _F, yty: float, penalty: _F,
+                 derivatives: Literal[True]) -> tuple[float, _F, _F, _F]: ...
+@overload
+def mapping_loss(bins: _F, centres: _F, lever: _F, c: _F, z: _F, cm: _F, yty: float, penalty: _F,
+                 derivatives: bool) -> float | tuple[float, _F, _F, _F]: ...
+
+def mapping_normal(n_bins: int, used: NDArray[np.int64], centres: _F, p: int, z: _F, cm: _F,
+                   penalty: _F) -> tuple[_F, _F]:
+    """Step 3's ``(M + P, r)`` at the mapped ``centres`` with the linear basis, from ``Z`` and ``C``."""
 
 def prepare_window(y: _F, u: _F, valid_bins: NDArray[np.bool_] | None, point: str, y_offset: _F | None = None,
                    u_offset: _F | None = None, scale: bool = True) -> tuple[
