@@ -560,7 +560,8 @@ def identify(
         span = (y_n, u, win.usable_times)
         if alignment_history is not None and not _empty_history(alignment_history):
             span = _history_span(alignment_history, y_in, u_in, bins, detrend, y_scale, u_scale, max(na, delay + nb))
-        mapping = _alignment(span, als, delay, bins, centres, p, covariance["row_correlation"], gain_units, step6)
+        mapping = _alignment(span, als, delay, bins, centres, p, covariance["row_correlation"], gain_units, step6,
+                             backend)
     c_als = c_als * gain_units
     power = y_scale * y_scale
 
@@ -616,14 +617,14 @@ def _empty_history(history) -> bool:
     return all(np.asarray(h).ndim == 2 and np.asarray(h).shape[0] == 0 for h in history)
 
 
-def _alignment(span, als, delay, bins, centres, p, inflation, gain_units, step6) -> AlignmentEstimate:
+def _alignment(span, als, delay, bins, centres, p, inflation, gain_units, step6, backend) -> AlignmentEstimate:
     """The mapping error with ``(a, b)`` of the alternating fit held (``identify(alignment=True)``) on ``span``,
     ``(y, u, usable times)`` in the window's normalised units, its knots in the result's units (``step6``: the
     factor from the window's ``c_als`` to ``c``)."""
     import dataclasses
 
     y_n, u_n, times = span
-    problem = AlignmentProblem(y_n, u_n, als["a"], als["b"], delay, times, bins, centres, p, als["P3"])
+    problem = AlignmentProblem(y_n, u_n, als["a"], als["b"], delay, times, bins, centres, p, als["P3"], backend=backend)
     spacing = float(np.median(np.abs(np.diff(centres))))
     est = estimate_alignment(problem, als["c"], s2=float(als["s2"]), max_shift=spacing, max_edge_shift=spacing,
                              inflation=max(float(inflation), 1.0))

@@ -10,7 +10,8 @@
 //! - [`mapping_normal`]: step 3's regularised normal equations at a mapping with the identification's linear
 //!   basis ([`Basis`]), `sum_i E_i' Z E_i + P` and `<E_k, C>`.
 //!
-//! `G` is never dense: each actuator reaches `2 p` bins, so a criterion costs `O(pairs * n)`. The NumPy
+//! `G` is never dense: each actuator reaches `2 p` bins, and `G Z` is needed only where `G` is not zero, so a
+//! criterion costs `O(sum over bins of (pairs in the bin)^2)`. The NumPy
 //! `cdmpm.alignment.AlignmentProblem` (its `backend="numpy"`) is the oracle: the same values to rounding.
 
 use crate::basis::Basis;
@@ -173,7 +174,7 @@ pub fn mapping_loss(
     derivatives: bool,
 ) -> Result<MappingLoss> {
     check_problem(bins, centres, c, z, cm, penalty)?;
-    let (m, n, p) = (bins.len(), centres.len(), c.len());
+    let (n, p) = (centres.len(), c.len());
     check_len("lever", lever.len(), n)?;
     let reach = p as f64;
     let knot = |k: usize| if k < p { c[k] } else { 0.0 };
@@ -216,23 +217,44 @@ pub fn mapping_loss(
             });
         }
     }
-    // G Z, one row of Z per pair.
-    let mut gz = vec![0.0; m * n];
-    for e in &entries {
-        let (row, zrow) = (
-            &mut gz[e.bin * n..(e.bin + 1) * n],
-            &z[e.actuator * n..(e.actuator + 1) * n],
-        );
-        for (o, &v) in row.iter_mut().zip(zrow) {
-            *o += e.g * v;
+    // (G Z)_ij is needed only where G_ij is not zero: from the pairs of bin i alone, sum_e' g_e' Z[j_e', j].
+    let mut starts = vec![0usize];
+    for k in 1..entries.len() {
+        if entries[k].bin != entries[k - 1].bin {
+            starts.push(k);
         }
     }
+    starts.push(entries.len());
+    // Z is symmetric, so (G Z)_e = sum_f w_f Z[j_e, j_f] over the pairs f of e's bin: a dot product with a
+    // contiguous piece of Z's row j_e when the bin's actuators are consecutive (ascending centres), as they are.
+    let at_pairs = |weights: &[f64]| -> Vec<f64> {
+        let mut out = vec![0.0; entries.len()];
+        for w in starts.windows(2) {
+            let (here, wts) = (&entries[w[0]..w[1]], &weights[w[0]..w[1]]);
+            let j0 = here[0].actuator;
+            let consecutive = here.iter().enumerate().all(|(k, e)| e.actuator == j0 + k);
+            for (o, e) in out[w[0]..w[1]].iter_mut().zip(here) {
+                let row = &z[e.actuator * n..(e.actuator + 1) * n];
+                *o = if consecutive {
+                    row[j0..j0 + here.len()]
+                        .iter()
+                        .zip(wts)
+                        .map(|(a, b)| a * b)
+                        .sum()
+                } else {
+                    here.iter().zip(wts).map(|(f, b)| row[f.actuator] * b).sum()
+                };
+            }
+        }
+        out
+    };
+    let g: Vec<f64> = entries.iter().map(|e| e.g).collect();
+    let gz = at_pairs(&g);
     let mut cross = 0.0;
     let mut quad_g = 0.0;
-    for e in &entries {
-        let k = e.bin * n + e.actuator;
-        cross += e.g * cm[k];
-        quad_g += e.g * gz[k];
+    for (e, &v) in entries.iter().zip(&gz) {
+        cross += e.g * cm[e.bin * n + e.actuator];
+        quad_g += e.g * v;
     }
     let pc: Vec<f64> = (0..p)
         .map(|r| (0..p).map(|s| penalty[r * p + s] * c[s]).sum())
@@ -247,45 +269,37 @@ pub fn mapping_loss(
             jk: Vec::new(),
         });
     }
+    let slope0: Vec<f64> = entries.iter().map(|e| e.slope).collect();
+    let slope1: Vec<f64> = entries
+        .iter()
+        .map(|e| e.slope * lever[e.actuator])
+        .collect();
+    let (dgz0, dgz1) = (at_pairs(&slope0), at_pairs(&slope1));
     let mut grad = vec![0.0; 2 + p];
-    let (mut dgz0, mut dgz1) = (vec![0.0; m * n], vec![0.0; m * n]);
-    for e in &entries {
-        let k = e.bin * n + e.actuator;
-        let resid = cm[k] - gz[k];
-        let s1 = e.slope * lever[e.actuator];
-        grad[0] -= 2.0 * e.slope * resid;
-        grad[1] -= 2.0 * s1 * resid;
+    let mut jj = [0.0; 4];
+    let mut jk = vec![0.0; 2 * p];
+    for (k, e) in entries.iter().enumerate() {
+        let resid = cm[e.bin * n + e.actuator] - gz[k];
+        let dg = [e.slope, e.slope * lever[e.actuator]];
+        let dgz = [dgz0[k], dgz1[k]];
+        grad[0] -= 2.0 * dg[0] * resid;
+        grad[1] -= 2.0 * dg[1] * resid;
         for q in 0..4 {
             if e.knots[q] != usize::MAX {
                 grad[2 + e.knots[q]] -= 2.0 * e.w[q] * resid;
-            }
-        }
-        let zrow = &z[e.actuator * n..(e.actuator + 1) * n];
-        let (r0, r1) = (e.bin * n, (e.bin + 1) * n);
-        for ((o0, o1), &v) in dgz0[r0..r1].iter_mut().zip(&mut dgz1[r0..r1]).zip(zrow) {
-            *o0 += e.slope * v;
-            *o1 += s1 * v;
-        }
-    }
-    for r in 0..p {
-        grad[2 + r] += 2.0 * pc[r];
-    }
-    let mut jj = [0.0; 4];
-    let mut jk = vec![0.0; 2 * p];
-    for e in &entries {
-        let k = e.bin * n + e.actuator;
-        let dg = [e.slope, e.slope * lever[e.actuator]];
-        let dgz = [dgz0[k], dgz1[k]];
-        for a in 0..2 {
-            for b in 0..2 {
-                jj[a * 2 + b] += dgz[a] * dg[b];
-            }
-            for q in 0..4 {
-                if e.knots[q] != usize::MAX {
+                for a in 0..2 {
                     jk[a * p + e.knots[q]] += e.w[q] * dgz[a];
                 }
             }
         }
+        for a in 0..2 {
+            for b in 0..2 {
+                jj[a * 2 + b] += dgz[a] * dg[b];
+            }
+        }
+    }
+    for r in 0..p {
+        grad[2 + r] += 2.0 * pc[r];
     }
     let off = 0.5 * (jj[1] + jj[2]);
     jj[1] = off;
