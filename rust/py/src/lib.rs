@@ -835,6 +835,12 @@ fn lfilter<'py>(
     matrix(py, y, t, k)
 }
 
+/// `(Z, C, y'y)` of [`mapping_products`].
+type ProductsTuple<'py> = (Bound<'py, PyArray2<f64>>, Bound<'py, PyArray2<f64>>, f64);
+
+/// `(M + P, r)` of [`mapping_normal`].
+type NormalPair<'py> = (Bound<'py, PyArray2<f64>>, Bound<'py, PyArray1<f64>>);
+
 /// `(Z, C, y'y)` of the mapping's criterion (see `cdmpm_core::mapping::mapping_products`): `y` `(n_scans,
 /// n_bins)` with zeros where unused, `u` `(n_scans, n)`, the usable times and the bins used.
 #[pyfunction]
@@ -848,7 +854,7 @@ fn mapping_products<'py>(
     delay: usize,
     times: PyReadonlyArray1<'py, i64>,
     valid_bins: PyReadonlyArray1<'py, bool>,
-) -> CoreResult<(Bound<'py, PyArray2<f64>>, Bound<'py, PyArray2<f64>>, f64)> {
+) -> CoreResult<ProductsTuple<'py>> {
     let ((yd, t, m), (ud, tu, n)) = (slice2(&y), slice2(&u));
     if tu != t {
         return Err(dim_err(
@@ -937,7 +943,7 @@ fn mapping_normal<'py>(
     z: PyReadonlyArray2<'py, f64>,
     cm: PyReadonlyArray2<'py, f64>,
     penalty: PyReadonlyArray2<'py, f64>,
-) -> CoreResult<(Bound<'py, PyArray2<f64>>, Bound<'py, PyArray1<f64>>)> {
+) -> CoreResult<NormalPair<'py>> {
     let used: Vec<usize> = used
         .as_array()
         .iter()
