@@ -326,6 +326,30 @@ def test_a_conditional_model_round_trips_and_refuses_arrays_that_do_not_fit():
         GaussianModel.from_arrays(arrays, "spatial")
 
 
+def test_the_covariate_taper_is_a_parameter_the_model_keeps():
+    from cdmpm import PartDetector
+    from cdmpm.detectors import COVARIATE_TAPER
+
+    rng = np.random.default_rng(16)
+    X = _gain_and_pole(rng, 40)
+    rows = _gain_and_pole(rng, 30, shift_pole=2.5)  # covariates about 2.5 spreads out: inside one taper, not another
+    kw = dict(part="spatial", index=1, window_rate=0.05, guard=0, window_fraction=1.0, n_covariates=2)
+    wide, narrow = (PartDetector(covariate_taper=t).fit(X, **kw) for t in ((2.5, 3.5), (1.0, 2.0)))
+    assert wide.model_.taper == (2.5, 3.5) and narrow.model_.taper == (1.0, 2.0)
+    assert np.mean(narrow.model_.covariate_weight(rows)) < np.mean(wide.model_.covariate_weight(rows))
+    # Saved with the model; a file written before the parameter existed reads as the default it used.
+    arrays = narrow.model_.arrays("spatial")
+    assert GaussianModel.from_arrays(arrays, "spatial").taper == (1.0, 2.0)
+    del arrays["spatial_taper"]
+    assert GaussianModel.from_arrays(arrays, "spatial").taper == COVARIATE_TAPER
+    arrays["spatial_taper"] = np.array([2.0, 1.0])
+    with pytest.raises(DataError, match="taper"):
+        GaussianModel.from_arrays(arrays, "spatial")
+    for bad in ((3.0, 2.0), (1.0,), (-1.0, 2.0), (1.0, np.inf), "wide"):
+        with pytest.raises(ParameterError, match="covariate_taper"):
+            PartDetector(covariate_taper=bad).check()
+
+
 def test_the_svm_tests_a_parts_own_features_without_its_covariates():
     from cdmpm import PartDetector
 

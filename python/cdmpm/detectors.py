@@ -83,6 +83,8 @@ class GaussianModel:
         (covariates only).
     covariate_precision : ndarray of shape (k, k)
         ``R_cc^-1``, which measures how far a window's covariates are from normal (the taper's radius).
+    taper : (float, float)
+        The radii where the covariates' weight starts to fall from 1 and reaches 0 (:func:`covariate_taper`).
     """
 
     kind = "gaussian"
@@ -91,7 +93,7 @@ class GaussianModel:
     transform = staticmethod(np.cbrt)
 
     def __init__(self, mean, scale, precision, shrinkage, dof, by_window=False, coef=None, tested_correlation=None,
-                 explained=None, covariate_precision=None):
+                 explained=None, covariate_precision=None, taper=None):
         self.mean = np.asarray(mean, dtype=float)
         self.scale = np.asarray(scale, dtype=float)
         self.precision = np.asarray(precision, dtype=float)
@@ -106,6 +108,7 @@ class GaussianModel:
         self.explained = empty if explained is None else np.asarray(explained, dtype=float)
         self.covariate_precision = (np.zeros((k, k)) if covariate_precision is None
                                     else np.asarray(covariate_precision, dtype=float))
+        self.taper = COVARIATE_TAPER if taper is None else (float(taper[0]), float(taper[1]))
 
     @property
     def n_covariates(self) -> int:
@@ -113,7 +116,8 @@ class GaussianModel:
         return int(self.coef.shape[0])
 
     @classmethod
-    def fit(cls, X, *, shrinkage: float = 0.3, by_window: bool = False, n_covariates: int = 0) -> GaussianModel:
+    def fit(cls, X, *, shrinkage: float = 0.3, by_window: bool = False, n_covariates: int = 0,
+            taper=None) -> GaussianModel:
         X = np.asarray(X, dtype=float)
         k = int(n_covariates)
         if k and by_window:
@@ -146,7 +150,7 @@ class GaussianModel:
             # explained is what conditioning removes, so that R_ss - explained is the unbiased residual covariance.
             residual = (R_ss - R_cs.T @ coef) * ((n - 1) / (n - 1 - k) if coef.any() else 1.0)
             extra = dict(coef=coef, tested_correlation=R_ss, explained=R_ss - residual,
-                         covariate_precision=cov_precision)
+                         covariate_precision=cov_precision, taper=taper)
             R = _correlation(residual)
         precision, dof = _shrunk_precision(R, shrinkage)
         return cls(mean, scale, precision, shrinkage, dof, by_window, **extra)
@@ -191,7 +195,7 @@ class GaussianModel:
 
     def _weight(self, Zc: np.ndarray) -> np.ndarray:
         q = np.einsum("ij,jk,ik->i", Zc, self.covariate_precision, Zc, optimize=False)
-        return np.where(np.isfinite(q), covariate_taper(np.sqrt(np.maximum(q, 0.0))), 0.0)
+        return np.where(np.isfinite(q), covariate_taper(np.sqrt(np.maximum(q, 0.0)), self.taper), 0.0)
 
     def _conditional_statistic(self, Z: np.ndarray) -> np.ndarray:
         k = self.n_covariates
@@ -216,6 +220,7 @@ class GaussianModel:
                f"{prefix}_by_window": np.bool_(self.by_window)}
         if self.n_covariates:
             out.update({f"{prefix}_{key}": getattr(self, key) for key in _COVARIATE_ARRAYS})
+            out[f"{prefix}_taper"] = np.asarray(self.taper, dtype=float)
         return out
 
     @classmethod
@@ -226,6 +231,10 @@ class GaussianModel:
         d = a["precision"].shape[0] if a["precision"].ndim == 2 else -1
         # (a model without covariates, and files written before they existed, have no covariate arrays)
         extra = _finite_arrays(npz, prefix, _COVARIATE_ARRAYS) if f"{prefix}_coef" in files else {}
+        # (files written before the taper was a parameter have none: they used COVARIATE_TAPER)
+        taper = _finite_arrays(npz, prefix, ("taper",))["taper"] if f"{prefix}_taper" in files else None
+        if taper is not None and not (taper.shape == (2,) and 0.0 <= taper[0] < taper[1]):
+            raise DataError(f"{prefix}_taper must be two radii 0 <= start < end, got {taper!r}")
         k = n - d
         shapes = {"coef": (k, d), "tested_correlation": (d, d), "explained": (d, d), "covariate_precision": (k, k)}
         if (a["mean"].ndim != 1 or d <= 0 or a["scale"].shape != (n,) or a["precision"].shape != (d, d)
@@ -239,7 +248,7 @@ class GaussianModel:
         key = f"{prefix}_by_window"
         by_window = bool(np.asarray(npz[key]).ravel()[0]) if key in files else False
         return cls(a["mean"], a["scale"], a["precision"], float(a["shrinkage"].ravel()[0]), float(a["dof"].ravel()[0]),
-                   by_window, **extra)
+                   by_window, taper=taper, **extra)
 
 
 _COVARIATE_ARRAYS = ("coef", "tested_correlation", "explained", "covariate_precision")
@@ -265,21 +274,21 @@ def _shrunk_precision(R: np.ndarray, shrinkage: float) -> tuple:
     return (V / lam) @ V.T, dof
 
 
-#: Where the covariates' weight falls from 1 to 0: their Mahalanobis radius in training spreads
-#: (:func:`covariate_taper`).
+#: Where the covariates' weight falls from 1 to 0 by default: their Mahalanobis radius in training spreads
+#: (:func:`covariate_taper`, ``PartDetector(covariate_taper=)``).
 COVARIATE_TAPER = (2.5, 3.5)
 
 
-def covariate_taper(radius: np.ndarray) -> np.ndarray:
+def covariate_taper(radius: np.ndarray, taper=COVARIATE_TAPER) -> np.ndarray:
     """The weight of the covariates in the conditional statistic, by their Mahalanobis radius from the training
-    windows: 1 within ``COVARIATE_TAPER[0]``, 0 beyond ``COVARIATE_TAPER[1]``, a cosine step between.
+    windows: 1 within ``taper[0]``, 0 beyond ``taper[1]``, a cosine step between.
 
     Within the spread of normal windows the covariates' deviation is estimation error, which the tested features
     share and the conditioning removes; far beyond it the covariates have really moved (their own part has
     changed), and conditioning on them would carry that change into the tested part, so the statistic falls back
     to the marginal one.
     """
-    lo, hi = COVARIATE_TAPER
+    lo, hi = taper
     r = np.asarray(radius, dtype=float)
     a = np.clip((r - lo) / (hi - lo), 0.0, 1.0)
     return np.where(np.isfinite(r), 0.5 * (1.0 + np.cos(np.pi * a)), np.nan)
@@ -596,6 +605,11 @@ class PartDetector(ParamsMixin):
         other direction in units of a coefficient's training variance (default 0.1).
     seed : int
         SVM: seed of the resampling (each part draws from its own stream).
+    covariate_taper : (float, float)
+        Gaussian with covariates: the Mahalanobis radii of the covariates (in training spreads) where their weight
+        in the statistic starts to fall from 1 and reaches 0 (default ``(2.5, 3.5)``; :func:`covariate_taper`).
+        A narrower taper conditions less on a covariate that has partly moved (a temporal change the temporal
+        part does not yet see), a wider one conditions more on a covariate that strays (docs/monitoring.md).
 
     Attributes
     ----------
@@ -608,12 +622,13 @@ class PartDetector(ParamsMixin):
     """
 
     _PARAMS = ("kind", "false_alarm_rate", "shrinkage", "n_folds", "inflation", "n_resample", "nu", "rbf_gamma",
-               "resampling", "variance_kept", "variance_floor", "seed", "scale")
+               "resampling", "variance_kept", "variance_floor", "seed", "scale", "covariate_taper")
 
     def __init__(self, kind="gaussian", false_alarm_rate=0.01, shrinkage=0.3, n_folds=5, inflation=None,
                  n_resample=500, nu=0.02, rbf_gamma="scale", resampling="covariance", variance_kept=0.95,
-                 variance_floor=0.1, seed=0, scale="training"):
+                 variance_floor=0.1, seed=0, scale="training", covariate_taper=COVARIATE_TAPER):
         self.kind = kind
+        self.covariate_taper = covariate_taper
         self.scale = scale
         self.false_alarm_rate = false_alarm_rate
         self.shrinkage = shrinkage
@@ -656,6 +671,12 @@ class PartDetector(ParamsMixin):
         _fraction(self.variance_kept, "variance_kept", 0.0, 1.0)
         check_positive(self.variance_floor, "variance_floor")
         check_int(self.seed, "seed", minimum=0)
+        t = self.covariate_taper
+        ok = (isinstance(t, (tuple, list)) and len(t) == 2
+              and all(isinstance(v, (int, float, np.floating)) and not isinstance(v, bool) for v in t)
+              and np.isfinite(t).all() and 0.0 <= t[0] < t[1])
+        if not ok:
+            raise ParameterError(f"covariate_taper must be two radii (start, end) with 0 <= start < end, got {t!r}")
 
     @property
     def by_window(self) -> bool:
@@ -675,8 +696,9 @@ class PartDetector(ParamsMixin):
     def _fit_function(self, part: str, index: int, n_covariates: int = 0):
         """``fit(X) -> model`` (the same for the final fit and every cross-validation fold)."""
         if self.kind == "gaussian":
+            taper = (float(self.covariate_taper[0]), float(self.covariate_taper[1]))
             return lambda X: GaussianModel.fit(X, shrinkage=float(self.shrinkage), by_window=self.by_window,
-                                               n_covariates=n_covariates)
+                                               n_covariates=n_covariates, taper=taper)
         inflation = SVM_INFLATION.get(part, 3.0) if self.inflation is None else float(self.inflation)
         # One random stream per part, so that one part's feature length does not change another's draws.
         return lambda X: OneClassModel.fit(

@@ -129,7 +129,9 @@ def _load_v2(cls, doc, arrays, js, nz):
     unknown = set(params["detector"]) - set(features)
     if unknown:
         raise DataError(f"detectors for unknown parts {sorted(unknown)}")
-    detector = {part: PartDetector(**kw) for part, kw in params["detector"].items()}
+    # (JSON keeps the taper's pair as a list; files without it used the default)
+    detector = {part: PartDetector(**{k: tuple(v) if k == "covariate_taper" else v for k, v in kw.items()})
+                for part, kw in params["detector"].items()}
     ident_arrays = {k[len("identifier_"):]: v for k, v in arrays.items() if k.startswith("identifier_")}
     identifier = WindowIdentifier.from_dict(doc["identifier"], ident_arrays)
     mon = cls(centres=arrays["centres"], bin_width=params["bin_width"], delay=params["delay"],
