@@ -1,7 +1,8 @@
 """The monitor on a geometry the condition grid does not hold: a real machine's non-integer mapping.
 
     python benches/unseen_geometry.py --n-seeds 10 --jobs 2 [--first-seed 20] [--cases no_change gain_x1.5] \
-        [--cache .cache/unseen_geometry] [--local-radius 5 6 7] [--machine wide-zone] [--priors none] [--no-noise-prior]
+        [--cache .cache/unseen_geometry] [--local-radius 5 6 7] [--machine wide-zone] [--priors none] \
+        [--no-noise-prior] [--covariate-taper 2 3]
 
 466 bins of 15 mm, 91 zones of 78 mm, the sheet 1.5 % narrower at the scanner (benches/alignment_real_machine.py's
 plant: Example 1's gain, divergence, attenuation and pole with a 180 mm width), the reference condition's noise
@@ -95,9 +96,13 @@ def main(argv=None) -> int:
                     help="WindowIdentifier(noise_prior=False): A unpenalised (its own cache folder)")
     ap.add_argument("--local-radius", type=float, nargs="+", default=[], metavar="BINS",
                     help="also score the default with each of these fixed spatial radii")
+    ap.add_argument("--covariate-taper", type=float, nargs=2, action="append", default=[], metavar=("START", "END"),
+                    help="also score the default with this PartDetector(covariate_taper=) (repeatable)")
     args = ap.parse_args(argv)
     seeds = range(args.first_seed, args.first_seed + args.n_seeds)
-    variants = {**VARIANTS, **{f"radius {r:g} bins": {"local_radius": r} for r in args.local_radius}}
+    variants = {**VARIANTS, **{f"radius {r:g} bins": {"local_radius": r} for r in args.local_radius},
+                **{f"covariate taper {lo:g}-{hi:g}": {"detector": PartDetector(covariate_taper=(lo, hi))}
+                   for lo, hi in args.covariate_taper}}
     cache = args.cache or (".cache/unseen_geometry" + ("" if args.machine == "91-zone" else f"_{args.machine}")
                            + ("" if args.priors == "window" else f"_priors-{args.priors}")
                            + ("_no-noise-prior" if args.no_noise_prior else ""))
