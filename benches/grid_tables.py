@@ -32,8 +32,11 @@ VARIANTS = {
     "0.3's spatial part and hold-off (no covariates, 6 windows, raised alarms held)": dict(
         features__spatial__given_temporal=False, votes__noise_holdoff=6, votes__holdoff_raised=True,
         votes__holdoff_started=True, local_radius="zones"),
-    "0.4's hold-off (a part one vote short held)": dict(votes__holdoff_started=True, local_radius="zones"),
-    "0.5's spatial radius (twice the actuator spacing)": dict(local_radius="zones"),
+    "0.4's hold-off (a part one vote short held)": dict(votes__holdoff_started=True, local_radius="zones",
+                                                         detector__covariate_taper=(2.5, 3.5)),
+    "0.5's spatial radius (twice the actuator spacing)": dict(local_radius="zones",
+                                                               detector__covariate_taper=(2.5, 3.5)),
+    "0.6's covariate taper (2.5-3.5 training spreads)": dict(detector__covariate_taper=(2.5, 3.5)),
     "default, the calibration leaving one window out": dict(detector__n_folds=None),
     "default, the temporal part given the spatial summary too": dict(features__temporal__given_spatial=True),
 }

@@ -2,7 +2,7 @@
 
     python benches/unseen_geometry.py --n-seeds 10 --jobs 2 [--first-seed 20] [--cases no_change gain_x1.5] \
         [--cache .cache/unseen_geometry] [--local-radius 5 6 7] [--machine wide-zone] [--priors none] \
-        [--no-noise-prior] [--covariate-taper 2 3]
+        [--noise-prior] [--covariate-taper 2 3]
 
 466 bins of 15 mm, 91 zones of 78 mm, the sheet 1.5 % narrower at the scanner (benches/alignment_real_machine.py's
 plant: Example 1's gain, divergence, attenuation and pole with a 180 mm width), the reference condition's noise
@@ -29,11 +29,15 @@ from cdmpm import PartDetector, SpatialFeatures, VoteRule, grid, scenarios
 from cdmpm.scenarios import Scenario
 from cdmpm.study import evaluate
 
+#: 0.6's detectors: the covariates tapered over 2.5-3.5 training spreads (0.7: 2-3).
+TAPER_06 = {"detector": PartDetector(covariate_taper=(2.5, 3.5))}
 CASES = ("no_change", "noise_change", "gain_x1.5", "width_x1.5", "time_constant_x2", "delay_plus_1")
 VARIANTS = {
     "default": {},
-    "0.5 (radius of twice the spacing)": {"local_radius": "zones"},
-    "0.4 (a part one vote short held)": {"votes": VoteRule(holdoff_started=True), "local_radius": "zones"},
+    "0.6's covariate taper (2.5-3.5)": TAPER_06,
+    "0.5 (radius of twice the spacing)": {"local_radius": "zones", **TAPER_06},
+    "0.4 (a part one vote short held)": {"votes": VoteRule(holdoff_started=True), "local_radius": "zones",
+                                         **TAPER_06},
     "leave one window out": {"detector": PartDetector(n_folds=None)},
     "0.3 (no covariates, hold-off 6)": {"features": {"spatial": SpatialFeatures(given_temporal=False)},
                                         "votes": VoteRule(noise_holdoff=6, holdoff_raised=True,
@@ -92,8 +96,8 @@ def main(argv=None) -> int:
     ap.add_argument("--priors", choices=("window", "training", "none"), default="window",
                     help="WindowIdentifier(priors=) of the identification (another than the default gets its own "
                          "cache folder)")
-    ap.add_argument("--no-noise-prior", action="store_true",
-                    help="WindowIdentifier(noise_prior=False): A unpenalised (its own cache folder)")
+    ap.add_argument("--noise-prior", action="store_true",
+                    help="WindowIdentifier(noise_prior=True), the identification up to 0.6 (its own cache folder)")
     ap.add_argument("--local-radius", type=float, nargs="+", default=[], metavar="BINS",
                     help="also score the default with each of these fixed spatial radii")
     ap.add_argument("--covariate-taper", type=float, nargs=2, action="append", default=[], metavar=("START", "END"),
@@ -105,9 +109,9 @@ def main(argv=None) -> int:
                    for lo, hi in args.covariate_taper}}
     cache = args.cache or (".cache/unseen_geometry" + ("" if args.machine == "91-zone" else f"_{args.machine}")
                            + ("" if args.priors == "window" else f"_priors-{args.priors}")
-                           + ("_no-noise-prior" if args.no_noise_prior else ""))
+                           + ("_noise-prior" if args.noise_prior else ""))
     opts = {**({} if args.priors == "window" else {"priors": args.priors}),
-            **({"noise_prior": False} if args.no_noise_prior else {})} or None
+            **({"noise_prior": True} if args.noise_prior else {})} or None
     jobs = [(s, args.cases, cache, variants, args.machine, opts) for s in seeds]
     with mp.get_context("forkserver").Pool(args.jobs) as pool:
         res = [r for rs in pool.map(one, jobs, chunksize=1) for r in rs]

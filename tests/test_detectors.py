@@ -328,7 +328,7 @@ def test_a_conditional_model_round_trips_and_refuses_arrays_that_do_not_fit():
 
 def test_the_covariate_taper_is_a_parameter_the_model_keeps():
     from cdmpm import PartDetector
-    from cdmpm.detectors import COVARIATE_TAPER
+    from cdmpm.detectors import LEGACY_COVARIATE_TAPER
 
     rng = np.random.default_rng(16)
     X = _gain_and_pole(rng, 40)
@@ -341,7 +341,7 @@ def test_the_covariate_taper_is_a_parameter_the_model_keeps():
     arrays = narrow.model_.arrays("spatial")
     assert GaussianModel.from_arrays(arrays, "spatial").taper == (1.0, 2.0)
     del arrays["spatial_taper"]
-    assert GaussianModel.from_arrays(arrays, "spatial").taper == COVARIATE_TAPER
+    assert GaussianModel.from_arrays(arrays, "spatial").taper == LEGACY_COVARIATE_TAPER
     arrays["spatial_taper"] = np.array([2.0, 1.0])
     with pytest.raises(DataError, match="taper"):
         GaussianModel.from_arrays(arrays, "spatial")

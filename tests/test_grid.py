@@ -128,8 +128,8 @@ def test_identification_options_get_their_own_fingerprint(tmp_path):
     with pytest.raises(ValueError, match="other settings"):
         grid.load_record(path)  # the defaults identify otherwise: never mixed up
     # A setting added later keeps the caches of its default valid, and its other values get their own.
-    assert grid._fingerprint({"noise_prior": True}) == grid._fingerprint()
-    assert grid._fingerprint({"noise_prior": False}) != grid._fingerprint()
+    assert grid._fingerprint({"noise_prior": False}) == grid._fingerprint()  # (the default since 0.7)
+    assert grid._fingerprint({"noise_prior": True}) != grid._fingerprint()
 
 
 def test_a_run_of_any_scenario_is_cached_and_replayed_as_the_monitor_scores_it(tmp_path):

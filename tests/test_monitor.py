@@ -767,6 +767,32 @@ def test_the_response_radius_is_set_by_the_response_not_the_actuator_spacing():
     assert np.isnan(response_radius(np.full((3, 4), np.nan), bw, 30))
 
 
+def test_a_format_6_monitor_keeps_the_noise_prior_and_the_taper_it_was_fitted_with(example2, tmp_path):
+    """Format 6 identified its windows with the noise model's prior and tapered the covariates over 2.5-3.5
+    training spreads; it loads with both and scores the same bits. A monitor saved now keeps 0.7's defaults."""
+    scen, sim, mon, _ = example2
+    assert mon.identifier_.noise_prior is False and mon.detectors_["spatial"].covariate_taper == (2.0, 3.0)
+    back = MismatchMonitor.load(mon.save(tmp_path / "new")[0].with_suffix(""))
+    assert back.identifier_.noise_prior is False and back.detectors_["spatial"].covariate_taper == (2.0, 3.0)
+    a, b = scen.training
+    old = make_monitor(scen.process, identifier=WindowIdentifier(noise_prior=True),
+                       detector=PartDetector(covariate_taper=(2.5, 3.5))).fit(sim.y[a:a + 1600], sim.u[a:a + 1600])
+    want = old.score(sim.y[5600:6800], sim.u[5600:6800])
+    js, _ = old.save(tmp_path / "m")
+    doc = json.loads(js.read_text())
+    del doc["identifier"]["params"]["noise_prior"]
+    for params in doc["params"]["detector"].values():
+        del params["covariate_taper"]
+    doc["version"] = 6
+    js.write_text(json.dumps(doc))
+    loaded = MismatchMonitor.load(tmp_path / "m")
+    assert loaded.identifier_.noise_prior is True and loaded.identifier.noise_prior is True
+    assert all(d.covariate_taper == (2.5, 3.5) for d in loaded.detectors_.values())
+    got = loaded.score(sim.y[5600:6800], sim.u[5600:6800])
+    for name in ("p_temporal", "p_spatial", "p_noise", "verdict"):
+        np.testing.assert_array_equal(getattr(got, name), getattr(want, name), err_msg=name)
+
+
 def test_the_monitor_fits_its_spatial_radius_and_a_format_5_file_keeps_the_zone_rule(example2, tmp_path):
     """``local_radius="response"`` (default) is fitted from the training windows' response and saved; a number is
     used as given; a file of format 5 or earlier loads with ``"zones"``, the actuator-spacing rule it was fitted

@@ -1,7 +1,9 @@
 """Monitors saved by earlier releases, upgraded so that one loader reads them all and scores as they did: format 1
 (the first release: flat parameters, no stream state) to the document and arrays of format 2, format 2 to 3
 (the temporal features saved as ``"summary"`` were the nonparametric lag ratio, ``"lag_ratio"`` since format 3;
-the windows were identified without recentring), and format 3 to 4 (the spatial part had no covariates)."""
+the windows were identified without recentring), format 3 to 4 (the spatial part had no covariates), and on to
+format 7 (``upgrade_v4`` to ``upgrade_v6``: the hold-off, the spatial radius, the noise prior and the covariate
+taper of the release that wrote them)."""
 
 from __future__ import annotations
 
@@ -46,9 +48,10 @@ def upgrade_v1(cls, doc: dict, arrays: dict) -> tuple:
         "params": {"bin_width": params["bin_width"], "delay": params["delay"], "window": params["window"],
                    "step": params["step"],
                    "features": [_format_2_features(f.to_dict()) for f in setup.features.values()],
-                   "detector": {part: d.get_params() for part, d in setup.detectors.items()},
+                   "detector": {part: _without(d.get_params(), "covariate_taper") for part, d in
+                                setup.detectors.items()},
                    "votes": setup.votes.get_params()},
-        "identifier": ident_doc,
+        "identifier": {**ident_doc, "params": _without(ident_doc["params"], "noise_prior")},
         "fitted": {"variance_train": fitted["variance_train"], "n_train_windows": fitted["n_train_windows"],
                    "n_bins": n_bins, "calibration": fitted["calibration"]},
         "state": {"t0": 0, "count": 0, "votes": setup.votes.start(setup.parts).to_dict()},
@@ -58,6 +61,11 @@ def upgrade_v1(cls, doc: dict, arrays: dict) -> tuple:
     new_arrays.update(state_y=np.zeros((0, int(n_bins))), state_u=np.zeros((0, setup.nominal.centres.size)),
                       state_ts=np.zeros(0))
     return new_doc, new_arrays
+
+
+def _without(params: dict, key: str) -> dict:
+    """``params`` without a setting added after format 2 (a later upgrade sets what the file was made with)."""
+    return {k: v for k, v in params.items() if k != key}
 
 
 def _format_2_features(d: dict) -> dict:
@@ -102,6 +110,19 @@ def upgrade_v4(doc: dict) -> dict:
     one vote short of its alarm too (``VoteRule(holdoff_started=True)``)."""
     doc = copy.deepcopy(doc)
     doc["params"]["votes"]["holdoff_started"] = True
+    return doc
+
+
+def upgrade_v6(doc: dict) -> dict:
+    """The document of format 7 for one of format 6 (or earlier, upgraded): its windows were identified with the
+    noise model's prior (``WindowIdentifier(noise_prior=True)``) and its detectors tapered the covariates over
+    2.5-3.5 training spreads (``PartDetector(covariate_taper=(2.5, 3.5))``), which the loaded monitor keeps."""
+    from .detectors import LEGACY_COVARIATE_TAPER
+
+    doc = copy.deepcopy(doc)
+    doc["identifier"]["params"].setdefault("noise_prior", True)
+    for params in doc["params"]["detector"].values():
+        params.setdefault("covariate_taper", list(LEGACY_COVARIATE_TAPER))
     return doc
 
 

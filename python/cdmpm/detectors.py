@@ -211,7 +211,8 @@ class GaussianModel:
             sd = np.sqrt(np.maximum(np.diag(cov), 1e-12))
             P = self.precision if ti == 1.0 else _shrunk_precision(_correlation(cov), self.shrinkage)[0]
             Ei = E[rows] / sd
-            out[rows] = np.einsum("ij,jk,ik->i", Ei, P, Ei, optimize=False) / Ei.shape[1]
+            # One row at a time: einsum's kernel over several rows can round differently from one row alone.
+            out[rows] = [float(e @ P @ e) / Ei.shape[1] for e in Ei]
         return out
 
     def arrays(self, prefix: str) -> dict:
@@ -231,10 +232,13 @@ class GaussianModel:
         d = a["precision"].shape[0] if a["precision"].ndim == 2 else -1
         # (a model without covariates, and files written before they existed, have no covariate arrays)
         extra = _finite_arrays(npz, prefix, _COVARIATE_ARRAYS) if f"{prefix}_coef" in files else {}
-        # (files written before the taper was a parameter have none: they used COVARIATE_TAPER)
-        taper = _finite_arrays(npz, prefix, ("taper",))["taper"] if f"{prefix}_taper" in files else None
-        if taper is not None and not (taper.shape == (2,) and 0.0 <= taper[0] < taper[1]):
-            raise DataError(f"{prefix}_taper must be two radii 0 <= start < end, got {taper!r}")
+        # (files written before the taper was a parameter have none: they used LEGACY_COVARIATE_TAPER)
+        taper = LEGACY_COVARIATE_TAPER
+        if f"{prefix}_taper" in files:
+            saved = _finite_arrays(npz, prefix, ("taper",))["taper"]
+            if not (saved.shape == (2,) and 0.0 <= saved[0] < saved[1]):
+                raise DataError(f"{prefix}_taper must be two radii 0 <= start < end, got {saved!r}")
+            taper = (float(saved[0]), float(saved[1]))
         k = n - d
         shapes = {"coef": (k, d), "tested_correlation": (d, d), "explained": (d, d), "covariate_precision": (k, k)}
         if (a["mean"].ndim != 1 or d <= 0 or a["scale"].shape != (n,) or a["precision"].shape != (d, d)
@@ -275,8 +279,10 @@ def _shrunk_precision(R: np.ndarray, shrinkage: float) -> tuple:
 
 
 #: Where the covariates' weight falls from 1 to 0 by default: their Mahalanobis radius in training spreads
-#: (:func:`covariate_taper`, ``PartDetector(covariate_taper=)``).
-COVARIATE_TAPER = (2.5, 3.5)
+#: (:func:`covariate_taper`, ``PartDetector(covariate_taper=)``; docs/monitoring.md, "0.7").
+COVARIATE_TAPER = (2.0, 3.0)
+#: The taper of models saved before it was a parameter (saved formats up to 6).
+LEGACY_COVARIATE_TAPER = (2.5, 3.5)
 
 
 def covariate_taper(radius: np.ndarray, taper=COVARIATE_TAPER) -> np.ndarray:
@@ -607,9 +613,10 @@ class PartDetector(ParamsMixin):
         SVM: seed of the resampling (each part draws from its own stream).
     covariate_taper : (float, float)
         Gaussian with covariates: the Mahalanobis radii of the covariates (in training spreads) where their weight
-        in the statistic starts to fall from 1 and reaches 0 (default ``(2.5, 3.5)``; :func:`covariate_taper`).
-        A narrower taper conditions less on a covariate that has partly moved (a temporal change the temporal
-        part does not yet see), a wider one conditions more on a covariate that strays (docs/monitoring.md).
+        in the statistic starts to fall from 1 and reaches 0 (default ``(2.0, 3.0)``; ``(2.5, 3.5)`` up to saved
+        format 6; :func:`covariate_taper`). A narrower taper conditions less on a covariate that has partly moved
+        (a temporal change the temporal part does not yet see), a wider one conditions more on a covariate that
+        strays (docs/monitoring.md, "0.7").
 
     Attributes
     ----------

@@ -23,7 +23,7 @@ from .votes import VoteRule, VoteState
 from .windows import WindowIdentifier
 
 FORMAT = "cdmpm.MismatchMonitor"
-FORMAT_VERSION = 6
+FORMAT_VERSION = 7
 # Version 3: the temporal kind "summary" is [logit f, first-lag share]; what versions 1 and 2 saved as "summary"
 # (and fitted their detectors on) is now "lag_ratio", and they load as that. Version 4: the spatial part's features
 # end with the temporal summary as covariates by default (SpatialFeatures(given_temporal=True)), the default
@@ -33,7 +33,7 @@ FORMAT_VERSION = 6
 # (cdmpm._legacy.upgrade_v4). Version 6: the spatial summary's radius follows the training windows' response
 # (MismatchMonitor(local_radius="response"), the fitted radius saved); earlier versions load with "zones", the
 # actuator-spacing rule they were fitted with (cdmpm._legacy.upgrade_v5).
-_READS = (1, 2, 3, 4, 5, FORMAT_VERSION)
+_READS = (1, 2, 3, 4, 5, 6, FORMAT_VERSION)
 
 
 def save(mon, path, *, overwrite: bool = False) -> tuple:
@@ -109,6 +109,8 @@ def load(cls, path):
             doc = _legacy.upgrade_v4(doc)
         if version < 6:
             doc = _legacy.upgrade_v5(doc)
+        if version < 7:
+            doc = _legacy.upgrade_v6(doc)
         return _load_v2(cls, doc, arrays, js, nz)
     except (KeyError, TypeError, ValueError, AttributeError, IndexError) as exc:
         if isinstance(exc, (DataError, ParameterError, DimensionError)):

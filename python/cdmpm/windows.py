@@ -89,9 +89,12 @@ class WindowIdentifier(ParamsMixin):
         identifiable training window and then held (about 30 % faster, but not invariant to a change of the
         noise model: docs/monitoring.md); no regularisation; or these priors, fixed.
     noise_prior : bool
-        Whether tuned priors include the noise model ``A``'s (default True; :func:`cdmpm.identify`'s
-        ``noise_prior``). False leaves ``A`` unpenalised in every window (with ``priors="training"`` the held
-        priors then have none either); a given Regularization's ``a`` must then be None.
+        Whether tuned priors include the noise model ``A``'s (:func:`cdmpm.identify`'s ``noise_prior``). False
+        (default) leaves ``A`` unpenalised in every window (with ``priors="training"`` the held priors then have
+        none either): the TC prior's shrinkage of ``A`` depends on the noise spectrum, so that a noise change
+        alone moved the gains the spatial part reads (docs/monitoring.md, "0.7"). True is the paper's
+        identification, and how monitors saved up to format 6 identified; a given Regularization's ``a`` must be
+        None with False.
     operating_point : {"training", "window", "none"} or (y_offset, u_offset)
         What every window has removed before it is identified: the per-bin and per-actuator means of the whole
         training period (default), each window's own means (SPEC's convention: use it when the operating point
@@ -137,7 +140,7 @@ class WindowIdentifier(ParamsMixin):
                "recentre", "valid_bins", "backend", "alignment", "shape_at_mapping", "alignment_window")
 
     def __init__(self, na=20, nb=50, p=30, n_iter=5, tol=1e-6, init_spatial=None, priors="window",
-                 noise_prior=True, operating_point="training", recentre=True, valid_bins=None, backend="rust",
+                 noise_prior=False, operating_point="training", recentre=True, valid_bins=None, backend="rust",
                  alignment=None, shape_at_mapping=True, alignment_window=None):
         self.na = na
         self.nb = nb
