@@ -55,6 +55,8 @@ def main(argv=None) -> int:
                     help="WindowIdentifier(alignment_window=): scans the mapping estimate reads (one cache per value)")
     ap.add_argument("--scale-window", nargs="*", default=[], metavar="PART",
                     help="parts whose detector is PartDetector(scale='window') (each window's standard errors)")
+    ap.add_argument("--noise-prior", action="store_true",
+                    help="identify with the noise model's prior, as up to 0.6 (and read caches made so)")
     ap.add_argument("--option", action="append", default=[], help="a detection option, name=value (as "
                     "MismatchMonitor.set_params takes it, e.g. votes__n_average=2)")
     args = ap.parse_args(argv)
@@ -62,6 +64,8 @@ def main(argv=None) -> int:
     identify = dict(IDENTIFY)
     if args.alignment_window is not None:
         identify["alignment_window"] = args.alignment_window
+    if args.noise_prior:
+        identify["noise_prior"] = True
     if not args.cached_only:
         grid.run_grid(args.conditions, args.cases, seeds, cache_dir=args.cache, jobs=args.jobs,
                       identify_options=identify, progress=True, identify=True)
