@@ -2,7 +2,7 @@
 
     python benches/unseen_geometry.py --n-seeds 10 --jobs 2 [--first-seed 20] [--cases no_change gain_x1.5] \
         [--cache .cache/unseen_geometry] [--local-radius 5 6 7] [--machine wide-zone] [--priors none] \
-        [--noise-prior] [--covariate-taper 2 3]
+        [--noise-prior] [--covariate-taper 2 3] [--rho 0]
 
 466 bins of 15 mm, 91 zones of 78 mm, the sheet 1.5 % narrower at the scanner (benches/alignment_real_machine.py's
 plant: Example 1's gain, divergence, attenuation and pole with a 180 mm width), the reference condition's noise
@@ -11,14 +11,16 @@ identified once (and kept in the cache folder, as the grid's runs are: :func:`cd
 scored by each monitor variant below (the detection stage only, as `cdmpm study --grid --cached-only` does), so
 the variants see the same windows. Prints, per case and variant, the mean over seeds of
 the false process alarms before the change, the changed part's alarm rate in the settled windows (lowest seed),
-and the alarms on process parts that did not change. ``--machine wide-zone``: a second geometry, 600 bins of 10 mm
-and 60 zones of 100 mm with a 200 mm response (:func:`wide_zones`).
+and the alarms on process parts that did not change, and the median over seeds of the settled windows' shift of
+``[log g_near, log g_far]`` in training spreads (:func:`gain_shift`). ``--machine wide-zone``: a second geometry,
+600 bins of 10 mm and 60 zones of 100 mm with a 200 mm response (:func:`wide_zones`).
 """
 
 from __future__ import annotations
 
 import argparse
 import copy
+import dataclasses
 import multiprocessing as mp
 import pathlib
 
@@ -59,29 +61,53 @@ def wide_zones() -> cdmpm.CDProcess:
 MACHINES = {"91-zone": (process, "a 466-bin, 91-zone machine"), "wide-zone": (wide_zones, "a 600-bin, 60-zone machine")}
 
 
-def scenario(case: str, machine: str = "91-zone") -> Scenario:
+def scenario(case: str, machine: str = "91-zone", rho: float | None = None) -> Scenario:
+    """The scenario matrix's ``case`` on ``machine``; ``rho``: the spatial correlation of the noise before and
+    after a noise change (default the matrix's, 0.3)."""
     matrix = scenarios.scenario_matrix()[case]
     make, text = MACHINES[machine]
-    return Scenario(name=case, description=f"{matrix.description} on {text}", process=make(),
+    proc, changes = make(), matrix.changes
+    if rho is not None:
+        proc = dataclasses.replace(proc, noise=dataclasses.replace(proc.noise, rho=rho))
+        changes = tuple(dataclasses.replace(c, value=dataclasses.replace(c.value, rho=rho))
+                        if c.parameter == "noise" else c for c in changes)
+    return Scenario(name=case, description=f"{matrix.description} on {text}", process=proc,
                     n_samples=matrix.n_samples, warmup=matrix.warmup, controller=matrix.controller,
-                    changes=matrix.changes, training=matrix.training)
+                    changes=changes, training=matrix.training)
 
 
 def one(job: tuple) -> list:
     """Every case of one seed: identified (the cache's windows, or identified now: ``no_change`` first, whose
     windows before the change the other cases reuse), then scored by each variant."""
-    seed, cases, cache, variants, machine, opts = job
+    seed, cases, cache, variants, machine, opts, rho = job
     path = lambda c: pathlib.Path(cache) / c / f"seed{seed:03d}.npz"  # noqa: E731
-    base = grid.identify_run(scenario("no_change", machine), seed, path("no_change"), n_jobs=1, identify_options=opts)
+    base = grid.identify_run(scenario("no_change", machine, rho), seed, path("no_change"), n_jobs=1,
+                             identify_options=opts)
     out = []
     for case in cases:
-        scen = scenario(case, machine)
+        scen = scenario(case, machine, rho)
         rec = base if case == "no_change" else grid.identify_run(scen, seed, path(case), reuse=base, n_jobs=1,
                                                                  identify_options=opts)
         for name, options in variants.items():
-            _, rep = grid.replay_run(scen, rec, options=copy.deepcopy(options))
-            out.append({**evaluate(scen, rep), "variant": name, "seed": seed})
+            mon, rep = grid.replay_run(scen, rec, options=copy.deepcopy(options))
+            out.append({**evaluate(scen, rep), "variant": name, "seed": seed,
+                        "gain_shift": gain_shift(mon, rec, scen)})
     return out
+
+
+def gain_shift(mon, rec, scen) -> np.ndarray:
+    """The mean of ``[log g_near, log g_far]`` over the windows that start after the change has settled, less
+    the training windows' mean, in training standard deviations (NaN without a change)."""
+    if not scen.truth:
+        return np.full(2, np.nan)
+    nominal = mon._setup().nominal
+    summary = SpatialFeatures(given_temporal=False)
+    train = np.array([summary(r["estimate"], nominal) for r in rec["train_rows"]])
+    settled = max(ev.end for ev in scen.truth) + int(mon.window)
+    after = [summary(r["estimate"], nominal) for e, r in zip(rec["score_end"], rec["score_rows"]) if e >= settled]
+    if not after:
+        return np.full(2, np.nan)
+    return (np.nanmean(after, axis=0) - np.nanmean(train, axis=0)) / np.nanstd(train, axis=0, ddof=1)
 
 
 def main(argv=None) -> int:
@@ -96,6 +122,9 @@ def main(argv=None) -> int:
     ap.add_argument("--priors", choices=("window", "training", "none"), default="window",
                     help="WindowIdentifier(priors=) of the identification (another than the default gets its own "
                          "cache folder)")
+    ap.add_argument("--rho", type=float, default=None,
+                    help="the noise's spatial correlation before and after a noise change (default the matrix's "
+                         "0.3; another gets its own cache folder)")
     ap.add_argument("--noise-prior", action="store_true",
                     help="WindowIdentifier(noise_prior=True), the identification up to 0.6 (its own cache folder)")
     ap.add_argument("--local-radius", type=float, nargs="+", default=[], metavar="BINS",
@@ -109,13 +138,15 @@ def main(argv=None) -> int:
                    for lo, hi in args.covariate_taper}}
     cache = args.cache or (".cache/unseen_geometry" + ("" if args.machine == "91-zone" else f"_{args.machine}")
                            + ("" if args.priors == "window" else f"_priors-{args.priors}")
-                           + ("_noise-prior" if args.noise_prior else ""))
+                           + ("_noise-prior" if args.noise_prior else "")
+                           + ("" if args.rho is None else f"_rho-{args.rho:g}"))
     opts = {**({} if args.priors == "window" else {"priors": args.priors}),
             **({"noise_prior": True} if args.noise_prior else {})} or None
-    jobs = [(s, args.cases, cache, variants, args.machine, opts) for s in seeds]
+    jobs = [(s, args.cases, cache, variants, args.machine, opts, args.rho) for s in seeds]
     with mp.get_context("forkserver").Pool(args.jobs) as pool:
         res = [r for rs in pool.map(one, jobs, chunksize=1) for r in rs]
-    print("case             variant                            false proc   detected (lowest)   wrong part")
+    print("case             variant                            false proc   detected (lowest)   wrong part"
+          "   gain shift: near, far")
     for case in args.cases:
         for name in variants:
             rs = [r for r in res if r["scenario"] == case and r["variant"] == name]
@@ -128,6 +159,8 @@ def main(argv=None) -> int:
                 wrong = [max([r["parts"][p]["alarm_post"] for p in process_parts if p not in changed] or [0.0])
                          for r in rs]
                 line += f"   {np.mean(det):8.3f} ({np.min(det):.2f})   {np.mean(wrong):10.3f}"
+                near, far = np.nanmedian([r["gain_shift"] for r in rs], axis=0)
+                line += f"   {near:+6.2f} {far:+6.2f}"
             print(line)
     return 0
 
