@@ -117,6 +117,17 @@ def test_the_cores_criterion_is_the_numpy_oracles():
     with pytest.raises(cdmpm.ParameterError, match="backend"):
         AlignmentProblem(yn, un, als["a"], als["b"], PROC.delay, win.usable_times, bins, PROC.centres, PROC.p,
                          als["P3"], backend="fortran")
+    # The core's functions refuse what they cannot use by name, never a panic.
+    from cdmpm import _core
+
+    times = np.asarray(win.usable_times, dtype=np.int64)
+    args = (np.nan_to_num(yn), np.nan_to_num(un), als["a"], als["b"], PROC.delay)
+    with pytest.raises(cdmpm.ParameterError, match="times"):
+        _core.mapping_products(*args, np.concatenate([[-1], times]), bins)
+    with pytest.raises(cdmpm.ParameterError, match="times"):
+        _core.mapping_products(*args, np.concatenate([times, [yn.shape[0]]]), bins)
+    with pytest.raises(cdmpm.DimensionError, match="Z"):
+        _core.mapping_loss(prob.bins, PROC.centres, prob._lever, c, prob.Z[:-1], prob.C, prob.yy, prob.penalty)
 
 
 def test_the_criterion_at_the_nominal_mapping_is_the_identifications_loss():

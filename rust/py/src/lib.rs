@@ -838,6 +838,21 @@ fn lfilter<'py>(
 /// `(Z, C, y'y)` of [`mapping_products`].
 type ProductsTuple<'py> = (Bound<'py, PyArray2<f64>>, Bound<'py, PyArray2<f64>>, f64);
 
+/// Indices (scans or bins) from Python's int64, refusing a negative one by `name`.
+fn indices(name: &'static str, a: &PyReadonlyArray1<'_, i64>) -> CoreResult<Vec<usize>> {
+    a.as_array()
+        .iter()
+        .map(|&v| usize::try_from(v))
+        .collect::<Result<_, _>>()
+        .map_err(|_| {
+            CoreErr(CoreError::InvalidArgument {
+                name,
+                value: "a negative index".into(),
+                reason: "must be scan or bin indices, at least 0".into(),
+            })
+        })
+}
+
 /// `(M + P, r)` of [`mapping_normal`].
 type NormalPair<'py> = (Bound<'py, PyArray2<f64>>, Bound<'py, PyArray1<f64>>);
 
@@ -871,18 +886,7 @@ fn mapping_products<'py>(
             format!("({},)", mask.len()),
         ));
     }
-    let times: Vec<usize> = times
-        .as_array()
-        .iter()
-        .map(|&v| usize::try_from(v))
-        .collect::<Result<_, _>>()
-        .map_err(|_| {
-            CoreErr(CoreError::InvalidArgument {
-                name: "times",
-                value: "a negative time".into(),
-                reason: "usable times are scan indices".into(),
-            })
-        })?;
+    let times = indices("times", &times)?;
     let (a, b) = (slice1(&a), slice1(&b));
     let out =
         py.detach(|| core::mapping::mapping_products(&yd, &ud, t, &a, &b, delay, &times, &mask))?;
@@ -944,18 +948,7 @@ fn mapping_normal<'py>(
     cm: PyReadonlyArray2<'py, f64>,
     penalty: PyReadonlyArray2<'py, f64>,
 ) -> CoreResult<NormalPair<'py>> {
-    let used: Vec<usize> = used
-        .as_array()
-        .iter()
-        .map(|&v| usize::try_from(v))
-        .collect::<Result<_, _>>()
-        .map_err(|_| {
-            CoreErr(CoreError::InvalidArgument {
-                name: "used",
-                value: "a negative bin".into(),
-                reason: "bins are indices".into(),
-            })
-        })?;
+    let used = indices("used", &used)?;
     let centres = slice1(&centres);
     let ((zd, _, _), (cd, _, _), (pd, _, _)) = (slice2(&z), slice2(&cm), slice2(&penalty));
     let (gram, rhs) =
