@@ -400,7 +400,8 @@ mod tests {
                 .zip(&lever)
                 .map(|(x, l)| x + shift + edge * l)
                 .collect();
-            mapping_loss(&bins, &moved, &lever, cc, &z, &cm, 10.0, &pen, d).unwrap()
+            let out = mapping_loss(&bins, &moved, &lever, cc, &z, &cm, 10.0, &pen, d);
+            out.unwrap() // ok: test
         };
         let base = at(0.3, -0.2, &c, true);
         let h = 1e-6;
