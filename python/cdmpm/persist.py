@@ -32,7 +32,10 @@ FORMAT_VERSION = 7
 # hold-off leaves a part one vote short of its alarm voting; earlier versions load with holdoff_started=True
 # (cdmpm._legacy.upgrade_v4). Version 6: the spatial summary's radius follows the training windows' response
 # (MismatchMonitor(local_radius="response"), the fitted radius saved); earlier versions load with "zones", the
-# actuator-spacing rule they were fitted with (cdmpm._legacy.upgrade_v5).
+# actuator-spacing rule they were fitted with (cdmpm._legacy.upgrade_v5). Version 7: the windows are identified
+# without the noise model's prior (WindowIdentifier(noise_prior=False)) and the covariates are tapered over 2-3
+# training spreads (PartDetector(covariate_taper=(2.0, 3.0))); earlier versions load with the prior and 2.5-3.5
+# (cdmpm._legacy.upgrade_v6).
 _READS = (1, 2, 3, 4, 5, 6, FORMAT_VERSION)
 
 
@@ -131,7 +134,7 @@ def _load_v2(cls, doc, arrays, js, nz):
     unknown = set(params["detector"]) - set(features)
     if unknown:
         raise DataError(f"detectors for unknown parts {sorted(unknown)}")
-    # (JSON keeps the taper's pair as a list; files without it used the default)
+    # (JSON keeps the taper's pair as a list)
     detector = {part: PartDetector(**{k: tuple(v) if k == "covariate_taper" else v for k, v in kw.items()})
                 for part, kw in params["detector"].items()}
     ident_arrays = {k[len("identifier_"):]: v for k, v in arrays.items() if k.startswith("identifier_")}
