@@ -40,7 +40,9 @@ def case(name, proc, data, *, repeat_rust, repeat_numpy, numpy=True):
     m, n = data.y.shape[1], data.u.shape[1]
     N = data.y.shape[0]
     print(f"\n{name}: m={m} bins, n={n} actuators, N={N} scans, na=20, nb=50, p={proc.p}, K=5")
-    for label, args in (("tuned priors (default)", kw), ("fixed priors (monitor)", fixed)):
+    # The monitor's windows tune their priors without the noise model's (WindowIdentifier(noise_prior=False)).
+    for label, args in (("tuned priors (default)", kw), ("tuned, no noise prior", dict(kw, noise_prior=False)),
+                        ("fixed priors (monitor)", fixed)):
         rust = median_time(lambda args=args: cdmpm.identify(data.y, data.u, backend="rust", **args), repeat_rust)
         line = f"  {label:24s} rust {rust * 1e3:9.2f} ms   ({rust / (m * N) * 1e9:6.2f} ns per bin-scan)"
         if numpy:
