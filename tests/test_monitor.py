@@ -530,6 +530,13 @@ def test_training_priors_without_the_noise_prior_are_held_without_it(example2, t
     assert back.identifier_.noise_prior is False and back.identifier_.regularization_.a is None
     rep, again = mon.score(sim.y[b:b + 800], sim.u[b:b + 800]), back.score(sim.y[b:b + 800], sim.u[b:b + 800])
     np.testing.assert_array_equal(rep.p_spatial, again.p_spatial)
+    # Given priors decide by their own a, whatever noise_prior says (it applies to tuned priors).
+    with_a = make_monitor(scen.process, identifier=WindowIdentifier(priors="training", noise_prior=True))
+    with_a.fit(sim.y[a:a + 1500], sim.u[a:a + 1500])
+    given = WindowIdentifier(priors=with_a.identifier_.regularization_)
+    assert given.noise_prior is False
+    mon_given = make_monitor(scen.process, identifier=given).fit(sim.y[a:a + 1500], sim.u[a:a + 1500])
+    assert mon_given.identifier_.regularization_.a is not None
 
 
 def test_an_operating_point_the_window_contradicts_is_moved_toward_its_means(example2):

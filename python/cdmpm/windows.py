@@ -93,8 +93,8 @@ class WindowIdentifier(ParamsMixin):
         (default) leaves ``A`` unpenalised in every window (with ``priors="training"`` the held priors then have
         none either): the TC prior's shrinkage of ``A`` depends on the noise spectrum, so that a noise change
         alone moved the gains the spatial part reads (docs/monitoring.md, "0.7"). True is the paper's
-        identification, and how monitors saved up to format 6 identified; a given Regularization's ``a`` must be
-        None with False.
+        identification, and how monitors saved up to format 6 identified. It applies to tuned priors only: a
+        given Regularization (and the priors ``priors="training"`` holds) decides by its own ``a``.
     operating_point : {"training", "window", "none"} or (y_offset, u_offset)
         What every window has removed before it is identified: the per-bin and per-actuator means of the whole
         training period (default), each window's own means (SPEC's convention: use it when the operating point
@@ -174,9 +174,6 @@ class WindowIdentifier(ParamsMixin):
             raise ParameterError(f"priors must be one of {PRIORS} or a Regularization, got {self.priors!r}")
         if self.noise_prior not in (True, False):
             raise ParameterError(f"noise_prior must be True or False, got {self.noise_prior!r}")
-        if not self.noise_prior and isinstance(self.priors, Regularization) and self.priors.a is not None:
-            raise ParameterError("noise_prior=False contradicts priors, a Regularization whose a prior is set: "
-                                 "pass one with a=None")
         if not (self._given_offsets() or self.operating_point in OPERATING_POINTS):
             raise ParameterError(f"operating_point must be one of {OPERATING_POINTS} or a pair (y_offset, "
                                  f"u_offset), got {self.operating_point!r}")
@@ -268,6 +265,7 @@ class WindowIdentifier(ParamsMixin):
             return identify(yw, uw, centres=nominal.centres, bin_width=nominal.bin_width, delay=nominal.delay,
                             na=self.na, nb=self.nb, p=self.p, n_iter=self.n_iter, tol=self.tol,
                             init_spatial=self.init_spatial, regularization=regularization,
+                            # (fixed priors carry their own a: None is the unpenalised noise model)
                             noise_prior=bool(self.noise_prior) or isinstance(regularization, Regularization),
                             valid_bins=self.valid_mask(), detrend=detrend, backend=self.backend,
                             # The monitor compares windows with windows identified alike, so a bias common to
