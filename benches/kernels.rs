@@ -112,9 +112,9 @@ fn bench_window(cr: &mut Criterion) {
             noise: true,
         };
         g.bench_function("alternate_tuned", |bch| {
-            bch.iter(|| black_box(alternate(&w, &cs.c, &tuned, 5, 0.0).expect("alternate")))
+            bch.iter(|| black_box(alternate(&w, &cs.c, &tuned, None, 5, 0.0).expect("alternate")))
         });
-        let fixed = match alternate(&w, &cs.c, &tuned, 5, 0.0)
+        let fixed = match alternate(&w, &cs.c, &tuned, None, 5, 0.0)
             .expect("alternate")
             .priors
         {
@@ -122,12 +122,12 @@ fn bench_window(cr: &mut Criterion) {
             None => Priors::None,
         };
         g.bench_function("alternate_fixed", |bch| {
-            bch.iter(|| black_box(alternate(&w, &cs.c, &fixed, 5, 0.0).expect("alternate")))
+            bch.iter(|| black_box(alternate(&w, &cs.c, &fixed, None, 5, 0.0).expect("alternate")))
         });
         g.bench_function("window_tuned", |bch| {
             bch.iter(|| {
                 let w = window(&cs);
-                let als = alternate(&w, &cs.c, &tuned, 5, 0.0).expect("alternate");
+                let als = alternate(&w, &cs.c, &tuned, None, 5, 0.0).expect("alternate");
                 black_box(
                     w.temporal_step(&als.a, &als.c, 0.01, 0.99, 1e-3)
                         .expect("temporal"),

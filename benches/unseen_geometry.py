@@ -2,7 +2,7 @@
 
     python benches/unseen_geometry.py --n-seeds 10 --jobs 2 [--first-seed 20] [--cases no_change gain_x1.5] \
         [--cache .cache/unseen_geometry] [--local-radius 5 6 7] [--machine wide-zone] [--priors none] \
-        [--noise-prior] [--covariate-taper 2 3] [--rho 0]
+        [--noise-prior] [--zero-mean-knots] [--covariate-taper 2 3] [--rho 0]
 
 466 bins of 15 mm, 91 zones of 78 mm, the sheet 1.5 % narrower at the scanner (benches/alignment_real_machine.py's
 plant: Example 1's gain, divergence, attenuation and pole with a 180 mm width), the reference condition's noise
@@ -127,6 +127,9 @@ def main(argv=None) -> int:
                          "0.3; another gets its own cache folder)")
     ap.add_argument("--noise-prior", action="store_true",
                     help="WindowIdentifier(noise_prior=True), the identification up to 0.6 (its own cache folder)")
+    ap.add_argument("--zero-mean-knots", action="store_true",
+                    help="WindowIdentifier(shape_prior='none'), the knots' zero-mean prior of 0.7 and before (its own "
+                         "cache folder; with --noise-prior, 0.6's identification)")
     ap.add_argument("--local-radius", type=float, nargs="+", default=[], metavar="BINS",
                     help="also score the default with each of these fixed spatial radii")
     ap.add_argument("--covariate-taper", type=float, nargs=2, action="append", default=[], metavar=("START", "END"),
@@ -139,9 +142,11 @@ def main(argv=None) -> int:
     cache = args.cache or (".cache/unseen_geometry" + ("" if args.machine == "91-zone" else f"_{args.machine}")
                            + ("" if args.priors == "window" else f"_priors-{args.priors}")
                            + ("_noise-prior" if args.noise_prior else "")
+                           + ("_zero-mean" if args.zero_mean_knots else "")
                            + ("" if args.rho is None else f"_rho-{args.rho:g}"))
     opts = {**({} if args.priors == "window" else {"priors": args.priors}),
-            **({"noise_prior": True} if args.noise_prior else {})} or None
+            **({"noise_prior": True} if args.noise_prior else {}),
+            **({"shape_prior": "none"} if args.zero_mean_knots else {})} or None
     jobs = [(s, args.cases, cache, variants, args.machine, opts, args.rho) for s in seeds]
     with mp.get_context("forkserver").Pool(args.jobs) as pool:
         res = [r for rs in pool.map(one, jobs, chunksize=1) for r in rs]

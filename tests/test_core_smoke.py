@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 _core = pytest.importorskip("cdmpm._core")
+import cdmpm  # noqa: E402
 from cdmpm import errors, reference  # noqa: E402
 from cdmpm.model import knots_to_matrix  # noqa: E402
 
@@ -231,18 +232,23 @@ def _closed_and_open_loop_windows():
     return ident, out
 
 
+@pytest.mark.parametrize("shaped", [False, True])
 @pytest.mark.parametrize("priors", ["kernel", "kernel_process", "fixed", "none"])
-def test_the_alternating_loop_in_the_core_follows_the_python_loop(priors):
+def test_the_alternating_loop_in_the_core_follows_the_python_loop(priors, shaped):
     """``Window.alternate`` (one core call, the tuning inside) against the Python loop on the same window: the
-    loss to 1e-9 relative, the estimates and the normal equations to the tuning's tolerance."""
+    loss to 1e-9 relative, the estimates and the normal equations to the tuning's tolerance; with and without a
+    prior shape (``identify(prior_shape=)``, here the plant's knots)."""
     ident, windows = _closed_and_open_loop_windows()
+    shape = cdmpm.CDProcess.paper_example().knots if shaped else None
     for win, c0, na in windows:
         reg = priors
         if priors == "fixed":
             reg = ident._alternate(win, _core.solve_regularised, c0, na, 50, c0.size, 5, 1e-6, "kernel")[
                 "regularization"]
-        ref = ident._alternate(win, _core.solve_regularised, c0, na, 50, c0.size, 5, 1e-6, reg)
-        got = ident._alternate_core(win, c0, na, 5, 1e-6, reg)
+        ref = ident._alternate(win, _core.solve_regularised, c0, na, 50, c0.size, 5, 1e-6, reg, shape=shape)
+        got = ident._alternate_core(win, c0, na, 5, 1e-6, reg, shape)
+        if shaped and priors != "none":  # the flat direction: the penalty leaves the shape free
+            assert np.max(np.abs(got["P3"] @ shape)) < 1e-9 * np.max(np.abs(got["P3"])) * np.linalg.norm(shape)
         assert got["n_iter"] == ref["n_iter"] and got["converged"] == ref["converged"]
         np.testing.assert_allclose(got["loss"], ref["loss"], rtol=1e-9)
         np.testing.assert_allclose(got["fit"], ref["fit"], rtol=1e-9)
@@ -289,6 +295,11 @@ def test_the_alternating_loop_in_the_core_refuses_bad_input():
         win.alternate(c0, 5, 1e-6, (good[0], ("tc", 3, 1.0, 0.5, 0.0), good[2]))
     with pytest.raises(errors.ParameterError, match="n_iter"):
         win.alternate(c0, 0, 1e-6, "none")
+    with pytest.raises(errors.DimensionError, match="shape"):
+        win.alternate(c0, 5, 1e-6, good, shape=np.ones(p + 1))
+    for bad in (np.zeros(p), np.r_[np.ones(p - 1), np.nan]):
+        with pytest.raises(errors.ParameterError, match="shape"):
+            win.alternate(c0, 5, 1e-6, good, shape=bad)
 
 
 def test_the_temporal_step_is_the_three_calls_from_one_preparation():

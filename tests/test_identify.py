@@ -232,6 +232,37 @@ def test_noise_prior_false_leaves_the_noise_model_unpenalised(proc, closed_loop)
     assert held.regularization.a is None
 
 
+def test_a_prior_shape_pulls_the_knots_toward_it_and_the_data_still_decide(proc, closed_loop):
+    """``prior_shape``: the priors shrink the knots toward a multiple of the shape instead of toward zero. With the
+    plant's own shape the knots' shape error (unit-norm knots against the truth's) falls, median over 40 closed-loop
+    windows 0.151 -> 0.115; a wrong shape (the response 1.5 times wider) barely moves the fit (median width +3 %:
+    the data dominate the prior). Both backends agree, and the refusals name the argument."""
+    unit = lambda c: np.asarray(c, float) / np.linalg.norm(c)  # noqa: E731
+    wider = cdmpm.spatial_knots(proc.spatial.replace(width=1.5 * proc.spatial.width), proc.bin_width, proc.p)
+    err = {"none": [], "plant": [], "wider": []}
+    width = {"none": [], "wider": []}
+    for data in closed_loop:
+        for name, shape in (("none", None), ("plant", proc.knots), ("wider", wider)):
+            res = run(proc, data, prior_shape=shape)
+            err[name].append(np.linalg.norm(unit(res.c) - unit(proc.knots)))
+            if name in width:
+                width[name].append(res.spatial.width)
+    assert np.median(err["plant"]) <= 0.85 * np.median(err["none"])
+    assert np.mean(np.array(err["plant"]) < np.array(err["none"])) >= 0.75
+    assert np.median(width["wider"]) <= 1.10 * proc.spatial.width
+    assert abs(np.median(width["wider"]) / np.median(width["none"]) - 1) <= 0.06
+    data = closed_loop[0]
+    got, ref = run(proc, data, prior_shape=proc.knots), run(proc, data, prior_shape=proc.knots, backend="numpy")
+    np.testing.assert_allclose(got.c, ref.c, rtol=0, atol=1e-4 * np.max(np.abs(ref.c)))
+    assert got.f == pytest.approx(ref.f, abs=1e-5)
+    with pytest.raises(cdmpm.DimensionError, match="prior_shape"):
+        run(proc, data, prior_shape=np.ones(proc.p + 1))
+    with pytest.raises(cdmpm.ParameterError, match="prior_shape"):
+        run(proc, data, prior_shape=np.zeros(proc.p))
+    with pytest.raises(cdmpm.ParameterError, match="prior_shape"):
+        run(proc, data, prior_shape=np.r_[np.ones(proc.p - 1), np.nan])
+
+
 def test_known_operating_point_can_replace_window_means(proc, closed_loop):
     data = closed_loop[6]
     rng = np.random.default_rng(3)

@@ -800,6 +800,44 @@ def test_a_format_6_monitor_keeps_the_noise_prior_and_the_taper_it_was_fitted_wi
         np.testing.assert_array_equal(getattr(got, name), getattr(want, name), err_msg=name)
 
 
+def test_the_identifier_learns_the_training_shape_and_a_format_7_file_keeps_zero_mean_priors(example2, tmp_path):
+    """``shape_prior="training"`` (default) learns the training period's response shape (close to the plant's),
+    saves it, and every window's knots are identified with it; a given shape is used as given; a file of format 7
+    or earlier loads with ``"none"``, the zero-mean priors it was fitted with, and scores the same bits."""
+    scen, sim, mon, _ = example2
+    shape = mon.identifier_.shape_prior_
+    knots = scen.process.knots
+    assert shape.shape == (mon.identifier_.p,) and np.linalg.norm(shape) == pytest.approx(1.0)
+    assert shape @ knots / np.linalg.norm(knots) >= 0.98
+    back = MismatchMonitor.load(mon.save(tmp_path / "new")[0].with_suffix(""))
+    np.testing.assert_array_equal(back.identifier_.shape_prior_, shape)
+    assert back.identifier_.shape_prior == "training"
+    a, b = scen.training
+    given = WindowIdentifier(shape_prior=2.0 * knots)
+    mg = make_monitor(scen.process, identifier=given).fit(sim.y[a:a + 1600], sim.u[a:a + 1600])
+    np.testing.assert_array_equal(mg.identifier_.shape_prior_, 2.0 * knots)
+    back = MismatchMonitor.load(mg.save(tmp_path / "given")[0].with_suffix(""))
+    np.testing.assert_array_equal(back.identifier.shape_prior, 2.0 * knots)
+    old = make_monitor(scen.process, identifier=WindowIdentifier(shape_prior="none")).fit(
+        sim.y[a:a + 1600], sim.u[a:a + 1600])
+    assert old.identifier_.shape_prior_ is None
+    want = old.score(sim.y[5600:6800], sim.u[5600:6800])
+    js, _ = old.save(tmp_path / "m")
+    doc = json.loads(js.read_text())
+    del doc["identifier"]["params"]["shape_prior"]
+    doc["version"] = 7
+    js.write_text(json.dumps(doc))
+    loaded = MismatchMonitor.load(tmp_path / "m")
+    assert loaded.identifier_.shape_prior == "none" and loaded.identifier_.shape_prior_ is None
+    got = loaded.score(sim.y[5600:6800], sim.u[5600:6800])
+    for name in ("p_temporal", "p_spatial", "p_noise", "verdict"):
+        np.testing.assert_array_equal(getattr(got, name), getattr(want, name), err_msg=name)
+    for bad, error in ((np.ones(3), cdmpm.DimensionError), (np.zeros(30), cdmpm.ParameterError),
+                       ("mean", cdmpm.ParameterError)):
+        with pytest.raises(error, match="shape_prior"):
+            make_monitor(scen.process, identifier=WindowIdentifier(shape_prior=bad)).fit(sim.y[:800], sim.u[:800])
+
+
 def test_the_monitor_fits_its_spatial_radius_and_a_format_5_file_keeps_the_zone_rule(example2, tmp_path):
     """``local_radius="response"`` (default) is fitted from the training windows' response and saved; a number is
     used as given; a file of format 5 or earlier loads with ``"zones"``, the actuator-spacing rule it was fitted

@@ -13,7 +13,7 @@ from numpy.typing import NDArray
 
 __all__ = ["Basis", "CsrMatrix", "Window", "solve_regularised", "fit_spatial", "fit_spatial_whitened", "lfilter",
            "lag_products", "cross_sums", "neg_log_marginal_likelihood", "tune_kernel_priors", "prepare_window",
-           "column_stats"]
+           "column_stats", "mapping_products", "mapping_loss", "mapping_normal"]
 
 _F = NDArray[np.float64]
 _I = NDArray[np.int64]
@@ -159,8 +159,10 @@ class Window:
     def alternate(self, c0: _F, n_iter: int, tol: float,
                   priors: str | tuple[tuple[str, int, float, float, float] | None,
                                       tuple[str, int, float, float, float], tuple[str, int, float, float, float]],
-                  max_iter: int = 200, ftol: float = 1e-9, gtol: float = 1e-4) -> dict[str, Any]:
+                  max_iter: int = 200, ftol: float = 1e-9, gtol: float = 1e-4,
+                  shape: _F | None = None) -> dict[str, Any]:
         """Steps 1-3 of Table 1, at most ``n_iter`` times from the knots ``c0``, in one call (the GIL released).
+        ``shape``: knots along which step 3's penalty is flat (``identify(prior_shape=)``; None: the paper's).
 
         ``priors``: ``"kernel"`` (tuned by marginal likelihood on the first iteration's steps 1 and 3, with the
         search's ``max_iter``, ``ftol`` and ``gtol``), ``"none"``, or ``(a or None, b, c)`` prior tuples ``(kind,

@@ -2,8 +2,8 @@
 (the first release: flat parameters, no stream state) to the document and arrays of format 2, format 2 to 3
 (the temporal features saved as ``"summary"`` were the nonparametric lag ratio, ``"lag_ratio"`` since format 3;
 the windows were identified without recentring), format 3 to 4 (the spatial part had no covariates), and on to
-format 7 (``upgrade_v4`` to ``upgrade_v6``: the hold-off, the spatial radius, the noise prior and the covariate
-taper of the release that wrote them)."""
+format 8 (``upgrade_v4`` to ``upgrade_v7``: the hold-off, the spatial radius, the noise prior, the covariate
+taper and the knots' zero-mean prior of the release that wrote them)."""
 
 from __future__ import annotations
 
@@ -51,7 +51,7 @@ def upgrade_v1(cls, doc: dict, arrays: dict) -> tuple:
                    "detector": {part: _without(d.get_params(), "covariate_taper") for part, d in
                                 setup.detectors.items()},
                    "votes": setup.votes.get_params()},
-        "identifier": {**ident_doc, "params": _without(ident_doc["params"], "noise_prior")},
+        "identifier": {**ident_doc, "params": _without(_without(ident_doc["params"], "noise_prior"), "shape_prior")},
         "fitted": {"variance_train": fitted["variance_train"], "n_train_windows": fitted["n_train_windows"],
                    "n_bins": n_bins, "calibration": fitted["calibration"]},
         "state": {"t0": 0, "count": 0, "votes": setup.votes.start(setup.parts).to_dict()},
@@ -123,6 +123,14 @@ def upgrade_v6(doc: dict) -> dict:
     doc["identifier"]["params"].setdefault("noise_prior", True)
     for params in doc["params"]["detector"].values():
         params.setdefault("covariate_taper", list(LEGACY_COVARIATE_TAPER))
+    return doc
+
+
+def upgrade_v7(doc: dict) -> dict:
+    """The document of format 8 for one of format 7 (or earlier, upgraded): its windows were identified with
+    zero-mean knot priors (``WindowIdentifier(shape_prior="none")``), which the loaded monitor keeps."""
+    doc = copy.deepcopy(doc)
+    doc["identifier"]["params"].setdefault("shape_prior", "none")
     return doc
 
 

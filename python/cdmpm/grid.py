@@ -55,7 +55,7 @@ def _fingerprint_of(options: tuple) -> str:
     # Settings added later leave the fingerprint of their default unchanged, so existing caches stay valid.
     # (recentre=False is how every window was identified before the setting existed.)
     for key, default in (("alignment", None), ("shape_at_mapping", True), ("recentre", False),
-                         ("alignment_window", None), ("noise_prior", True)):
+                         ("alignment_window", None), ("noise_prior", True), ("shape_prior", "none")):
         if settings.get(key) == default:
             settings.pop(key)
     # The estimate's format: 2 keeps the first-lag share, which records of format 1 lack.
@@ -150,6 +150,8 @@ def save_record(path, record, *, identify_options=None) -> None:
     arrays.update(_rows_arrays(record["score_rows"], "score"))
     if record["identifier"].offsets_ is not None:
         arrays["op_y"], arrays["op_u"] = record["identifier"].offsets_
+    if getattr(record["identifier"], "shape_prior_", None) is not None:
+        arrays["shape_prior"] = record["identifier"].shape_prior_
     tmp = path.with_name(path.name + ".tmp")
     with open(tmp, "wb") as fh:
         np.savez(fh, **arrays)
@@ -166,6 +168,7 @@ def load_record(path, *, identify_options=None) -> dict:
         ident = WindowIdentifier(**(identify_options or {}))
         ident.offsets_ = (npz["op_y"], npz["op_u"]) if "op_y" in npz.files else None
         ident.regularization_ = None  # the default priors="window": every window tunes its own
+        ident.shape_prior_ = np.array(npz["shape_prior"]) if "shape_prior" in npz.files else None
         return {"train_end": npz["train_end"], "score_end": npz["score_end"], "train_rows": _rows_from(npz, "train"),
                 "score_rows": _rows_from(npz, "score"), "identifier": ident}
 

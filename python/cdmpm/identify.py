@@ -386,6 +386,7 @@ def identify(
     init_spatial: SpatialParams | None = None,
     regularization: str | Regularization = "kernel",
     noise_prior: bool = True,
+    prior_shape=None,
     valid_bins=None,
     detrend: bool | tuple = True,
     backend: str = "rust",
@@ -429,6 +430,14 @@ def identify(
         inverse noise filter, so how much it shrinks depends on the noise spectrum, and a noise change alone
         then moves the process estimates (docs/monitoring.md). With a :class:`Regularization` its ``a`` decides
         (None: unpenalised).
+    prior_shape : array_like of shape (p,), optional
+        Knots of a reference response (any scale): step 3's penalty is then flat along them, so the priors
+        shrink the knots toward a multiple of this shape instead of toward zero. The zero-mean prior biases the
+        knots by ``-(G + P)^-1 P c``, which grows with the noise and shrinks the far knots most, so a noise
+        change alone moves the response's width and gain; for a response of this shape the flat penalty leaves
+        no bias, whatever the noise (docs/monitoring.md, "0.8"). The priors are tuned as without it; the
+        posterior covariance of ``c`` is wider along the shape (the prior no longer informs it). Default None
+        (the paper's zero-mean priors). Ignored with ``regularization="none"``.
     valid_bins : array_like of bool, shape (n_bins,), optional
         Bins to use (default: every bin that is not all NaN).
     detrend : bool or (y_offset, u_offset)
@@ -497,6 +506,12 @@ def identify(
                  regularization.c.size)
         if sizes[1:] != (nb + 1, p) or (na > 0 and sizes[0] not in (None, na)):
             raise ParameterError(f"regularization priors have sizes {sizes}, expected ({na}, {nb + 1}, {p})")
+    if prior_shape is not None:
+        prior_shape = as_float_vector(prior_shape, "prior_shape")
+        if prior_shape.size != p:
+            raise DimensionError(f"prior_shape must have the p = {p} knots, got shape {prior_shape.shape}")
+        if not np.any(prior_shape != 0):
+            raise ParameterError("prior_shape must not be all zero: it is the direction the knots' prior leaves free")
     if init_spatial is not None and not isinstance(init_spatial, SpatialParams):
         raise TypeError(f"init_spatial must be a cdmpm.SpatialParams, got {type(init_spatial).__name__}")
     if not isinstance(alignment, (bool, np.bool_)):
@@ -512,7 +527,7 @@ def identify(
     if regularization == "kernel" and not noise_prior:
         regularization = _KERNEL_PROCESS
     als, h, f, temporal_sse, step5 = _fit_window(win, backend, spatial_knots(init, bin_width, p), na, nb, p,
-                                                 n_iter, tol, regularization)
+                                                 n_iter, tol, regularization, prior_shape)
     a, b, c_als = als["a"], als["b"], als["c"]
     gain_units = y_scale / u_scale
     # The residuals and the input mapped to the bins, once: for the feedback test, the rows' correlation and the
@@ -536,7 +551,7 @@ def identify(
     if pole_jackknife:
         f, spread = _jackknife_pole(y_in, u_in, f, dict(
             centres=centres, delay=delay, na=na, nb=nb, p=p, n_iter=n_iter, tol=tol, valid_bins=valid_bins,
-            detrend=detrend, backend=backend, c0=spatial_knots(init, bin_width, p),
+            detrend=detrend, backend=backend, c0=spatial_knots(init, bin_width, p), prior_shape=prior_shape,
             regularization=als["regularization"] if als["regularization"] is not None else "none"))
         # The correction adds the halves' noise: the delete-a-half jackknife's variance ((f1 - f2) / 2)^2 is
         # added to the pole's (docs/uncertainty.md: coverage 0.79 -> 0.91 over 120 closed-loop seeds).
@@ -666,13 +681,14 @@ def _window_for(y, u, centres, p, delay, na, nb, valid_bins, detrend, backend) -
 _KERNEL_PROCESS = "kernel_process"
 
 
-def _fit_window(win, backend, c0, na, nb, p, n_iter, tol, regularization) -> tuple:
+def _fit_window(win, backend, c0, na, nb, p, n_iter, tol, regularization, shape=None) -> tuple:
     """Steps 1-5: ``(als, h, f, sse, step)`` of the alternating fit and the first-order temporal fit; ``step``
-    holds the fit's profile ``(P, Q)`` at ``f -+ PROFILE_DELTA`` and its first-lag sums at ``f`` (one core call)."""
+    holds the fit's profile ``(P, Q)`` at ``f -+ PROFILE_DELTA`` and its first-lag sums at ``f`` (one core call).
+    ``shape``: the knots along which step 3's penalty is flat (``identify(prior_shape=)``)."""
     if backend == "numpy":
-        als = _alternate(win, _solver(backend), c0, na, nb, p, n_iter, tol, regularization, backend)
+        als = _alternate(win, _solver(backend), c0, na, nb, p, n_iter, tol, regularization, backend, shape)
     else:
-        als = _alternate_core(win, c0, na, n_iter, tol, regularization)
+        als = _alternate_core(win, c0, na, n_iter, tol, regularization, shape)
     (h, f, sse), P, Q, sums = win.temporal_step(als["a"], als["c"], _F_MIN, _F_MAX, uncertainty.PROFILE_DELTA)
     return als, h, f, sse, {"P": P, "Q": Q, "lag_sums": sums}
 
@@ -706,7 +722,7 @@ def _jackknife_pole(y, u, f: float, kw: dict) -> tuple:
             win, *_ = _window_for(np.asarray(y)[sl], np.asarray(u)[sl], kw["centres"], kw["p"], kw["delay"],
                                   kw["na"], kw["nb"], kw["valid_bins"], kw["detrend"], kw["backend"])
             _, _, f_half, _, _ = _fit_window(win, kw["backend"], kw["c0"], kw["na"], kw["nb"], kw["p"],
-                                             kw["n_iter"], kw["tol"], kw["regularization"])
+                                             kw["n_iter"], kw["tol"], kw["regularization"], kw["prior_shape"])
         except (NotIdentifiableError, ParameterError):
             return f, 0.0
         halves.append(f_half)
@@ -831,7 +847,7 @@ def _condition(M: np.ndarray) -> float:
     return float(ev[-1] / ev[0]) if ev[0] > 0 else float("inf")
 
 
-def _alternate_core(win, c0, na, n_iter, tol, regularization) -> dict:
+def _alternate_core(win, c0, na, n_iter, tol, regularization, shape=None) -> dict:
     """Steps 1-3 of Table 1 in one core call (``Window.alternate``, the GIL released), the priors' tuning
     included; the same rules as :func:`_alternate`, which is its oracle (estimates agree to about 1e-12)."""
     if isinstance(regularization, Regularization):
@@ -839,7 +855,8 @@ def _alternate_core(win, c0, na, n_iter, tol, regularization) -> dict:
                     for prior in (regularization.a if na else None, regularization.b, regularization.c))
     else:
         arg = regularization
-    als = win.alternate(np.asarray(c0, dtype=float), n_iter, tol, arg, max_iter=_MAX_ITER, ftol=_FTOL, gtol=_GTOL)
+    als = win.alternate(np.asarray(c0, dtype=float), n_iter, tol, arg, max_iter=_MAX_ITER, ftol=_FTOL, gtol=_GTOL,
+                        shape=None if shape is None else np.asarray(shape, dtype=float))
     priors = als.pop("priors")
     tunings = als.pop("tunings")
     if priors is None:
@@ -863,9 +880,21 @@ def _profile_out(gram, rhs, yy, k) -> tuple:
     return 0.5 * (reduced + reduced.T), rhs[k:] - gram[k:, :k] @ x[:, -1], float(yy - rhs[:k] @ x[:, -1])
 
 
-def _alternate(win, solve, c0, na, nb, p, n_iter, tol, regularization, backend="rust"):
+def _flat_along(M: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """``M - M v (v' M v)^-1 v' M``: the penalty ``M`` with the direction ``v`` left free (``M`` unchanged when
+    ``v' M v`` is not positive)."""
+    Mv = M @ v
+    vMv = float(v @ Mv)
+    if not (vMv > 0.0 and np.isfinite(vMv)):
+        return M
+    out = M - np.outer(Mv, Mv) / vMv
+    return 0.5 * (out + out.T)
+
+
+def _alternate(win, solve, c0, na, nb, p, n_iter, tol, regularization, backend="rust", shape=None):
     """Steps 1-3 of Table 1, K times, under the scale-invariant regularised criterion (module docstring): the
-    NumPy backend's loop, and the oracle of the core's (:func:`_alternate_core`)."""
+    NumPy backend's loop, and the oracle of the core's (:func:`_alternate_core`). ``shape``: step 3's penalty is
+    flat along these knots (``identify(prior_shape=)``)."""
     L = na + nb + 1
     c = np.array(c0, dtype=float)
     tune = regularization in ("kernel", _KERNEL_PROCESS)
@@ -939,6 +968,8 @@ def _alternate(win, solve, c0, na, nb, p, n_iter, tol, regularization, backend="
         P3 = np.zeros((p, p))
         if not plain:
             P3 = float(b @ b) * prec_c + float(b @ prec_b @ b) * np.eye(p)
+            if shape is not None:
+                P3 = _flat_along(P3, np.asarray(shape, dtype=float))
         c, _, fell_back = solve(G3, r3, P3, condition=False)
         fallbacks += bool(fell_back)
         c = np.asarray(c, dtype=float)
@@ -946,7 +977,10 @@ def _alternate(win, solve, c0, na, nb, p, n_iter, tol, regularization, backend="
         fit = float(yy3 - 2.0 * c @ r3 + c @ G3 @ c)
         penalty = 0.0
         if not plain:
-            penalty = float(c @ c) * float(b @ prec_b @ b) + float(b @ b) * float(c @ prec_c @ c)
+            if shape is None:
+                penalty = float(c @ c) * float(b @ prec_b @ b) + float(b @ b) * float(c @ prec_c @ c)
+            else:
+                penalty = float(c @ P3 @ c)
             if prec_a is not None:
                 penalty += float(a @ prec_a @ a)
         losses.append((fit + penalty) / win.n_rows)

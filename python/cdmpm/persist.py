@@ -23,7 +23,7 @@ from .votes import VoteRule, VoteState
 from .windows import WindowIdentifier
 
 FORMAT = "cdmpm.MismatchMonitor"
-FORMAT_VERSION = 7
+FORMAT_VERSION = 8
 # Version 3: the temporal kind "summary" is [logit f, first-lag share]; what versions 1 and 2 saved as "summary"
 # (and fitted their detectors on) is now "lag_ratio", and they load as that. Version 4: the spatial part's features
 # end with the temporal summary as covariates by default (SpatialFeatures(given_temporal=True)), the default
@@ -35,8 +35,10 @@ FORMAT_VERSION = 7
 # actuator-spacing rule they were fitted with (cdmpm._legacy.upgrade_v5). Version 7: the windows are identified
 # without the noise model's prior (WindowIdentifier(noise_prior=False)) and the covariates are tapered over 2-3
 # training spreads (PartDetector(covariate_taper=(2.0, 3.0))); earlier versions load with the prior and 2.5-3.5
-# (cdmpm._legacy.upgrade_v6).
-_READS = (1, 2, 3, 4, 5, 6, FORMAT_VERSION)
+# (cdmpm._legacy.upgrade_v6). Version 8: the knots' prior is flat along the training period's response shape
+# (WindowIdentifier(shape_prior="training"), the shape saved); earlier versions load with zero-mean priors
+# (cdmpm._legacy.upgrade_v7).
+_READS = (1, 2, 3, 4, 5, 6, 7, FORMAT_VERSION)
 
 
 def save(mon, path, *, overwrite: bool = False) -> tuple:
@@ -114,6 +116,8 @@ def load(cls, path):
             doc = _legacy.upgrade_v5(doc)
         if version < 7:
             doc = _legacy.upgrade_v6(doc)
+        if version < 8:
+            doc = _legacy.upgrade_v7(doc)
         return _load_v2(cls, doc, arrays, js, nz)
     except (KeyError, TypeError, ValueError, AttributeError, IndexError) as exc:
         if isinstance(exc, (DataError, ParameterError, DimensionError)):

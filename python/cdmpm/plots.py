@@ -148,7 +148,7 @@ def plot_detection(report, path, *, truth=None, training=None, events=(), overwr
     a.grid(alpha=0.3)
     a = ax[4, 1]
     verdicts = np.concatenate([r.verdict for r in reports])
-    codes = ("normal", "noise", "spatial", "temporal", "spatial+temporal", "not identifiable")
+    codes: tuple[str, ...] = ("normal", "noise", "spatial", "temporal", "spatial+temporal", "not identifiable")
     codes += tuple(sorted(set(verdicts.tolist()) - set(codes)))  # a registered part's verdicts
     a.plot(end, [codes.index(v) for v in verdicts], "k.", ms=4)
     a.set_yticks(range(len(codes)), codes, fontsize=7)

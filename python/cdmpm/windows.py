@@ -22,6 +22,9 @@ __all__ = ["WindowIdentifier", "moved_offsets", "recentring", "window_ends"]
 
 PRIORS = ("window", "training", "none")
 OPERATING_POINTS = ("training", "window", "none")
+SHAPE_PRIORS = ("training", "none")
+#: Windows per span of the training period whose knots give ``shape_prior="training"``'s shape.
+SHAPE_SPAN = 5
 
 
 def window_ends(n_scans: int, window: int, step: int) -> np.ndarray:
@@ -95,6 +98,14 @@ class WindowIdentifier(ParamsMixin):
         alone moved the gains the spatial part reads (docs/monitoring.md, "0.7"). True is the paper's
         identification, and how monitors saved up to format 6 identified. It applies to tuned priors only: a
         given Regularization (and the priors ``priors="training"`` holds) decides by its own ``a``.
+    shape_prior : {"training", "none"} or array_like of shape (p,)
+        The knots' prior is flat along a reference shape (:func:`cdmpm.identify`'s ``prior_shape``), so it shrinks
+        a window's knots toward a multiple of that shape instead of toward zero: ``"training"`` (default) the
+        training period's (its knots identified with zero-mean priors in spans of ``SHAPE_SPAN`` windows, the
+        element-wise median of the spans' unit-norm knots; fitted as ``shape_prior_``), ``"none"`` the paper's
+        zero-mean priors (how monitors saved up to format 7 identified), or these knots. A zero-mean prior
+        shrinks the far knots more the noisier the window, so a noise change alone moved the response's gain and
+        width the spatial part reads (docs/monitoring.md, "0.8"). ``fit`` identifies the spans once more.
     operating_point : {"training", "window", "none"} or (y_offset, u_offset)
         What every window has removed before it is identified: the per-bin and per-actuator means of the whole
         training period (default), each window's own means (SPEC's convention: use it when the operating point
@@ -134,14 +145,18 @@ class WindowIdentifier(ParamsMixin):
         The ``(y_offset, u_offset)`` removed from every window (None: each window's own means, or nothing).
     regularization_ : Regularization or None
         The fixed priors (``priors="training"`` or a Regularization given), else None.
+    shape_prior_ : ndarray of shape (p,) or None
+        The reference shape every window's knots' prior is flat along (unit norm when learnt from the training
+        period; None: zero-mean priors, or no training span was identifiable).
     """
 
-    _PARAMS = ("na", "nb", "p", "n_iter", "tol", "init_spatial", "priors", "noise_prior", "operating_point",
-               "recentre", "valid_bins", "backend", "alignment", "shape_at_mapping", "alignment_window")
+    _PARAMS = ("na", "nb", "p", "n_iter", "tol", "init_spatial", "priors", "noise_prior", "shape_prior",
+               "operating_point", "recentre", "valid_bins", "backend", "alignment", "shape_at_mapping",
+               "alignment_window")
 
     def __init__(self, na=20, nb=50, p=30, n_iter=5, tol=1e-6, init_spatial=None, priors="window",
-                 noise_prior=False, operating_point="training", recentre=True, valid_bins=None, backend="rust",
-                 alignment=None, shape_at_mapping=True, alignment_window=None):
+                 noise_prior=False, shape_prior="training", operating_point="training", recentre=True,
+                 valid_bins=None, backend="rust", alignment=None, shape_at_mapping=True, alignment_window=None):
         self.na = na
         self.nb = nb
         self.p = p
@@ -150,6 +165,7 @@ class WindowIdentifier(ParamsMixin):
         self.init_spatial = init_spatial
         self.priors = priors
         self.noise_prior = noise_prior
+        self.shape_prior = shape_prior
         self.operating_point = operating_point
         self.recentre = recentre
         self.valid_bins = valid_bins
@@ -174,6 +190,15 @@ class WindowIdentifier(ParamsMixin):
             raise ParameterError(f"priors must be one of {PRIORS} or a Regularization, got {self.priors!r}")
         if self.noise_prior not in (True, False):
             raise ParameterError(f"noise_prior must be True or False, got {self.noise_prior!r}")
+        if self._given_shape():
+            shape = as_float_vector(self.shape_prior, "shape_prior")
+            if shape.size != int(self.p):
+                raise DimensionError(f"shape_prior must hold the p = {self.p} knots, got shape {shape.shape}")
+            if not np.any(shape != 0):
+                raise ParameterError("shape_prior must not be all zero")
+        elif not (isinstance(self.shape_prior, str) and self.shape_prior in SHAPE_PRIORS):
+            raise ParameterError(f"shape_prior must be one of {SHAPE_PRIORS} or an array of the p knots, got "
+                                 f"{self.shape_prior!r}")
         if not (self._given_offsets() or self.operating_point in OPERATING_POINTS):
             raise ParameterError(f"operating_point must be one of {OPERATING_POINTS} or a pair (y_offset, "
                                  f"u_offset), got {self.operating_point!r}")
@@ -210,6 +235,9 @@ class WindowIdentifier(ParamsMixin):
     def _given_offsets(self) -> bool:
         return isinstance(self.operating_point, (tuple, list))
 
+    def _given_shape(self) -> bool:
+        return not isinstance(self.shape_prior, str)
+
     def valid_mask(self):
         return None if self.valid_bins is None else as_bool_mask(np.asarray(self.valid_bins), "valid_bins",
                                                                  np.asarray(self.valid_bins).size)
@@ -217,11 +245,13 @@ class WindowIdentifier(ParamsMixin):
     # -- fit ------------------------------------------------------------------------------------------------------
 
     def fit(self, y, u, nominal: Nominal, *, window: int, step: int) -> WindowIdentifier:
-        """Learn the training period's operating point and (``priors="training"``) its priors.
+        """Learn the training period's operating point, (``priors="training"``) its priors and
+        (``shape_prior="training"``) its response's shape.
 
         ``y``, ``u``: the checked training arrays (scans in rows).
         """
         self.offsets_ = None
+        self.shape_prior_ = None  # (a refit's training windows are identified without the last fit's shape)
         if self._given_offsets():
             if len(self.operating_point) != 2:
                 raise ParameterError("operating_point must be a pair (y_offset, u_offset)")
@@ -237,7 +267,37 @@ class WindowIdentifier(ParamsMixin):
                 if res is not None:
                     self.regularization_ = res.regularization
                     break
+        if self._given_shape():
+            self.shape_prior_ = as_float_vector(self.shape_prior, "shape_prior").copy()
+        elif self.shape_prior == "training":
+            self.shape_prior_ = self._training_shape(y, u, nominal, window)
         return self
+
+    def _training_shape(self, y, u, nominal: Nominal, window: int):
+        """The element-wise median of the unit-norm knots (sign: a positive sum) of the training period identified
+        in non-overlapping spans of ``SHAPE_SPAN`` windows (at least two spans, each at least a window long; one
+        span of the whole period when it is shorter than two windows), with zero-mean priors. None when no span is
+        identifiable.
+
+        Long spans, because the zero-mean prior's shrinkage and the knots' noise both fall with the span's length:
+        measured on the two unseen machines (seeds 0-2), the shape's cosine with the true knots is 0.986-0.997 from
+        two spans of 2000 scans against 0.967-0.992 from the median of ten 400-scan windows, at the same cost."""
+        n = int(y.shape[0])
+        span = n if n < 2 * window else max(window, min(SHAPE_SPAN * window, n // 2))
+        shapes = []
+        for end in window_ends(n, span, span):
+            res = self._identify(y[end - span:end], u[end - span:end], nominal, self._regularization(), shape=None)
+            if res is None:
+                continue
+            c = np.asarray(res.c_als, dtype=float)
+            norm = float(np.linalg.norm(c))
+            if np.isfinite(norm) and norm > 0:
+                shapes.append(c * (np.sign(np.sum(c)) or 1.0) / norm)
+        if not shapes:
+            return None
+        shape = np.median(np.array(shapes), axis=0)
+        norm = float(np.linalg.norm(shape))
+        return shape / norm if norm > 0 else None
 
     def _regularization(self):
         if self.regularization_ is not None:
@@ -251,7 +311,8 @@ class WindowIdentifier(ParamsMixin):
 
     # -- one window -----------------------------------------------------------------------------------------------
 
-    def _identify(self, yw, uw, nominal: Nominal, regularization, alignment: bool = False, history=None):
+    def _identify(self, yw, uw, nominal: Nominal, regularization, alignment: bool = False, history=None,
+                  shape="fitted"):
         before = None
         if alignment and self.alignment_window is not None:
             k = int(self.alignment_window) - np.asarray(yw).shape[0]
@@ -261,12 +322,16 @@ class WindowIdentifier(ParamsMixin):
                 else:
                     before = (np.asarray(history[0])[-k:], np.asarray(history[1])[-k:])
 
+        if isinstance(shape, str):  # "fitted": the shape this identifier learnt (None before fit)
+            shape = getattr(self, "shape_prior_", None)
+
         def run(detrend):
             return identify(yw, uw, centres=nominal.centres, bin_width=nominal.bin_width, delay=nominal.delay,
                             na=self.na, nb=self.nb, p=self.p, n_iter=self.n_iter, tol=self.tol,
                             init_spatial=self.init_spatial, regularization=regularization,
                             # (fixed priors carry their own a: None is the unpenalised noise model)
                             noise_prior=bool(self.noise_prior) or isinstance(regularization, Regularization),
+                            prior_shape=shape,
                             valid_bins=self.valid_mask(), detrend=detrend, backend=self.backend,
                             # The monitor compares windows with windows identified alike, so a bias common to
                             # all cancels; the jackknife would only add variance and time.
@@ -314,6 +379,9 @@ class WindowIdentifier(ParamsMixin):
                                       "attenuation": s.attenuation}
         if isinstance(self.priors, Regularization):
             params["priors"] = {"regularization": self.priors.to_dict()}
+        if self._given_shape():
+            arrays["shape_prior_given"] = as_float_vector(self.shape_prior, "shape_prior")
+            params["shape_prior"] = "given"
         if self._given_offsets():
             arrays["operating_point_given_y"] = np.asarray(self.operating_point[0], float)
             arrays["operating_point_given_u"] = np.asarray(self.operating_point[1], float)
@@ -326,6 +394,9 @@ class WindowIdentifier(ParamsMixin):
         offsets = getattr(self, "offsets_", None)
         if offsets is not None:
             arrays["operating_point_y"], arrays["operating_point_u"] = offsets
+        shape = getattr(self, "shape_prior_", None)
+        if shape is not None:
+            arrays["shape_prior"] = np.asarray(shape, float)
         return {"params": params, "fitted": fitted}, arrays
 
     @classmethod
@@ -342,11 +413,16 @@ class WindowIdentifier(ParamsMixin):
                                              np.asarray(arrays["operating_point_given_u"]))
             if params.get("valid_bins") == "array":
                 params["valid_bins"] = np.asarray(arrays["valid_bins"])
+            if params.get("shape_prior") == "given":
+                params["shape_prior"] = np.asarray(arrays["shape_prior_given"])
             ident = cls(**params)
             reg = d["fitted"]["regularization"]
             ident.regularization_ = None if reg is None else Regularization.from_dict(reg)
             ident.offsets_ = None
             files = getattr(arrays, "files", arrays)
+            ident.shape_prior_ = None
+            if "shape_prior" in files:
+                ident.shape_prior_ = as_float_vector(arrays["shape_prior"], "shape_prior")
             if "operating_point_y" in files:
                 ident.offsets_ = (as_float_vector(arrays["operating_point_y"], "operating_point_y", allow_nan=True),
                                   as_float_vector(arrays["operating_point_u"], "operating_point_u"))

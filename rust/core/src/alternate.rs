@@ -324,16 +324,41 @@ fn scaled_precision(prior: &KernelPrior, s2: f64) -> Vec<f64> {
     prior.precision().into_iter().map(|v| s2 * v).collect()
 }
 
+/// `m` (row-major, `v.len()` square) with the direction `v` left unpenalised: `m - m v (v' m v)^-1 v' m`, the
+/// penalty of a prior that is flat along `v` (unchanged when `v' m v` is not positive).
+fn flat_along(m: &mut [f64], v: &[f64]) {
+    let p = v.len();
+    let mv: Vec<f64> = (0..p).map(|i| dot(&m[i * p..(i + 1) * p], v)).collect();
+    let vmv = dot(v, &mv);
+    if !(vmv > 0.0 && vmv.is_finite()) {
+        return;
+    }
+    for i in 0..p {
+        for j in 0..p {
+            m[i * p + j] -= mv[i] * mv[j] / vmv;
+        }
+    }
+    for i in 0..p {
+        for j in 0..i {
+            let s = 0.5 * (m[i * p + j] + m[j * p + i]);
+            m[i * p + j] = s;
+            m[j * p + i] = s;
+        }
+    }
+}
+
 /// Steps 1-3 of Table 1, at most `n_iter` times from the knots `c0`, stopping once the loss changes by less than
-/// `tol` of itself (module docs).
+/// `tol` of itself (module docs). `shape`: a direction of the knots along which step 3's penalty is flat, so the
+/// priors shrink the knots toward multiples of it instead of toward zero (None: the paper's penalty).
 ///
 /// # Errors
-/// `Dimension` for knots of the wrong length or priors whose sizes do not match the window's orders;
-/// `NotIdentifiable` when step 1 gives `B = 0`.
+/// `Dimension` for knots or a shape of the wrong length or priors whose sizes do not match the window's orders;
+/// `InvalidArgument` for a shape that is zero or not finite; `NotIdentifiable` when step 1 gives `B = 0`.
 pub fn alternate(
     win: &Window,
     c0: &[f64],
     priors: &Priors,
+    shape: Option<&[f64]>,
     n_iter: usize,
     tol: f64,
 ) -> Result<Alternated> {
@@ -348,6 +373,22 @@ pub fn alternate(
             expected: format!("({p},)"),
             got: format!("({},)", c0.len()),
         });
+    }
+    if let Some(v) = shape {
+        if v.len() != p {
+            return Err(CoreError::Dimension {
+                name: "shape",
+                expected: format!("({p},)"),
+                got: format!("({},)", v.len()),
+            });
+        }
+        if !(v.iter().all(|x| x.is_finite()) && dot(v, v) > 0.0) {
+            return Err(CoreError::InvalidArgument {
+                name: "shape",
+                value: format!("{v:?}"),
+                reason: "need finite knots, not all zero".into(),
+            });
+        }
     }
     if let Priors::Fixed { a, b, c } = priors {
         for prior in [a.as_ref(), Some(b), Some(c)].into_iter().flatten() {
@@ -522,6 +563,9 @@ pub fn alternate(
             for i in 0..p {
                 p3[i * p + i] += bpb;
             }
+            if let Some(v) = shape {
+                flat_along(&mut p3, v);
+            }
         }
         let sol = solve_regularised_with(&nm3.gram, &nm3.rhs, &p3, false)?;
         fallbacks += usize::from(sol.used_fallback);
@@ -530,8 +574,12 @@ pub fn alternate(
         let fit = nm3.yty - 2.0 * dot(&c, &nm3.rhs) + quad(&nm3.gram, &c);
         let mut penalty = 0.0;
         if !plain {
-            let cpc = quad(prec_c.as_deref().unwrap_or(&[]), &c);
-            penalty = dot(&c, &c) * bpb + dot(&b, &b) * cpc;
+            penalty = if shape.is_some() {
+                quad(&p3, &c)
+            } else {
+                let cpc = quad(prec_c.as_deref().unwrap_or(&[]), &c);
+                dot(&c, &c) * bpb + dot(&b, &b) * cpc
+            };
             if let Some(pa) = &prec_a {
                 penalty += quad(pa, &a);
             }
@@ -617,6 +665,42 @@ mod tests {
                 assert!((mxm - g[i * 2 + j]).abs() < 1e-10, "{i} {j} {mxm}");
             }
         }
+    }
+
+    #[test]
+    fn a_penalty_flat_along_a_shape_leaves_it_free_and_the_rest_as_it_was() {
+        // M = K^-1 of a DC prior (positive definite); the flat penalty M' has M' v = 0, is symmetric positive
+        // semi-definite, and equals M on the directions M-orthogonal to v (x' M v = 0 gives x' M' x = x' M x).
+        let p = 6;
+        let m = KernelPrior {
+            kind: KernelKind::Dc,
+            size: p,
+            scale: 1.0,
+            decay: 0.8,
+            corr: 0.6,
+        }
+        .precision();
+        let v: Vec<f64> = (0..p).map(|i| 0.9f64.powi(i as i32)).collect();
+        let mut flat = m.clone();
+        flat_along(&mut flat, &v);
+        let mul = |a: &[f64], x: &[f64]| -> Vec<f64> {
+            (0..p).map(|i| dot(&a[i * p..(i + 1) * p], x)).collect()
+        };
+        let scale = m.iter().fold(0.0f64, |s, x| s.max(x.abs()));
+        assert!(mul(&flat, &v)
+            .iter()
+            .all(|x| x.abs() < 1e-12 * scale * dot(&v, &v).sqrt()));
+        for i in 0..p {
+            for j in 0..p {
+                assert_eq!(flat[i * p + j], flat[j * p + i]);
+            }
+        }
+        let x: Vec<f64> = (0..p).map(|i| ((i * 37 % 11) as f64) - 5.0).collect();
+        let mv = mul(&m, &v);
+        let t = dot(&x, &mv) / dot(&v, &mv);
+        let xo: Vec<f64> = x.iter().zip(&v).map(|(a, b)| a - t * b).collect();
+        assert!((quad(&flat, &xo) - quad(&m, &xo)).abs() < 1e-10 * quad(&m, &xo));
+        assert!(quad(&flat, &x) >= -1e-12 * scale);
     }
 
     #[test]

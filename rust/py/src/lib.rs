@@ -522,7 +522,8 @@ impl PyWindow {
     /// Steps 1-3 of Table 1 in one call, the priors' tuning included: `priors` is `"kernel"` (tuned in the
     /// window), `"none"`, or `(a or None, b, c)` as `(kind, size, scale, decay, corr)` tuples (held). Returns a
     /// dict of the estimates, the loop's history and the last iteration's normal equations and penalties.
-    #[pyo3(signature = (c0, n_iter, tol, priors, max_iter = 200, ftol = 1e-9, gtol = 1e-4))]
+    /// `shape`: knots along which step 3's penalty is flat (None: the paper's penalty).
+    #[pyo3(signature = (c0, n_iter, tol, priors, max_iter = 200, ftol = 1e-9, gtol = 1e-4, shape = None))]
     #[allow(clippy::too_many_arguments)]
     fn alternate<'py>(
         &self,
@@ -534,6 +535,7 @@ impl PyWindow {
         max_iter: usize,
         ftol: f64,
         gtol: f64,
+        shape: Option<PyReadonlyArray1<'py, f64>>,
     ) -> PyResult<Bound<'py, PyDict>> {
         let mode = priors_arg(
             priors,
@@ -544,8 +546,9 @@ impl PyWindow {
             },
         )?;
         let c0 = slice1(&c0);
+        let shape = shape.as_ref().map(slice1);
         let out = py
-            .detach(|| core::alternate(&self.inner, &c0, &mode, n_iter, tol))
+            .detach(|| core::alternate(&self.inner, &c0, &mode, shape.as_deref(), n_iter, tol))
             .map_err(CoreErr)?;
         let (l, p) = (out.step1.rhs.len(), out.step3.rhs.len());
         let d = PyDict::new(py);
