@@ -269,7 +269,7 @@ class WindowIdentifier(ParamsMixin):
                     break
         if self._given_shape():
             self.shape_prior_ = as_float_vector(self.shape_prior, "shape_prior").copy()
-        elif self.shape_prior == "training":
+        elif self.shape_prior == "training" and self.priors != "none":  # (without priors there is no penalty)
             self.shape_prior_ = self._training_shape(y, u, nominal, window)
         return self
 
