@@ -280,7 +280,7 @@ class WindowIdentifier(ParamsMixin):
         identifiable.
 
         Long spans, because the zero-mean prior's shrinkage and the knots' noise both fall with the span's length:
-        measured on the two unseen machines (seeds 0-2), the shape's cosine with the true knots is 0.986-0.997 from
+        measured on the two unseen machines (seeds 0-2), the shape's cosine with the true knots is 0.986-0.998 from
         two spans of 2000 scans against 0.967-0.992 from the median of ten 400-scan windows, at the same cost."""
         n = int(y.shape[0])
         span = n if n < 2 * window else max(window, min(SHAPE_SPAN * window, n // 2))
