@@ -13,7 +13,7 @@
 //! The penalties `s2 K^-1` are formed in closed form ([`KernelPrior::precision`]): both kernels have tridiagonal
 //! (scaled) inverses.
 
-use crate::error::{CoreError, Result};
+use crate::error::{check_len, CoreError, Result};
 use crate::marginal::{tune, unpack, KernelKind, KernelPrior, TuneOptions};
 use crate::solve::solve_regularised_with;
 use crate::window::{Normal, Window};
@@ -367,21 +367,9 @@ pub fn alternate(
     let p = win.basis().p();
     let l = na + nb + 1;
     let nw = nb + 1;
-    if c0.len() != p {
-        return Err(CoreError::Dimension {
-            name: "c0",
-            expected: format!("({p},)"),
-            got: format!("({},)", c0.len()),
-        });
-    }
+    check_len("c0", c0.len(), p)?;
     if let Some(v) = shape {
-        if v.len() != p {
-            return Err(CoreError::Dimension {
-                name: "shape",
-                expected: format!("({p},)"),
-                got: format!("({},)", v.len()),
-            });
-        }
+        check_len("shape", v.len(), p)?;
         if !(v.iter().all(|x| x.is_finite()) && dot(v, v) > 0.0) {
             return Err(CoreError::InvalidArgument {
                 name: "shape",
