@@ -175,15 +175,24 @@ def test_identify_huge_delay(data, kw):
 
 
 def test_identify_is_unit_free(data, kw):
-    """identify works in RMS-normalised units: y in other units scales the gain, nothing else."""
+    """identify works in RMS-normalised units: y in other units scales the gain, nothing else. A power of two
+    scales every number exactly, so the results are the same bits; another factor rounds the data, which can move
+    the priors' tuning within its stopping rule (1e-9 of the marginal likelihood), and the estimates with it by
+    far less than their standard errors."""
     ref = identify(data.y, data.u, **kw)
+    for factor in (2.0**-900, 0.5, 2.0**900):
+        res = identify(data.y * factor, data.u, **kw)
+        np.testing.assert_array_equal(res.c, ref.c * factor)
+        assert res.f == ref.f
+        np.testing.assert_array_equal(res.a, ref.a)
     for factor in (1e300, 1e-300, 7.5):
         res = identify(data.y * factor, data.u, **kw)
-        np.testing.assert_allclose(res.c, ref.c * factor, rtol=1e-8)
-        assert res.f == pytest.approx(ref.f, rel=1e-10)
-        np.testing.assert_allclose(res.a, ref.a, rtol=1e-8, atol=1e-12)
-        np.testing.assert_allclose(res.c_se, ref.c_se * factor, rtol=1e-6)
-        assert res.f_se == pytest.approx(ref.f_se, rel=1e-6)
+        np.testing.assert_allclose(res.c, ref.c * factor, rtol=1e-6)
+        assert res.f == pytest.approx(ref.f, rel=1e-7)
+        np.testing.assert_allclose(res.a, ref.a, rtol=1e-6, atol=1e-12)
+        np.testing.assert_allclose(res.c_se, ref.c_se * factor, rtol=1e-5)
+        assert res.f_se == pytest.approx(ref.f_se, rel=1e-5)
+        assert np.all(np.abs(res.c - ref.c * factor) < 1e-3 * res.c_se)
 
 
 def test_identify_tiny_scale(data, kw):
