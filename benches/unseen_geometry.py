@@ -31,11 +31,12 @@ from cdmpm import PartDetector, SpatialFeatures, VoteRule, grid, scenarios
 from cdmpm.scenarios import Scenario
 from cdmpm.study import evaluate
 
-#: 0.6's detectors: the covariates tapered over 2.5-3.5 training spreads (0.7: 2-3).
-TAPER_06 = {"detector": PartDetector(covariate_taper=(2.5, 3.5))}
+#: 0.6's detectors: the covariates tapered over 2.5-3.5 training spreads (0.7: 2-3), the training scale (0.9: pooled).
+TAPER_06 = {"detector": PartDetector(covariate_taper=(2.5, 3.5), scale="training")}
 CASES = ("no_change", "noise_change", "gain_x1.5", "width_x1.5", "time_constant_x2", "delay_plus_1")
 VARIANTS = {
     "default": {},
+    "0.8 (the training scale)": {"detector": PartDetector(scale="training")},
     "0.6's covariate taper (2.5-3.5)": TAPER_06,
     "0.5 (radius of twice the spacing)": {"local_radius": "zones", **TAPER_06},
     "0.4 (a part one vote short held)": {"votes": VoteRule(holdoff_started=True), "local_radius": "zones",

@@ -107,14 +107,64 @@ def test_leaving_one_window_out_keeps_the_rate_and_is_closer_to_it_than_five_blo
     assert one > five, (one, five)
 
 
+def _overlapping(rng, n, d):
+    """``n`` windows of four consecutive independent blocks each (lag correlation 1 - l/4, as the monitor's), with
+    unit variance per feature."""
+    blocks = rng.standard_normal((n + 3, d))
+    return (blocks[:-3] + blocks[1:-2] + blocks[2:-1] + blocks[3:]) / 2.0
+
+
+def test_the_pooled_scale_keeps_the_rate_and_spares_the_training_periods_that_spread_little():
+    # The windows' own standard errors are right (1): pooling them with the training spread keeps the mean rate
+    # of new windows beyond the threshold under the target, and makes a training period that happened to spread
+    # little (a tight threshold, many exceedances) rarer than with the training spread alone.
+    rng = np.random.default_rng(8)
+    rates: dict = {"training": [], "pooled": []}
+    for _ in range(150):
+        X = _overlapping(rng, 37, 2)
+        new = _overlapping(rng, 1000, 2)
+        for scale, errors in (("training", None), ("pooled", np.ones_like(X))):
+            model, cal = calibrate(X, lambda Xs: GaussianModel.fit(Xs, shrinkage=0.3), rate=0.05, guard=3,
+                                   n_folds=5, window_fraction=0.25, errors=errors)
+            rates[scale].append(np.mean(cal.threshold - model.transform(model.statistic(new)) < 0))
+            assert np.isfinite(cal.error_ratio) == (errors is not None)
+    training, pooled = np.array(rates["training"]), np.array(rates["pooled"])
+    assert 0.025 <= pooled.mean() <= 0.05, pooled.mean()
+    assert np.quantile(pooled, 0.95) < np.quantile(training, 0.95), (np.quantile(pooled, 0.95),
+                                                                     np.quantile(training, 0.95))
+
+
+def test_the_pooled_scale_follows_the_errors_and_refuses_bad_ones():
+    # Errors half the training spread make the statistics a window would have four times smaller (the statistic
+    # is quadratic), and the threshold falls below the training one's.
+    rng = np.random.default_rng(9)
+    X = 2.0 + 3.0 * _overlapping(rng, 37, 2)
+    fit = lambda Xs: GaussianModel.fit(Xs, shrinkage=0.3)  # noqa: E731
+    kw = dict(rate=0.05, guard=3, n_folds=5, window_fraction=0.25)
+    sd = X.std(0, ddof=1)
+    _, full = calibrate(X, fit, errors=np.tile(sd, (37, 1)), **kw)
+    _, half = calibrate(X, fit, errors=np.tile(sd / 2, (37, 1)), **kw)
+    _, alone = calibrate(X, fit, **kw)
+    assert half.error_ratio == pytest.approx(full.error_ratio / 4, rel=1e-12)
+    # Errors equal to the training spread: below 1, because the held-out statistics overstate the final model's
+    # new windows (its folds fit fewer windows) and the errors' scale does not.
+    assert 0.4 < full.error_ratio < 1.1
+    assert half.threshold < alone.threshold
+    for bad in (np.ones((36, 2)), np.full((37, 2), np.nan), -np.ones((37, 2)), np.ones(37)):
+        with pytest.raises(DataError, match="errors must hold"):
+            calibrate(X, fit, errors=bad, **kw)
+
+
 def test_the_window_scale_is_checked_by_name():
     from cdmpm import PartDetector
     from cdmpm.errors import ParameterError
 
     with pytest.raises(ParameterError, match="scale must be one of"):
         PartDetector(scale="spread").check()
-    with pytest.raises(ParameterError, match="scale='window'.*gaussian"):
-        PartDetector(kind="svm", scale="window").check()
+    for scale in ("window", "pooled"):
+        with pytest.raises(ParameterError, match=f"scale='{scale}'.*gaussian"):
+            PartDetector(kind="svm", scale=scale).check()
+    PartDetector(kind="svm").check()  # "auto": the training scale for the SVM
 
 
 def test_window_rate_matches_the_binomial_vote_for_independent_windows():

@@ -865,3 +865,35 @@ def test_the_monitor_fits_its_spatial_radius_and_a_format_5_file_keeps_the_zone_
     for bad, exc in (("wide", cdmpm.errors.ParameterError), (0, cdmpm.errors.ParameterError), (None, TypeError)):
         with pytest.raises(exc, match="local_radius"):
             make_monitor(scen.process, local_radius=bad).fit(sim.y[a:b], sim.u[a:b])
+
+
+def test_the_temporal_part_pools_its_windows_errors_and_a_format_8_file_keeps_the_training_scale(example2, tmp_path):
+    """``PartDetector(scale="auto")`` (default) pools the training spread with the windows' own standard errors
+    where the part has them (temporal: a finite ``error_ratio``) and not where it has none (spatial, noise); the
+    choice is saved; ``scale="pooled"`` on a part without standard errors is refused, naming it; a file of format
+    8 or earlier that names no scale loads with ``"training"`` and scores the same bits."""
+    scen, sim, mon, _ = example2
+    cal = mon.calibration_
+    assert np.isfinite(cal["temporal"].error_ratio) and 0.2 < cal["temporal"].error_ratio < 5.0
+    assert np.isnan(cal["spatial"].error_ratio) and np.isnan(cal["noise"].error_ratio)
+    back = MismatchMonitor.load(mon.save(tmp_path / "new")[0].with_suffix(""))
+    assert back.calibration_["temporal"].error_ratio == cal["temporal"].error_ratio
+    a, b = scen.training
+    with pytest.raises(cdmpm.DataError, match=r"detector\['spatial'\] has scale='pooled'"):
+        make_monitor(scen.process, detector={"spatial": PartDetector(scale="pooled")}).fit(sim.y[a:b], sim.u[a:b])
+    old = make_monitor(scen.process, detector=PartDetector(scale="training")).fit(sim.y[a:b], sim.u[a:b])
+    assert all(np.isnan(c.error_ratio) for c in old.calibration_.values())
+    want = old.score(sim.y[5600:6800], sim.u[5600:6800])
+    js, _ = old.save(tmp_path / "m")
+    doc = json.loads(js.read_text())
+    for params in doc["params"]["detector"].values():
+        del params["scale"]
+    for c in doc["fitted"]["calibration"].values():
+        del c["error_ratio"]
+    doc["version"] = 8
+    js.write_text(json.dumps(doc))
+    loaded = MismatchMonitor.load(tmp_path / "m")
+    assert all(d.scale == "training" for d in loaded.detectors_.values())
+    got = loaded.score(sim.y[5600:6800], sim.u[5600:6800])
+    for name in ("p_temporal", "p_spatial", "p_noise", "verdict"):
+        np.testing.assert_array_equal(getattr(got, name), getattr(want, name), err_msg=name)

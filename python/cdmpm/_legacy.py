@@ -2,8 +2,8 @@
 (the first release: flat parameters, no stream state) to the document and arrays of format 2, format 2 to 3
 (the temporal features saved as ``"summary"`` were the nonparametric lag ratio, ``"lag_ratio"`` since format 3;
 the windows were identified without recentring), format 3 to 4 (the spatial part had no covariates), and on to
-format 8 (``upgrade_v4`` to ``upgrade_v7``: the hold-off, the spatial radius, the noise prior, the covariate
-taper and the knots' zero-mean prior of the release that wrote them)."""
+format 9 (``upgrade_v4`` to ``upgrade_v8``: the hold-off, the spatial radius, the noise prior, the covariate
+taper, the knots' zero-mean prior and the training-only scale of the release that wrote them)."""
 
 from __future__ import annotations
 
@@ -131,6 +131,16 @@ def upgrade_v7(doc: dict) -> dict:
     zero-mean knot priors (``WindowIdentifier(shape_prior="none")``), which the loaded monitor keeps."""
     doc = copy.deepcopy(doc)
     doc["identifier"]["params"].setdefault("shape_prior", "none")
+    return doc
+
+
+def upgrade_v8(doc: dict) -> dict:
+    """The document of format 9 for one of format 8 (or earlier, upgraded): its detectors set their thresholds'
+    scale from the training windows alone (``PartDetector(scale="training")``, where a file of a release before
+    the scale existed names none), which the loaded monitor keeps."""
+    doc = copy.deepcopy(doc)
+    for params in doc["params"]["detector"].values():
+        params.setdefault("scale", "training")
     return doc
 
 

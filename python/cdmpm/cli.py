@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import math
 import pathlib
 import sys
 import time
@@ -152,8 +153,12 @@ def _calibration_line(calibration: dict) -> str:
     if not cals:
         return "alarm thresholds: the SVMs' own decisions (not calibrated)"
     windows = ", ".join(f"{part} {c['target_rate']:.3f}" for part, c in calibration.items() if c is not None)
+    # (error_ratio is NaN where a part's scale is the training spread alone)
+    pooled = ", ".join(f"{part} {c['error_ratio']:.2f}" for part, c in calibration.items()
+                       if c is not None and math.isfinite(c.get("error_ratio", math.nan)))
     return (f"alarm thresholds calibrated for {cals[0]['alarm_rate']:.1%} false alarms per part on normal windows "
-            f"(per-window rate {windows})")
+            f"(per-window rate {windows}"
+            + (f"; scale pooled with the windows' standard errors, error ratio {pooled})" if pooled else ")"))
 
 
 def _local_radius(text: str):

@@ -37,7 +37,7 @@ __all__ = ["DETECTORS", "SCALES", "Calibration", "GaussianModel", "OneClassModel
 #: The detectors a part can use.
 DETECTORS = ("gaussian", "svm")
 #: What standardises a part's features (``PartDetector(scale=)``).
-SCALES = ("training", "window")
+SCALES = ("auto", "training", "window", "pooled")
 
 
 class GaussianModel:
@@ -155,7 +155,7 @@ class GaussianModel:
         precision, dof = _shrunk_precision(R, shrinkage)
         return cls(mean, scale, precision, shrinkage, dof, by_window, **extra)
 
-    def bound(self, held: np.ndarray, rate: float, n_eff: float) -> float:
+    def bound(self, held: np.ndarray, rate: float, n_eff: float, error_ratio: float | None = None) -> float:
         """Threshold of ``statistic`` from held-out values, on the ``transform`` scale.
 
         Out of sample the standardised features are modelled as Gaussian with ``k`` times the fitted covariance
@@ -165,9 +165,19 @@ class GaussianModel:
         statistic over ``k_hat`` follows ``F(nu, n_eff nu)``: the bound is ``k_hat F^-1(1 - rate; nu, n_eff nu)``.
         One scale, not a mean and a spread, is estimated from the few independent training windows, so the bound
         is much tighter than a distribution-free one, and close to exact for Gaussian features.
+
+        ``error_ratio`` (``scale="pooled"``, :func:`calibrate`): what ``k`` would be if the features spread as
+        the windows' own standard errors say, as a fraction of ``k_hat``. That second estimate is given the
+        weight of the training windows (``n_eff``): ``k = k_hat (1 + error_ratio) / 2`` over
+        ``2 n_eff nu`` degrees of freedom. (``k_hat`` overstates the final model's new windows a little, because
+        the folds fit fewer windows; the errors' estimate does not, so it is below 1 even where the errors are
+        the spread: about 0.6-0.9.)
         """
         k = float(np.mean(self.inverse(held)))
-        return float(self.transform(k * stats.f.ppf(1.0 - rate, self.dof, n_eff * self.dof)))
+        dof2 = n_eff * self.dof
+        if error_ratio is not None:
+            k, dof2 = k * (1.0 + float(error_ratio)) / 2.0, 2.0 * dof2
+        return float(self.transform(k * stats.f.ppf(1.0 - rate, self.dof, dof2)))
 
     @staticmethod
     def inverse(g):
@@ -463,6 +473,9 @@ class Calibration:
     in_sample_mean : float
         Mean of the in-sample statistics of the final detector (the gap to ``held_out_mean`` is what fitting
         on the same windows hides).
+    error_ratio : float
+        ``scale="pooled"``: the held-out scale the windows' own standard errors give, as a fraction of the one the
+        training windows give (:meth:`GaussianModel.bound`); NaN for the other scales (and files saved before it).
     """
 
     threshold: float
@@ -473,13 +486,16 @@ class Calibration:
     n_effective: float
     held_out_rate: float
     in_sample_mean: float
+    error_ratio: float = float("nan")
 
     def to_dict(self) -> dict:
         return {k: float(getattr(self, k)) for k in self.__dataclass_fields__}
 
     @classmethod
     def from_dict(cls, d: dict) -> Calibration:
-        return cls(**{k: float(d[k]) for k in cls.__dataclass_fields__})
+        # (error_ratio is absent from files saved before scale="pooled")
+        return cls(**{k: float(d[k]) if k in d or k != "error_ratio" else float("nan")
+                      for k in cls.__dataclass_fields__})
 
 
 def window_correlation(lag, window_fraction: float, n_average: int = 1) -> np.ndarray:
@@ -511,7 +527,8 @@ def window_rate(alarm_rate: float, *, n_recent: int, votes: int, window_fraction
     return float(max(stats.norm.sf(z), alarm_rate))
 
 
-def calibrate(X, fit, *, rate: float, guard: int, n_folds: int | None, window_fraction: float, alarm_rate=None):
+def calibrate(X, fit, *, rate: float, guard: int, n_folds: int | None, window_fraction: float, alarm_rate=None,
+              errors=None):
     """Fit a detector on all rows of ``X`` and set its threshold from blocked cross-validation.
 
     Parameters
@@ -530,6 +547,12 @@ def calibrate(X, fit, *, rate: float, guard: int, n_folds: int | None, window_fr
         Contiguous blocks in time; None: one block per window (leave one window out, with its guard).
     window_fraction : float
         ``step / window``: independent windows per window.
+    errors : ndarray of shape (n_windows, n_tested), optional
+        The training windows' own standard errors of the tested features (``scale="pooled"``; Gaussian model
+        only). Their median per feature says how far the windows would spread if those errors were the whole
+        story; the held-out scale is then the mean of that and the training windows' own
+        (:meth:`GaussianModel.bound`), which halves the weight of a training period that happened to spread
+        more, or less, than its windows' errors.
 
     Returns
     -------
@@ -555,11 +578,29 @@ def calibrate(X, fit, *, rate: float, guard: int, n_folds: int | None, window_fr
                         f"(each fold must keep 3 windows that share no scan with it): train on more data")
     n_eff = max(held.size * window_fraction, 2.0)  # window_fraction: independent windows per window
     m, s = float(held.mean()), float(held.std(ddof=1))
-    thr = model.bound(held, rate, n_eff)
+    ratio = None if errors is None else _errors_scale(model, X, errors, n_eff) / float(np.mean(model.inverse(held)))
+    thr = model.bound(held, rate, n_eff) if ratio is None else model.bound(held, rate, n_eff, error_ratio=ratio)
     cal = Calibration(threshold=thr, alarm_rate=rate if alarm_rate is None else float(alarm_rate), target_rate=rate,
                       held_out_mean=m, held_out_sd=s, n_effective=n_eff, held_out_rate=float(np.mean(held > thr)),
-                      in_sample_mean=float(np.mean(g_in)))
+                      in_sample_mean=float(np.mean(g_in)), error_ratio=float("nan") if ratio is None else ratio)
     return model, cal
+
+
+def _errors_scale(model: GaussianModel, X: np.ndarray, errors, n_eff: float) -> float:
+    """The mean statistic of a new window if each tested feature spread as the median of the training windows' own
+    standard errors: the in-sample mean of the training deviations rescaled feature by feature to that spread,
+    times ``1 + 1 / n_eff`` for the error of the training mean (what a new window adds to the in-sample spread).
+    """
+    E = np.asarray(errors, dtype=float)
+    E = np.where(np.isfinite(E) & (E > 0), E, np.nan)
+    d = E.shape[1] if E.ndim == 2 else -1
+    if E.ndim != 2 or E.shape[0] != X.shape[0] or not 0 < d <= X.shape[1] or np.isnan(E).all(axis=0).any():
+        raise DataError(f"errors must hold a positive standard error of every tested feature in some of the "
+                        f"{X.shape[0]} training windows (shape ({X.shape[0]}, n_tested)), got shape {E.shape}")
+    se = np.nanmedian(E, axis=0)
+    Xr = X.copy()
+    Xr[:, :d] = model.mean[:d] + (X[:, :d] - model.mean[:d]) * (se / model.scale[:d])
+    return float(np.mean(model.statistic(Xr))) * (1.0 + 1.0 / n_eff)
 
 
 #: The paper's variance inflation of the SVM's resampling per part (SPEC section 4: alpha_T, alpha_S, alpha_N).
@@ -581,10 +622,16 @@ class PartDetector(ParamsMixin):
     ----------
     kind : {"gaussian", "svm"}
         :class:`GaussianModel` (default) or the paper's resampled one-class SVM (:class:`OneClassModel`).
-    scale : {"training", "window"}
-        Gaussian: what standardises the features: the training windows' spread (default), or each window's own
-        standard errors (``GaussianModel(by_window=True)``; the part's feature map must give them,
-        :meth:`cdmpm.FeatureMap.standard_errors`). docs/monitoring.md compares them.
+    scale : {"auto", "training", "window", "pooled"}
+        Gaussian: what standardises the features and sets the threshold's scale. ``"training"``: the training
+        windows' spread. ``"window"``: each window's own standard errors (``GaussianModel(by_window=True)``; the
+        part's feature map must give them, :meth:`cdmpm.FeatureMap.standard_errors`). ``"pooled"``: the training
+        spread, with the threshold's scale the mean of the training windows' and the one their own standard errors
+        give, each with the weight of the training windows (:func:`calibrate`); new windows are scored as with
+        ``"training"``, so a window's own errors never enter its score. ``"auto"`` (default): ``"pooled"`` for a
+        Gaussian detector of a part whose feature map gives standard errors (the temporal and alignment parts),
+        ``"training"`` otherwise; :attr:`Calibration.error_ratio` is finite where it pooled.
+        docs/monitoring.md compares them ("0.9").
     false_alarm_rate : float or None
         Target rate of alarms on normal windows (default 0.01); None (SVM only) keeps the SVM's own decision
         uncalibrated, as in the paper.
@@ -633,7 +680,7 @@ class PartDetector(ParamsMixin):
 
     def __init__(self, kind="gaussian", false_alarm_rate=0.01, shrinkage=0.3, n_folds=5, inflation=None,
                  n_resample=500, nu=0.02, rbf_gamma="scale", resampling="covariance", variance_kept=0.95,
-                 variance_floor=0.1, seed=0, scale="training", covariate_taper=COVARIATE_TAPER):
+                 variance_floor=0.1, seed=0, scale="auto", covariate_taper=COVARIATE_TAPER):
         self.kind = kind
         self.covariate_taper = covariate_taper
         self.scale = scale
@@ -655,8 +702,9 @@ class PartDetector(ParamsMixin):
             raise ParameterError(f"detector kind must be one of {DETECTORS}, got {self.kind!r}")
         if self.scale not in SCALES:
             raise ParameterError(f"detector scale must be one of {SCALES}, got {self.scale!r}")
-        if self.scale == "window" and self.kind != "gaussian":
-            raise ParameterError("detector scale='window' (each window's standard errors) needs kind='gaussian'")
+        if self.scale in ("window", "pooled") and self.kind != "gaussian":
+            raise ParameterError(f"detector scale={self.scale!r} (the windows' standard errors) needs "
+                                 f"kind='gaussian'")
         if self.false_alarm_rate is None:
             if self.kind != "svm":
                 raise ParameterError("false_alarm_rate=None (the paper's uncalibrated decision) needs kind='svm'")
@@ -691,6 +739,12 @@ class PartDetector(ParamsMixin):
         return self.scale == "window"
 
     @property
+    def pools_errors(self) -> bool:
+        """Whether :meth:`fit` uses the training windows' standard errors where it is given them (``scale="pooled"``,
+        and ``"auto"`` for the Gaussian model)."""
+        return self.scale == "pooled" or (self.scale == "auto" and self.kind == "gaussian")
+
+    @property
     def model_class(self) -> type:
         return GaussianModel if self.kind == "gaussian" else OneClassModel
 
@@ -714,14 +768,18 @@ class PartDetector(ParamsMixin):
             variance_kept=float(self.variance_kept), variance_floor=float(self.variance_floor))
 
     def fit(self, X, *, part: str, index: int, window_rate: float, guard: int,
-            window_fraction: float, n_covariates: int = 0) -> PartDetector:
+            window_fraction: float, n_covariates: int = 0, errors=None) -> PartDetector:
         """Fit the model on the training windows' features ``X`` (time order) and calibrate its threshold.
 
         ``window_rate`` is the per-window rate the vote turns into ``false_alarm_rate`` (:func:`window_rate`);
         ``guard`` and ``window_fraction`` as in :func:`calibrate`; ``part`` and ``index`` select the SVM's
         inflation and random stream; ``n_covariates``: trailing columns of ``X`` the statistic conditions on
-        (:meth:`cdmpm.FeatureMap.n_covariates`).
+        (:meth:`cdmpm.FeatureMap.n_covariates`); ``errors``: with ``scale="pooled"``, the training windows' standard
+        errors of the tested features, one row per row of ``X`` (:func:`calibrate`).
         """
+        if self.scale == "pooled" and errors is None:
+            raise ParameterError(f"detector[{part!r}] has scale='pooled', which needs the training windows' "
+                                 f"standard errors (errors=)")
         self.n_covariates_ = int(n_covariates)
         X = self._tested_input(X)
         fit = self._fit_function(part, index, self.n_covariates_ if self.conditions else 0)
@@ -731,7 +789,7 @@ class PartDetector(ParamsMixin):
             n_folds = None if self.n_folds is None else int(self.n_folds)
             self.model_, self.calibration_ = calibrate(
                 X, fit, rate=window_rate, guard=guard, n_folds=n_folds, window_fraction=window_fraction,
-                alarm_rate=float(self.false_alarm_rate))
+                alarm_rate=float(self.false_alarm_rate), errors=errors if self.pools_errors else None)
         return self
 
     def decision(self, X, *, variance_factor: float = 1.0) -> np.ndarray:

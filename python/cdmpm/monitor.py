@@ -186,7 +186,8 @@ class MismatchMonitor(ParamsMixin):
         ``NoiseFeatures()``); a registered part (:func:`cdmpm.features.register_part`) is added this way.
     detector : PartDetector or dict of str to PartDetector, optional
         The detector of every part, or per part (default ``PartDetector()``: the calibrated Gaussian model at a
-        false-alarm rate of 0.01).
+        false-alarm rate of 0.01, its threshold's scale pooled with the training windows' standard errors where
+        the part has them, ``scale="auto"``).
     votes : VoteRule, optional
         The vote over recent windows (default ``VoteRule()``: 3 of the last 5).
     n_jobs : int, optional
@@ -368,7 +369,13 @@ class MismatchMonitor(ParamsMixin):
             X = np.array([f[part] for f in feats])
             # A window without this part's feature (a longer part window not yet filled) is not a training window
             # of the part.
-            X = X[np.all(np.isfinite(X), axis=1)]
+            has = np.all(np.isfinite(X), axis=1)
+            X = X[has]
+            errors = self._training_errors(part, [r for r, h in zip(ok, has) if h], X.shape[1], setup) \
+                if det.pools_errors else None
+            if errors is None and det.scale == "pooled":
+                raise DataError(f"detector[{part!r}] has scale='pooled', but features[{part!r}] gives no standard "
+                                f"errors of the training windows (FeatureMap.standard_errors): use scale='training'")
             if X.shape[0] < _MIN_TRAINING_WINDOWS:
                 hint = (" or standard errors (its feature map gives none: use scale='training')"
                         if part in setup.by_window else "")
@@ -378,7 +385,8 @@ class MismatchMonitor(ParamsMixin):
             # Windows within ceil(part window / step) - 1 of a held-out block share scans with it.
             self.detectors_[part] = det.clone().fit(
                 X, part=part, index=i, window_rate=rate, guard=-(-setup.part_windows[part] // setup.step) - 1,
-                window_fraction=fraction, n_covariates=setup.features[part].n_covariates(setup.nominal))
+                window_fraction=fraction, n_covariates=setup.features[part].n_covariates(setup.nominal),
+                errors=errors)
         variances = np.array([r["variance"] for r in rows])
         if not np.isfinite(variances).any():
             raise DataError("y_train has no bin with readings in any window")
@@ -389,6 +397,17 @@ class MismatchMonitor(ParamsMixin):
                                                 setup)
         self.reset()
         return self
+
+    @staticmethod
+    def _training_errors(part: str, rows, n_columns: int, setup: _Setup):
+        """The standard errors of a part's tested features in its training windows, or None where its feature map
+        gives none for some feature (the detector then calibrates on the training spread alone)."""
+        n_tested = n_columns - setup.features[part].n_covariates(setup.nominal)
+        E = np.array([setup.features[part].standard_errors(r["estimate"], setup.nominal)[:n_tested]
+                      for r in rows]).reshape(-1, n_tested)
+        with np.errstate(invalid="ignore"):
+            ok = np.any(np.isfinite(E) & (E > 0), axis=0)
+        return E if E.shape[0] and np.all(ok) else None
 
     @property
     def calibration_(self) -> dict:

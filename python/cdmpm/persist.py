@@ -23,7 +23,7 @@ from .votes import VoteRule, VoteState
 from .windows import WindowIdentifier
 
 FORMAT = "cdmpm.MismatchMonitor"
-FORMAT_VERSION = 8
+FORMAT_VERSION = 9
 # Version 3: the temporal kind "summary" is [logit f, first-lag share]; what versions 1 and 2 saved as "summary"
 # (and fitted their detectors on) is now "lag_ratio", and they load as that. Version 4: the spatial part's features
 # end with the temporal summary as covariates by default (SpatialFeatures(given_temporal=True)), the default
@@ -37,8 +37,11 @@ FORMAT_VERSION = 8
 # training spreads (PartDetector(covariate_taper=(2.0, 3.0))); earlier versions load with the prior and 2.5-3.5
 # (cdmpm._legacy.upgrade_v6). Version 8: the knots' prior is flat along the training period's response shape
 # (WindowIdentifier(shape_prior="training"), the shape saved); earlier versions load with zero-mean priors
-# (cdmpm._legacy.upgrade_v7).
-_READS = (1, 2, 3, 4, 5, 6, 7, FORMAT_VERSION)
+# (cdmpm._legacy.upgrade_v7). Version 9: a detector's default scale is "auto", which pools the training spread
+# with the training windows' standard errors where the part has them (the temporal and alignment parts; the
+# calibration records error_ratio); earlier versions load with the scale they name, "training" where they name
+# none (cdmpm._legacy.upgrade_v8).
+_READS = (1, 2, 3, 4, 5, 6, 7, 8, FORMAT_VERSION)
 
 
 def save(mon, path, *, overwrite: bool = False) -> tuple:
@@ -118,6 +121,8 @@ def load(cls, path):
             doc = _legacy.upgrade_v6(doc)
         if version < 8:
             doc = _legacy.upgrade_v7(doc)
+        if version < 9:
+            doc = _legacy.upgrade_v8(doc)
         return _load_v2(cls, doc, arrays, js, nz)
     except (KeyError, TypeError, ValueError, AttributeError, IndexError) as exc:
         if isinstance(exc, (DataError, ParameterError, DimensionError)):
