@@ -578,6 +578,8 @@ def calibrate(X, fit, *, rate: float, guard: int, n_folds: int | None, window_fr
                         f"(each fold must keep 3 windows that share no scan with it): train on more data")
     n_eff = max(held.size * window_fraction, 2.0)  # window_fraction: independent windows per window
     m, s = float(held.mean()), float(held.std(ddof=1))
+    if errors is not None and not isinstance(model, GaussianModel):
+        raise ParameterError(f"errors= (the pooled scale) needs the Gaussian model, got {type(model).__name__}")
     ratio = None if errors is None else _errors_scale(model, X, errors, n_eff) / float(np.mean(model.inverse(held)))
     thr = model.bound(held, rate, n_eff) if ratio is None else model.bound(held, rate, n_eff, error_ratio=ratio)
     cal = Calibration(threshold=thr, alarm_rate=rate if alarm_rate is None else float(alarm_rate), target_rate=rate,

@@ -371,17 +371,17 @@ class MismatchMonitor(ParamsMixin):
             # of the part.
             has = np.all(np.isfinite(X), axis=1)
             X = X[has]
-            errors = self._training_errors(part, [r for r, h in zip(ok, has) if h], X.shape[1], setup) \
-                if det.pools_errors else None
-            if errors is None and det.scale == "pooled":
-                raise DataError(f"detector[{part!r}] has scale='pooled', but features[{part!r}] gives no standard "
-                                f"errors of the training windows (FeatureMap.standard_errors): use scale='training'")
             if X.shape[0] < _MIN_TRAINING_WINDOWS:
                 hint = (" or standard errors (its feature map gives none: use scale='training')"
                         if part in setup.by_window else "")
                 raise DataError(f"y_train gave {X.shape[0]} windows with features{hint} of the {part} part; it "
                                 f"needs at least {_MIN_TRAINING_WINDOWS} (more training data, or a shorter part "
                                 f"window)")
+            errors = self._training_errors(part, [r for r, h in zip(ok, has) if h], X.shape[1], setup) \
+                if det.pools_errors else None
+            if errors is None and det.scale == "pooled":
+                raise DataError(f"detector[{part!r}] has scale='pooled', but features[{part!r}] gives no standard "
+                                f"errors of the training windows (FeatureMap.standard_errors): use scale='training'")
             # Windows within ceil(part window / step) - 1 of a held-out block share scans with it.
             self.detectors_[part] = det.clone().fit(
                 X, part=part, index=i, window_rate=rate, guard=-(-setup.part_windows[part] // setup.step) - 1,
