@@ -235,3 +235,29 @@ def test_pole_interval_holds_with_spatially_correlated_noise(proc):
         cover.append(lo <= noisy.pole <= hi)
         assert res.covariance["row_correlation"] > 2.0
     assert np.mean(cover) >= 0.85  # 0.60 without the row-correlation factor
+
+
+def test_the_noise_coefficients_standard_errors_are_the_delta_method_and_the_windows_spread(proc):
+    """``noise_impulse_response_se`` is the delta method of ``a``'s covariance (checked against a finite-difference
+    Jacobian), and over closed-loop windows it is the coefficients' spread (spatially white noise, 24 windows of
+    400 scans; the grid's measurements in docs/monitoring.md, "0.9")."""
+    from cdmpm.identify import noise_impulse_response, noise_impulse_response_se
+
+    rng = np.random.default_rng(0)
+    a = 0.3 * rng.standard_normal(6) * 0.5 ** np.arange(6)
+    C = rng.standard_normal((6, 6))
+    C = C @ C.T * 1e-4
+    ir = lambda v: noise_impulse_response(dataclasses.make_dataclass("A", ["a"])(v), 8)  # noqa: E731
+    J = np.array([(ir(a + 1e-6 * e) - ir(a - 1e-6 * e)) / 2e-6 for e in np.eye(6)]).T
+    np.testing.assert_allclose(noise_impulse_response_se(a, C, 8), np.sqrt(np.diag(J @ C @ J.T)), rtol=1e-7)
+    assert np.isnan(noise_impulse_response_se(a, np.zeros((0, 0)), 3)).all()
+    coefs, ses = [], []
+    for seed in range(2):
+        sim = cdmpm.simulate(proc, 4800, warmup=200, seed=seed)
+        for s in range(0, 4800, 400):
+            res = identify(sim.y[s:s + 400], sim.u[s:s + 400], centres=proc.centres, bin_width=proc.bin_width,
+                           delay=proc.delay)
+            coefs.append(res.noise_impulse_response(5))
+            ses.append(res.noise_impulse_response_se(5))
+    ratio = np.std(coefs, axis=0, ddof=1) / np.median(ses, axis=0)
+    assert np.all((0.65 < ratio) & (ratio < 1.4)), ratio

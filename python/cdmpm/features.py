@@ -47,6 +47,10 @@ __all__ = [
     "temporal_features",
 ]
 
+#: Coefficients of ``1/A`` whose standard errors a :class:`WindowEstimate` keeps (SPEC's noise feature length).
+NOISE_SE_LAGS = 30
+
+
 @dataclass(frozen=True)
 class WindowEstimate:
     """What the monitor keeps of one window's identification: enough to build every feature, in plain arrays.
@@ -71,6 +75,9 @@ class WindowEstimate:
         The knots fitted with the estimated mapping, after and before step 6 (NaN likewise).
     first_lag_share, first_lag_share_se : float
         As in :class:`cdmpm.IdentificationResult` (NaN in records written before it was kept).
+    noise_se : ndarray of shape (NOISE_SE_LAGS,)
+        Standard errors of coefficients 1..30 of ``1/A`` (:meth:`cdmpm.IdentificationResult.noise_impulse_response_se`;
+        NaN in records written before they were kept).
     """
 
     a: np.ndarray
@@ -91,12 +98,13 @@ class WindowEstimate:
     alignment_c_als: np.ndarray = field(default_factory=lambda: np.zeros(0))
     first_lag_share: float = float("nan")
     first_lag_share_se: float = float("nan")
+    noise_se: np.ndarray = field(default_factory=lambda: np.full(NOISE_SE_LAGS, np.nan))
 
     _ARRAYS = ("a", "b", "c", "c_als", "spatial", "spatial_se", "alignment", "alignment_se", "alignment_c",
-               "alignment_c_als")
+               "alignment_c_als", "noise_se")
     # Arrays added after the first records were written: (name, shape of a missing one given p).
     _LATER = {"alignment": lambda p: (2,), "alignment_se": lambda p: (2,), "alignment_c": lambda p: (p,),
-              "alignment_c_als": lambda p: (p,)}
+              "alignment_c_als": lambda p: (p,), "noise_se": lambda p: (NOISE_SE_LAGS,)}
     _SCALARS = ("f", "h", "delay", "excitation", "identifiable", "f_se", "first_lag_share", "first_lag_share_se")
     # Scalars added after the first records were written (NaN in a record without them).
     _LATER_SCALARS = ("first_lag_share", "first_lag_share_se")
@@ -115,7 +123,8 @@ class WindowEstimate:
                    np.asarray(res.c_als, float), float(res.f), float(res.h), int(res.delay),
                    np.array([s.gain, s.width, s.divergence, s.attenuation]), float(res.diagnostics.excitation), True,
                    float(res.f_se), res.spatial_se.as_array() if res.covariance else np.full(4, np.nan), **mapping,
-                   first_lag_share=float(res.first_lag_share), first_lag_share_se=float(res.first_lag_share_se))
+                   first_lag_share=float(res.first_lag_share), first_lag_share_se=float(res.first_lag_share_se),
+                   noise_se=res.noise_impulse_response_se(NOISE_SE_LAGS))
 
     @property
     def has_alignment(self) -> bool:
@@ -524,6 +533,13 @@ class NoiseFeatures(FeatureMap):
 
     def __call__(self, est, nominal) -> np.ndarray:
         return noise_features(est, int(self.n_lags))
+
+    def standard_errors(self, est, nominal) -> np.ndarray:
+        """The window's standard errors of the coefficients (``WindowEstimate.noise_se``; NaN beyond
+        ``NOISE_SE_LAGS`` and in records written before they were kept)."""
+        n = int(self.n_lags)
+        se = np.asarray(getattr(est, "noise_se", np.full(0, np.nan)), dtype=float)[:n]
+        return np.concatenate([se, np.full(n - se.size, np.nan)])
 
 
 #: Feature maps by part name; :func:`register_part` adds one (reports and verdicts name parts by these keys).

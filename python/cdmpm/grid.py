@@ -58,8 +58,9 @@ def _fingerprint_of(options: tuple) -> str:
                          ("alignment_window", None), ("noise_prior", True), ("shape_prior", "none")):
         if settings.get(key) == default:
             settings.pop(key)
-    # The estimate's format: 2 keeps the first-lag share, which records of format 1 lack.
-    return json.dumps({"version": __version__, "estimate_format": 2, **{k: repr(v) for k, v in settings.items()}},
+    # The estimate's format: 2 keeps the first-lag share, which records of format 1 lack; 3 the noise features'
+    # standard errors (a record without them would score the noise part with the training scale alone).
+    return json.dumps({"version": __version__, "estimate_format": 3, **{k: repr(v) for k, v in settings.items()}},
                       sort_keys=True)
 
 

@@ -294,6 +294,13 @@ class IdentificationResult:
         """Coefficients 1..n of ``1/A(q)`` (the identified noise model ``H``), shape (n,)."""
         return noise_impulse_response(self, n)
 
+    def noise_impulse_response_se(self, n: int = 30) -> np.ndarray:
+        """Standard errors of :meth:`noise_impulse_response` (the delta method from the posterior covariance of
+        ``a``, step 1), shape (n,). Not inflated for bins correlated within a scan: over the grid's normal windows
+        they are the coefficients' spread with the bins independent and up to 1.2 times too small at rho = 0.6
+        (docs/monitoring.md, "0.9")."""
+        return noise_impulse_response_se(self.a, self.covariance.get("a", np.zeros((0, 0))), n)
+
     def temporal_impulse_response(self, n: int = 50, *, parametric: bool = True) -> np.ndarray:
         """First ``n`` coefficients (lag 0 first) of the temporal model at unit steady-state gain.
 
@@ -308,6 +315,29 @@ def noise_impulse_response(est, n: int) -> np.ndarray:
     x = np.zeros(int(n) + 1)
     x[0] = 1.0
     return signal.lfilter([1.0], np.concatenate([[1.0], est.a]), x)[1:]
+
+
+def noise_impulse_response_se(a, cov_a, n: int) -> np.ndarray:
+    """Standard errors of coefficients 1..n of ``1/A(q)`` by the delta method from the covariance of ``a``.
+
+    The coefficients follow ``g_k = -sum_j a_j g_(k-j)`` (``g_0 = 1``), so their Jacobian follows
+    ``dg_k/da_i = -g_(k-i) - sum_j a_j dg_(k-j)/da_i``. NaN where ``cov_a`` is missing or not finite.
+    """
+    a = np.asarray(a, dtype=float)
+    cov_a = np.asarray(cov_a, dtype=float)
+    n = int(n)
+    if cov_a.shape != (a.size, a.size) or not np.all(np.isfinite(cov_a)):
+        return np.full(n, np.nan)
+    g = np.zeros(n + 1)
+    g[0] = 1.0
+    J = np.zeros((n + 1, a.size))
+    for k in range(1, n + 1):
+        for j in range(1, min(k, a.size) + 1):
+            g[k] -= a[j - 1] * g[k - j]
+            J[k] -= a[j - 1] * J[k - j]
+            J[k, j - 1] -= g[k - j]
+    J = J[1:]
+    return np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", J, cov_a, J), 0.0))
 
 
 def temporal_impulse_response(est, n: int, *, parametric: bool) -> np.ndarray:
