@@ -869,19 +869,19 @@ def test_the_monitor_fits_its_spatial_radius_and_a_format_5_file_keeps_the_zone_
 
 def test_the_temporal_part_pools_its_windows_errors_and_a_format_8_file_keeps_the_training_scale(example2, tmp_path):
     """``PartDetector(scale="auto")`` (default) pools the training spread with the windows' own standard errors
-    where the part has them (temporal, noise: a finite ``error_ratio``) and not where it has none (spatial); the
+    where the part has them (temporal: a finite ``error_ratio``) and not where it has none (spatial, noise); the
     choice is saved; ``scale="pooled"`` on a part without standard errors is refused, naming it; a file of format
     8 or earlier that names no scale loads with ``"training"`` and scores the same bits."""
     scen, sim, mon, _ = example2
     cal = mon.calibration_
-    for part in ("temporal", "noise"):
-        assert np.isfinite(cal[part].error_ratio) and 0.2 < cal[part].error_ratio < 5.0, part
-    assert np.isnan(cal["spatial"].error_ratio)
+    assert np.isfinite(cal["temporal"].error_ratio) and 0.2 < cal["temporal"].error_ratio < 5.0
+    assert np.isnan(cal["spatial"].error_ratio) and np.isnan(cal["noise"].error_ratio)
     back = MismatchMonitor.load(mon.save(tmp_path / "new")[0].with_suffix(""))
     assert back.calibration_["temporal"].error_ratio == cal["temporal"].error_ratio
     a, b = scen.training
-    with pytest.raises(cdmpm.DataError, match=r"detector\['spatial'\] has scale='pooled'"):
-        make_monitor(scen.process, detector={"spatial": PartDetector(scale="pooled")}).fit(sim.y[a:b], sim.u[a:b])
+    for part in ("spatial", "noise"):
+        with pytest.raises(cdmpm.DataError, match=rf"detector\['{part}'\] has scale='pooled'"):
+            make_monitor(scen.process, detector={part: PartDetector(scale="pooled")}).fit(sim.y[a:b], sim.u[a:b])
     old = make_monitor(scen.process, detector=PartDetector(scale="training")).fit(sim.y[a:b], sim.u[a:b])
     assert all(np.isnan(c.error_ratio) for c in old.calibration_.values())
     want = old.score(sim.y[5600:6800], sim.u[5600:6800])

@@ -77,7 +77,8 @@ class WindowEstimate:
         As in :class:`cdmpm.IdentificationResult` (NaN in records written before it was kept).
     noise_se : ndarray of shape (NOISE_SE_LAGS,)
         Standard errors of coefficients 1..30 of ``1/A`` (:meth:`cdmpm.IdentificationResult.noise_impulse_response_se`;
-        NaN in records written before they were kept).
+        NaN in records written before they were kept). Kept for studies of the noise part; its detector does not
+        use them (:class:`NoiseFeatures`).
     """
 
     a: np.ndarray
@@ -534,12 +535,9 @@ class NoiseFeatures(FeatureMap):
     def __call__(self, est, nominal) -> np.ndarray:
         return noise_features(est, int(self.n_lags))
 
-    def standard_errors(self, est, nominal) -> np.ndarray:
-        """The window's standard errors of the coefficients (``WindowEstimate.noise_se``; NaN beyond
-        ``NOISE_SE_LAGS`` and in records written before they were kept)."""
-        n = int(self.n_lags)
-        se = np.asarray(getattr(est, "noise_se", np.full(0, np.nan)), dtype=float)[:n]
-        return np.concatenate([se, np.full(n - se.size, np.nan)])
+    # No standard_errors: the windows keep theirs (WindowEstimate.noise_se), but they are up to 1.2 times too small
+    # where the bins are correlated, and pooling them into the threshold's scale raised the noise part's false
+    # alarms on the grid (rho = 0: 2.0 % -> 2.7 % of the windows, seeds 0-11; docs/monitoring.md, "0.9").
 
 
 #: Feature maps by part name; :func:`register_part` adds one (reports and verdicts name parts by these keys).
