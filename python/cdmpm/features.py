@@ -537,7 +537,7 @@ class NoiseFeatures(FeatureMap):
 
     # No standard_errors: the windows keep theirs (WindowEstimate.noise_se), but they are up to 1.2 times too small
     # where the bins are correlated, and pooling them into the threshold's scale raised the noise part's false
-    # alarms on the grid (rho = 0: 2.0 % -> 2.7 % of the windows, seeds 0-11; docs/monitoring.md, "0.9").
+    # alarms on the grid (rho = 0: 1.2 % -> 2.0 % of normal windows, seeds 0-19; benches/noise_errors.py).
 
 
 #: Feature maps by part name; :func:`register_part` adds one (reports and verdicts name parts by these keys).
