@@ -16,7 +16,7 @@ import argparse
 
 import numpy as np
 from cdmpm import grid
-from cdmpm.features import NoiseFeatures, SpatialFeatures, TemporalFeatures
+from cdmpm.features import NoiseFeatures
 
 CONDITIONS = ("reference", "rho=0", "rho=0.6", "noise=example_1", "noise=lowpass", "mpc=detuned", "training=2000")
 CASES = ("no_change", "noise_change", "noise_and_width")
@@ -38,8 +38,7 @@ def main() -> None:
     ap.add_argument("--n-seeds", type=int, default=20)
     ap.add_argument("--conditions", nargs="+", default=list(CONDITIONS))
     args = ap.parse_args()
-    pooled = {"features": {"temporal": TemporalFeatures(), "spatial": SpatialFeatures(),
-                           "noise": NoiseFeaturesWithErrors()}}
+    pooled = {"features": {"noise": NoiseFeaturesWithErrors()}}  # the other parts keep their default maps
     for name, options in (("default (the noise part's training scale)", None),
                           ("the noise part's scale pooled with its standard errors", pooled)):
         res = grid.run_grid(args.conditions, CASES, range(args.n_seeds), cache_dir=args.cache, identify=False,
