@@ -155,6 +155,61 @@ def test_the_pooled_scale_follows_the_errors_and_refuses_bad_ones():
             calibrate(X, fit, errors=bad, **kw)
 
 
+def test_the_pooled_scale_with_covariates_rescales_what_they_leave():
+    # With covariates the errors are those given them: the residuals of the tested features from their regression
+    # on the covariates are rescaled, the part the covariates explain is kept. Errors twice the residual spread
+    # then make a window's statistic four times larger (quadratic, every covariate weight 1 within the taper).
+    from cdmpm.detectors import _errors_scale
+
+    rng = np.random.default_rng(11)
+    n = 60
+    angle = np.linspace(0.0, 2 * np.pi, n, endpoint=False)
+    cov = np.column_stack([np.cos(angle), np.sin(angle)])  # (within the taper: radius sqrt(2) spreads)
+    resid = 0.2 * rng.standard_normal((n, 2))
+    X = np.column_stack([1.0 + cov @ np.array([[0.8, 0.3], [-0.2, 0.5]]) + resid, cov])
+    model = GaussianModel.fit(X, shrinkage=0.3, n_covariates=2)
+    assert np.all(model.covariate_weight(X) == 1.0)
+    # The residuals' own spread in feature units, from the model's regression (the errors that change nothing).
+    sd = model.scale[:2] * np.sqrt(np.diag(model.tested_correlation - model.explained))
+    base = _errors_scale(model, X, np.tile(sd, (n, 1)), 9.0)
+    assert base == pytest.approx(float(np.mean(model.statistic(X))) * (1 + 1 / 9.0), rel=1e-9)
+    assert _errors_scale(model, X, np.tile(2 * sd, (n, 1)), 9.0) == pytest.approx(4 * base, rel=1e-9)
+    # Errors for the covariates as well are refused: they have none.
+    with pytest.raises(DataError, match="tested features"):
+        _errors_scale(model, X, np.ones((n, 3)), 9.0)
+
+
+def test_a_pooled_part_with_covariates_keeps_the_training_threshold_where_they_moved():
+    # The errors are given the covariates, so they set the threshold of the conditional statistic only: a window
+    # whose covariates moved beyond the taper (weight 0) gets the training scale's threshold, one within it the
+    # pooled one, and one on the taper a threshold between them.
+    from cdmpm import PartDetector
+    from cdmpm.detectors import Calibration
+
+    rng = np.random.default_rng(12)
+    n = 37
+    cov = _overlapping(rng, n, 2)
+    X = np.column_stack([cov @ np.array([[0.8, 0.3], [-0.2, 0.5]]) + 0.3 * _overlapping(rng, n, 2), cov])
+    kw = dict(part="spatial", index=1, window_rate=0.026, guard=3, window_fraction=0.25, n_covariates=2)
+    pooled = PartDetector().fit(X, errors=np.full((n, 2), 0.2), **kw)
+    alone = PartDetector(scale="training").fit(X, **kw)
+    cp, ct = pooled.calibration_, alone.calibration_
+    assert np.isfinite(cp.error_ratio) and cp.marginal_threshold == ct.threshold and np.isnan(ct.marginal_threshold)
+    sd = X.std(axis=0, ddof=1)
+    rows = np.array([[0.1, 0.1, 0.0, 0.0], [0.1, 0.1, 10 * sd[2], 0.0], [0.1, 0.1, 2.5 * sd[2] / 0.97, 0.0]])
+    w = pooled.model_.covariate_weight(rows)
+    assert w[0] == 1.0 and w[1] == 0.0 and 0.0 < w[2] < 1.0
+    stat = pooled.model_.transform(pooled.model_.statistic(rows))
+    p = pooled.decision(rows)
+    assert p[0] == pytest.approx(cp.threshold - stat[0], rel=1e-12)
+    assert p[1] == pytest.approx(ct.threshold - stat[1], rel=1e-12)
+    assert min(cp.threshold, ct.threshold) < p[2] + stat[2] < max(cp.threshold, ct.threshold)
+    # Files saved before the field load with NaN: one threshold for every window.
+    d = cp.to_dict()
+    del d["marginal_threshold"]
+    assert np.isnan(Calibration.from_dict(d).marginal_threshold)
+
+
 def test_the_window_scale_is_checked_by_name():
     from cdmpm import PartDetector
     from cdmpm.errors import ParameterError

@@ -691,7 +691,7 @@ def test_the_window_scale_needs_standard_errors_and_single_windows(example2):
     with pytest.raises(cdmpm.errors.ParameterError, match=r"detector\['spatial'\] has scale='window'.*covariates"):
         make_monitor(scen.process, detector={"spatial": PartDetector(scale="window")})._setup()
     with pytest.raises(cdmpm.errors.DataError, match="standard errors.*spatial part"):
-        make_monitor(scen.process, features={"spatial": SpatialFeatures(given_temporal=False)},
+        make_monitor(scen.process, features={"spatial": SpatialFeatures(kind="rescaled", given_temporal=False)},
                      detector={"spatial": PartDetector(scale="window")}).fit(sim.y[a:b], sim.u[a:b])
     with pytest.raises(cdmpm.errors.ParameterError, match="n_average > 1.*scale='training'"):
         make_monitor(scen.process, detector=PartDetector(scale="window"),
@@ -753,6 +753,62 @@ def test_the_spatial_summary_moves_smoothly_with_its_radius():
     with pytest.warns(DeprecationWarning, match="radius"):
         old = spatial_features(est, "summary", n_local=6)  # the keyword's name before 0.6
     np.testing.assert_array_equal(old, spatial_summary(est, 6))
+
+
+def test_the_spatial_summarys_standard_errors_are_the_delta_method_at_any_radius():
+    """``spatial_summary_se`` from the knot sums' covariance that a window keeps equals the delta method on the full
+    covariance of the knots, at integer and fractional radii, the near and the far sum; NaN without it."""
+    from types import SimpleNamespace
+
+    from cdmpm.features import knot_sums_covariance, spatial_summary, spatial_summary_se
+
+    rng = np.random.default_rng(3)
+    p = 30
+    c = np.linspace(1.0, 0.1, p)
+    L = 0.01 * rng.standard_normal((p, p))
+    cov = L @ L.T
+    est = SimpleNamespace(c=c, knot_sums_cov=knot_sums_covariance(cov, p))
+    for r in (0.5, 1.0, 2.0, 4.3, 6.0, 6.5, 14.99, 20.0, 40.0):
+        se = spatial_summary_se(est, r)
+        for i, rr in enumerate((r, 2 * r)):
+            # The gradient of log(sum) by finite differences of spatial_summary itself.
+            grad = np.array([(spatial_summary(SimpleNamespace(c=c + 1e-7 * np.eye(p)[j]), r)[i]
+                              - spatial_summary(SimpleNamespace(c=c), r)[i]) / 1e-7 for j in range(p)])
+            assert se[i] == pytest.approx(np.sqrt(grad @ cov @ grad), rel=1e-5), (r, rr)
+    assert np.all(np.isnan(spatial_summary_se(SimpleNamespace(c=c, knot_sums_cov=knot_sums_covariance(None, p)), 6)))
+    assert np.all(np.isnan(spatial_summary_se(SimpleNamespace(c=c, knot_sums_cov=np.zeros((0, 3))), 6)))
+
+
+def test_the_spatial_summarys_standard_errors_match_its_spread_given_the_temporal_summary():
+    """Over normal closed-loop windows (the grid's reference condition, spatially correlated noise), the spread of
+    ``[log g_near, log g_far]`` left once ``[logit f, first-lag share]`` is regressed out is the windows' median
+    standard error (measured 0.98-1.13 over the grid's conditions; here two seeds, 40 windows each)."""
+    from cdmpm import grid
+    from cdmpm.features import spatial_summary, spatial_summary_se, temporal_summary
+    from cdmpm.windows import window_ends
+
+    scen = scenarios.condition_grid()["reference"]["no_change"]
+    ratios = []
+    for seed in (0, 1):
+        sim = scen.run(seed)
+        mon = grid._monitor(scen)
+        setup = mon._setup()
+        a, b = scen.training
+        ident = setup.identifier.fit(sim.y[a:b], sim.u[a:b], setup.nominal, window=setup.window, step=setup.step)
+        r = setup.nominal.local_radius
+        X, T, SE = [], [], []
+        for e in window_ends(b + 400, setup.window, setup.step):
+            est = ident.estimate(sim.y[e - setup.window:e], sim.u[e - setup.window:e], setup.nominal)
+            X.append(spatial_summary(est, r))
+            T.append(temporal_summary(est))
+            SE.append(spatial_summary_se(est, r))
+        X, T, SE = np.array(X), np.array(T), np.array(SE)
+        assert np.all(np.isfinite(SE)) and np.all(SE > 0)
+        D = np.column_stack([np.ones(len(T)), T])
+        resid = X - D @ np.linalg.lstsq(D, X, rcond=None)[0]
+        ratios.append(resid.std(axis=0, ddof=3) / np.median(SE, axis=0))
+    ratio = np.mean(ratios, axis=0)
+    assert np.all((0.75 < ratio) & (ratio < 1.35)), ratios
 
 
 def test_the_response_radius_is_set_by_the_response_not_the_actuator_spacing():
@@ -867,21 +923,26 @@ def test_the_monitor_fits_its_spatial_radius_and_a_format_5_file_keeps_the_zone_
             make_monitor(scen.process, local_radius=bad).fit(sim.y[a:b], sim.u[a:b])
 
 
-def test_the_temporal_part_pools_its_windows_errors_and_a_format_8_file_keeps_the_training_scale(example2, tmp_path):
+def test_the_process_parts_pool_their_windows_errors_and_a_format_8_file_keeps_the_training_scale(example2, tmp_path):
     """``PartDetector(scale="auto")`` (default) pools the training spread with the windows' own standard errors
-    where the part has them (temporal: a finite ``error_ratio``) and not where it has none (spatial, noise); the
+    where the part has them (temporal and spatial: a finite ``error_ratio``) and not where it has none (noise); the
     choice is saved; ``scale="pooled"`` on a part without standard errors is refused, naming it; a file of format
     8 or earlier that names no scale loads with ``"training"`` and scores the same bits."""
     scen, sim, mon, _ = example2
     cal = mon.calibration_
-    assert np.isfinite(cal["temporal"].error_ratio) and 0.2 < cal["temporal"].error_ratio < 5.0
-    assert np.isnan(cal["spatial"].error_ratio) and np.isnan(cal["noise"].error_ratio)
+    for part in ("temporal", "spatial"):
+        assert np.isfinite(cal[part].error_ratio) and 0.2 < cal[part].error_ratio < 5.0, part
+    assert np.isnan(cal["noise"].error_ratio)
     back = MismatchMonitor.load(mon.save(tmp_path / "new")[0].with_suffix(""))
     assert back.calibration_["temporal"].error_ratio == cal["temporal"].error_ratio
+    assert back.calibration_["spatial"].error_ratio == cal["spatial"].error_ratio
     a, b = scen.training
-    for part in ("spatial", "noise"):
-        with pytest.raises(cdmpm.DataError, match=rf"detector\['{part}'\] has scale='pooled'"):
-            make_monitor(scen.process, detector={part: PartDetector(scale="pooled")}).fit(sim.y[a:b], sim.u[a:b])
+    with pytest.raises(cdmpm.DataError, match=r"detector\['noise'\] has scale='pooled'"):
+        make_monitor(scen.process, detector={"noise": PartDetector(scale="pooled")}).fit(sim.y[a:b], sim.u[a:b])
+    # The spatial part's other feature kinds give no standard errors either.
+    with pytest.raises(cdmpm.DataError, match=r"detector\['spatial'\] has scale='pooled'"):
+        make_monitor(scen.process, detector={"spatial": PartDetector(scale="pooled")},
+                     features={"spatial": SpatialFeatures(kind="rescaled")}).fit(sim.y[a:b], sim.u[a:b])
     old = make_monitor(scen.process, detector=PartDetector(scale="training")).fit(sim.y[a:b], sim.u[a:b])
     assert all(np.isnan(c.error_ratio) for c in old.calibration_.values())
     want = old.score(sim.y[5600:6800], sim.u[5600:6800])

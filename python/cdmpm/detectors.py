@@ -476,6 +476,12 @@ class Calibration:
     error_ratio : float
         ``scale="pooled"``: the held-out scale the windows' own standard errors give, as a fraction of the one the
         training windows give (:meth:`GaussianModel.bound`); NaN for the other scales (and files saved before it).
+    marginal_threshold : float
+        A pooled part with covariates (the spatial part): the threshold of the training scale alone, for a window
+        whose covariates have moved out of their normal range. Its standard errors are those given the
+        covariates, so they say nothing of the marginal statistic the taper falls back to there; the threshold a
+        window gets moves from ``threshold`` to this one with the covariates' share ``2 w - w^2`` of the taper
+        (:meth:`threshold_at`). NaN otherwise (``threshold`` for every window; files saved before it).
     """
 
     threshold: float
@@ -487,15 +493,26 @@ class Calibration:
     held_out_rate: float
     in_sample_mean: float
     error_ratio: float = float("nan")
+    marginal_threshold: float = float("nan")
+
+    #: Fields that files saved before them lack (NaN when loaded).
+    _LATER = ("error_ratio", "marginal_threshold")
 
     def to_dict(self) -> dict:
         return {k: float(getattr(self, k)) for k in self.__dataclass_fields__}
 
     @classmethod
     def from_dict(cls, d: dict) -> Calibration:
-        # (error_ratio is absent from files saved before scale="pooled")
-        return cls(**{k: float(d[k]) if k in d or k != "error_ratio" else float("nan")
+        return cls(**{k: float(d[k]) if k in d or k not in cls._LATER else float("nan")
                       for k in cls.__dataclass_fields__})
+
+    def threshold_at(self, share) -> np.ndarray:
+        """The threshold of windows whose covariates have the share ``share = 2 w - w^2`` (1 within their normal
+        range, 0 beyond the taper): ``threshold`` where ``marginal_threshold`` is NaN."""
+        share = np.asarray(share, dtype=float)
+        if not np.isfinite(self.marginal_threshold):
+            return np.full(share.shape, self.threshold)
+        return share * self.threshold + (1.0 - share) * self.marginal_threshold
 
 
 def window_correlation(lag, window_fraction: float, n_average: int = 1) -> np.ndarray:
@@ -582,9 +599,13 @@ def calibrate(X, fit, *, rate: float, guard: int, n_folds: int | None, window_fr
         raise ParameterError(f"errors= (the pooled scale) needs the Gaussian model, got {type(model).__name__}")
     ratio = None if errors is None else _errors_scale(model, X, errors, n_eff) / float(np.mean(model.inverse(held)))
     thr = model.bound(held, rate, n_eff) if ratio is None else model.bound(held, rate, n_eff, error_ratio=ratio)
+    # Errors given the covariates speak for the conditional statistic only: where the taper falls back to the
+    # marginal one (a covariate that really moved), the training scale's threshold holds.
+    marginal = model.bound(held, rate, n_eff) if ratio is not None and model.n_covariates else float("nan")
     cal = Calibration(threshold=thr, alarm_rate=rate if alarm_rate is None else float(alarm_rate), target_rate=rate,
                       held_out_mean=m, held_out_sd=s, n_effective=n_eff, held_out_rate=float(np.mean(held > thr)),
-                      in_sample_mean=float(np.mean(g_in)), error_ratio=float("nan") if ratio is None else ratio)
+                      in_sample_mean=float(np.mean(g_in)), error_ratio=float("nan") if ratio is None else ratio,
+                      marginal_threshold=marginal)
     return model, cal
 
 
@@ -592,6 +613,10 @@ def _errors_scale(model: GaussianModel, X: np.ndarray, errors, n_eff: float) -> 
     """The mean statistic of a new window if each tested feature spread as the median of the training windows' own
     standard errors: the in-sample mean of the training deviations rescaled feature by feature to that spread,
     times ``1 + 1 / n_eff`` for the error of the training mean (what a new window adds to the in-sample spread).
+
+    With covariates the standard errors are those given the covariates (the spread that conditioning leaves, as
+    :func:`cdmpm.features.spatial_summary_se`), so what is rescaled is each tested feature's residual from its
+    regression on them, to that spread from the residuals' own; the part the covariates explain is kept.
     """
     E = np.asarray(errors, dtype=float)
     E = np.where(np.isfinite(E) & (E > 0), E, np.nan)
@@ -601,7 +626,18 @@ def _errors_scale(model: GaussianModel, X: np.ndarray, errors, n_eff: float) -> 
                         f"{X.shape[0]} training windows (shape ({X.shape[0]}, n_tested)), got shape {E.shape}")
     se = np.nanmedian(E, axis=0)
     Xr = X.copy()
-    Xr[:, :d] = model.mean[:d] + (X[:, :d] - model.mean[:d]) * (se / model.scale[:d])
+    k = model.n_covariates
+    if k == 0:
+        Xr[:, :d] = model.mean[:d] + (X[:, :d] - model.mean[:d]) * (se / model.scale[:d])
+    else:
+        if d != X.shape[1] - k:
+            raise DataError(f"errors must hold the standard errors of the {X.shape[1] - k} tested features (the "
+                            f"covariates have none), got {d}")
+        Z = (X - model.mean) / model.scale
+        explained = Z[:, d:] @ model.coef
+        residual_sd = np.sqrt(np.maximum(np.diag(model.tested_correlation - model.explained), 1e-12))
+        Zs = explained + (Z[:, :d] - explained) * (se / (model.scale[:d] * residual_sd))
+        Xr[:, :d] = model.mean[:d] + Zs * model.scale[:d]
     return float(np.mean(model.statistic(Xr))) * (1.0 + 1.0 / n_eff)
 
 
@@ -631,9 +667,9 @@ class PartDetector(ParamsMixin):
         spread, with the threshold's scale the mean of the training windows' and the one their own standard errors
         give, each with the weight of the training windows (:func:`calibrate`); new windows are scored as with
         ``"training"``, so a window's own errors never enter its score. ``"auto"`` (default): ``"pooled"`` for a
-        Gaussian detector of a part whose feature map gives standard errors (the temporal and alignment parts),
-        ``"training"`` otherwise; :attr:`Calibration.error_ratio` is finite where it pooled.
-        docs/monitoring.md compares them ("0.9").
+        Gaussian detector of a part whose feature map gives standard errors (the temporal, spatial and alignment
+        parts; the spatial part's since 0.10), ``"training"`` otherwise; :attr:`Calibration.error_ratio` is finite
+        where it pooled. docs/monitoring.md compares them ("0.9", "0.10").
     false_alarm_rate : float or None
         Target rate of alarms on normal windows (default 0.01); None (SVM only) keeps the SVM's own decision
         uncalibrated, as in the paper.
@@ -806,7 +842,11 @@ class PartDetector(ParamsMixin):
         stat = self.model_.statistic(X)
         if variance_factor != 1.0:
             stat = stat / variance_factor
-        return self.calibration_.threshold - self.model_.transform(stat)
+        cal = self.calibration_
+        if np.isfinite(cal.marginal_threshold):
+            w = self.model_.covariate_weight(X)
+            return cal.threshold_at(2.0 * w - w * w) - self.model_.transform(stat)
+        return cal.threshold - self.model_.transform(stat)
 
     def _tested_input(self, X) -> np.ndarray:
         """The columns of feature rows ``X`` that the model reads: all, or without the covariates for a detector

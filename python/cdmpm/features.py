@@ -75,6 +75,12 @@ class WindowEstimate:
         The knots fitted with the estimated mapping, after and before step 6 (NaN likewise).
     first_lag_share, first_lag_share_se : float
         As in :class:`cdmpm.IdentificationResult` (NaN in records written before it was kept).
+    knot_sums_cov : ndarray of shape (p, 3)
+        Row ``K - 1`` for ``K = 1 .. p``: the variance of the knot sum ``c_0 + 2 (c_1 + ... + c_(K-1))``, its
+        covariance with ``c_K`` and the variance of ``c_K`` (0 for ``K = p``), from the knots' covariance with
+        the temporal model held (``IdentificationResult.covariance["c_given_temporal"]``): what the spatial
+        summary's standard errors need at any radius (:func:`spatial_summary_se`). NaN in records written before
+        it was kept.
     noise_se : ndarray of shape (NOISE_SE_LAGS,)
         Standard errors of coefficients 1..30 of ``1/A`` (:meth:`cdmpm.IdentificationResult.noise_impulse_response_se`;
         NaN in records written before they were kept). Kept for studies of the noise part; its detector does not
@@ -100,12 +106,14 @@ class WindowEstimate:
     first_lag_share: float = float("nan")
     first_lag_share_se: float = float("nan")
     noise_se: np.ndarray = field(default_factory=lambda: np.full(NOISE_SE_LAGS, np.nan))
+    knot_sums_cov: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
 
     _ARRAYS = ("a", "b", "c", "c_als", "spatial", "spatial_se", "alignment", "alignment_se", "alignment_c",
-               "alignment_c_als", "noise_se")
+               "alignment_c_als", "noise_se", "knot_sums_cov")
     # Arrays added after the first records were written: (name, shape of a missing one given p).
     _LATER = {"alignment": lambda p: (2,), "alignment_se": lambda p: (2,), "alignment_c": lambda p: (p,),
-              "alignment_c_als": lambda p: (p,), "noise_se": lambda p: (NOISE_SE_LAGS,)}
+              "alignment_c_als": lambda p: (p,), "noise_se": lambda p: (NOISE_SE_LAGS,),
+              "knot_sums_cov": lambda p: (p, 3)}
     _SCALARS = ("f", "h", "delay", "excitation", "identifiable", "f_se", "first_lag_share", "first_lag_share_se")
     # Scalars added after the first records were written (NaN in a record without them).
     _LATER_SCALARS = ("first_lag_share", "first_lag_share_se")
@@ -125,7 +133,8 @@ class WindowEstimate:
                    np.array([s.gain, s.width, s.divergence, s.attenuation]), float(res.diagnostics.excitation), True,
                    float(res.f_se), res.spatial_se.as_array() if res.covariance else np.full(4, np.nan), **mapping,
                    first_lag_share=float(res.first_lag_share), first_lag_share_se=float(res.first_lag_share_se),
-                   noise_se=res.noise_impulse_response_se(NOISE_SE_LAGS))
+                   noise_se=res.noise_impulse_response_se(NOISE_SE_LAGS),
+                   knot_sums_cov=knot_sums_covariance(res.covariance.get("c_given_temporal"), p))
 
     @property
     def has_alignment(self) -> bool:
@@ -144,7 +153,8 @@ class WindowEstimate:
     def missing(cls, na: int, nb: int, p: int, delay: int) -> WindowEstimate:
         nan = float("nan")
         return cls(np.full(na, nan), np.full(nb + 1, nan), np.full(p, nan), np.full(p, nan), nan, nan, int(delay),
-                   np.full(4, nan), nan, False, alignment_c=np.full(p, nan), alignment_c_als=np.full(p, nan))
+                   np.full(4, nan), nan, False, alignment_c=np.full(p, nan), alignment_c_als=np.full(p, nan),
+                   knot_sums_cov=np.full((p, 3), nan))
 
     def noise_impulse_response(self, n: int = 30) -> np.ndarray:
         from .identify import noise_impulse_response
@@ -259,6 +269,58 @@ def spatial_summary(res, radius: float) -> np.ndarray:
             total += 2.0 * frac * c[k]
         out.append(np.log(total) if total > 0 else np.nan)
     return np.array(out)
+
+
+def _knot_weights(r: float, p: int) -> np.ndarray:
+    """The weights of the knots in :func:`spatial_summary`'s sum within radius ``r``."""
+    w = np.zeros(p)
+    k = int(min(max(np.floor(r), 1), p))
+    w[0] = 1.0
+    w[1:k] = 2.0
+    if 0.0 < r - k and k < p:
+        w[k] = 2.0 * (r - k)
+    return w
+
+
+def knot_sums_covariance(cov, p: int) -> np.ndarray:
+    """:attr:`WindowEstimate.knot_sums_cov` of the knots' covariance ``cov`` (p x p; NaN rows where it is None or
+    not finite)."""
+    out = np.full((p, 3), np.nan)
+    if cov is None:
+        return out
+    cov = np.asarray(cov, dtype=float)
+    if cov.shape != (p, p) or not np.all(np.isfinite(cov)):
+        return out
+    for K in range(1, p + 1):
+        w = _knot_weights(float(K), p)  # the sum of knots 0 .. K - 1
+        out[K - 1, 0] = w @ cov @ w
+        out[K - 1, 1] = w @ cov[:, K] if K < p else 0.0
+        out[K - 1, 2] = cov[K, K] if K < p else 0.0
+    return out
+
+
+def spatial_summary_se(est, radius: float) -> np.ndarray:
+    """Standard errors of :func:`spatial_summary` ``[log g_near, log g_far]`` of a :class:`WindowEstimate`, with
+    the temporal model held (delta method on :attr:`WindowEstimate.knot_sums_cov`; NaN where it is unknown).
+
+    They leave out the step-5 gain's error that the spatial part removes by conditioning on the temporal summary
+    (:class:`SpatialFeatures`, ``given_temporal``), so they are the spread of normal windows given it: over the
+    condition grid's normal windows, that spread is 0.98-1.13 times the median standard error (docs/monitoring.md,
+    "0.10").
+    """
+    V = np.asarray(est.knot_sums_cov, dtype=float)
+    c = np.asarray(est.c, dtype=float)
+    out = np.full(2, np.nan)
+    if V.shape != (c.size, 3):
+        return out
+    for i, r in enumerate((float(radius), 2.0 * float(radius))):
+        k = int(min(max(np.floor(r), 1), c.size))
+        frac = r - k if k < c.size and r > k else 0.0  # (the boundary knot's share, as spatial_summary)
+        var = V[k - 1, 0] + 4.0 * frac * V[k - 1, 1] + 4.0 * frac * frac * V[k - 1, 2]
+        total = float(_knot_weights(r, c.size) @ c)
+        if np.isfinite(var) and var >= 0.0 and total > 0.0:
+            out[i] = np.sqrt(var) / total
+    return out
 
 
 #: The near sum's radius in half-widths at half maximum of the response (``MismatchMonitor(local_radius=
@@ -510,6 +572,14 @@ class SpatialFeatures(FeatureMap):
     def __call__(self, est, nominal) -> np.ndarray:
         x = spatial_features(est, self.kind, radius=nominal.local_radius)
         return np.concatenate([x, temporal_summary(est)]) if self.given_temporal else x
+
+    def standard_errors(self, est, nominal) -> np.ndarray:
+        """``"summary"``: :func:`spatial_summary_se` (given the temporal model: the spread left once the
+        temporal summary is conditioned on), NaN for the covariates; NaN for the other kinds."""
+        if self.kind != "summary":
+            return super().standard_errors(est, nominal)
+        return np.concatenate([spatial_summary_se(est, nominal.local_radius),
+                               np.full(self.n_covariates(nominal), np.nan)])
 
 
 class NoiseFeatures(FeatureMap):

@@ -59,8 +59,9 @@ def _fingerprint_of(options: tuple) -> str:
         if settings.get(key) == default:
             settings.pop(key)
     # The estimate's format: 2 keeps the first-lag share, which records of format 1 lack; 3 the noise features'
-    # standard errors (WindowEstimate.noise_se, which records of format 2 lack).
-    return json.dumps({"version": __version__, "estimate_format": 3, **{k: repr(v) for k, v in settings.items()}},
+    # standard errors (WindowEstimate.noise_se, which records of format 2 lack); 4 the knot sums' covariance that
+    # the spatial summary's standard errors come from (WindowEstimate.knot_sums_cov).
+    return json.dumps({"version": __version__, "estimate_format": 4, **{k: repr(v) for k, v in settings.items()}},
                       sort_keys=True)
 
 

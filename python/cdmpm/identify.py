@@ -169,7 +169,10 @@ class IdentificationResult:
         Posterior covariances (``"a"``, ``"b"``, ``"c_als"``, ``"c"``, ``"h_f"`` of step 5, ``"spatial"``) behind
         the standard errors ``a_se`` ... and intervals ``f_ci``, ``spatial_ci`` (:mod:`cdmpm.uncertainty`), in
         the result's units (inf where data in extreme units make a variance unrepresentable); also the
-        standard errors and the window-normalised copies the intervals are computed from.
+        standard errors and the window-normalised copies the intervals are computed from, and
+        ``"c_given_temporal"``: the sampling covariance of ``c`` with the temporal model held (step 3's
+        ``s2 (G + P)^-1 G (G + P)^-1`` times step 6's gain squared and ``"row_correlation"``), which the
+        monitor's spatial summary takes its standard errors from.
     centres : ndarray of shape (n_actuators,)
         The mapping the model was identified with (what :func:`cdmpm.resid` and :func:`cdmpm.compare` use).
     alignment : AlignmentEstimate or None
@@ -571,6 +574,7 @@ def identify(
     covariance["h_f"] = covariance["h_f"] * covariance["row_correlation"]
     first_lag, first_lag_var = uncertainty.first_lag_share(step5["lag_sums"], int(win.n_rows))
     covariance["first_lag_share"] = first_lag_var * covariance["row_correlation"]
+    covariance["c_given_temporal"] = covariance["c_given_temporal"] * covariance["row_correlation"]
     step6 = h / (1.0 - f) * gain_units  # from the normalised c_als to c
     c = c_als * step6
     f_window = f
@@ -782,12 +786,19 @@ def _covariances(win, als, a, c_als, h, f, sse, step, gain_units) -> dict:
     g = h / (1.0 - f)
     var_g = uncertainty.steady_state_gain_variance(cov_hf, h, f)
     cov_c = g * g * cov_c_als + np.outer(c_als, c_als) * var_g
+    # The knots' spread over windows given the temporal model: the regularised estimate's sampling covariance
+    # s2 (G + P)^-1 G (G + P)^-1, smaller than the posterior's s2 (G + P)^-1 by the prior's share (the caller
+    # multiplies it by the rows' correlation across bins). Over normal windows of the condition grid it is the
+    # spread of the spatial summary once the temporal summary is conditioned on (docs/monitoring.md, "0.10").
+    G3 = np.asarray(als["G3"], dtype=float)
+    cov_given = g * g * (cov_c_als @ G3 @ cov_c_als) / float(als["s2"])
     return {
         "a": cov_ab[:na, :na],
         "b": uncertainty.normalised_covariance(cov_ab[na:, na:], als["b_raw"]),
         "c_als": _scaled(cov_c_als, gain_units),
         "c": _scaled(cov_c, gain_units),
         "c_normalised": cov_c,
+        "c_given_temporal": _scaled(0.5 * (cov_given + cov_given.T), gain_units),
         "c_se": np.sqrt(np.maximum(np.diag(cov_c), 0.0)) * gain_units,
         "gain_units": gain_units,
         "h_f": cov_hf,

@@ -40,7 +40,9 @@ FORMAT_VERSION = 9
 # (cdmpm._legacy.upgrade_v7). Version 9: a detector's default scale is "auto", which pools the training spread
 # with the training windows' standard errors where the part has them (the temporal and alignment parts; the
 # calibration records error_ratio); earlier versions load with the scale they name, "training" where they name
-# none (cdmpm._legacy.upgrade_v8).
+# none (cdmpm._legacy.upgrade_v8). Since 0.10 the spatial part has standard errors too (its summary's, given the
+# temporal model) and pools under "auto" when fitted; a saved monitor keeps the calibration it was fitted with,
+# and windows saved before then have none (WindowEstimate.knot_sums_cov NaN), so the format is unchanged.
 _READS = (1, 2, 3, 4, 5, 6, 7, 8, FORMAT_VERSION)
 
 
