@@ -172,7 +172,8 @@ def test_the_pooled_scale_with_covariates_rescales_what_they_leave():
     # The residuals' own spread in feature units, from the model's regression (the errors that change nothing).
     sd = model.scale[:2] * np.sqrt(np.diag(model.tested_correlation - model.explained))
     base = _errors_scale(model, X, np.tile(sd, (n, 1)), 9.0)
-    assert base == pytest.approx(float(np.mean(model.statistic(X))) * (1 + 1 / 9.0), rel=1e-9)
+    # (1 + (1 + k) / n_eff: a new window's residual carries the error of the mean and of the k coefficients)
+    assert base == pytest.approx(float(np.mean(model.statistic(X))) * (1 + 3 / 9.0), rel=1e-9)
     assert _errors_scale(model, X, np.tile(2 * sd, (n, 1)), 9.0) == pytest.approx(4 * base, rel=1e-9)
     # Errors for the covariates as well are refused: they have none.
     with pytest.raises(DataError, match="tested features"):

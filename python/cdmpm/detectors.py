@@ -614,9 +614,12 @@ def _errors_scale(model: GaussianModel, X: np.ndarray, errors, n_eff: float) -> 
     standard errors: the in-sample mean of the training deviations rescaled feature by feature to that spread,
     times ``1 + 1 / n_eff`` for the error of the training mean (what a new window adds to the in-sample spread).
 
-    With covariates the standard errors are those given the covariates (the spread that conditioning leaves, as
-    :func:`cdmpm.features.spatial_summary_se`), so what is rescaled is each tested feature's residual from its
-    regression on them, to that spread from the residuals' own; the part the covariates explain is kept.
+    With ``k`` covariates the standard errors are those given the covariates (the spread that conditioning
+    leaves, as :func:`cdmpm.features.spatial_summary_se`), so what is rescaled is each tested feature's residual
+    from its regression on them, to that spread from the residuals' own; the part the covariates explain is kept.
+    A new window's residual then also carries the error of the regression's coefficients: the factor is
+    ``1 + (1 + k) / n_eff``, the mean leverage of a new point in a regression with an intercept and ``k``
+    covariates on ``n_eff`` independent windows.
     """
     E = np.asarray(errors, dtype=float)
     E = np.where(np.isfinite(E) & (E > 0), E, np.nan)
@@ -638,7 +641,7 @@ def _errors_scale(model: GaussianModel, X: np.ndarray, errors, n_eff: float) -> 
         residual_sd = np.sqrt(np.maximum(np.diag(model.tested_correlation - model.explained), 1e-12))
         Zs = explained + (Z[:, :d] - explained) * (se / (model.scale[:d] * residual_sd))
         Xr[:, :d] = model.mean[:d] + Zs * model.scale[:d]
-    return float(np.mean(model.statistic(Xr))) * (1.0 + 1.0 / n_eff)
+    return float(np.mean(model.statistic(Xr))) * (1.0 + (1.0 + k) / n_eff)
 
 
 #: The paper's variance inflation of the SVM's resampling per part (SPEC section 4: alpha_T, alpha_S, alpha_N).
