@@ -305,8 +305,8 @@ def spatial_summary_se(est, radius: float) -> np.ndarray:
 
     They leave out the step-5 gain's error that the spatial part removes by conditioning on the temporal summary
     (:class:`SpatialFeatures`, ``given_temporal``), so they are the spread of normal windows given it: over the
-    condition grid's normal windows, that spread is 0.98-1.13 times the median standard error (docs/monitoring.md,
-    "0.10").
+    condition grid's normal windows, that spread is 0.98-1.08 times the median standard error (medians over 20
+    seeds by condition; ``benches/se_spread.py``, docs/monitoring.md "0.10").
     """
     V = np.asarray(est.knot_sums_cov, dtype=float)
     c = np.asarray(est.c, dtype=float)

@@ -790,8 +790,8 @@ def _covariances(win, als, a, c_als, h, f, sse, step, gain_units) -> dict:
     # s2 (G + P)^-1 G (G + P)^-1, smaller than the posterior's s2 (G + P)^-1 by the prior's share (the caller
     # multiplies it by the rows' correlation across bins). Over normal windows of the condition grid it is the
     # spread of the spatial summary once the temporal summary is conditioned on (docs/monitoring.md, "0.10").
-    G3 = np.asarray(als["G3"], dtype=float)
-    cov_given = g * g * (cov_c_als @ G3 @ cov_c_als) / float(als["s2"])
+    G3, s2 = np.asarray(als["G3"], dtype=float), float(als["s2"])
+    cov_given = g * g * (cov_c_als @ G3 @ cov_c_als) / s2 if s2 > 0 else np.full_like(cov_c_als, np.nan)
     return {
         "a": cov_ab[:na, :na],
         "b": uncertainty.normalised_covariance(cov_ab[na:, na:], als["b_raw"]),
