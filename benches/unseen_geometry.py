@@ -36,6 +36,7 @@ TAPER_06 = {"detector": PartDetector(covariate_taper=(2.5, 3.5), scale="training
 CASES = ("no_change", "noise_change", "gain_x1.5", "width_x1.5", "time_constant_x2", "delay_plus_1")
 VARIANTS = {
     "default": {},
+    "0.9 (spatial part on the training scale)": {"detector": {"spatial": PartDetector(scale="training")}},
     "0.8 (the training scale)": {"detector": PartDetector(scale="training")},
     "0.6's covariate taper (2.5-3.5)": TAPER_06,
     "0.5 (radius of twice the spacing)": {"local_radius": "zones", **TAPER_06},

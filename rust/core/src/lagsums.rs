@@ -5,6 +5,9 @@
 
 use crate::error::{check_shape, Result};
 
+/// Bins per block of `cross_sums`' lanes: the shifts' partial sums of a block stay in L1 while the scans pass.
+const BLOCK: usize = 256;
+
 /// `out[s] = sum_i (sum_t e[t,i] e[t,i+s]) (sum_t v[t,i] v[t,i+s])` for the bin lags `s = 0 ..=
 /// min(max_lag, m - 1)` (empty when there is no scan or no bin).
 pub fn lag_products(
@@ -59,15 +62,22 @@ pub fn cross_sums(
     if m == 0 {
         return Ok(out);
     }
-    let mut lane = vec![0.0; m];
-    for (k, o) in (1..=max_shift).zip(out.iter_mut()) {
-        lane.iter_mut().for_each(|x| *x = 0.0);
-        for t in 0..t_len.saturating_sub(k) {
-            let (et, vt) = (&e[t * m..(t + 1) * m], &v[(t + k) * m..(t + k + 1) * m]);
-            for ((l, a), b) in lane.iter_mut().zip(et).zip(vt) {
-                *l += a * b;
+    // lanes[k - 1][i] = sum_t e[t, i] v[t + k, i], t in turn; all shifts in one pass over blocks of bins.
+    let mut lanes = vec![0.0; max_shift * m];
+    for i0 in (0..m).step_by(BLOCK) {
+        let i1 = (i0 + BLOCK).min(m);
+        for t in 0..t_len {
+            let et = &e[t * m + i0..t * m + i1];
+            for k in 1..=max_shift.min(t_len - 1 - t) {
+                let vt = &v[(t + k) * m + i0..(t + k) * m + i1];
+                let lane = &mut lanes[(k - 1) * m + i0..(k - 1) * m + i1];
+                for (l, (x, y)) in lane.iter_mut().zip(et.iter().zip(vt)) {
+                    *l += x * y;
+                }
             }
         }
+    }
+    for (o, lane) in out.iter_mut().zip(lanes.chunks_exact(m)) {
         *o = lane.iter().sum();
     }
     Ok(out)
@@ -111,5 +121,28 @@ mod tests {
         }
         assert!(lag_products(&e, &v[1..], t_len, m, 3).is_err());
         assert!(lag_products(&[], &[], 0, m, 3).unwrap().is_empty()); // ok: test
+        assert_eq!(cross_sums(&[], &[], 0, m, 3).unwrap(), vec![0.0; 3]); // ok: test
+    }
+
+    #[test]
+    fn cross_sums_in_one_pass_give_the_bits_of_one_pass_per_shift() {
+        // Blocks of bins and all shifts per scan: each lane still adds its scans in turn.
+        for (t_len, m) in [(9, 5), (40, 600), (3, 300)] {
+            let (e, v) = (data(t_len, m, 3), data(t_len, m, 4));
+            let got = cross_sums(&e, &v, t_len, m, 5).unwrap(); // ok: test
+            for (k, g) in (1..=5).zip(&got) {
+                let mut lane = vec![0.0; m];
+                for t in 0..t_len.saturating_sub(k) {
+                    for i in 0..m {
+                        lane[i] += e[t * m + i] * v[(t + k) * m + i];
+                    }
+                }
+                assert_eq!(
+                    g.to_bits(),
+                    lane.iter().sum::<f64>().to_bits(),
+                    "T {t_len}, m {m}, shift {k}"
+                );
+            }
+        }
     }
 }

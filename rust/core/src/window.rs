@@ -101,32 +101,27 @@ impl Window {
         }
         let maxlag = na.max(delay + nb);
 
-        let mut y_bm = vec![0.0; m * n_scans];
-        let mut u_am = vec![0.0; n * n_scans];
-        for t in (0..n_scans).filter(|&t| valid_scans[t]) {
-            for i in (0..m).filter(|&i| valid_bins[i]) {
-                let v = y[t * m + i];
-                if !v.is_finite() {
-                    return Err(CoreError::NotFinite {
-                        name: "y",
-                        index: format!("[{t}, {i}] (a valid scan and bin)"),
-                        value: v,
-                    });
-                }
-                y_bm[i * n_scans + t] = v;
+        let scans_idx: Vec<usize> = (0..n_scans).filter(|&t| valid_scans[t]).collect();
+        let bins_idx: Vec<usize> = (0..m).filter(|&i| valid_bins[i]).collect();
+        // Check first, in row-major order (the error names the first bad reading), then copy.
+        for &t in &scans_idx {
+            if let Some(&i) = bins_idx.iter().find(|&&i| !y[t * m + i].is_finite()) {
+                return Err(CoreError::NotFinite {
+                    name: "y",
+                    index: format!("[{t}, {i}] (a valid scan and bin)"),
+                    value: y[t * m + i],
+                });
             }
-            for j in 0..n {
-                let v = u[t * n + j];
-                if !v.is_finite() {
-                    return Err(CoreError::NotFinite {
-                        name: "u",
-                        index: format!("[{t}, {j}] (a valid scan)"),
-                        value: v,
-                    });
-                }
-                u_am[j * n_scans + t] = v;
+            if let Some(j) = (0..n).find(|&j| !u[t * n + j].is_finite()) {
+                return Err(CoreError::NotFinite {
+                    name: "u",
+                    index: format!("[{t}, {j}] (a valid scan)"),
+                    value: u[t * n + j],
+                });
             }
         }
+        let y_bm = transpose_rows(y, m, n_scans, &scans_idx, &bins_idx);
+        let u_am = transpose_rows(u, n, n_scans, &scans_idx, &(0..n).collect::<Vec<_>>());
 
         // Runs of usable times: a valid-scan run [r0, r1) gives usable times [r0 + maxlag, r1).
         let mut runs = Vec::new();
@@ -145,7 +140,7 @@ impl Window {
             }
         }
         let usable: Vec<usize> = runs.iter().flat_map(|&(a, b)| a..b).collect();
-        let valid_bins_idx: Vec<usize> = (0..m).filter(|&i| valid_bins[i]).collect();
+        let valid_bins_idx = bins_idx;
 
         let mut band: Vec<(usize, usize)> = (0..n).map(|a| (a, a)).collect();
         for &i in &valid_bins_idx {
@@ -645,6 +640,28 @@ pub(crate) struct WindowParts<'a> {
     pub n_scans: usize,
     pub u_am: &'a [f64],
     pub runs: &'a [(usize, usize)],
+}
+
+/// The columns `cols` of the row-major `(n_rows, width)` matrix `x` at the rows `rows`, column-major: `out[c *
+/// n_rows + r] = x[r * width + c]`, zero elsewhere. In blocks of 8 rows, so that each column's 8 values fill one
+/// cache line of the output: a row-by-row copy wrote every value to another line (docs/speed.md, "The floor").
+fn transpose_rows(
+    x: &[f64],
+    width: usize,
+    n_rows: usize,
+    rows: &[usize],
+    cols: &[usize],
+) -> Vec<f64> {
+    let mut out = vec![0.0; width * n_rows];
+    for block in rows.chunks(8) {
+        for &c in cols {
+            let dst = &mut out[c * n_rows..(c + 1) * n_rows];
+            for &r in block {
+                dst[r] = x[r * width + c];
+            }
+        }
+    }
+    out
 }
 
 /// Copy the upper triangle onto the lower one (the recursions leave rounding-level asymmetry).
