@@ -102,10 +102,10 @@ impl Window {
         let maxlag = na.max(delay + nb);
 
         let scans_idx: Vec<usize> = (0..n_scans).filter(|&t| valid_scans[t]).collect();
-        let bins_idx: Vec<usize> = (0..m).filter(|&i| valid_bins[i]).collect();
+        let valid_bins_idx: Vec<usize> = (0..m).filter(|&i| valid_bins[i]).collect();
         // Check first, in row-major order (the error names the first bad reading), then copy.
         for &t in &scans_idx {
-            if let Some(&i) = bins_idx.iter().find(|&&i| !y[t * m + i].is_finite()) {
+            if let Some(&i) = valid_bins_idx.iter().find(|&&i| !y[t * m + i].is_finite()) {
                 return Err(CoreError::NotFinite {
                     name: "y",
                     index: format!("[{t}, {i}] (a valid scan and bin)"),
@@ -120,7 +120,7 @@ impl Window {
                 });
             }
         }
-        let y_bm = transpose_rows(y, m, n_scans, &scans_idx, &bins_idx);
+        let y_bm = transpose_rows(y, m, n_scans, &scans_idx, &valid_bins_idx);
         let u_am = transpose_rows(u, n, n_scans, &scans_idx, &(0..n).collect::<Vec<_>>());
 
         // Runs of usable times: a valid-scan run [r0, r1) gives usable times [r0 + maxlag, r1).
@@ -140,7 +140,6 @@ impl Window {
             }
         }
         let usable: Vec<usize> = runs.iter().flat_map(|&(a, b)| a..b).collect();
-        let valid_bins_idx = bins_idx;
 
         let mut band: Vec<(usize, usize)> = (0..n).map(|a| (a, a)).collect();
         for &i in &valid_bins_idx {
