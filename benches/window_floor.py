@@ -20,11 +20,10 @@ lower bound on a whole window.
 from __future__ import annotations
 
 import argparse
-import statistics
-import time
 
 import cdmpm
 import numpy as np
+from bench_identify import median_time  # the same timing (benches/ is on the path)
 from cdmpm import _core
 from threadpoolctl import threadpool_limits
 
@@ -54,16 +53,6 @@ def multiply_adds(basis, n_bins: int, n_act: int, n_scans: int) -> tuple[dict, d
         "knots' normal matrix": 4 * int((per_bin ** 2).sum()),
     }
     return step1, step3
-
-
-def median_time(fn, repeats: int) -> float:
-    fn()
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
 
 
 def dense_rate(repeats: int) -> float:
