@@ -85,7 +85,7 @@ def test_random_banded_qps_match_clarabel(seed):
     rng = np.random.default_rng(seed)
     H, A, lo, hi, g, perm = _random_banded_qp(rng)
     qp = BandedQP(H, A, order=perm)
-    assert qp.bandwidth <= 8 and qp._dense_rows.size == 2  # the order is found banded; dense rows go to Woodbury
+    assert qp.bandwidth <= 8 and qp.dense_rows.size == 2  # the order is found banded; dense rows go to Woodbury
     res = qp.solve(g, lo, hi)
     assert res.max_violation <= 1e-9 and res.stationarity <= 1e-9
     _assert_same_optimum(H, A, lo, hi, g, res)
@@ -144,7 +144,7 @@ def test_augmented_lagrangian_stage_alone_is_exact():
     H, A, lo, hi, g, perm = _random_banded_qp(rng)
     qp = BandedQP(H, A, order=perm)
     q = 2.0 * g[qp.order]
-    x, y, ok, steps = qp._augmented_lagrangian(q, lo, hi, np.zeros(qp.n), np.zeros(qp.n_rows))
+    x, y, ok, steps = qp._core.augmented_lagrangian(q, lo, hi, np.zeros(qp.n), np.zeros(qp.n_rows))
     assert ok and steps > 0
     xo = np.empty(qp.n)
     xo[qp.order] = x
@@ -159,9 +159,28 @@ def test_bad_input_is_refused():
         BandedQP(H, np.eye(4))
     with pytest.raises(ValueError, match="permutation"):
         BandedQP(H, A, order=[0, 0, 1])
+    with pytest.raises(ValueError, match="P"):  # a Hessian that is not positive definite
+        BandedQP(-H, A)
     qp = BandedQP(H, A)
     with pytest.raises(ValueError, match="lo < hi"):
         qp.solve(np.zeros(3), np.ones(3), np.ones(3))
+    with pytest.raises(ValueError, match="g must be finite"):
+        qp.solve(np.array([0.0, np.nan, 0.0]), -np.ones(3), np.ones(3))
+    with pytest.raises(ValueError, match="g must have shape"):
+        qp.solve(np.zeros(4), -np.ones(3), np.ones(3))
+
+
+def test_a_pickled_solver_gives_the_same_bits():
+    """A controller is copied to workers (studies with n_jobs): its banded path travels as its matrices."""
+    import pickle
+
+    rng = np.random.default_rng(3)
+    H, A, lo, hi, g, perm = _random_banded_qp(rng)
+    qp = BandedQP(H, A, order=perm)
+    copy = pickle.loads(pickle.dumps(qp))
+    a, b = qp.solve(g, lo, hi), copy.solve(g, lo, hi)
+    assert a.certified and np.array_equal(a.x, b.x) and np.array_equal(a.y, b.y)
+    assert copy.bandwidth == qp.bandwidth and np.array_equal(copy.dense_rows, qp.dense_rows)
 
 
 # -- the CD-MPC ----------------------------------------------------------------------------------------------------

@@ -11,17 +11,17 @@ from typing import Any, Literal, Self, final, overload
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["Basis", "CsrMatrix", "Window", "solve_regularised", "fit_spatial", "fit_spatial_whitened", "lfilter",
-           "lag_products", "cross_sums", "neg_log_marginal_likelihood", "tune_kernel_priors", "prepare_window",
-           "column_stats", "mapping_products", "mapping_loss", "mapping_normal"]
+__all__ = ["BandedQP", "Basis", "CsrMatrix", "Window", "solve_regularised", "fit_spatial", "fit_spatial_whitened",
+           "lfilter", "lag_products", "cross_sums", "neg_log_marginal_likelihood", "tune_kernel_priors",
+           "prepare_window", "column_stats", "mapping_products", "mapping_loss", "mapping_normal"]
 
 _F = NDArray[np.float64]
 _I = NDArray[np.int64]
 
 @final
 class CsrMatrix:
-    """A compressed-sparse-row matrix whose product with a vector skips SciPy's operator dispatch (the constrained
-    MPC's interior point multiplies by its constraint matrix some 70 times a QP).
+    """A compressed-sparse-row matrix whose product with a vector skips SciPy's operator dispatch; the form in which
+    :class:`BandedQP` takes its matrices.
 
     Each row is summed in the order of its stored entries, as SciPy's ``csr_matvec``: the same bits.
 
@@ -44,6 +44,47 @@ class CsrMatrix:
     def matvec(self, x: _F) -> _F:
         """``A x`` for ``x`` of shape (columns,)."""
     def __reduce__(self) -> tuple[type[CsrMatrix], tuple[tuple[int, int], _I, _I, _F]]: ...
+
+@final
+class BandedQP:
+    """The constrained MPC's banded QP path (``cdmpm.qp.BandedQP`` is its front; ``docs/mpc.md`` the method):
+    ``min x^T P x / 2 + q^T x`` subject to ``lo <= A x <= hi``, with ``P`` and ``A`` fixed and given in the
+    variable order that makes ``P`` banded.
+
+    Parameters
+    ----------
+    p : CsrMatrix
+        ``P``, square, symmetric positive definite (its lower triangle is read).
+    a : CsrMatrix
+        The rows ``A``, as many columns as ``P``.
+    ipm_band_tol : float
+        Entries of ``P`` below this fraction of their diagonal's geometric mean are left out of the interior
+        point's Newton matrices where that narrows the band; 0 keeps the full band.
+    """
+
+    def __new__(cls, p: CsrMatrix, a: CsrMatrix, ipm_band_tol: float = 1e-4) -> Self: ...
+    @property
+    def bandwidth(self) -> int:
+        """Bandwidth of ``P`` (the polish's and the certificate's matrices)."""
+    @property
+    def ipm_bandwidth(self) -> int:
+        """Bandwidth of the interior point's Newton matrices."""
+    @property
+    def dense_rows(self) -> _I:
+        """Rows spanning more than the band (they enter by a Woodbury correction)."""
+    @property
+    def rho(self) -> float:
+        """The polish's penalty."""
+    def solve(self, q: _F, lo: _F, hi: _F, warm_x: _F | None = None, warm_y: _F | None = None, *,
+              feas_tol: float = 1e-9, ipm_tol: float = 1e-8, max_ipm: int = 50, max_polish: int = 5,
+              max_newton: int = 60, ipm_drop: float = 1e-3) -> dict[str, Any]:
+        """One solve from a cold start or from ``(warm_x, warm_y)``: a dict of ``x``, ``y`` (multipliers of the
+        rows), ``certified``, ``ipm_iterations``, ``polish_factorisations``, ``newton_steps``, ``max_violation``,
+        ``stationarity``, ``complementarity``."""
+    def augmented_lagrangian(self, q: _F, lo: _F, hi: _F, x: _F, y: _F, *, feas_tol: float = 1e-9,
+                             max_newton: int = 60) -> tuple[_F, _F, bool, int]:
+        """Stage 3 alone from ``(x, y)``: ``(x, y, certified, newton_steps)``."""
+    def __reduce__(self) -> tuple[type[BandedQP], tuple[CsrMatrix, CsrMatrix, float]]: ...
 
 @final
 class Basis:

@@ -374,6 +374,45 @@ dispatch! {
     pub fn recursion_pq2 => recursion_pq2_impl / recursion_pq2(fs: &[f64; 2], n_pad: usize, s: &[f64], ms: &[f64], gy: &[f64], n_pre: usize, pq: &mut [[f64; 2]; 2])
 }
 
+// ---------------------------------------------------------------------------------------------------------------
+// banded Cholesky: a panel's update of the rows below it
+
+/// For `t = 0 ..= last_t`: `data[row0 + t * stride - t ..][..=t] -= sum_q cols[q][t] * cols[q][..=t]`, the
+/// rank-4 update that a panel of four columns of a banded Cholesky factor (`crate::banded`, lower band by rows:
+/// row `i`'s slots `bw - t ..= bw` hold columns `r0 ..= i`) makes to the rows below it. Each entry's four terms
+/// are taken from the last column to the first.
+#[inline(always)]
+fn band_panel_update_impl<const F: bool>(
+    data: &mut [f64],
+    row0: usize,
+    stride: usize,
+    last_t: usize,
+    cols: [&[f64]; 4],
+) {
+    let [b0, b1, b2, b3] = cols;
+    for t in 0..=last_t {
+        let (c0, c1, c2, c3) = (-b0[t], -b1[t], -b2[t], -b3[t]);
+        let start = row0 + t * stride - t;
+        let row = &mut data[start..=start + t];
+        let cols = b0[..=t]
+            .iter()
+            .zip(&b1[..=t])
+            .zip(b2[..=t].iter().zip(&b3[..=t]));
+        for (a, ((x0, x1), (x2, x3))) in row.iter_mut().zip(cols) {
+            *a = fma::<F>(
+                c0,
+                *x0,
+                fma::<F>(c1, *x1, fma::<F>(c2, *x2, fma::<F>(c3, *x3, *a))),
+            );
+        }
+    }
+}
+
+dispatch! {
+    /// See [`band_panel_update_impl`]; panics if a row or a column is out of range.
+    pub fn band_panel_update => band_panel_update_impl / band_panel_update(data: &mut [f64], row0: usize, stride: usize, last_t: usize, cols: [&[f64]; 4])
+}
+
 /// The AVX2 + FMA versions (explicit intrinsics: the auto-vectoriser picks the wrong dimension for the
 /// register-blocked loops). Same blocking and summation order per lane as the portable versions.
 #[cfg(target_arch = "x86_64")]
@@ -695,6 +734,18 @@ mod avx {
         pq: &mut [[f64; 2]; 2],
     ) {
         recursion::<2, 1>(fs, n_pad, s, ms, gy, n_pre, pq)
+    }
+
+    /// The portable loop compiled for AVX2 + FMA (it vectorises along the row as it stands).
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn band_panel_update(
+        data: &mut [f64],
+        row0: usize,
+        stride: usize,
+        last_t: usize,
+        cols: [&[f64]; 4],
+    ) {
+        super::band_panel_update_impl::<true>(data, row0, stride, last_t, cols)
     }
 }
 

@@ -15,6 +15,8 @@
 )]
 
 pub mod alternate;
+pub mod augmented;
+pub mod banded;
 pub mod basis;
 pub mod error;
 pub mod filter;
@@ -24,6 +26,7 @@ pub mod lagsums;
 pub mod mapping;
 pub mod marginal;
 pub mod prepare;
+pub mod qp;
 pub mod solve;
 pub mod sparse;
 pub mod spatial;
@@ -41,6 +44,7 @@ pub use marginal::{
     Tuned,
 };
 pub use prepare::{column_stats, prepare, ColumnStats, OperatingPoint, Prepared};
+pub use qp::{BandedQp, QpSettings, QpSolution};
 pub use solve::{solve_regularised, solve_regularised_with, Solution};
 pub use sparse::CsrMatrix;
 pub use spatial::{fit_spatial, fit_spatial_whitened};

@@ -91,7 +91,13 @@ impl CsrMatrix {
     pub fn matvec(&self, x: &[f64]) -> Result<Vec<f64>> {
         check_len("x", x.len(), self.n_cols)?;
         let mut y = vec![0.0; self.n_rows];
-        for (i, yi) in y.iter_mut().enumerate() {
+        self.matvec_into(x, &mut y);
+        Ok(y)
+    }
+
+    /// [`CsrMatrix::matvec`] into `y` (`n_rows` values) for callers that checked `x` (`n_cols` values).
+    pub(crate) fn matvec_into(&self, x: &[f64], y: &mut [f64]) {
+        for (i, yi) in y[..self.n_rows].iter_mut().enumerate() {
             let (a, b) = (self.indptr[i], self.indptr[i + 1]);
             let mut sum = 0.0;
             for (&j, &v) in self.indices[a..b].iter().zip(&self.data[a..b]) {
@@ -99,7 +105,12 @@ impl CsrMatrix {
             }
             *yi = sum;
         }
-        Ok(y)
+    }
+
+    /// The entries of row `i`: column indices and values.
+    pub(crate) fn row(&self, i: usize) -> (&[usize], &[f64]) {
+        let (a, b) = (self.indptr[i], self.indptr[i + 1]);
+        (&self.indices[a..b], &self.data[a..b])
     }
 }
 

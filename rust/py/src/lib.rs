@@ -201,6 +201,200 @@ impl PyCsrMatrix {
     }
 }
 
+/// The constrained MPC's banded QP path (`cdmpm.qp.BandedQP` is its front): `min x^T P x / 2 + q^T x` subject
+/// to `lo <= A x <= hi`, `P` and `A` fixed in the banded variable order.
+#[pyclass(name = "BandedQP", module = "cdmpm._core", frozen)]
+struct PyBandedQp {
+    inner: core::BandedQp,
+    p: core::CsrMatrix,
+    a: core::CsrMatrix,
+    ipm_band_tol: f64,
+}
+
+fn qp_settings(
+    feas_tol: f64,
+    ipm_tol: f64,
+    max_ipm: usize,
+    max_polish: usize,
+    max_newton: usize,
+    ipm_drop: f64,
+) -> CoreResult<core::QpSettings> {
+    for (name, v) in [
+        ("feas_tol", feas_tol),
+        ("ipm_tol", ipm_tol),
+        ("ipm_drop", ipm_drop),
+    ] {
+        if !(v >= 0.0 && v.is_finite()) {
+            return Err(CoreErr(CoreError::InvalidArgument {
+                name,
+                value: v.to_string(),
+                reason: "must be finite and >= 0".into(),
+            }));
+        }
+    }
+    Ok(core::QpSettings {
+        feas_tol,
+        ipm_tol,
+        max_ipm,
+        max_polish,
+        max_newton,
+        ipm_drop,
+    })
+}
+
+#[pymethods]
+impl PyBandedQp {
+    #[new]
+    #[pyo3(signature = (p, a, ipm_band_tol = 1e-4))]
+    fn new(
+        py: Python<'_>,
+        p: PyRef<'_, PyCsrMatrix>,
+        a: PyRef<'_, PyCsrMatrix>,
+        ipm_band_tol: f64,
+    ) -> CoreResult<Self> {
+        let (pm, am) = (p.inner.clone(), a.inner.clone());
+        let inner = py.detach(|| core::BandedQp::new(&pm, &am, ipm_band_tol))?;
+        Ok(PyBandedQp {
+            inner,
+            p: pm,
+            a: am,
+            ipm_band_tol,
+        })
+    }
+
+    #[getter]
+    fn bandwidth(&self) -> usize {
+        self.inner.bandwidth()
+    }
+
+    #[getter]
+    fn ipm_bandwidth(&self) -> usize {
+        self.inner.ipm_bandwidth()
+    }
+
+    #[getter]
+    fn dense_rows<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<i64>> {
+        let v: Vec<i64> = self.inner.dense_rows().iter().map(|&k| k as i64).collect();
+        v.into_pyarray(py)
+    }
+
+    #[getter]
+    fn rho(&self) -> f64 {
+        self.inner.rho()
+    }
+
+    /// One solve; a dict of `x`, `y`, `certified`, the stages' counts and the KKT residuals.
+    #[allow(clippy::too_many_arguments)]
+    #[pyo3(signature = (q, lo, hi, warm_x = None, warm_y = None, *, feas_tol = 1e-9, ipm_tol = 1e-8,
+                        max_ipm = 50, max_polish = 5, max_newton = 60, ipm_drop = 1e-3))]
+    fn solve<'py>(
+        &self,
+        py: Python<'py>,
+        q: PyReadonlyArray1<'py, f64>,
+        lo: PyReadonlyArray1<'py, f64>,
+        hi: PyReadonlyArray1<'py, f64>,
+        warm_x: Option<PyReadonlyArray1<'py, f64>>,
+        warm_y: Option<PyReadonlyArray1<'py, f64>>,
+        feas_tol: f64,
+        ipm_tol: f64,
+        max_ipm: usize,
+        max_polish: usize,
+        max_newton: usize,
+        ipm_drop: f64,
+    ) -> PyResult<Bound<'py, PyDict>> {
+        let set = qp_settings(feas_tol, ipm_tol, max_ipm, max_polish, max_newton, ipm_drop)?;
+        let (q, lo, hi) = (slice1(&q), slice1(&lo), slice1(&hi));
+        let (wx, wy) = (warm_x.as_ref().map(slice1), warm_y.as_ref().map(slice1));
+        let warm = match (&wx, &wy) {
+            (Some(x), Some(y)) => Some((&x[..], &y[..])),
+            (None, None) => None,
+            _ => {
+                return Err(CoreErr(CoreError::InvalidArgument {
+                    name: "warm_x",
+                    value: "one of warm_x, warm_y".into(),
+                    reason: "give both or neither".into(),
+                })
+                .into())
+            }
+        };
+        let out = py
+            .detach(|| self.inner.solve(&q, &lo, &hi, warm, &set))
+            .map_err(CoreErr)?;
+        let d = PyDict::new(py);
+        d.set_item("x", out.x.into_pyarray(py))?;
+        d.set_item("y", out.y.into_pyarray(py))?;
+        d.set_item("certified", out.certified)?;
+        d.set_item("ipm_iterations", out.ipm_iterations)?;
+        d.set_item("polish_factorisations", out.polish_factorisations)?;
+        d.set_item("newton_steps", out.newton_steps)?;
+        d.set_item("max_violation", out.max_violation)?;
+        d.set_item("stationarity", out.stationarity)?;
+        d.set_item("complementarity", out.complementarity)?;
+        Ok(d)
+    }
+
+    /// Stage 3 alone from `(x, y)`: `(x, y, certified, newton_steps)`.
+    #[allow(clippy::too_many_arguments, clippy::type_complexity)]
+    #[pyo3(signature = (q, lo, hi, x, y, *, feas_tol = 1e-9, max_newton = 60))]
+    fn augmented_lagrangian<'py>(
+        &self,
+        py: Python<'py>,
+        q: PyReadonlyArray1<'py, f64>,
+        lo: PyReadonlyArray1<'py, f64>,
+        hi: PyReadonlyArray1<'py, f64>,
+        x: PyReadonlyArray1<'py, f64>,
+        y: PyReadonlyArray1<'py, f64>,
+        feas_tol: f64,
+        max_newton: usize,
+    ) -> CoreResult<(
+        Bound<'py, PyArray1<f64>>,
+        Bound<'py, PyArray1<f64>>,
+        bool,
+        usize,
+    )> {
+        let set = qp_settings(feas_tol, 0.0, 0, 0, max_newton, 0.0)?;
+        let (q, lo, hi, x, y) = (slice1(&q), slice1(&lo), slice1(&hi), slice1(&x), slice1(&y));
+        let out = py.detach(|| self.inner.augmented_lagrangian(&q, &lo, &hi, &x, &y, &set))?;
+        Ok((
+            out.x.into_pyarray(py),
+            out.y.into_pyarray(py),
+            out.certified,
+            out.newton_steps,
+        ))
+    }
+
+    /// Pickled as its matrices (a controller holding one can be copied or sent to a worker).
+    #[allow(clippy::type_complexity)]
+    fn __reduce__<'py>(
+        slf: &Bound<'py, Self>,
+        py: Python<'py>,
+    ) -> PyResult<(Bound<'py, PyAny>, (Py<PyCsrMatrix>, Py<PyCsrMatrix>, f64))> {
+        let me = slf.get();
+        let p = Py::new(
+            py,
+            PyCsrMatrix {
+                inner: me.p.clone(),
+            },
+        )?;
+        let a = Py::new(
+            py,
+            PyCsrMatrix {
+                inner: me.a.clone(),
+            },
+        )?;
+        Ok((slf.get_type().into_any(), (p, a, me.ipm_band_tol)))
+    }
+
+    fn __repr__(&self) -> String {
+        format!(
+            "BandedQP(n={}, rows={}, bandwidth={})",
+            self.inner.n(),
+            self.inner.n_rows(),
+            self.inner.bandwidth()
+        )
+    }
+}
+
 /// Sparse spatial basis `G(c) = sum_k c_k E_k` of one mapping.
 #[pyclass(name = "Basis", module = "cdmpm._core", frozen)]
 struct PyBasis {
@@ -1117,6 +1311,7 @@ fn neg_log_marginal_likelihood<'py>(
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<PyBasis>()?;
     m.add_class::<PyCsrMatrix>()?;
+    m.add_class::<PyBandedQp>()?;
     m.add_class::<PyWindow>()?;
     m.add_function(wrap_pyfunction!(prepare_window, m)?)?;
     m.add_function(wrap_pyfunction!(column_stats, m)?)?;
