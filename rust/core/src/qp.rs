@@ -464,14 +464,28 @@ impl BandedQp {
         let mut st = self.ipm_start(q, lo, hi, warm);
         let n_ipm = self.ipm_iterate(&mut st, q, set, &mut f);
         let (x0, y0, side) = st.guess();
-        let (mut x, mut y, mut certified, n_polish) =
-            self.polish(q, lo, hi, x0.clone(), y0.clone(), side, set, &mut f);
+        let polished = self.polish(q, lo, hi, x0.clone(), y0.clone(), side, set, &mut f);
+        let n_polish = polished.factorisations;
+        let (mut x, mut y, mut certified) = (polished.x, polished.y, polished.certified);
         let mut n_newton = 0;
         if !certified {
-            // From the interior point (not the polish's last set, which may be far off), the globally
-            // convergent augmented Lagrangian finishes the job.
-            let al = augmented::minimise(self, q, lo, hi, x0, y0, set.max_newton, set.feas_tol);
-            (x, y, certified, n_newton) = (al.x, al.y, al.certified, al.newton_steps);
+            // The globally convergent augmented Lagrangian finishes the job. The polish's feasible point of least
+            // stationarity is usually the optimum with multipliers of the wrong sign on dependent rows (a
+            // degenerate vertex): from there it takes 1-5 Newton steps where it takes 7-28 from the interior
+            // point (issue 11's reproduction, docs/mpc.md). So a short attempt there, then the interior point
+            // (not the polish's last set, which may be far off) with the rest of the budget.
+            if let Some((bx, by)) = polished.best_feasible {
+                let budget = BEST_START_NEWTON.min(set.max_newton);
+                let al = augmented::minimise(self, q, lo, hi, bx, by, budget, set.feas_tol);
+                n_newton = al.newton_steps;
+                (x, y, certified) = (al.x, al.y, al.certified);
+            }
+            if !certified {
+                let budget = set.max_newton - n_newton;
+                let al = augmented::minimise(self, q, lo, hi, x0, y0, budget, set.feas_tol);
+                n_newton += al.newton_steps;
+                (x, y, certified) = (al.x, al.y, al.certified);
+            }
         }
         let mut ax = vec![0.0; self.n_rows()];
         self.a_mul(&x, &mut ax);
@@ -708,7 +722,6 @@ impl BandedQp {
     /// Solve with the rows `side != 0` held at their bounds by the method of multipliers (one factorisation of
     /// `P + rho A_W^T A_W`, converging at `1 / (1 + rho mu)` a step even when `A_W` has dependent rows), and
     /// certify; up to `max_polish` sets by a block exchange kept only while it reduces the offending rows.
-    /// Returns `(x, y, certified, factorisations)`.
     #[allow(clippy::too_many_arguments)]
     fn polish(
         &self,
@@ -720,8 +733,10 @@ impl BandedQp {
         mut side: Vec<i8>,
         set: &QpSettings,
         f: &mut Factor,
-    ) -> (Vec<f64>, Vec<f64>, bool, usize) {
+    ) -> Polished {
         let (n, r) = (self.n, self.n_rows());
+        let mut best_feasible = None;
+        let mut best_stat = f64::INFINITY;
         for i in 0..r {
             y[i] = match side[i] {
                 1 => y[i].max(0.0),
@@ -774,8 +789,19 @@ impl BandedQp {
             // (stationarity with the clipped y) decides whether that was harmless.
             let wrong: Vec<bool> = (0..r).map(|i| f64::from(side[i]) * y[i] < 0.0).collect();
             let yc: Vec<f64> = (0..r).map(|i| if wrong[i] { 0.0 } else { y[i] }).collect();
-            if self.certified(&x, &yc, q, &ax, lo, hi, set.feas_tol) {
-                return (x, yc, true, n_fac);
+            let (viol, stat, comp) = self.kkt(&x, &yc, q, &ax, lo, hi);
+            if viol <= set.feas_tol && stat <= STAT_TOL && comp <= set.feas_tol {
+                return Polished {
+                    x,
+                    y: yc,
+                    certified: true,
+                    factorisations: n_fac,
+                    best_feasible: None,
+                };
+            }
+            if viol <= set.feas_tol && stat < best_stat {
+                best_stat = stat;
+                best_feasible = Some((x.clone(), yc.clone()));
             }
             let mut offending = 0;
             for i in 0..r {
@@ -800,8 +826,28 @@ impl BandedQp {
                 y[i] = if side[i] == 0 { 0.0 } else { yc[i] };
             }
         }
-        (x, y, false, n_fac)
+        Polished {
+            x,
+            y,
+            certified: false,
+            factorisations: n_fac,
+            best_feasible,
+        }
     }
+}
+
+/// Newton steps the fallback spends from the polish's best feasible point before it starts from the interior
+/// point's (see [`BandedQp::solve`]).
+const BEST_START_NEWTON: usize = 10;
+
+/// What the polish (stage 2) reached.
+struct Polished {
+    x: Vec<f64>,
+    y: Vec<f64>,
+    certified: bool,
+    factorisations: usize,
+    /// Of the sets tried, the feasible point (with its clipped multipliers) of least stationarity.
+    best_feasible: Option<(Vec<f64>, Vec<f64>)>,
 }
 
 /// The interior point's iterate.
