@@ -69,7 +69,7 @@ impl BandMatrix {
             for (o, &a) in out[lo..i].iter_mut().zip(off) {
                 *o += a * xi;
             }
-            out[i] += diag[0] * xi + kernels::dot(off, &x[lo..i]);
+            out[i] += diag[0] * xi + short_dot(off, &x[lo..i]);
         }
     }
 
@@ -155,7 +155,7 @@ impl BandMatrix {
         for i in 0..n {
             let lo = i.saturating_sub(bw);
             let row = &self.data[i * w + bw - (i - lo)..i * w + bw];
-            let s = x[i] - kernels::dot(row, &x[lo..i]);
+            let s = x[i] - short_dot(row, &x[lo..i]);
             x[i] = s * inv_diag[i];
         }
         // L^T x = y: row i of L holds column i of L^T; eliminate it from the rows above.
@@ -169,6 +169,28 @@ impl BandMatrix {
             }
         }
     }
+}
+
+/// Dot product of two short rows (at most a bandwidth long) with four partial sums, inline: the kernels'
+/// dispatched `dot` costs more than such a row's work.
+#[inline]
+fn short_dot(a: &[f64], b: &[f64]) -> f64 {
+    let n = a.len().min(b.len());
+    let (a, b) = (&a[..n], &b[..n]);
+    let mut acc = [0.0f64; 4];
+    let (ca, cb) = (a.chunks_exact(4), b.chunks_exact(4));
+    let tail: f64 = ca
+        .remainder()
+        .iter()
+        .zip(cb.remainder())
+        .map(|(x, y)| x * y)
+        .sum();
+    for (x, y) in ca.zip(cb) {
+        for l in 0..4 {
+            acc[l] += x[l] * y[l];
+        }
+    }
+    (acc[0] + acc[1]) + (acc[2] + acc[3]) + tail
 }
 
 #[cfg(test)]
