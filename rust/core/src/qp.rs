@@ -438,7 +438,7 @@ impl BandedQp {
         feas_tol: f64,
     ) -> bool {
         let (viol, stat, comp) = self.kkt(x, y, q, ax, lo, hi);
-        viol <= feas_tol && stat <= STAT_TOL && comp <= feas_tol
+        passes((viol, stat, comp), feas_tol)
     }
 
     /// Minimise `x^T P x / 2 + q^T x` subject to `lo <= A x <= hi` (infinite bounds allowed, `lo < hi`).
@@ -790,7 +790,7 @@ impl BandedQp {
             let wrong: Vec<bool> = (0..r).map(|i| f64::from(side[i]) * y[i] < 0.0).collect();
             let yc: Vec<f64> = (0..r).map(|i| if wrong[i] { 0.0 } else { y[i] }).collect();
             let (viol, stat, comp) = self.kkt(&x, &yc, q, &ax, lo, hi);
-            if viol <= set.feas_tol && stat <= STAT_TOL && comp <= set.feas_tol {
+            if passes((viol, stat, comp), set.feas_tol) {
                 return Polished {
                     x,
                     y: yc,
@@ -919,6 +919,11 @@ impl Direction {
             dz: vec![0.0; 2 * r],
         }
     }
+}
+
+/// The certificate on `kkt`'s `(max violation, relative stationarity, complementarity gap)`.
+fn passes((viol, stat, comp): (f64, f64, f64), feas_tol: f64) -> bool {
+    viol <= feas_tol && stat <= STAT_TOL && comp <= feas_tol
 }
 
 pub(crate) fn max_abs(v: &[f64]) -> f64 {
