@@ -62,7 +62,7 @@ class BandedQP:
         point's Newton matrices where that narrows the band; 0 keeps the full band.
     """
 
-    def __new__(cls, p: CsrMatrix, a: CsrMatrix, ipm_band_tol: float = 1e-4) -> Self: ...
+    def __new__(cls, p: CsrMatrix, a: CsrMatrix, ipm_band_tol: float = 3e-4) -> Self: ...
     @property
     def bandwidth(self) -> int:
         """Bandwidth of ``P`` (the polish's and the certificate's matrices)."""

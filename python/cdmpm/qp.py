@@ -123,8 +123,9 @@ class BandedQP:
     ipm_band_tol : float
         The interior point's Newton matrices leave out entries of ``2 H`` below this fraction of the geometric mean
         of their diagonal entries, where that narrows the band (its residuals use the full ``H``; the polish and
-        the certificate too). Measured on issue 11's reproduction: 1e-4 narrows the band from 79 to 56 at the
-        same iteration count; 1e-3 gives 52; 3e-3 gives 40 and twice the iterations. 0 keeps the full band.
+        the certificate too). Measured on issue 11's reproduction (2,000 steps): 1e-4 narrows the band from 79 to
+        56, 3e-4 to 52 with 2 % more iterations and 11 % fewer multiply-adds in all the factorisations; 2e-3 gives
+        40 and almost twice the iterations. 0 keeps the full band.
 
     Attributes
     ----------
@@ -146,7 +147,7 @@ class BandedQP:
         max_ipm: int = 50,
         max_polish: int = 5,
         max_newton: int = 60,
-        ipm_band_tol: float = 1e-4,
+        ipm_band_tol: float = 3e-4,
     ) -> None:
         Hs = sp.csr_matrix(H, dtype=float)
         n = Hs.shape[0]

@@ -151,8 +151,8 @@ impl BandedQp {
     /// the banded variable order.
     ///
     /// `ipm_band_tol`: entries of `P` below this fraction of the geometric mean of their diagonal entries are left
-    /// out of the interior point's Newton matrices where that narrows the band (docs/mpc.md: 1e-4 narrows it from
-    /// 79 to 56 at paper size at the same iteration count); 0 keeps the full band.
+    /// out of the interior point's Newton matrices where that narrows the band (docs/mpc.md: 3e-4 narrows it from
+    /// 79 to 52 at paper size for 2 % more iterations); 0 keeps the full band.
     pub fn new(p: &CsrMatrix, a: &CsrMatrix, ipm_band_tol: f64) -> Result<Self> {
         let n = p.n_rows();
         if p.n_cols() != n {

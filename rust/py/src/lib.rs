@@ -245,7 +245,7 @@ fn qp_settings(
 #[pymethods]
 impl PyBandedQp {
     #[new]
-    #[pyo3(signature = (p, a, ipm_band_tol = 1e-4))]
+    #[pyo3(signature = (p, a, ipm_band_tol = 3e-4))]
     fn new(
         py: Python<'_>,
         p: PyRef<'_, PyCsrMatrix>,
