@@ -3,9 +3,13 @@
 //! of (step1, step3), one temporal fit. `alternate_tuned` and `alternate_fixed` are the identification's one core
 //! call for steps 1-3 (5 iterations, the priors tuned in the window or held), `window_tuned` that call with the
 //! window's preparation and the temporal step: the core's share of a window on `identify`'s default path.
+//! `banded_cholesky` is the constrained MPC's unit of work (`cdmpm.qp.BandedQP`: about 12 factorisations a step):
+//! issue 11's reproduction at paper size (296 moves; the interior point's band 52, the polish's 79) and at
+//! 2000 x 300 (1200 moves; bands 20 and 35).
 
 #![allow(clippy::expect_used)]
 
+use cdmpm_core::banded::BandMatrix;
 use cdmpm_core::{
     alternate, fit_spatial, solve_regularised, solve_regularised_with, Basis, Orders, Priors,
     TuneOptions, Window,
@@ -194,5 +198,40 @@ fn bench_window(cr: &mut Criterion) {
     }
 }
 
-criterion_group!(benches, bench_window);
+/// A symmetric positive-definite band whose entries decay with the distance to the diagonal (as `G^T G` does).
+fn band(n: usize, bw: usize) -> BandMatrix {
+    let mut m = BandMatrix::zeros(n, bw);
+    let vals = noise(n * (bw + 1), 7);
+    for i in 0..n {
+        for j in i.saturating_sub(bw)..=i {
+            let s = m.slot(i, j);
+            let d = (i - j) as f64;
+            m.data_mut()[s] = if i == j {
+                2.0 * bw as f64 + 1.0
+            } else {
+                vals[s] / (1.0 + d)
+            };
+        }
+    }
+    m
+}
+
+fn bench_banded(cr: &mut Criterion) {
+    let mut g = cr.benchmark_group("banded_cholesky");
+    for &(n, bw) in &[(296usize, 52usize), (296, 79), (1200, 20), (1200, 35)] {
+        let a = band(n, bw);
+        let mut f = a.clone();
+        let mut inv = Vec::new();
+        g.bench_function(format!("n{n}_bw{bw}"), |bch| {
+            bch.iter(|| {
+                f.data_mut().copy_from_slice(a.data());
+                f.cholesky_in_place(&mut inv).expect("positive definite");
+                black_box(&f);
+            })
+        });
+    }
+    g.finish();
+}
+
+criterion_group!(benches, bench_window, bench_banded);
 criterion_main!(benches);
