@@ -17,7 +17,8 @@ Rows are two-sided (``lo < hi``; infinite bounds allowed). :class:`BandedQP` sol
 3. **Fallback**: the augmented Lagrangian ``x^T H x + 2 g^T x + (rho/2) sum dist(a_i x + y_i/rho, [lo_i, hi_i])^2``
    minimised by semismooth Newton steps with an exact line search (``phi'`` is piecewise linear and increasing,
    so its root follows from the sorted breakpoints) and the multiplier update ``y = rho (z - clip(z, lo, hi))``:
-   globally convergent, slower, rarely needed.
+   globally convergent and slower; it finishes 4 % of issue 11's reproduction's steps, started first from the
+   polish's best feasible point.
 
 No dense ``n x n`` or ``r x r`` matrix is formed per solve. The three stages run in the numerical core
 (``rust/core/src/qp.rs``, ``banded.rs``, ``augmented.rs``): one call a solve, where the same algorithm in NumPy

@@ -1,8 +1,8 @@
 //! Stage 3 of the banded QP path ([`crate::qp`]), its fallback: the augmented Lagrangian
 //! `phi(x) = x^T P x / 2 + q^T x + (rho / 2) sum_i dist(a_i x + y_i / rho, [lo_i, hi_i])^2`, minimised by
 //! semismooth Newton steps with an exact line search, then the multiplier update
-//! `y = rho (z - clip(z, lo, hi))`. Globally convergent and slower; rarely needed (0 of the 2,000 steps of issue
-//! 11's reproduction).
+//! `y = rho (z - clip(z, lo, hi))`. Globally convergent and slower; it finishes 76 of the 2,000 steps of issue
+//! 11's reproduction (the polish's multipliers of a wrong sign on a degenerate vertex, docs/mpc.md).
 
 // Loops over several arrays by one row/entry counter, on purpose (as in `kernels`).
 #![allow(clippy::needless_range_loop)]
