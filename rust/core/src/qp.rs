@@ -24,6 +24,8 @@ use crate::banded::BandMatrix;
 use crate::error::{check_finite, check_len, CoreError, Result};
 use crate::kernels::dot;
 use crate::sparse::CsrMatrix;
+use faer::linalg::solvers::Solve;
+use faer::{Mat, Side};
 
 /// Stationarity a certificate accepts, relative to `1 + ||q||_inf`: the polish solves with a matrix of condition
 /// up to ~1e8 (the penalty), so its rounding sits near 1e-10; 1e-9 bounds the move error by ~1e-8.
@@ -103,8 +105,8 @@ pub struct BandedQp {
 struct Factor {
     l: BandMatrix,
     inv_diag: Vec<f64>,
-    /// Columns of `U = A_d^T diag(sqrt w_d)` (one per kept dense row), `B^-1 U`, and the Cholesky factor of
-    /// `I + U^T B^-1 U` (row-major, lower).
+    /// Columns of `U = A_d^T diag(sqrt w_d)` (one per kept dense row), `B^-1 U`, and the inverse of
+    /// `I + U^T B^-1 U` (row-major).
     u: Vec<Vec<f64>>,
     biu: Vec<Vec<f64>>,
     cap: Vec<f64>,
@@ -128,9 +130,9 @@ impl Factor {
         if p == 0 {
             return;
         }
-        let mut t: Vec<f64> = self.u.iter().map(|u| dot(u, x)).collect();
-        dense_cholesky_solve(&self.cap, p, &mut t);
-        for (b, &c) in self.biu.iter().zip(&t) {
+        let t: Vec<f64> = self.u.iter().map(|u| dot(u, x)).collect();
+        let c: Vec<f64> = self.cap.chunks_exact(p).map(|row| dot(row, &t)).collect();
+        for (b, &c) in self.biu.iter().zip(&c) {
             for (xi, &bi) in x.iter_mut().zip(b) {
                 *xi -= bi * c;
             }
@@ -383,13 +385,16 @@ impl BandedQp {
         let p = f.u.len();
         f.cap.clear();
         if p > 0 {
-            f.cap.resize(p * p, 0.0);
-            for i in 0..p {
-                for j in 0..=i {
-                    f.cap[i * p + j] = dot(&f.u[i], &f.biu[j]) + if i == j { 1.0 } else { 0.0 };
-                }
-            }
-            dense_cholesky(&mut f.cap, p)?;
+            // (I + U^T B^-1 U)^-1, p x p with p <= the dense rows (the control horizon for the CD-MPC).
+            let m = Mat::from_fn(p, p, |i, j| {
+                dot(&f.u[i], &f.biu[j]) + if i == j { 1.0 } else { 0.0 }
+            });
+            let llt = m.llt(Side::Lower).map_err(|_| CoreError::Singular {
+                name: "Woodbury capacitance matrix",
+                reason: "not positive definite".into(),
+            })?;
+            let inv = llt.solve(Mat::<f64>::identity(p, p));
+            f.cap.extend((0..p * p).map(|k| inv[(k / p, k % p)]));
         }
         Ok(())
     }
@@ -958,47 +963,6 @@ fn transpose(a: &CsrMatrix) -> CsrMatrix {
     match CsrMatrix::new(n, r, &count, &indices, &data) {
         Ok(m) => m,
         Err(_) => unreachable!("a transpose of a valid CSR matrix is valid"),
-    }
-}
-
-/// In-place Cholesky of a small dense SPD matrix (row-major, lower triangle read and written).
-fn dense_cholesky(a: &mut [f64], p: usize) -> Result<()> {
-    for i in 0..p {
-        for j in 0..=i {
-            let mut s = a[i * p + j];
-            for k in 0..j {
-                s -= a[i * p + k] * a[j * p + k];
-            }
-            if i == j {
-                if !(s > 0.0 && s.is_finite()) {
-                    return Err(CoreError::Singular {
-                        name: "Woodbury capacitance matrix",
-                        reason: format!("not positive definite (pivot {i} is {s:e})"),
-                    });
-                }
-                a[i * p + i] = s.sqrt();
-            } else {
-                a[i * p + j] = s / a[j * p + j];
-            }
-        }
-    }
-    Ok(())
-}
-
-fn dense_cholesky_solve(l: &[f64], p: usize, x: &mut [f64]) {
-    for i in 0..p {
-        let mut s = x[i];
-        for k in 0..i {
-            s -= l[i * p + k] * x[k];
-        }
-        x[i] = s / l[i * p + i];
-    }
-    for i in (0..p).rev() {
-        let mut s = x[i];
-        for k in i + 1..p {
-            s -= l[k * p + i] * x[k];
-        }
-        x[i] = s / l[i * p + i];
     }
 }
 
