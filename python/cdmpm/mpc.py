@@ -466,7 +466,7 @@ class CDMPC:
         x, iters, status = self._clarabel.solve(np.asarray(g, dtype=float), self.constraint_bounds(u_prev))
         return x.reshape(self.control_horizon, self.n_actuators), iters, status
 
-    @single_threaded_blas  # small banded factorisations: BLAS threads only spin (see cdmpm._threads)
+    @single_threaded_blas  # small dense solves (unconstrained path, clarabel): BLAS threads only spin
     def solve(self, g, u_prev, *, force_clarabel: bool = False) -> QPSolution:
         """Solve one QP by the first path that applies (see the module docstring and :attr:`QPSolution.path`).
 

@@ -273,7 +273,7 @@ impl BandedQp {
         let scale = diag_mean / row_sq.max(1e-300);
         Ok(BandedQp {
             n,
-            at: transpose(a),
+            at: transpose(a)?,
             a: a.clone(),
             p_full,
             p_ipm,
@@ -936,7 +936,7 @@ pub(crate) fn max_abs(v: &[f64]) -> f64 {
 }
 
 /// `A^T` in CSR form (each row's entries in increasing column order, as SciPy's transpose).
-fn transpose(a: &CsrMatrix) -> CsrMatrix {
+fn transpose(a: &CsrMatrix) -> Result<CsrMatrix> {
     let (r, n) = (a.n_rows(), a.n_cols());
     let mut count = vec![0i64; n + 1];
     for i in 0..r {
@@ -959,11 +959,8 @@ fn transpose(a: &CsrMatrix) -> CsrMatrix {
             next[j] += 1;
         }
     }
-    // The arrays are consistent by construction.
-    match CsrMatrix::new(n, r, &count, &indices, &data) {
-        Ok(m) => m,
-        Err(_) => unreachable!("a transpose of a valid CSR matrix is valid"),
-    }
+    // Consistent by construction; the checks run anyway, and an error would be returned, not a panic.
+    CsrMatrix::new(n, r, &count, &indices, &data)
 }
 
 #[cfg(test)]
