@@ -2,8 +2,8 @@
 //! path ([`crate::qp`]): one factorisation per interior-point iteration, so it is the floor of that path.
 //!
 //! Storage: the lower band by rows. Row `i` holds `A[i, i - bw ..= i]` in `bw + 1` consecutive slots, the
-//! diagonal last, with the slots left of column 0 unused (zero). In that layout the factorisation's inner loop is
-//! a dot product of two contiguous rows, and both triangular solves run along rows.
+//! diagonal last, with the slots left of column 0 unused (zero). In that layout the factorisation's updates run
+//! along contiguous slices of rows, and both triangular solves run along rows.
 
 // Loops over several arrays by one row/entry counter, on purpose (as in `kernels`).
 #![allow(clippy::needless_range_loop)]
