@@ -252,7 +252,7 @@ mod tests {
             }
             let mut fac = band.clone();
             let mut inv = Vec::new();
-            fac.cholesky_in_place(&mut inv).unwrap();
+            fac.cholesky_in_place(&mut inv).unwrap(); // ok: test
             let mut sol = ax.clone();
             fac.cholesky_solve_in_place(&inv, &mut sol);
             for (s, xi) in sol.iter().zip(&x) {

@@ -978,7 +978,7 @@ mod tests {
             }
             indptr[r + 1] = indices.len() as i64;
         }
-        CsrMatrix::new(rows, cols, &indptr, &indices, &data).unwrap()
+        CsrMatrix::new(rows, cols, &indptr, &indices, &data).unwrap() // ok: test
     }
 
     /// `min ||x||^2 / 2 - sum_i i x_i` s.t. `x_i <= 2` (no lower bounds) and `sum x <= 3`: worked by hand,
@@ -990,7 +990,7 @@ mod tests {
         let mut rows: Vec<(usize, usize, f64)> = (0..n).map(|i| (i, i, 1.0)).collect();
         rows.extend((0..n).map(|j| (n, j, 1.0)));
         let a = csr(n + 1, n, &rows);
-        let qp = BandedQp::new(&p, &a, 1e-4).unwrap();
+        let qp = BandedQp::new(&p, &a, 1e-4).unwrap(); // ok: test
         assert_eq!(qp.bandwidth(), 0);
         assert_eq!(qp.dense_rows(), &[n]);
         let q: Vec<f64> = (1..=n).map(|i| -(i as f64)).collect();
@@ -999,7 +999,7 @@ mod tests {
         hi[n] = 3.0;
         let out = qp
             .solve(&q, &lo, &hi, None, &QpSettings::default())
-            .unwrap();
+            .unwrap(); // ok: test
         assert!(out.certified, "{out:?}");
         let want = [-1.75, -0.75, 0.25, 1.25, 2.0, 2.0];
         for (x, w) in out.x.iter().zip(&want) {
@@ -1012,7 +1012,7 @@ mod tests {
         // From the optimum as a warm start, the same answer.
         let warm = qp
             .solve(&q, &lo, &hi, Some((&out.x, &out.y)), &QpSettings::default())
-            .unwrap();
+            .unwrap(); // ok: test
         assert!(warm.certified);
         for (x, w) in warm.x.iter().zip(&want) {
             assert!((x - w).abs() < 1e-8);
@@ -1023,7 +1023,7 @@ mod tests {
     fn bad_arguments_are_errors_that_name_them() {
         let p = csr(2, 2, &[(0, 0, 1.0), (1, 1, 1.0)]);
         let a = csr(1, 2, &[(0, 0, 1.0)]);
-        let qp = BandedQp::new(&p, &a, 1e-4).unwrap();
+        let qp = BandedQp::new(&p, &a, 1e-4).unwrap(); // ok: test
         let set = QpSettings::default();
         let name = |r: Result<QpSolution>| match r {
             Err(CoreError::Dimension { name, .. })
