@@ -105,6 +105,38 @@ def test_diagnostics_report_the_tuning_and_the_solver(proc, closed_loop):
     # (A singular system and its fall-back are checked on the solver itself in test_core_smoke.py.)
 
 
+def test_the_share_prefilter_is_the_pooled_ar_fit_of_the_output_less_the_first_order_response():
+    """The normal equations from the scans' lagged dot products equal the least squares on the stacked
+    regressor, at rows with a gap (missing scans); a singular problem gives None (the ARX filter is then used)."""
+    from cdmpm.identify import _share_prefilter
+    from scipy import signal
+
+    rng = np.random.default_rng(3)
+    y, v = rng.normal(size=(150, 7)), rng.normal(size=(150, 7))
+    h, f, d, na = 0.3, 0.8, 2, 5
+    times = np.r_[12:70, 81:150]
+    r = y.copy()
+    r[d:] -= signal.lfilter([h], [1.0, -f], v[:-d], axis=0)
+    X = np.stack([r[times - k] for k in range(1, na + 1)], axis=-1).reshape(-1, na)
+    want = -np.linalg.lstsq(X, r[times].reshape(-1), rcond=None)[0]
+    np.testing.assert_allclose(_share_prefilter(y, v, h, f, d, na, times), want, rtol=1e-10, atol=1e-12)
+    assert _share_prefilter(np.zeros_like(y), np.zeros_like(v), h, f, d, na, times) is None
+    assert _share_prefilter(y, v, h, f, d, 0, times) is None
+
+
+def test_the_share_prefilter_moves_the_first_lag_share_only(proc, closed_loop):
+    """Nothing but the first-lag share (and its variance) reads the filter it is fitted through; both filters
+    read about 1 at the right delay in closed loop."""
+    data = closed_loop[5]
+    refit, arx = run(proc, data), run(proc, data, share_prefilter="arx")
+    for name in ("a", "b", "c", "c_als", "residuals"):
+        np.testing.assert_array_equal(getattr(refit, name), getattr(arx, name), err_msg=name)
+    assert refit.f == arx.f and refit.spatial == arx.spatial
+    assert refit.first_lag_share != arx.first_lag_share
+    for res in (refit, arx):
+        assert abs(res.first_lag_share - 1.0) < 4 * res.first_lag_share_se
+
+
 def test_rust_and_numpy_backends_agree(proc, closed_loop):
     data = closed_loop[3]
     kw = dict(n_iter=3, tol=0.0)
@@ -169,6 +201,7 @@ def test_inputs_are_not_modified(proc, open_loop):
         (dict(regularization="ridge"), cdmpm.ParameterError, "regularization"),
         (dict(noise_prior="no"), cdmpm.ParameterError, "noise_prior"),
         (dict(backend="fortran"), cdmpm.ParameterError, "backend"),
+        (dict(share_prefilter="window"), cdmpm.ParameterError, "share_prefilter"),
         (dict(y=np.random.default_rng(1).normal(size=(60, 222)), u=np.random.default_rng(0).normal(size=(60, 74))),
          cdmpm.NotIdentifiableError,
          "usable regression rows"),

@@ -923,6 +923,31 @@ def test_the_monitor_fits_its_spatial_radius_and_a_format_5_file_keeps_the_zone_
             make_monitor(scen.process, local_radius=bad).fit(sim.y[a:b], sim.u[a:b])
 
 
+def test_the_share_prefilter_is_saved_and_a_format_9_file_keeps_the_arx_filter(example2, tmp_path):
+    """``WindowIdentifier(share_prefilter="refit")`` is the default and is saved; a file of format 9 or earlier
+    names none and loads with ``"arx"``, the filter its windows were identified with, and scores the same bits; a
+    bad value is refused, naming it."""
+    scen, sim, mon, _ = example2
+    assert mon.identifier_.share_prefilter == "refit"
+    a, _ = scen.training
+    old = make_monitor(scen.process, identifier=WindowIdentifier(share_prefilter="arx")).fit(
+        sim.y[a:a + 1600], sim.u[a:a + 1600])
+    want = old.score(sim.y[5600:6800], sim.u[5600:6800])
+    js, _ = old.save(tmp_path / "m")
+    doc = json.loads(js.read_text())
+    assert doc["identifier"]["params"]["share_prefilter"] == "arx"
+    del doc["identifier"]["params"]["share_prefilter"]
+    doc["version"] = 9
+    js.write_text(json.dumps(doc))
+    loaded = MismatchMonitor.load(tmp_path / "m")
+    assert loaded.identifier_.share_prefilter == "arx"
+    got = loaded.score(sim.y[5600:6800], sim.u[5600:6800])
+    for name in ("p_temporal", "p_spatial", "p_noise", "verdict"):
+        np.testing.assert_array_equal(getattr(got, name), getattr(want, name), err_msg=name)
+    with pytest.raises(cdmpm.ParameterError, match="share_prefilter"):
+        make_monitor(scen.process, identifier=WindowIdentifier(share_prefilter="ar")).fit(sim.y[:800], sim.u[:800])
+
+
 def test_the_process_parts_pool_their_windows_errors_and_a_format_8_file_keeps_the_training_scale(example2, tmp_path):
     """``PartDetector(scale="auto")`` (default) pools the training spread with the windows' own standard errors
     where the part has them (temporal and spatial: a finite ``error_ratio``) and not where it has none (noise); the

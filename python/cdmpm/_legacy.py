@@ -2,8 +2,9 @@
 (the first release: flat parameters, no stream state) to the document and arrays of format 2, format 2 to 3
 (the temporal features saved as ``"summary"`` were the nonparametric lag ratio, ``"lag_ratio"`` since format 3;
 the windows were identified without recentring), format 3 to 4 (the spatial part had no covariates), and on to
-format 9 (``upgrade_v4`` to ``upgrade_v8``: the hold-off, the spatial radius, the noise prior, the covariate
-taper, the knots' zero-mean prior and the training-only scale of the release that wrote them)."""
+format 10 (``upgrade_v4`` to ``upgrade_v9``: the hold-off, the spatial radius, the noise prior, the covariate
+taper, the knots' zero-mean prior, the training-only scale and the first-lag share's ARX filter of the release
+that wrote them)."""
 
 from __future__ import annotations
 
@@ -141,6 +142,15 @@ def upgrade_v8(doc: dict) -> dict:
     doc = copy.deepcopy(doc)
     for params in doc["params"]["detector"].values():
         params.setdefault("scale", "training")
+    return doc
+
+
+def upgrade_v9(doc: dict) -> dict:
+    """The document of format 10 for one of format 9 (or earlier, upgraded): its windows' first-lag share was
+    fitted through the ARX fit's noise filter (``WindowIdentifier(share_prefilter="arx")``), which the loaded
+    monitor keeps."""
+    doc = copy.deepcopy(doc)
+    doc["identifier"]["params"].setdefault("share_prefilter", "arx")
     return doc
 
 

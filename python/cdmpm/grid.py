@@ -55,7 +55,8 @@ def _fingerprint_of(options: tuple) -> str:
     # Settings added later leave the fingerprint of their default unchanged, so existing caches stay valid.
     # (recentre=False is how every window was identified before the setting existed.)
     for key, default in (("alignment", None), ("shape_at_mapping", True), ("recentre", False),
-                         ("alignment_window", None), ("noise_prior", True), ("shape_prior", "none")):
+                         ("alignment_window", None), ("noise_prior", True), ("shape_prior", "none"),
+                         ("share_prefilter", "arx")):
         if settings.get(key) == default:
             settings.pop(key)
     # The estimate's format: 2 keeps the first-lag share, which records of format 1 lack; 3 the noise features'

@@ -37,6 +37,8 @@ __all__ = ["identify", "IdentificationResult", "Diagnostics", "Regularization", 
 
 # Bounds of the temporal pole in step 5 (SPEC: 0 < f < 1).
 _F_MIN, _F_MAX = 1e-4, 0.9999
+#: The noise filters ``identify(share_prefilter=)`` fits the first-lag share through.
+SHARE_PREFILTERS = ("refit", "arx")
 # A window is flagged as poorly excited when the input explains no more of the output than fitting the
 # temporal and spatial parameters to pure noise would (excitation < 1, see Diagnostics).
 _MIN_EXCITATION = 1.0
@@ -181,7 +183,8 @@ class IdentificationResult:
     first_lag_share : float
         The response at the delay relative to the first-order model's, with the first lag free, at the window's
         fitted pole (``diagnostics.f_window``; :func:`cdmpm.uncertainty.first_lag_share`): about 1 when the delay
-        is right, about 0 when the process's delay is one scan longer than ``delay``.
+        is right, and well below it (about 0.2 with ``share_prefilter="refit"``, 0 with ``"arx"``) when the
+        process's delay is one scan longer than ``delay``.
     """
 
     spatial: SpatialParams
@@ -426,6 +429,7 @@ def identify(
     pole_jackknife: bool | None = None,
     alignment: bool = False,
     alignment_history=None,
+    share_prefilter: str = "refit",
 ) -> IdentificationResult:
     """Identify the CD process from one window of (closed-loop) data.
 
@@ -503,6 +507,14 @@ def identify(
         ``(a, b)`` and the priors of this window held, its bins and its operating point (with ``detrend=True``,
         the means of the whole span). Its standard error falls as ``1 / sqrt(scans)``, while every other estimate
         stays the window's (``WindowIdentifier(alignment_window=)``).
+    share_prefilter : {"refit", "arx"}
+        The noise filter through which ``first_lag_share`` is fitted. ``"refit"`` (default): an AR model of order
+        ``na`` fitted to the output less the first-order model's response, ``y - h / (1 - f q^-1) G(c_als)
+        u(t - d)`` (pooled over the bins, at the fit's usable times); ``"arx"``: the ARX model's ``A`` of the
+        alternating fit. ``A`` of the ARX fit is estimated beside the 51 lags of a regularised ``B``, so a change
+        of the noise spectrum moves its error, and through it the share: measured on the condition grid's
+        noise change, the share moved by -0.8 training spreads with ``"arx"`` and by 0.0 with ``"refit"``, whose
+        spread over normal windows is also smaller (docs/monitoring.md, "0.11"). Nothing else reads this filter.
 
     Returns
     -------
@@ -518,6 +530,8 @@ def identify(
     centres = as_float_vector(centres, "centres")
     bin_width = check_positive(bin_width, "bin_width")
     delay = check_int(delay, "delay", minimum=1)
+    if share_prefilter not in SHARE_PREFILTERS:
+        raise ParameterError(f"share_prefilter must be one of {SHARE_PREFILTERS}, got {share_prefilter!r}")
     na = check_int(na, "na", minimum=0)
     nb = check_int(nb, "nb", minimum=0)
     p = check_int(p, "p", minimum=2)
@@ -572,7 +586,12 @@ def identify(
     products = uncertainty.lag_products(e_full, v_full)
     covariance["row_correlation"] = uncertainty.row_correlation_factor(e_full, v_full, products=products)
     covariance["h_f"] = covariance["h_f"] * covariance["row_correlation"]
-    first_lag, first_lag_var = uncertainty.first_lag_share(step5["lag_sums"], int(win.n_rows))
+    lag_sums = step5["lag_sums"]
+    if share_prefilter == "refit":
+        a_share = _share_prefilter(y_n[:, bins], v_full, h, f, delay, na, np.asarray(win.usable_times))
+        if a_share is not None:
+            lag_sums = win.temporal_lag_sums(a_share, c_als, f)
+    first_lag, first_lag_var = uncertainty.first_lag_share(lag_sums, int(win.n_rows))
     covariance["first_lag_share"] = first_lag_var * covariance["row_correlation"]
     covariance["c_given_temporal"] = covariance["c_given_temporal"] * covariance["row_correlation"]
     step6 = h / (1.0 - f) * gain_units  # from the normalised c_als to c
@@ -744,6 +763,39 @@ def _residuals_and_mapped_input(win, a, b, c_als, u, centres, bins, backend) -> 
     e = np.zeros_like(v)
     e[np.asarray(win.usable_times)] = np.asarray(win.residuals(a, b, c_als))
     return e, v
+
+
+def _share_prefilter(y, v, h: float, f: float, delay: int, na: int, times: np.ndarray):
+    """The AR(``na``) coefficients ``a`` (``A = 1 + a_1 q^-1 + ...``) of the output less the first-order model's
+    response, ``r = y - h / (1 - f q^-1) v(t - delay)`` (``y``, ``v``: the window's bins and its mapped input, in
+    its units), by least squares pooled over the bins at the rows ``times`` (whose ``na`` lags are valid scans);
+    None if the normal matrix is singular or ``na`` is 0.
+
+    The normal equations need the scans' lagged dot products only, ``P_l(s) = r(s) . r(s + l)`` for
+    ``l = 0..na``: ``O(na n_scans n_bins)``, not the ``(rows x bins) x na`` regressor."""
+    if na == 0 or times.size == 0:
+        return None
+    # (time along the last axis: the filter and the dot products then run over contiguous memory)
+    r = np.nan_to_num(y).T.copy()
+    r[:, delay:] -= signal.lfilter([h], [1.0, -f], v.T[:, :-delay], axis=-1)
+    # (the response before the window is unknown: its transient f^t enters the first rows only)
+    n = r.shape[1]
+    lagged = np.zeros((na + 1, n))
+    for lag in range(na + 1):
+        lagged[lag, : n - lag] = np.einsum("it,it->t", r[:, : n - lag], r[:, lag:])  # (m n per lag)
+    # S[l, k] = sum over the rows t of P_l(t - k): the normal matrix M[j, k] = S[k - j, k] (j <= k), the
+    # right-hand side S[k, k].
+    rows = np.zeros((n, na + 1))
+    for k in range(na + 1):
+        np.add.at(rows[:, k], times - k, 1.0)
+    S = lagged @ rows
+    jj, kk = np.meshgrid(np.arange(1, na + 1), np.arange(1, na + 1), indexing="ij")
+    M = S[np.abs(kk - jj), np.maximum(jj, kk)]
+    rhs = S[np.arange(1, na + 1), np.arange(1, na + 1)]
+    try:
+        return -np.linalg.solve(M, rhs)
+    except np.linalg.LinAlgError:
+        return None
 
 
 def _jackknife_pole(y, u, f: float, kw: dict) -> tuple:

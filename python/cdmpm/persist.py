@@ -23,7 +23,7 @@ from .votes import VoteRule, VoteState
 from .windows import WindowIdentifier
 
 FORMAT = "cdmpm.MismatchMonitor"
-FORMAT_VERSION = 9
+FORMAT_VERSION = 10
 # Version 3: the temporal kind "summary" is [logit f, first-lag share]; what versions 1 and 2 saved as "summary"
 # (and fitted their detectors on) is now "lag_ratio", and they load as that. Version 4: the spatial part's features
 # end with the temporal summary as covariates by default (SpatialFeatures(given_temporal=True)), the default
@@ -43,7 +43,10 @@ FORMAT_VERSION = 9
 # none (cdmpm._legacy.upgrade_v8). Since 0.10 the spatial part has standard errors too (its summary's, given the
 # temporal model) and pools under "auto" when fitted; a saved monitor keeps the calibration it was fitted with,
 # and windows saved before then have none (WindowEstimate.knot_sums_cov NaN), so the format is unchanged.
-_READS = (1, 2, 3, 4, 5, 6, 7, 8, FORMAT_VERSION)
+# Version 10: the first-lag share is fitted through an AR model refitted to the output less the first-order
+# response (WindowIdentifier(share_prefilter="refit")); earlier versions load with the ARX fit's filter, "arx"
+# (cdmpm._legacy.upgrade_v9).
+_READS = (1, 2, 3, 4, 5, 6, 7, 8, 9, FORMAT_VERSION)
 
 
 def save(mon, path, *, overwrite: bool = False) -> tuple:
@@ -125,6 +128,8 @@ def load(cls, path):
             doc = _legacy.upgrade_v7(doc)
         if version < 9:
             doc = _legacy.upgrade_v8(doc)
+        if version < 10:
+            doc = _legacy.upgrade_v9(doc)
         return _load_v2(cls, doc, arrays, js, nz)
     except (KeyError, TypeError, ValueError, AttributeError, IndexError) as exc:
         if isinstance(exc, (DataError, ParameterError, DimensionError)):

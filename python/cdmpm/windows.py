@@ -15,7 +15,7 @@ from ._params import ParamsMixin
 from ._validate import as_bool_mask, as_float_vector, check_int, check_real
 from .errors import DataError, DimensionError, NotIdentifiableError, ParameterError
 from .features import Nominal, WindowEstimate
-from .identify import Regularization, identify
+from .identify import SHARE_PREFILTERS, Regularization, identify
 from .model import SpatialParams
 
 __all__ = ["WindowIdentifier", "moved_offsets", "recentring", "window_ends"]
@@ -138,6 +138,11 @@ class WindowIdentifier(ParamsMixin):
         window's ``(a, b)`` and priors held (``identify(alignment_history=)``). A window with fewer scans before it
         gets no mapping estimate (its alignment part does not vote), and the stream keeps ``alignment_window - 1``
         scans. The mapping's standard error falls as ``1 / sqrt(scans)`` (docs/alignment.md).
+    share_prefilter : {"refit", "arx"}
+        The noise filter the temporal part's first-lag share is fitted through (:func:`cdmpm.identify`'s
+        ``share_prefilter``): an AR model refitted to the output less the first-order response (default), which a
+        noise change alone does not move the share through, or the ARX fit's ``A`` (how monitors saved up to
+        format 9 identified; docs/monitoring.md, "0.11").
 
     Attributes
     ----------
@@ -152,11 +157,12 @@ class WindowIdentifier(ParamsMixin):
 
     _PARAMS = ("na", "nb", "p", "n_iter", "tol", "init_spatial", "priors", "noise_prior", "shape_prior",
                "operating_point", "recentre", "valid_bins", "backend", "alignment", "shape_at_mapping",
-               "alignment_window")
+               "alignment_window", "share_prefilter")
 
     def __init__(self, na=20, nb=50, p=30, n_iter=5, tol=1e-6, init_spatial=None, priors="window",
                  noise_prior=False, shape_prior="training", operating_point="training", recentre=True,
-                 valid_bins=None, backend="rust", alignment=None, shape_at_mapping=True, alignment_window=None):
+                 valid_bins=None, backend="rust", alignment=None, shape_at_mapping=True, alignment_window=None,
+                 share_prefilter="refit"):
         self.na = na
         self.nb = nb
         self.p = p
@@ -173,6 +179,7 @@ class WindowIdentifier(ParamsMixin):
         self.alignment = alignment
         self.shape_at_mapping = shape_at_mapping
         self.alignment_window = alignment_window
+        self.share_prefilter = share_prefilter
 
     # -- checks ---------------------------------------------------------------------------------------------------
 
@@ -204,6 +211,8 @@ class WindowIdentifier(ParamsMixin):
                                  f"u_offset), got {self.operating_point!r}")
         if self.recentre not in (True, False):
             raise ParameterError(f"recentre must be True or False, got {self.recentre!r}")
+        if not (isinstance(self.share_prefilter, str) and self.share_prefilter in SHARE_PREFILTERS):
+            raise ParameterError(f"share_prefilter must be one of {SHARE_PREFILTERS}, got {self.share_prefilter!r}")
         if self.valid_bins is not None:
             vb = self.valid_bins if isinstance(self.valid_bins, (str, bytes)) else np.asarray(self.valid_bins)
             if isinstance(vb, np.ndarray) and vb.ndim != 1:
@@ -335,7 +344,8 @@ class WindowIdentifier(ParamsMixin):
                             valid_bins=self.valid_mask(), detrend=detrend, backend=self.backend,
                             # The monitor compares windows with windows identified alike, so a bias common to
                             # all cancels; the jackknife would only add variance and time.
-                            pole_jackknife=False, alignment=alignment, alignment_history=before)
+                            pole_jackknife=False, alignment=alignment, alignment_history=before,
+                            share_prefilter=self.share_prefilter)
 
         detrend = self._detrend()
         try:
