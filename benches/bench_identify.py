@@ -60,6 +60,8 @@ STAGES = (
     ("step 5, the pole's fit, profile and first-lag sums (one core call)", "", "temporal_step", "_fit_window"),
     ("residuals and the input mapped to the bins", "identify.py", "_residuals_and_mapped_input", "identify"),
     ("posterior covariances", "identify.py", "_covariances", "identify"),
+    ("the first-lag share's noise filter, refitted (NumPy)", "identify.py", "_share_prefilter", "identify"),
+    ("the first-lag sums through it (one core call)", "", "temporal_lag_sums", "identify"),
     ("the residuals' bin-lag products (rows' correlation)", "uncertainty.py", "lag_products", "identify"),
     ("the feedback test", "validation.py", "feedback_strength", "identify"),
     ("step 7, theta_S (8 starts)", "identify.py", "_fit_spatial", "identify"),
