@@ -2,7 +2,7 @@
 
     python benches/unseen_geometry.py --n-seeds 10 --jobs 2 [--first-seed 20] [--cases no_change gain_x1.5] \
         [--cache .cache/unseen_geometry] [--local-radius 5 6 7] [--machine wide-zone] [--priors none] \
-        [--noise-prior] [--zero-mean-knots] [--covariate-taper 2 3] [--rho 0] [--share-prefilter arx]
+        [--noise-prior] [--zero-mean-knots] [--covariate-taper 2 3] [--rho 0] [--share-prefilter refit]
 
 466 bins of 15 mm, 91 zones of 78 mm, the sheet 1.5 % narrower at the scanner (benches/alignment_real_machine.py's
 plant: Example 1's gain, divergence, attenuation and pole with a 180 mm width), the reference condition's noise
@@ -132,9 +132,9 @@ def main(argv=None) -> int:
     ap.add_argument("--zero-mean-knots", action="store_true",
                     help="WindowIdentifier(shape_prior='none'), the knots' zero-mean prior of 0.7 and before (its own "
                          "cache folder; with --noise-prior, 0.6's identification)")
-    ap.add_argument("--share-prefilter", choices=("refit", "arx"), default="refit",
-                    help="WindowIdentifier(share_prefilter=); 'arx' is the identification of 0.10 and before, which "
-                         "reads the caches made then (its own cache folder)")
+    ap.add_argument("--share-prefilter", choices=("arx", "refit"), default="arx",
+                    help="WindowIdentifier(share_prefilter=) of the identification (another than the default gets "
+                         "its own cache folder)")
     ap.add_argument("--local-radius", type=float, nargs="+", default=[], metavar="BINS",
                     help="also score the default with each of these fixed spatial radii")
     ap.add_argument("--covariate-taper", type=float, nargs=2, action="append", default=[], metavar=("START", "END"),
@@ -149,11 +149,11 @@ def main(argv=None) -> int:
                            + ("_noise-prior" if args.noise_prior else "")
                            + ("_zero-mean" if args.zero_mean_knots else "")
                            + ("" if args.rho is None else f"_rho-{args.rho:g}")
-                           + ("" if args.share_prefilter == "refit" else "_arx"))
+                           + ("" if args.share_prefilter == "arx" else f"_share-{args.share_prefilter}"))
     opts = {**({} if args.priors == "window" else {"priors": args.priors}),
             **({"noise_prior": True} if args.noise_prior else {}),
             **({"shape_prior": "none"} if args.zero_mean_knots else {}),
-            **({"share_prefilter": "arx"} if args.share_prefilter == "arx" else {})} or None
+            **({} if args.share_prefilter == "arx" else {"share_prefilter": args.share_prefilter})} or None
     jobs = [(s, args.cases, cache, variants, args.machine, opts, args.rho) for s in seeds]
     with mp.get_context("forkserver").Pool(args.jobs) as pool:
         res = [r for rs in pool.map(one, jobs, chunksize=1) for r in rs]

@@ -1,5 +1,7 @@
 """Identification (SPEC section 2): recovery of the plant in open and closed loop, the loss, the backends, errors."""
 
+import dataclasses
+
 import cdmpm
 import numpy as np
 import pytest
@@ -124,17 +126,23 @@ def test_the_share_prefilter_is_the_pooled_ar_fit_of_the_output_less_the_first_o
     assert _share_prefilter(y, v, h, f, d, 0, times) is None
 
 
-def test_the_share_prefilter_moves_the_first_lag_share_only(proc, closed_loop):
-    """Nothing but the first-lag share (and its variance) reads the filter it is fitted through; both filters
-    read about 1 at the right delay in closed loop."""
+def test_the_refitted_share_prefilter_moves_the_first_lag_share_only_and_reads_the_delay(proc, closed_loop):
+    """Nothing but the first-lag share (and its variance) reads the filter it is fitted through; through the
+    refitted filter, corrected for what it absorbs, the share reads about 1 at the right delay in closed loop
+    (within its interval) and about 0 when the process's delay is one scan longer, as through the ARX filter."""
     data = closed_loop[5]
-    refit, arx = run(proc, data), run(proc, data, share_prefilter="arx")
+    refit, arx = run(proc, data, share_prefilter="refit"), run(proc, data)
     for name in ("a", "b", "c", "c_als", "residuals"):
         np.testing.assert_array_equal(getattr(refit, name), getattr(arx, name), err_msg=name)
     assert refit.f == arx.f and refit.spatial == arx.spatial
     assert refit.first_lag_share != arx.first_lag_share
     for res in (refit, arx):
-        assert abs(res.first_lag_share - 1.0) < 4 * res.first_lag_share_se
+        assert abs(res.first_lag_share - 1.0) < 3 * res.first_lag_share_se
+    late = dataclasses.replace(proc, delay=proc.delay + 1)
+    for seed in range(2):
+        sim = cdmpm.simulate(late, 400, warmup=200, seed=seed)
+        res = run(proc, sim, share_prefilter="refit")
+        assert abs(res.first_lag_share) < 0.3 and 1.0 - res.first_lag_share > 5 * res.first_lag_share_se
 
 
 def test_rust_and_numpy_backends_agree(proc, closed_loop):

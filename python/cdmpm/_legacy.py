@@ -148,7 +148,7 @@ def upgrade_v8(doc: dict) -> dict:
 def upgrade_v9(doc: dict) -> dict:
     """The document of format 10 for one of format 9 (or earlier, upgraded): its windows' first-lag share was
     fitted through the ARX fit's noise filter (``WindowIdentifier(share_prefilter="arx")``), which the loaded
-    monitor keeps."""
+    monitor keeps whatever the default becomes."""
     doc = copy.deepcopy(doc)
     doc["identifier"]["params"].setdefault("share_prefilter", "arx")
     return doc

@@ -38,7 +38,7 @@ __all__ = ["identify", "IdentificationResult", "Diagnostics", "Regularization", 
 # Bounds of the temporal pole in step 5 (SPEC: 0 < f < 1).
 _F_MIN, _F_MAX = 1e-4, 0.9999
 #: The noise filters ``identify(share_prefilter=)`` fits the first-lag share through.
-SHARE_PREFILTERS = ("refit", "arx")
+SHARE_PREFILTERS = ("arx", "refit")
 # A window is flagged as poorly excited when the input explains no more of the output than fitting the
 # temporal and spatial parameters to pure noise would (excitation < 1, see Diagnostics).
 _MIN_EXCITATION = 1.0
@@ -183,8 +183,7 @@ class IdentificationResult:
     first_lag_share : float
         The response at the delay relative to the first-order model's, with the first lag free, at the window's
         fitted pole (``diagnostics.f_window``; :func:`cdmpm.uncertainty.first_lag_share`): about 1 when the delay
-        is right, and well below it (about 0.2 with ``share_prefilter="refit"``, 0 with ``"arx"``) when the
-        process's delay is one scan longer than ``delay``.
+        is right, about 0 when the process's delay is one scan longer than ``delay``.
     """
 
     spatial: SpatialParams
@@ -429,7 +428,7 @@ def identify(
     pole_jackknife: bool | None = None,
     alignment: bool = False,
     alignment_history=None,
-    share_prefilter: str = "refit",
+    share_prefilter: str = "arx",
 ) -> IdentificationResult:
     """Identify the CD process from one window of (closed-loop) data.
 
@@ -507,14 +506,17 @@ def identify(
         ``(a, b)`` and the priors of this window held, its bins and its operating point (with ``detrend=True``,
         the means of the whole span). Its standard error falls as ``1 / sqrt(scans)``, while every other estimate
         stays the window's (``WindowIdentifier(alignment_window=)``).
-    share_prefilter : {"refit", "arx"}
-        The noise filter through which ``first_lag_share`` is fitted. ``"refit"`` (default): an AR model of order
-        ``na`` fitted to the output less the first-order model's response, ``y - h / (1 - f q^-1) G(c_als)
-        u(t - d)`` (pooled over the bins, at the fit's usable times); ``"arx"``: the ARX model's ``A`` of the
-        alternating fit. ``A`` of the ARX fit is estimated beside the 51 lags of a regularised ``B``, so a change
-        of the noise spectrum moves its error, and through it the share: measured on the condition grid's
-        noise change, the share moved by -0.8 training spreads with ``"arx"`` and by 0.0 with ``"refit"``, whose
-        spread over normal windows is also smaller (docs/monitoring.md, "0.11"). Nothing else reads this filter.
+    share_prefilter : {"arx", "refit"}
+        The noise filter through which ``first_lag_share`` is fitted. ``"arx"`` (default): the ARX model's ``A``
+        of the alternating fit. ``"refit"``: an AR model of order ``na`` fitted to the output less the
+        first-order model's response, ``y - h / (1 - f q^-1) G(c_als) u(t - d)`` (pooled over the bins, at the
+        fit's usable times), with the share corrected for the part of the first lag that this filter absorbs
+        (measured on the window: ``_refit_first_lag_share``). ``A`` of the ARX fit is estimated beside the 51
+        lags of a regularised ``B``, so a change of the noise spectrum moves its error, and through it the share:
+        on the condition grid's noise change at rho = 0.6 (4 seeds) the share moved by -0.93 of its spread over
+        normal windows through ``"arx"`` and by +0.08 through ``"refit"``, with the same spread and standard
+        error (docs/monitoring.md, "The first-lag share through a refitted filter"). It costs two AR fits a
+        window (about 10 ms at the paper's size, in NumPy). Nothing else reads this filter.
 
     Returns
     -------
@@ -586,12 +588,13 @@ def identify(
     products = uncertainty.lag_products(e_full, v_full)
     covariance["row_correlation"] = uncertainty.row_correlation_factor(e_full, v_full, products=products)
     covariance["h_f"] = covariance["h_f"] * covariance["row_correlation"]
-    lag_sums = step5["lag_sums"]
+    refitted = None
     if share_prefilter == "refit":
-        a_share = _share_prefilter(y_n[:, bins], v_full, h, f, delay, na, np.asarray(win.usable_times))
-        if a_share is not None:
-            lag_sums = win.temporal_lag_sums(a_share, c_als, f)
-    first_lag, first_lag_var = uncertainty.first_lag_share(lag_sums, int(win.n_rows))
+        refitted = _refit_first_lag_share(win, y_n[:, bins], v_full, h, f, delay, na, c_als)
+    if refitted is None:
+        first_lag, first_lag_var = uncertainty.first_lag_share(step5["lag_sums"], int(win.n_rows))
+    else:
+        first_lag, first_lag_var = refitted
     covariance["first_lag_share"] = first_lag_var * covariance["row_correlation"]
     covariance["c_given_temporal"] = covariance["c_given_temporal"] * covariance["row_correlation"]
     step6 = h / (1.0 - f) * gain_units  # from the normalised c_als to c
@@ -796,6 +799,61 @@ def _share_prefilter(y, v, h: float, f: float, delay: int, na: int, times: np.nd
         return -np.linalg.solve(M, rhs)
     except np.linalg.LinAlgError:
         return None
+
+
+# The first lag's change (in shares) by which the refitted share's absorption is measured, and the least
+# absorption factor it accepts (below it the ARX filter's share is used).
+_SHARE_PROBE, _MIN_SHARE_RESPONSE = 0.2, 0.1
+
+
+def _refit_first_lag_share(win, y, v, h: float, f: float, delay: int, na: int, c_als):
+    """``(share, variance)`` of the first-lag share through the refitted noise filter (``share_prefilter="refit"``),
+    corrected for what the filter absorbs; None where the filter or the correction is undetermined.
+
+    The filter is fitted to the output less the first-order response, so it also absorbs part of whatever first
+    lag the data hold: through it the share reads ``1 + k (share - 1)`` with ``k`` about 0.6-0.8 in closed loop
+    (measured: 0.61 at rho = 0.6), and the least-squares variance at the filter overstates its spread by ``1 / k``.
+    ``k`` is measured on the window itself: the share's response to a first lag of ``_SHARE_PROBE`` added to
+    ``y`` (``y + 0.2 alpha v(t - d)``: a refit of the filter; the sums through the new filter follow from the
+    window's by linearity, no new window). The share returned is ``1 + (share - 1) / k``, with the variance at the
+    filter, which then matches the spread of normal windows as the ARX filter's does."""
+    times = np.asarray(win.usable_times)
+    a = _share_prefilter(y, v, h, f, delay, na, times)
+    if a is None:
+        return None
+    sums = win.temporal_lag_sums(a, c_als, f)
+    fit = _first_lag_fit(sums)
+    if fit is None:
+        return None
+    alpha, share = fit
+    shifted = np.zeros_like(y)
+    shifted[delay:] = v[:-delay]
+    a_probe = _share_prefilter(y + _SHARE_PROBE * alpha * shifted, v, h, f, delay, na, times)
+    if a_probe is None:
+        return None
+    P, Q, Ps, Qxs, Qss, syt = win.temporal_lag_sums(a_probe, c_als, f)
+    # (the probe's data are y + e v_d: through a filter A their sums gain e A v_d = e s on the target side)
+    e = _SHARE_PROBE * alpha
+    probe = _first_lag_fit((P + e * Qxs, Q, Ps + e * Qss, Qxs, Qss, syt))
+    if probe is None:
+        return None
+    k = (probe[1] - share) / _SHARE_PROBE
+    if not (np.isfinite(k) and k >= _MIN_SHARE_RESPONSE):
+        return None
+    _, variance = uncertainty.first_lag_share(sums, int(win.n_rows))
+    return 1.0 + (share - 1.0) / k, variance
+
+
+def _first_lag_fit(sums):
+    """``(alpha, share)`` of the first-lag fit from its sums (None if singular or alpha is 0)."""
+    P, Q, Ps, Qxs, Qss, _ = (float(x) for x in sums)
+    try:
+        alpha, gamma = np.linalg.solve([[Q, Qxs], [Qxs, Qss]], [P, Ps])
+    except np.linalg.LinAlgError:
+        return None
+    if not (np.isfinite(alpha) and alpha != 0.0):
+        return None
+    return float(alpha), float(1.0 + gamma / alpha)
 
 
 def _jackknife_pole(y, u, f: float, kw: dict) -> tuple:

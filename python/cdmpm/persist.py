@@ -43,9 +43,9 @@ FORMAT_VERSION = 10
 # none (cdmpm._legacy.upgrade_v8). Since 0.10 the spatial part has standard errors too (its summary's, given the
 # temporal model) and pools under "auto" when fitted; a saved monitor keeps the calibration it was fitted with,
 # and windows saved before then have none (WindowEstimate.knot_sums_cov NaN), so the format is unchanged.
-# Version 10: the first-lag share is fitted through an AR model refitted to the output less the first-order
-# response (WindowIdentifier(share_prefilter="refit")); earlier versions load with the ARX fit's filter, "arx"
-# (cdmpm._legacy.upgrade_v9).
+# Version 10: the identifier saves the noise filter its windows' first-lag share is fitted through
+# (WindowIdentifier(share_prefilter=)); earlier versions load with the ARX fit's filter they used, "arx"
+# (cdmpm._legacy.upgrade_v9), so that a later default cannot change how they score.
 _READS = (1, 2, 3, 4, 5, 6, 7, 8, 9, FORMAT_VERSION)
 
 

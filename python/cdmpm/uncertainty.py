@@ -90,9 +90,9 @@ def first_lag_share(sums, n_rows: int) -> tuple:
     ``(alpha + gamma, alpha f, alpha f^2, ...)``. The share is ``(alpha + gamma) / alpha``: 1 for a first-order
     response with the nominal delay, 0 when the true delay is one scan longer (the response then starts a lag
     later). It is an output-error estimate with a noise filter ``A`` as the prefilter, so a change of the noise
-    model alone does not move it as it moves the nonparametric ``B / A``; :func:`cdmpm.identify` fits ``A`` to
-    the output less the first-order response (``share_prefilter="refit"``), which takes out the rest of that
-    move (docs/monitoring.md, "0.11").
+    model alone does not move it as it moves the nonparametric ``B / A``; with ``A`` refitted to the output less
+    the first-order response (:func:`cdmpm.identify`'s ``share_prefilter="refit"``) it moves less still
+    (docs/monitoring.md).
 
     ``sums`` = ``(P, Q, Ps, Qxs, Qss, syt)`` of the core's ``Window.temporal_lag_sums``; ``n_rows`` the fit's
     pooled rows. The variance is ``J s2 M^-1 J'`` (``M`` the 2 x 2 normal matrix, ``s2 = sse / (n_rows - 2)``,
