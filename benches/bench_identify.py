@@ -60,8 +60,6 @@ STAGES = (
     ("step 5, the pole's fit, profile and first-lag sums (one core call)", "", "temporal_step", "_fit_window"),
     ("residuals and the input mapped to the bins", "identify.py", "_residuals_and_mapped_input", "identify"),
     ("posterior covariances", "identify.py", "_covariances", "identify"),
-    ("the first-lag share's noise filter, refitted (NumPy)", "identify.py", "_share_prefilter", "identify"),
-    ("the first-lag sums through it (one core call)", "", "temporal_lag_sums", "identify"),
     ("the residuals' bin-lag products (rows' correlation)", "uncertainty.py", "lag_products", "identify"),
     ("the feedback test", "validation.py", "feedback_strength", "identify"),
     ("step 7, theta_S (8 starts)", "identify.py", "_fit_spatial", "identify"),
@@ -102,6 +100,16 @@ def stages(proc, data, repeat: int) -> None:
         print(f"  {label:72s} {t * 1e3:6.2f} ms  {t / total:6.1%}")
     print(f"  {'the rest (Python glue, the pole and gain arithmetic)':72s} {(total - shown) * 1e3:6.2f} ms  "
           f"{(total - shown) / total:6.1%}")
+    # The option share_prefilter="refit" (two AR fits in NumPy and two core calls): interleaved calls, one run.
+    times: dict = {"arx": [], "refit": []}
+    for _ in range(repeat):
+        for name in times:
+            t0 = time.perf_counter()
+            cdmpm.identify(data.y, data.u, share_prefilter=name, **kw)
+            times[name].append(time.perf_counter() - t0)
+    arx, refit = (statistics.median(times[k]) for k in ("arx", "refit"))
+    print(f"  share_prefilter='refit' (not the default): {refit * 1e3:.2f} ms a window against {arx * 1e3:.2f} ms, "
+          f"{(refit - arx) * 1e3:+.2f} ms ({refit / arx:.2f}x; {repeat} interleaved calls each, no profiler)")
 
 
 def threads(quick: bool) -> None:
