@@ -143,6 +143,12 @@ def test_the_refitted_share_prefilter_moves_the_first_lag_share_only_and_reads_t
         sim = cdmpm.simulate(late, 400, warmup=200, seed=seed)
         res = run(proc, sim, share_prefilter="refit")
         assert abs(res.first_lag_share) < 0.3 and 1.0 - res.first_lag_share > 5 * res.first_lag_share_se
+    # Dead bins and missing scans: the filter is fitted on the rows the other fits use.
+    y = data.y.copy()
+    y[:, :5], y[100:103], y[250, 40] = np.nan, np.nan, np.nan
+    res = identify(y, data.u, centres=proc.centres, bin_width=proc.bin_width, delay=proc.delay,
+                   share_prefilter="refit")
+    assert abs(res.first_lag_share - 1.0) < 3 * res.first_lag_share_se
 
 
 def test_rust_and_numpy_backends_agree(proc, closed_loop):
