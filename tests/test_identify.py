@@ -107,23 +107,35 @@ def test_diagnostics_report_the_tuning_and_the_solver(proc, closed_loop):
     # (A singular system and its fall-back are checked on the solver itself in test_core_smoke.py.)
 
 
-def test_the_share_prefilter_is_the_pooled_ar_fit_of_the_output_less_the_first_order_response():
-    """The normal equations from the scans' lagged dot products equal the least squares on the stacked
-    regressor, at rows with a gap (missing scans); a singular problem gives None (the ARX filter is then used)."""
+@pytest.mark.parametrize("backend", ["rust", "numpy"])
+def test_the_share_prefilter_is_the_pooled_ar_fit_of_the_output_less_the_first_order_response(backend):
+    """The normal equations from the scans' lagged dot products (the core's, and the NumPy oracle's) equal the
+    least squares on the stacked regressor, at rows with a gap (a missing scan, NaN, reads as 0); a singular
+    problem gives None (the ARX filter is then used); bad input is refused naming the argument."""
     from cdmpm.identify import _share_prefilter
     from scipy import signal
 
     rng = np.random.default_rng(3)
     y, v = rng.normal(size=(150, 7)), rng.normal(size=(150, 7))
+    y[75] = np.nan
     h, f, d, na = 0.3, 0.8, 2, 5
     times = np.r_[12:70, 81:150]
-    r = y.copy()
+    r = np.nan_to_num(y)
     r[d:] -= signal.lfilter([h], [1.0, -f], v[:-d], axis=0)
     X = np.stack([r[times - k] for k in range(1, na + 1)], axis=-1).reshape(-1, na)
     want = -np.linalg.lstsq(X, r[times].reshape(-1), rcond=None)[0]
-    np.testing.assert_allclose(_share_prefilter(y, v, h, f, d, na, times), want, rtol=1e-10, atol=1e-12)
-    assert _share_prefilter(np.zeros_like(y), np.zeros_like(v), h, f, d, na, times) is None
-    assert _share_prefilter(y, v, h, f, d, 0, times) is None
+    np.testing.assert_allclose(_share_prefilter(backend, y, v, h, f, d, na, times), want, rtol=1e-10, atol=1e-12)
+    assert _share_prefilter(backend, np.zeros_like(y), np.zeros_like(v), h, f, d, na, times) is None
+    assert _share_prefilter(backend, y, v, h, f, d, 0, times) is None
+    if backend == "rust":
+        from cdmpm import _core
+
+        with pytest.raises(ValueError, match="times"):
+            _core.share_prefilter(y, v, h, f, d, na, np.array([3]))
+        with pytest.raises(ValueError, match="v"):
+            _core.share_prefilter(y, v[:, :3], h, f, d, na, times)
+        with pytest.raises(ValueError, match="delay"):
+            _core.share_prefilter(y, v, h, f, 0, na, times)
 
 
 def test_the_refitted_share_prefilter_moves_the_first_lag_share_only_and_reads_the_delay(proc, closed_loop):
@@ -180,6 +192,11 @@ def test_rust_and_numpy_backends_agree(proc, closed_loop):
     np.testing.assert_allclose(rust.a_se, ref.a_se, rtol=1e-6)
     np.testing.assert_allclose(rust.c_se, ref.c_se, rtol=1e-5)
     assert rust.f_se == pytest.approx(ref.f_se, rel=1e-4)
+    # The first-lag share through the refitted filter (its AR fit in the core, and the oracle's): the inputs
+    # already differ by the knots' 1e-6, and the correction 1 / k (about 1.6) amplifies that.
+    rust, ref = (run(proc, data, backend=b, share_prefilter="refit", **kw) for b in ("rust", "numpy"))
+    assert rust.first_lag_share == pytest.approx(ref.first_lag_share, abs=2e-6)
+    assert rust.first_lag_share_se == pytest.approx(ref.first_lag_share_se, rel=1e-5)
 
 
 def test_results_are_bit_identical_on_identical_input(proc, closed_loop):

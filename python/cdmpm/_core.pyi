@@ -12,8 +12,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 __all__ = ["BandedQP", "Basis", "CsrMatrix", "Window", "solve_regularised", "fit_spatial", "fit_spatial_whitened",
-           "lfilter", "lag_products", "cross_sums", "neg_log_marginal_likelihood", "tune_kernel_priors",
-           "prepare_window", "column_stats", "mapping_products", "mapping_loss", "mapping_normal"]
+           "lfilter", "lag_products", "share_prefilter", "cross_sums", "neg_log_marginal_likelihood",
+           "tune_kernel_priors", "prepare_window", "column_stats", "mapping_products", "mapping_loss", "mapping_normal"]
 
 _F = NDArray[np.float64]
 _I = NDArray[np.int64]
@@ -299,6 +299,11 @@ def column_stats(x: _F, columns: NDArray[np.bool_] | None = None) -> tuple[_F, _
 def lag_products(e: _F, v: _F, max_lag: int) -> _F:
     """``sum_i (sum_t e[t, i] e[t, i+s]) (sum_t v[t, i] v[t, i+s])`` for the bin lags ``s = 0 .. min(max_lag,
     m - 1)`` of ``e``, ``v`` (T, m) of one shape (empty without a scan or a bin)."""
+
+def share_prefilter(y: _F, v: _F, h: float, f: float, delay: int, na: int, times: _I) -> _F | None:
+    """The AR(``na``) coefficients of ``y - h / (1 - f q^-1) v(t - delay)`` (``y``, ``v``: (T, m), NaN in ``y``
+    as 0), least squares pooled over the bins at the scans ``times``; None if ``na`` is 0, ``times`` is empty or
+    the normal matrix is singular."""
 
 def cross_sums(e: _F, v: _F, max_shift: int) -> _F:
     """``sum_{t, i} e[t, i] v[t + k, i]`` for the scan lags ``k = 1 .. max_shift`` of ``e``, ``v`` (T, m)."""

@@ -590,7 +590,7 @@ def identify(
     covariance["h_f"] = covariance["h_f"] * covariance["row_correlation"]
     refitted = None
     if share_prefilter == "refit":
-        refitted = _refit_first_lag_share(win, y_n[:, bins], v_full, h, f, delay, na, c_als)
+        refitted = _refit_first_lag_share(backend, win, y_n[:, bins], v_full, h, f, delay, na, c_als)
     if refitted is None:
         first_lag, first_lag_var = uncertainty.first_lag_share(step5["lag_sums"], int(win.n_rows))
     else:
@@ -768,37 +768,19 @@ def _residuals_and_mapped_input(win, a, b, c_als, u, centres, bins, backend) -> 
     return e, v
 
 
-def _share_prefilter(y, v, h: float, f: float, delay: int, na: int, times: np.ndarray):
+def _share_prefilter(backend, y, v, h: float, f: float, delay: int, na: int, times: np.ndarray):
     """The AR(``na``) coefficients ``a`` (``A = 1 + a_1 q^-1 + ...``) of the output less the first-order model's
     response, ``r = y - h / (1 - f q^-1) v(t - delay)`` (``y``, ``v``: the window's bins and its mapped input, in
     its units), by least squares pooled over the bins at the rows ``times`` (whose ``na`` lags are valid scans);
-    None if the normal matrix is singular or ``na`` is 0.
+    None if the normal matrix is singular or ``na`` is 0. One core call (the NumPy oracle:
+    ``reference.share_prefilter``), from the scans' lagged dot products, ``O(na n_scans n_bins)``."""
+    if backend == "numpy":
+        return reference.share_prefilter(y, v, h, f, delay, na, times)
+    from . import _core
 
-    The normal equations need the scans' lagged dot products only, ``P_l(s) = r(s) . r(s + l)`` for
-    ``l = 0..na``: ``O(na n_scans n_bins)``, not the ``(rows x bins) x na`` regressor."""
-    if na == 0 or times.size == 0:
-        return None
-    # (time along the last axis: the filter and the dot products then run over contiguous memory)
-    r = np.nan_to_num(y).T.copy()
-    r[:, delay:] -= signal.lfilter([h], [1.0, -f], v.T[:, :-delay], axis=-1)
-    # (the response before the window is unknown: its transient f^t enters the first rows only)
-    n = r.shape[1]
-    lagged = np.zeros((na + 1, n))
-    for lag in range(na + 1):
-        lagged[lag, : n - lag] = np.einsum("it,it->t", r[:, : n - lag], r[:, lag:])  # (m n per lag)
-    # S[l, k] = sum over the rows t of P_l(t - k): the normal matrix M[j, k] = S[k - j, k] (j <= k), the
-    # right-hand side S[k, k].
-    rows = np.zeros((n, na + 1))
-    for k in range(na + 1):
-        np.add.at(rows[:, k], times - k, 1.0)
-    S = lagged @ rows
-    jj, kk = np.meshgrid(np.arange(1, na + 1), np.arange(1, na + 1), indexing="ij")
-    M = S[np.abs(kk - jj), np.maximum(jj, kk)]
-    rhs = S[np.arange(1, na + 1), np.arange(1, na + 1)]
-    try:
-        return -np.linalg.solve(M, rhs)
-    except np.linalg.LinAlgError:
-        return None
+    out = _core.share_prefilter(np.ascontiguousarray(y, dtype=float), np.ascontiguousarray(v, dtype=float),
+                                float(h), float(f), int(delay), int(na), np.asarray(times, dtype=np.int64))
+    return None if out is None else np.asarray(out)
 
 
 # The first lag's change (in shares) by which the refitted share's absorption is measured, and the least
@@ -806,7 +788,7 @@ def _share_prefilter(y, v, h: float, f: float, delay: int, na: int, times: np.nd
 _SHARE_PROBE, _MIN_SHARE_RESPONSE = 0.2, 0.1
 
 
-def _refit_first_lag_share(win, y, v, h: float, f: float, delay: int, na: int, c_als):
+def _refit_first_lag_share(backend, win, y, v, h: float, f: float, delay: int, na: int, c_als):
     """``(share, variance)`` of the first-lag share through the refitted noise filter (``share_prefilter="refit"``),
     corrected for what the filter absorbs; None where the filter or the correction is undetermined.
 
@@ -818,7 +800,7 @@ def _refit_first_lag_share(win, y, v, h: float, f: float, delay: int, na: int, c
     window's by linearity, no new window). The share returned is ``1 + (share - 1) / k``, with the variance at the
     filter, which then matches the spread of normal windows as the ARX filter's does."""
     times = np.asarray(win.usable_times)
-    a = _share_prefilter(y, v, h, f, delay, na, times)
+    a = _share_prefilter(backend, y, v, h, f, delay, na, times)
     if a is None:
         return None
     sums = win.temporal_lag_sums(a, c_als, f)
@@ -828,7 +810,7 @@ def _refit_first_lag_share(win, y, v, h: float, f: float, delay: int, na: int, c
     alpha, share = fit
     shifted = np.zeros_like(y)
     shifted[delay:] = v[:-delay]
-    a_probe = _share_prefilter(y + _SHARE_PROBE * alpha * shifted, v, h, f, delay, na, times)
+    a_probe = _share_prefilter(backend, y + _SHARE_PROBE * alpha * shifted, v, h, f, delay, na, times)
     if a_probe is None:
         return None
     P, Q, Ps, Qxs, Qss, syt = win.temporal_lag_sums(a_probe, c_als, f)

@@ -79,6 +79,36 @@ def lag_products(e: np.ndarray, v: np.ndarray, max_lag: int = 10) -> np.ndarray:
                      for s in range(0, min(max_lag, m - 1) + 1)])
 
 
+def share_prefilter(y: np.ndarray, v: np.ndarray, h: float, f: float, delay: int, na: int, times: np.ndarray):
+    """The oracle of the core's ``share_prefilter``: the AR(``na``) coefficients of ``y - h / (1 - f q^-1)
+    v(t - delay)`` (NaN in ``y`` as 0), least squares pooled over the bins at the scans ``times``, from the scans'
+    lagged dot products; None if ``na`` is 0, ``times`` is empty or the normal matrix is singular."""
+    if na == 0 or times.size == 0:
+        return None
+    # (time along the last axis: the filter and the dot products then run over contiguous memory)
+    r = np.nan_to_num(y).T.copy()
+    r[:, delay:] -= signal.lfilter([h], [1.0, -f], v.T[:, :-delay], axis=-1)
+    # (the response before the window is unknown: its transient f^t enters the first rows only)
+    n = r.shape[1]
+    lagged = np.zeros((na + 1, n))
+    for lag in range(na + 1):
+        lagged[lag, : n - lag] = np.einsum("it,it->t", r[:, : n - lag], r[:, lag:])  # (m n per lag)
+    # S[l, k] = sum over the rows t of P_l(t - k): the normal matrix M[j, k] = S[k - j, k] (j <= k), the
+    # right-hand side S[k, k].
+    rows = np.zeros((n, na + 1))
+    for k in range(na + 1):
+        np.add.at(rows[:, k], times - k, 1.0)
+    S = lagged @ rows
+    jj, kk = np.meshgrid(np.arange(1, na + 1), np.arange(1, na + 1), indexing="ij")
+    M = S[np.abs(kk - jj), np.maximum(jj, kk)]
+    rhs = S[np.arange(1, na + 1), np.arange(1, na + 1)]
+    try:
+        a = -np.linalg.solve(M, rhs)
+    except np.linalg.LinAlgError:
+        return None
+    return a if np.isfinite(a).all() else None
+
+
 def cross_sums(e: np.ndarray, v: np.ndarray, max_shift: int) -> np.ndarray:
     """The oracle of the core's ``cross_sums``: ``sum e[t] v[t + k]`` for ``k = 1 .. max_shift``."""
     return np.array([float(np.sum(e[:-k] * v[k:])) if k < e.shape[0] else 0.0 for k in range(1, max_shift + 1)])

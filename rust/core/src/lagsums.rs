@@ -1,9 +1,11 @@
 //! Sums over a window's residuals `e` and input mapped to the bins `v`, both row-major `(T, m)` (scans by bins):
 //! the bins' lag products that the rows' correlation factor and the feedback test's null sigma use, and the
-//! feedback test's sums of residuals against the later input. Each is one pass over the data, the bins in the
+//! feedback test's sums of residuals against the later input, and the AR prefilter of the first-lag share
+//! (`share_prefilter`, from the scans' lagged dot products). Each is one pass over the data, the bins in the
 //! inner loop (so it vectorises), with per-lag partial sums reduced in a fixed order.
 
-use crate::error::{check_shape, Result};
+use crate::error::{check_finite, check_shape, CoreError, Result};
+use crate::kernels::dots;
 
 /// Bins per block of `cross_sums`' lanes: the shifts' partial sums of a block stay in L1 while the scans pass.
 const BLOCK: usize = 256;
@@ -83,6 +85,133 @@ pub fn cross_sums(
     Ok(out)
 }
 
+/// The AR(`na`) coefficients `a` (`A = 1 + a_1 q^-1 + ...`) of `r = y - h / (1 - f q^-1) v(t - delay)` by
+/// least squares pooled over the bins at the scans `times` (each with its `na` lags inside the window): the
+/// share prefilter of `identify(share_prefilter="refit")`. `y` and `v` are row-major `(t_len, m)`; NaN in `y`
+/// reads as 0 (a missing scan), `v` must be finite. The filter runs from zero state at `t = delay`.
+///
+/// The normal equations need only the scans' lagged dot products `P_l(s) = r(s) . r(s + l)`, `l = 0..=na`
+/// (`O(na t_len m)`): `M[j, k] = sum_t P_|k-j|(t - max(j, k))`, `rhs[k] = sum_t P_k(t - k)`, `a = -M^-1 rhs`,
+/// solved by Gaussian elimination with partial pivoting. `None` when `na` is 0, `times` is empty, or a pivot
+/// is exactly zero (numpy's `LinAlgError`) or the solution is not finite.
+#[allow(clippy::too_many_arguments)]
+pub fn share_prefilter(
+    y: &[f64],
+    v: &[f64],
+    t_len: usize,
+    m: usize,
+    h: f64,
+    f: f64,
+    delay: usize,
+    na: usize,
+    times: &[usize],
+) -> Result<Option<Vec<f64>>> {
+    check_shape("y", y.len(), t_len, m)?;
+    check_shape("v", v.len(), t_len, m)?;
+    check_finite("v", v, m)?;
+    check_finite("h", &[h], 1)?;
+    check_finite("f", &[f], 1)?;
+    if delay < 1 || delay >= t_len.max(1) {
+        return Err(CoreError::InvalidArgument {
+            name: "delay",
+            value: delay.to_string(),
+            reason: format!("must be in [1, {}) (the window's scans)", t_len.max(1)),
+        });
+    }
+    if let Some(&t) = times.iter().find(|&&t| t < na || t >= t_len) {
+        return Err(CoreError::InvalidArgument {
+            name: "times",
+            value: t.to_string(),
+            reason: format!("every time must be in [na, t_len) = [{na}, {t_len})"),
+        });
+    }
+    if na == 0 || times.is_empty() {
+        return Ok(None);
+    }
+    // r = y - z(t - delay), z(s) = h v(s) + f z(s - 1): row-major, the bins in the inner loop.
+    let mut r: Vec<f64> = y
+        .iter()
+        .map(|&x| if x.is_nan() { 0.0 } else { x })
+        .collect();
+    let mut z = vec![0.0; m];
+    for t in delay..t_len {
+        let vs = &v[(t - delay) * m..(t - delay + 1) * m];
+        let rt = &mut r[t * m..(t + 1) * m];
+        for ((zi, &vi), ri) in z.iter_mut().zip(vs).zip(rt.iter_mut()) {
+            *zi = h * vi + f * *zi;
+            *ri -= *zi;
+        }
+    }
+    // lagged[l][s] = r(s) . r(s + l): all lags of one scan per call (the kernel shares each load of r(s)).
+    let mut lagged = vec![0.0; (na + 1) * t_len];
+    let mut starts = Vec::with_capacity(na + 1);
+    let mut out = vec![0.0; na + 1];
+    for s in 0..t_len {
+        let lags = na.min(t_len - 1 - s) + 1;
+        starts.clear();
+        starts.extend((0..lags).map(|l| (s + l) * m));
+        dots(&r[s * m..(s + 1) * m], &r, &starts, &mut out[..lags], false);
+        for (l, &o) in out[..lags].iter().enumerate() {
+            lagged[l * t_len + s] = o;
+        }
+    }
+    // big[l][k] = sum_t lagged[l][t - k].
+    let np1 = na + 1;
+    let mut big = vec![0.0; np1 * np1];
+    for l in 0..np1 {
+        let row = &lagged[l * t_len..(l + 1) * t_len];
+        for k in 0..np1 {
+            big[l * np1 + k] = times.iter().map(|&t| row[t - k]).sum();
+        }
+    }
+    let mut mat = vec![0.0; na * na];
+    let mut rhs = vec![0.0; na];
+    for j in 1..=na {
+        for k in 1..=na {
+            mat[(j - 1) * na + k - 1] = big[j.abs_diff(k) * np1 + j.max(k)];
+        }
+        rhs[j - 1] = -big[j * np1 + j];
+    }
+    Ok(gauss_solve(&mut mat, &mut rhs, na).then_some(rhs))
+}
+
+/// Solve `mat x = rhs` in place (`rhs` becomes `x`) by Gaussian elimination with partial pivoting; false if a
+/// pivot is exactly zero or the solution is not finite.
+fn gauss_solve(mat: &mut [f64], rhs: &mut [f64], n: usize) -> bool {
+    for col in 0..n {
+        let piv = (col..n)
+            .max_by(|&a, &b| mat[a * n + col].abs().total_cmp(&mat[b * n + col].abs()))
+            .unwrap_or(col);
+        if mat[piv * n + col] == 0.0 {
+            return false;
+        }
+        if piv != col {
+            for k in 0..n {
+                mat.swap(col * n + k, piv * n + k);
+            }
+            rhs.swap(col, piv);
+        }
+        let d = mat[col * n + col];
+        for row in col + 1..n {
+            let factor = mat[row * n + col] / d;
+            if factor != 0.0 {
+                for k in col..n {
+                    mat[row * n + k] -= factor * mat[col * n + k];
+                }
+                rhs[row] -= factor * rhs[col];
+            }
+        }
+    }
+    for col in (0..n).rev() {
+        let mut acc = rhs[col];
+        for k in col + 1..n {
+            acc -= mat[col * n + k] * rhs[k];
+        }
+        rhs[col] = acc / mat[col * n + col];
+    }
+    rhs.iter().all(|x| x.is_finite())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -144,5 +273,152 @@ mod tests {
                 );
             }
         }
+    }
+
+    /// The output less the first-order response, and its AR(2) generator, on a window with a NaN scan.
+    fn ar_window(t_len: usize, m: usize) -> (Vec<f64>, Vec<f64>, Vec<f64>) {
+        let (h, f, delay) = (0.3, 0.7, 2);
+        // White input and innovations (xorshift; `data` above is periodic).
+        let mut state = 0x9E3779B97F4A7C15u64;
+        let mut white = |n: usize| -> Vec<f64> {
+            (0..n)
+                .map(|_| {
+                    state ^= state << 13;
+                    state ^= state >> 7;
+                    state ^= state << 17;
+                    (state >> 11) as f64 / (1u64 << 53) as f64 - 0.5
+                })
+                .collect()
+        };
+        let v = white(t_len * m);
+        let w = white(t_len * m);
+        // r(t) = w(t) - a1 r(t-1) - a2 r(t-2), a = (-0.5, 0.2)
+        let mut r = vec![0.0; t_len * m];
+        for t in 0..t_len {
+            for i in 0..m {
+                let mut x = w[t * m + i];
+                if t >= 1 {
+                    x += 0.5 * r[(t - 1) * m + i];
+                }
+                if t >= 2 {
+                    x -= 0.2 * r[(t - 2) * m + i];
+                }
+                r[t * m + i] = x;
+            }
+        }
+        let mut y = r.clone();
+        let mut z = vec![0.0; m];
+        for t in delay..t_len {
+            for i in 0..m {
+                z[i] = h * v[(t - delay) * m + i] + f * z[i];
+                y[t * m + i] += z[i];
+            }
+        }
+        (y, v, r)
+    }
+
+    #[test]
+    fn share_prefilter_solves_the_stacked_least_squares() {
+        let (t_len, m, na) = (60, 7, 3);
+        let (mut y, v, _) = ar_window(t_len, m);
+        // A missing scan: NaN in y reads as 0 (and the times skip it and its na successors).
+        for i in 0..m {
+            y[20 * m + i] = f64::NAN;
+        }
+        // r as the filter sees it: y (NaN as 0) less the response.
+        let (h, f, delay) = (0.3, 0.7, 2);
+        let mut rr: Vec<f64> = y
+            .iter()
+            .map(|&x| if x.is_nan() { 0.0 } else { x })
+            .collect();
+        let mut z = vec![0.0; m];
+        for t in delay..t_len {
+            for i in 0..m {
+                z[i] = h * v[(t - delay) * m + i] + f * z[i];
+                rr[t * m + i] -= z[i];
+            }
+        }
+        let times: Vec<usize> = (na..t_len)
+            .filter(|t| !(20..=20 + na).contains(t))
+            .collect();
+        let got = share_prefilter(&y, &v, t_len, m, h, f, delay, na, &times)
+            .unwrap() // ok: test
+            .unwrap(); // ok: test
+                       // The stacked regression: rows (t, i), target rr_i(t), regressors -rr_i(t - k).
+        let mut gram = vec![0.0; na * na];
+        let mut rhs = vec![0.0; na];
+        for &t in &times {
+            for i in 0..m {
+                for j in 1..=na {
+                    rhs[j - 1] -= rr[(t - j) * m + i] * rr[t * m + i];
+                    for k in 1..=na {
+                        gram[(j - 1) * na + k - 1] += rr[(t - j) * m + i] * rr[(t - k) * m + i];
+                    }
+                }
+            }
+        }
+        assert!(gauss_solve(&mut gram, &mut rhs, na));
+        for (g, w) in got.iter().zip(&rhs) {
+            assert!((g - w).abs() <= 1e-12, "{got:?} against {rhs:?}");
+        }
+    }
+
+    #[test]
+    fn share_prefilter_finds_the_generator_and_refuses_bad_input() {
+        let (t_len, m) = (400, 50);
+        let (y, v, _) = ar_window(t_len, m);
+        let times: Vec<usize> = (4..t_len).collect();
+        let a = share_prefilter(&y, &v, t_len, m, 0.3, 0.7, 2, 2, &times)
+            .unwrap() // ok: test
+            .unwrap(); // ok: test
+        assert!(
+            (a[0] + 0.5).abs() < 0.03 && (a[1] - 0.2).abs() < 0.03,
+            "{a:?}"
+        );
+        // Nothing left to fit (y is the response itself): singular, None.
+        let (h, f, delay) = (0.3, 0.7, 2);
+        let mut resp = vec![0.0; t_len * m];
+        let mut z = vec![0.0; m];
+        for t in delay..t_len {
+            for i in 0..m {
+                z[i] = h * v[(t - delay) * m + i] + f * z[i];
+                resp[t * m + i] = z[i];
+            }
+        }
+        let none = share_prefilter(&resp, &v, t_len, m, h, f, delay, 2, &times).unwrap(); // ok: test
+        assert!(none.is_none());
+        assert!(share_prefilter(&y, &v, t_len, m, h, f, delay, 0, &times)
+            .unwrap() // ok: test
+            .is_none());
+        let err = |r: Result<Option<Vec<f64>>>| format!("{}", r.unwrap_err()); // ok: test
+        assert!(err(share_prefilter(&y, &v, t_len, m, h, f, delay, 5, &[3])).contains("times"));
+        assert!(err(share_prefilter(&y, &v, t_len, m, h, f, 0, 2, &times)).contains("delay"));
+        assert!(err(share_prefilter(
+            &y,
+            &v[1..],
+            t_len,
+            m,
+            h,
+            f,
+            delay,
+            2,
+            &times
+        ))
+        .contains('v'));
+        let mut bad = v.clone();
+        bad[7] = f64::NAN;
+        assert!(err(share_prefilter(&y, &bad, t_len, m, h, f, delay, 2, &times)).contains('v'));
+        assert!(err(share_prefilter(
+            &y,
+            &v,
+            t_len,
+            m,
+            f64::NAN,
+            f,
+            delay,
+            2,
+            &times
+        ))
+        .contains('h'));
     }
 }

@@ -1185,6 +1185,33 @@ fn lag_products<'py>(
     Ok(out.into_pyarray(py))
 }
 
+/// The AR prefilter of the first-lag share (see `cdmpm_core::lagsums::share_prefilter`); None if singular.
+#[pyfunction]
+#[allow(clippy::too_many_arguments)]
+fn share_prefilter<'py>(
+    py: Python<'py>,
+    y: PyReadonlyArray2<'py, f64>,
+    v: PyReadonlyArray2<'py, f64>,
+    h: f64,
+    f: f64,
+    delay: usize,
+    na: usize,
+    times: PyReadonlyArray1<'py, i64>,
+) -> CoreResult<Option<Bound<'py, PyArray1<f64>>>> {
+    let ((yd, t, m), (vd, tv, mv)) = (slice2(&y), slice2(&v));
+    if (tv, mv) != (t, m) {
+        return Err(dim_err(
+            "v",
+            format!("({t}, {m}), as y"),
+            format!("({tv}, {mv})"),
+        ));
+    }
+    let times = indices("times", &times)?;
+    let out =
+        py.detach(|| core::lagsums::share_prefilter(&yd, &vd, t, m, h, f, delay, na, &times))?;
+    Ok(out.map(|a| a.into_pyarray(py)))
+}
+
 /// The residuals' sums against the later input (see `cdmpm_core::lagsums::cross_sums`).
 #[pyfunction]
 fn cross_sums<'py>(
@@ -1323,6 +1350,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(mapping_loss, m)?)?;
     m.add_function(wrap_pyfunction!(mapping_normal, m)?)?;
     m.add_function(wrap_pyfunction!(lag_products, m)?)?;
+    m.add_function(wrap_pyfunction!(share_prefilter, m)?)?;
     m.add_function(wrap_pyfunction!(cross_sums, m)?)?;
     m.add_function(wrap_pyfunction!(neg_log_marginal_likelihood, m)?)?;
     m.add_function(wrap_pyfunction!(tune_kernel_priors, m)?)?;
