@@ -100,7 +100,8 @@ def stages(proc, data, repeat: int) -> None:
         print(f"  {label:72s} {t * 1e3:6.2f} ms  {t / total:6.1%}")
     print(f"  {'the rest (Python glue, the pole and gain arithmetic)':72s} {(total - shown) * 1e3:6.2f} ms  "
           f"{(total - shown) / total:6.1%}")
-    # The option share_prefilter="refit" (two AR fits in NumPy and two core calls): interleaved calls, one run.
+    # The first-lag share's refitted filter (the default, share_prefilter="refit": two AR fits and two first-lag
+    # sums in the core) against the ARX fit's (0.10's): interleaved calls, one run.
     times: dict = {"arx": [], "refit": []}
     for _ in range(repeat):
         for name in times:
@@ -108,7 +109,7 @@ def stages(proc, data, repeat: int) -> None:
             cdmpm.identify(data.y, data.u, share_prefilter=name, **kw)
             times[name].append(time.perf_counter() - t0)
     arx, refit = (statistics.median(times[k]) for k in ("arx", "refit"))
-    print(f"  share_prefilter='refit' (not the default): {refit * 1e3:.2f} ms a window against {arx * 1e3:.2f} ms, "
+    print(f"  share_prefilter='refit' (default): {refit * 1e3:.2f} ms a window against {arx * 1e3:.2f} ms with 'arx', "
           f"{(refit - arx) * 1e3:+.2f} ms ({refit / arx:.2f}x; {repeat} interleaved calls each, no profiler)")
 
 

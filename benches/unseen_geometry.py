@@ -132,9 +132,9 @@ def main(argv=None) -> int:
     ap.add_argument("--zero-mean-knots", action="store_true",
                     help="WindowIdentifier(shape_prior='none'), the knots' zero-mean prior of 0.7 and before (its own "
                          "cache folder; with --noise-prior, 0.6's identification)")
-    ap.add_argument("--share-prefilter", choices=("arx", "refit"), default="arx",
-                    help="WindowIdentifier(share_prefilter=) of the identification (another than the default gets "
-                         "its own cache folder)")
+    ap.add_argument("--share-prefilter", choices=("refit", "arx"), default="refit",
+                    help="WindowIdentifier(share_prefilter=) of the identification (default 'refit'; its cache "
+                         "folder ends in _share-refit, and 'arx', 0.10's, reads the folders without the suffix)")
     ap.add_argument("--local-radius", type=float, nargs="+", default=[], metavar="BINS",
                     help="also score the default with each of these fixed spatial radii")
     ap.add_argument("--covariate-taper", type=float, nargs=2, action="append", default=[], metavar=("START", "END"),
@@ -153,7 +153,7 @@ def main(argv=None) -> int:
     opts = {**({} if args.priors == "window" else {"priors": args.priors}),
             **({"noise_prior": True} if args.noise_prior else {}),
             **({"shape_prior": "none"} if args.zero_mean_knots else {}),
-            **({} if args.share_prefilter == "arx" else {"share_prefilter": args.share_prefilter})} or None
+            "share_prefilter": args.share_prefilter}
     jobs = [(s, args.cases, cache, variants, args.machine, opts, args.rho) for s in seeds]
     with mp.get_context("forkserver").Pool(args.jobs) as pool:
         res = [r for rs in pool.map(one, jobs, chunksize=1) for r in rs]

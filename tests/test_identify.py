@@ -143,7 +143,7 @@ def test_the_refitted_share_prefilter_moves_the_first_lag_share_only_and_reads_t
     refitted filter, corrected for what it absorbs, the share reads about 1 at the right delay in closed loop
     (within its interval) and about 0 when the process's delay is one scan longer, as through the ARX filter."""
     data = closed_loop[5]
-    refit, arx = run(proc, data, share_prefilter="refit"), run(proc, data)
+    refit, arx = run(proc, data), run(proc, data, share_prefilter="arx")
     for name in ("a", "b", "c", "c_als", "residuals"):
         np.testing.assert_array_equal(getattr(refit, name), getattr(arx, name), err_msg=name)
     assert refit.f == arx.f and refit.spatial == arx.spatial

@@ -924,17 +924,16 @@ def test_the_monitor_fits_its_spatial_radius_and_a_format_5_file_keeps_the_zone_
 
 
 def test_the_share_prefilter_is_saved_and_a_format_9_file_keeps_the_arx_filter(example2, tmp_path):
-    """``WindowIdentifier(share_prefilter=)`` is saved and loaded; a file of format 9 or earlier names none and
-    loads with ``"arx"``, the filter its windows were identified with, and scores the same bits; a bad value is
-    refused, naming it."""
+    """``WindowIdentifier(share_prefilter=)`` is saved and loaded (default ``"refit"``); a file of format 9 or
+    earlier names none and loads with ``"arx"``, the filter its windows were identified with, and scores the same
+    bits as a monitor fitted with ``"arx"``; a bad value is refused, naming it."""
     scen, sim, mon, _ = example2
-    assert mon.identifier_.share_prefilter == "arx"
+    assert mon.identifier_.share_prefilter == "refit"
     a, _ = scen.training
-    refit = make_monitor(scen.process, identifier=WindowIdentifier(share_prefilter="refit")).fit(
-        sim.y[a:a + 1600], sim.u[a:a + 1600])
-    back = MismatchMonitor.load(refit.save(tmp_path / "refit")[0].with_suffix(""))
+    back = MismatchMonitor.load(mon.save(tmp_path / "refit")[0].with_suffix(""))
     assert back.identifier_.share_prefilter == "refit"
-    old = make_monitor(scen.process).fit(sim.y[a:a + 1600], sim.u[a:a + 1600])
+    old = make_monitor(scen.process, identifier=WindowIdentifier(share_prefilter="arx")).fit(
+        sim.y[a:a + 1600], sim.u[a:a + 1600])
     want = old.score(sim.y[5600:6800], sim.u[5600:6800])
     js, _ = old.save(tmp_path / "m")
     doc = json.loads(js.read_text())
@@ -947,6 +946,9 @@ def test_the_share_prefilter_is_saved_and_a_format_9_file_keeps_the_arx_filter(e
     got = loaded.score(sim.y[5600:6800], sim.u[5600:6800])
     for name in ("p_temporal", "p_spatial", "p_noise", "verdict"):
         np.testing.assert_array_equal(getattr(got, name), getattr(want, name), err_msg=name)
+    # The default's windows read another share than the ARX filter's (the same data, the same monitor else).
+    refit = make_monitor(scen.process).fit(sim.y[a:a + 1600], sim.u[a:a + 1600])
+    assert not np.array_equal(refit.score(sim.y[5600:6800], sim.u[5600:6800]).p_temporal, want.p_temporal)
     with pytest.raises(cdmpm.ParameterError, match="share_prefilter"):
         make_monitor(scen.process, identifier=WindowIdentifier(share_prefilter="ar")).fit(sim.y[:800], sim.u[:800])
 

@@ -428,7 +428,7 @@ def identify(
     pole_jackknife: bool | None = None,
     alignment: bool = False,
     alignment_history=None,
-    share_prefilter: str = "arx",
+    share_prefilter: str = "refit",
 ) -> IdentificationResult:
     """Identify the CD process from one window of (closed-loop) data.
 
@@ -506,17 +506,18 @@ def identify(
         ``(a, b)`` and the priors of this window held, its bins and its operating point (with ``detrend=True``,
         the means of the whole span). Its standard error falls as ``1 / sqrt(scans)``, while every other estimate
         stays the window's (``WindowIdentifier(alignment_window=)``).
-    share_prefilter : {"arx", "refit"}
-        The noise filter through which ``first_lag_share`` is fitted. ``"arx"`` (default): the ARX model's ``A``
-        of the alternating fit. ``"refit"``: an AR model of order ``na`` fitted to the output less the
-        first-order model's response, ``y - h / (1 - f q^-1) G(c_als) u(t - d)`` (pooled over the bins, at the
-        fit's usable times), with the share corrected for the part of the first lag that this filter absorbs
-        (measured on the window: ``_refit_first_lag_share``). ``A`` of the ARX fit is estimated beside the 51
+    share_prefilter : {"refit", "arx"}
+        The noise filter through which ``first_lag_share`` is fitted. ``"refit"`` (default since 0.11): an AR
+        model of order ``na`` fitted to the output less the first-order model's response,
+        ``y - h / (1 - f q^-1) G(c_als) u(t - d)`` (pooled over the bins, at the fit's usable times), with the
+        share corrected for the part of the first lag that this filter absorbs (measured on the window:
+        ``_refit_first_lag_share``). ``A`` of the ARX fit is estimated beside the 51
         lags of a regularised ``B``, so a change of the noise spectrum moves its error, and through it the share:
         on the condition grid's noise change at rho = 0.6 (4 seeds) the share moved by -0.93 of its spread over
         normal windows through ``"arx"`` and by +0.08 through ``"refit"``, with the same spread and standard
-        error (docs/monitoring.md, "The first-lag share through a refitted filter"). It costs two AR fits a
-        window (about 10 ms at the paper's size, in NumPy). Nothing else reads this filter.
+        error (docs/monitoring.md, "The first-lag share through a refitted filter"). ``"arx"``: the ARX model's
+        ``A`` of the alternating fit (0.10's identification, to the bit). The refit costs two AR fits and two
+        first-lag sums a window (about 6 ms at the paper's size, in the core). Nothing else reads this filter.
 
     Returns
     -------

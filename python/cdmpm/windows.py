@@ -138,12 +138,13 @@ class WindowIdentifier(ParamsMixin):
         window's ``(a, b)`` and priors held (``identify(alignment_history=)``). A window with fewer scans before it
         gets no mapping estimate (its alignment part does not vote), and the stream keeps ``alignment_window - 1``
         scans. The mapping's standard error falls as ``1 / sqrt(scans)`` (docs/alignment.md).
-    share_prefilter : {"arx", "refit"}
+    share_prefilter : {"refit", "arx"}
         The noise filter the temporal part's first-lag share is fitted through (:func:`cdmpm.identify`'s
-        ``share_prefilter``): the ARX fit's ``A`` (default, and how monitors saved up to format 9 identified), or
-        an AR model refitted to the output less the first-order response, through which a noise change alone
-        does not move the share (measured on 4 seeds and one unseen machine; not yet the default: the condition
-        grid has not been run with it, docs/monitoring.md, "The first-lag share through a refitted filter").
+        ``share_prefilter``): an AR model refitted to the output less the first-order response (default since
+        0.11), through which a noise change alone does not move the share, or the ARX fit's ``A`` (0.10's
+        identification, and how monitors saved up to format 9 identified and still do when loaded). Measured on
+        the condition grid and two unseen machines (docs/monitoring.md, "The first-lag share through a refitted
+        filter").
 
     Attributes
     ----------
@@ -163,7 +164,7 @@ class WindowIdentifier(ParamsMixin):
     def __init__(self, na=20, nb=50, p=30, n_iter=5, tol=1e-6, init_spatial=None, priors="window",
                  noise_prior=False, shape_prior="training", operating_point="training", recentre=True,
                  valid_bins=None, backend="rust", alignment=None, shape_at_mapping=True, alignment_window=None,
-                 share_prefilter="arx"):
+                 share_prefilter="refit"):
         self.na = na
         self.nb = nb
         self.p = p
