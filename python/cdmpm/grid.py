@@ -52,8 +52,9 @@ def _fingerprint_of(options: tuple) -> str:
 
     mon = MismatchMonitor(centres=[0.0], bin_width=1.0)
     settings = {"window": mon.window, "step": mon.step, **WindowIdentifier(**dict(options)).get_params()}
-    # Settings added later leave the fingerprint of their default unchanged, so existing caches stay valid.
-    # (recentre=False is how every window was identified before the setting existed.)
+    # Settings added later leave the fingerprint of the value that reproduces the identification before them
+    # unchanged, so existing caches stay valid: recentre=False, share_prefilter="arx" (0.10's, asked for by name
+    # since "refit" became the default) and so on.
     for key, default in (("alignment", None), ("shape_at_mapping", True), ("recentre", False),
                          ("alignment_window", None), ("noise_prior", True), ("shape_prior", "none"),
                          ("share_prefilter", "arx")):
