@@ -276,22 +276,27 @@ mod tests {
     }
 
     /// The output less the first-order response, and its AR(2) generator, on a window with a NaN scan.
-    fn ar_window(t_len: usize, m: usize) -> (Vec<f64>, Vec<f64>, Vec<f64>) {
-        let (h, f, delay) = (0.3, 0.7, 2);
-        // White input and innovations (xorshift; `data` above is periodic).
-        let mut state = 0x9E3779B97F4A7C15u64;
-        let mut white = |n: usize| -> Vec<f64> {
-            (0..n)
-                .map(|_| {
-                    state ^= state << 13;
-                    state ^= state >> 7;
-                    state ^= state << 17;
-                    (state >> 11) as f64 / (1u64 << 53) as f64 - 0.5
-                })
-                .collect()
-        };
-        let v = white(t_len * m);
-        let w = white(t_len * m);
+    /// The first-order response `h / (1 - f q^-1) v(t - delay)` of the tests' windows, row-major `(t_len, m)`.
+    const RESPONSE: (f64, f64, usize) = (0.3, 0.7, 2);
+    fn response(v: &[f64], t_len: usize, m: usize) -> Vec<f64> {
+        let (h, f, delay) = RESPONSE;
+        let mut out = vec![0.0; t_len * m];
+        let mut z = vec![0.0; m];
+        for t in delay..t_len {
+            for i in 0..m {
+                z[i] = h * v[(t - delay) * m + i] + f * z[i];
+                out[t * m + i] = z[i];
+            }
+        }
+        out
+    }
+
+    /// `(y, v)`: the response to white `v` plus AR(2) noise (`a = (-0.5, 0.2)`).
+    fn ar_window(t_len: usize, m: usize) -> (Vec<f64>, Vec<f64>) {
+        // White input and innovations (`data` above is periodic).
+        let mut rng = crate::testutil::Rng::new(7);
+        let v = rng.vec(t_len * m);
+        let w = rng.vec(t_len * m);
         // r(t) = w(t) - a1 r(t-1) - a2 r(t-2), a = (-0.5, 0.2)
         let mut r = vec![0.0; t_len * m];
         for t in 0..t_len {
@@ -306,38 +311,29 @@ mod tests {
                 r[t * m + i] = x;
             }
         }
-        let mut y = r.clone();
-        let mut z = vec![0.0; m];
-        for t in delay..t_len {
-            for i in 0..m {
-                z[i] = h * v[(t - delay) * m + i] + f * z[i];
-                y[t * m + i] += z[i];
-            }
-        }
-        (y, v, r)
+        let y = r
+            .iter()
+            .zip(response(&v, t_len, m))
+            .map(|(a, b)| a + b)
+            .collect();
+        (y, v)
     }
 
     #[test]
     fn share_prefilter_solves_the_stacked_least_squares() {
         let (t_len, m, na) = (60, 7, 3);
-        let (mut y, v, _) = ar_window(t_len, m);
+        let (mut y, v) = ar_window(t_len, m);
         // A missing scan: NaN in y reads as 0 (and the times skip it and its na successors).
         for i in 0..m {
             y[20 * m + i] = f64::NAN;
         }
         // r as the filter sees it: y (NaN as 0) less the response.
-        let (h, f, delay) = (0.3, 0.7, 2);
-        let mut rr: Vec<f64> = y
+        let (h, f, delay) = RESPONSE;
+        let rr: Vec<f64> = y
             .iter()
-            .map(|&x| if x.is_nan() { 0.0 } else { x })
+            .zip(response(&v, t_len, m))
+            .map(|(&x, z)| (if x.is_nan() { 0.0 } else { x }) - z)
             .collect();
-        let mut z = vec![0.0; m];
-        for t in delay..t_len {
-            for i in 0..m {
-                z[i] = h * v[(t - delay) * m + i] + f * z[i];
-                rr[t * m + i] -= z[i];
-            }
-        }
         let times: Vec<usize> = (na..t_len)
             .filter(|t| !(20..=20 + na).contains(t))
             .collect();
@@ -366,9 +362,10 @@ mod tests {
     #[test]
     fn share_prefilter_finds_the_generator_and_refuses_bad_input() {
         let (t_len, m) = (400, 50);
-        let (y, v, _) = ar_window(t_len, m);
+        let (y, v) = ar_window(t_len, m);
         let times: Vec<usize> = (4..t_len).collect();
-        let a = share_prefilter(&y, &v, t_len, m, 0.3, 0.7, 2, 2, &times)
+        let (h, f, delay) = RESPONSE;
+        let a = share_prefilter(&y, &v, t_len, m, h, f, delay, 2, &times)
             .unwrap() // ok: test
             .unwrap(); // ok: test
         assert!(
@@ -376,15 +373,7 @@ mod tests {
             "{a:?}"
         );
         // Nothing left to fit (y is the response itself): singular, None.
-        let (h, f, delay) = (0.3, 0.7, 2);
-        let mut resp = vec![0.0; t_len * m];
-        let mut z = vec![0.0; m];
-        for t in delay..t_len {
-            for i in 0..m {
-                z[i] = h * v[(t - delay) * m + i] + f * z[i];
-                resp[t * m + i] = z[i];
-            }
-        }
+        let resp = response(&v, t_len, m);
         let none = share_prefilter(&resp, &v, t_len, m, h, f, delay, 2, &times).unwrap(); // ok: test
         assert!(none.is_none());
         assert!(share_prefilter(&y, &v, t_len, m, h, f, delay, 0, &times)
